@@ -1,0 +1,86 @@
+"""Benchmark of the prioritized replay store: insert, sample and priority-update rates, and memory.
+
+``run()`` fills a store to capacity with random transitions of the lake's size, then times each operation
+for a share of ``seconds``. Rows are ``{"name", "value", "unit"}`` dicts; ``lakefleet bench`` prints them.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from common.transition import TransitionBatch
+from replay.store import PrioritizedStore, storage_bytes, transition_bytes
+
+
+def _random_transitions(n: int, n_water: int, n_agents: int, rng: np.random.Generator) -> TransitionBatch:
+    cells = rng.integers(0, 38, (n, n_agents, 2)).astype(np.int16)
+    return TransitionBatch(
+        uncertainty=rng.random((n, n_water), dtype=np.float32).astype(np.float16),
+        cells=cells,
+        agent=rng.integers(0, n_agents, n).astype(np.int16),
+        action=rng.integers(0, 8, n).astype(np.uint8),
+        reward=rng.normal(size=n).astype(np.float32),
+        next_uncertainty=rng.random((n, n_water), dtype=np.float32).astype(np.float16),
+        next_cells=cells,
+        discount=np.full(n, 0.99, dtype=np.float32),
+    )
+
+
+def _rate(step: Callable[[], int], seconds: float) -> float:
+    """Items per second of ``step`` (returns the items it handled), run for about ``seconds``."""
+    step()  # warm-up
+    items, start = 0, time.perf_counter()
+    while True:
+        items += step()
+        elapsed = time.perf_counter() - start
+        if elapsed >= seconds:
+            return items / elapsed
+
+
+def run(n_water: int = 827, n_agents: int = 4, capacity: int = 100_000, seconds: float = 2.0) -> list[dict]:
+    """Measure the store; about ``seconds`` of timing after filling it (which takes well under a second)."""
+    rng = np.random.default_rng(0)
+    store = PrioritizedStore(capacity, n_water, n_agents, seed=0)
+    message = {size: _random_transitions(size, n_water, n_agents, rng) for size in (64, 256)}
+    priorities = {size: rng.exponential(size=size) + 1e-6 for size in (64, 256)}
+    for _ in range(-(-capacity // 256)):
+        store.insert(message[256], priorities[256])
+    share = seconds / 5
+
+    def insert(size: int) -> Callable[[], int]:
+        return lambda: len(store.insert(message[size], priorities[size]))
+
+    def sample() -> int:
+        return len(store.sample(64, beta=0.6).ids)
+
+    def sample_indices() -> int:
+        return len(store.sample_indices(64)[0])
+
+    rows = [
+        {"name": "replay.insert_rate_msg64", "value": _rate(insert(64), share), "unit": "transitions/s"},
+        {"name": "replay.insert_rate_msg256", "value": _rate(insert(256), share), "unit": "transitions/s"},
+        {"name": "replay.sample_rate_batch64", "value": _rate(sample, share) / 64, "unit": "batches/s"},
+        {"name": "replay.sample_indices_rate_batch64", "value": _rate(sample_indices, share) / 64,
+         "unit": "batches/s"},
+    ]
+    ids = store.sample(64, beta=0.6).ids  # sampled after the last insert, so none is stale
+    new_priorities = rng.exponential(size=64) + 1e-6
+    update_rate = _rate(lambda: store.update_priorities(ids, new_priorities), share) / 64
+    rows += [
+        {"name": "replay.update_priorities_rate_batch64", "value": update_rate, "unit": "batches/s"},
+        {"name": "replay.bytes_per_transition_columns", "value": transition_bytes(n_water, n_agents),
+         "unit": "bytes"},
+        {"name": "replay.bytes_per_transition", "value": store.nbytes / capacity, "unit": "bytes"},
+        {"name": "replay.memory_capacity_1e6", "value": storage_bytes(1_000_000, n_water, n_agents) / 2**30,
+         "unit": "GiB"},
+        {"name": "replay.capacity", "value": capacity, "unit": "transitions"},
+    ]
+    return rows
+
+
+if __name__ == "__main__":
+    for row in run():
+        print(f"{row['name']:40s} {row['value']:14.1f} {row['unit']}")

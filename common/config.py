@@ -1,0 +1,307 @@
+"""Configuration: every setting is a field of a frozen dataclass, defined once here and imported everywhere.
+
+``EnvSettings`` holds the lake's settings (what ``LakeEnv(**settings)`` accepts). Other parts of the system
+add their own dataclasses in this module. Values are checked in ``__post_init__``; a bad value raises
+``ValueError`` naming the field and the value.
+
+Loading: ``load_config(cls, toml_path, overrides)`` reads a TOML table and ``key=value`` overrides (dotted keys
+reach nested dataclasses, values parsed as TOML literals, so ``--set env.lengthscale=1.5`` works).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import typing
+from pathlib import Path
+from typing import Any
+
+SUPPORTED_NU = (0.5, 1.5, 2.5)
+MODELS = ("gp", "legacy")
+REWARDS = ("decoupled", "coupled")
+
+
+def _check(cond: bool, field: str, value: Any, why: str) -> None:
+    if not cond:
+        raise ValueError(f"{field}: {why} (got {value!r})")
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvSettings:
+    """Settings of the lake environment. Distances are in cells."""
+
+    map: str = "ypacarai_58x38"
+    n_agents: int = 4
+    model: str = "gp"  # "gp": exact GP posterior variance (Eq. 4); "legacy": the public code's shortcut
+    nu: float = 1.5  # Matérn smoothness, one of 0.5, 1.5, 2.5
+    lengthscale: float = 0.75  # Matérn lengthscale, cells
+    # Observation-noise variance of a sample. 1e-4 keeps repeated samples at one place well conditioned
+    # (every Cholesky pivot >= 1e-2) while a sampled point's variance still drops to ~1e-4.
+    noise: float = 1e-4
+    step_length: float = 1.0  # cells per move
+    distance_budget: float = 100.0  # the episode is truncated when the fleet's mean distance exceeds it
+    max_collisions: int = 5  # terminated when the fleet's total collisions exceed it
+    reward: str = "decoupled"  # or "coupled" (the paper's ablation)
+    distance_weight: float = 0.25
+    d_min: float = 2.0
+    d_max: float = 5.0
+    collision_reward: float = -1.0
+    track_rmse: bool = False
+    # GP regression used for the RMSE metric: same Matérn family (nu above), unit amplitude (the field is
+    # z-scored), this fixed lengthscale in cells, noise variance `noise`. Fixed, not fitted, so the metric
+    # is deterministic and cheap; 5 cells is close to the width of a Shekel peak on the 58x38 lake.
+    rmse_lengthscale: float = 5.0
+    # Kernel values below this are treated as exact zeros by the incremental GP (its locality radius).
+    kernel_cutoff: float = 1e-9
+
+    def __post_init__(self) -> None:
+        _check(isinstance(self.map, str) and len(self.map) > 0, "map", self.map, "must be a map name or path")
+        _check(_is_int(self.n_agents) and self.n_agents >= 1, "n_agents", self.n_agents, "must be an integer >= 1")
+        _check(self.model in MODELS, "model", self.model, f"must be one of {MODELS}")
+        _check(_is_num(self.nu) and float(self.nu) in SUPPORTED_NU, "nu", self.nu, f"must be one of {SUPPORTED_NU}")
+        _check(_is_pos(self.lengthscale), "lengthscale", self.lengthscale, "must be a finite number > 0")
+        _check(_is_pos(self.noise), "noise", self.noise, "must be a finite number > 0")
+        _check(_is_pos(self.step_length), "step_length", self.step_length, "must be a finite number > 0")
+        _check(_is_pos(self.distance_budget), "distance_budget", self.distance_budget, "must be a finite number > 0")
+        _check(_is_int(self.max_collisions) and self.max_collisions >= 0, "max_collisions", self.max_collisions,
+               "must be an integer >= 0")
+        _check(self.reward in REWARDS, "reward", self.reward, f"must be one of {REWARDS}")
+        _check(_is_num(self.distance_weight) and self.distance_weight >= 0, "distance_weight",
+               self.distance_weight, "must be a finite number >= 0")
+        _check(_is_num(self.d_min) and self.d_min >= 0, "d_min", self.d_min, "must be a finite number >= 0")
+        _check(_is_num(self.d_max) and self.d_max > self.d_min, "d_max", self.d_max, "must be a number > d_min")
+        _check(_is_num(self.collision_reward), "collision_reward", self.collision_reward, "must be a finite number")
+        _check(isinstance(self.track_rmse, bool), "track_rmse", self.track_rmse, "must be true or false")
+        _check(_is_pos(self.rmse_lengthscale), "rmse_lengthscale", self.rmse_lengthscale, "must be a number > 0")
+        _check(_is_pos(self.kernel_cutoff) and self.kernel_cutoff < 1e-6, "kernel_cutoff", self.kernel_cutoff,
+               "must be a number in (0, 1e-6)")
+        object.__setattr__(self, "nu", float(self.nu))
+        for name in ("lengthscale", "noise", "step_length", "distance_budget", "distance_weight", "d_min",
+                     "d_max", "collision_reward", "rmse_lengthscale", "kernel_cutoff"):
+            object.__setattr__(self, name, float(getattr(self, name)))
+
+    @property
+    def max_steps(self) -> int:
+        """Steps until truncation: the first step whose travelled distance exceeds the budget."""
+        return int(math.floor(self.distance_budget / self.step_length + 1e-9)) + 1
+
+
+def _is_num(x: Any) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _is_pos(x: Any) -> bool:
+    return _is_num(x) and x > 0
+
+
+def _is_int(x: Any) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def env_settings(**settings: Any) -> EnvSettings:
+    """Build ``EnvSettings``, refusing unknown keys with a message naming them."""
+    known = {f.name for f in dataclasses.fields(EnvSettings)}
+    unknown = sorted(set(settings) - known)
+    if unknown:
+        raise ValueError(f"{unknown[0]}: unknown environment setting (known: {', '.join(sorted(known))})")
+    return EnvSettings(**settings)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Generic loading of nested dataclass configs from TOML and --set overrides.
+
+
+def parse_value(text: str) -> Any:
+    """Parse an override value as a TOML literal; bare words fall back to strings."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def parse_overrides(pairs: list[str] | None) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for pair in pairs or []:
+        if "=" not in pair:
+            raise ValueError(f"--set {pair!r}: expected key=value")
+        key, value = pair.split("=", 1)
+        out[key.strip()] = parse_value(value.strip())
+    return out
+
+
+def _nest(flat: dict[str, Any]) -> dict[str, Any]:
+    nested: dict[str, Any] = {}
+    for key, value in flat.items():
+        parts = key.split(".")
+        node = nested
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ValueError(f"{key}: {part} is not a table")
+        node[parts[-1]] = value
+    return nested
+
+
+def build_dataclass(cls: type, values: dict[str, Any], prefix: str = "") -> Any:
+    """Instantiate dataclass ``cls`` from a (nested) dict, naming the full dotted field on any error."""
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    hints = typing.get_type_hints(cls)
+    kwargs: dict[str, Any] = {}
+    for key, value in values.items():
+        path = f"{prefix}{key}"
+        if key not in fields:
+            raise ValueError(f"{path}: unknown setting (known: {', '.join(sorted(fields))})")
+        hint = hints[key]
+        if dataclasses.is_dataclass(hint):
+            if not isinstance(value, dict):
+                raise ValueError(f"{path}: expected a table of settings, got {value!r}")
+            kwargs[key] = build_dataclass(hint, value, prefix=f"{path}.")
+        else:
+            if hint is float and isinstance(value, int) and not isinstance(value, bool):
+                value = float(value)
+            kwargs[key] = value
+    try:
+        return cls(**kwargs)
+    except ValueError as err:
+        raise ValueError(f"{prefix}{err}") from None
+    except TypeError as err:
+        raise ValueError(f"{prefix.rstrip('.') or cls.__name__}: {err}") from None
+
+
+def load_config(cls: type, path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> Any:
+    """Read ``cls`` from an optional TOML file, then apply dotted ``overrides``."""
+    values: dict[str, Any] = {}
+    if path is not None:
+        try:
+            values = tomllib.loads(Path(path).read_text())
+        except (OSError, tomllib.TOMLDecodeError) as err:
+            raise ValueError(f"config file {path}: {err}") from None
+    merged = _merge(values, _nest(overrides or {}))
+    return build_dataclass(cls, merged)
+
+
+def _merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for key, value in extra.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def to_dict(config: Any) -> dict[str, Any]:
+    return dataclasses.asdict(config)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# The agent: network, replay, learner, and the in-process trainer that ties them to the lake.
+
+NETWORKS = ("paper", "compact")
+LOSSES = ("mse", "huber")
+
+
+@dataclasses.dataclass(frozen=True)
+class NetworkConfig:
+    """The Q-network. ``paper``: Fig. 9 of the paper; ``compact``: strided convolutions for CPU runs."""
+
+    kind: str = "paper"
+    noisy: bool = True  # noisy dense layers (Fortunato et al.); False: plain layers + epsilon-greedy
+    sigma0: float = 0.5  # factorised-noise initial scale
+    hidden: int = 256  # width of the dense layers
+    negative_slope: float = 0.01  # Leaky-ReLU
+
+    def __post_init__(self) -> None:
+        _check(self.kind in NETWORKS, "kind", self.kind, f"must be one of {NETWORKS}")
+        _check(isinstance(self.noisy, bool), "noisy", self.noisy, "must be true or false")
+        _check(_is_pos(self.sigma0), "sigma0", self.sigma0, "must be a number > 0")
+        _check(_is_int(self.hidden) and self.hidden >= 1, "hidden", self.hidden, "must be an integer >= 1")
+        _check(_is_num(self.negative_slope) and 0 <= self.negative_slope < 1, "negative_slope",
+               self.negative_slope, "must be in [0, 1)")
+
+
+@dataclasses.dataclass(frozen=True)
+class ReplayConfig:
+    """Proportional prioritized replay (Schaul et al.), the paper's values as defaults."""
+
+    capacity: int = 1_000_000  # transitions (over all shards)
+    alpha: float = 0.4  # priority exponent
+    beta_start: float = 0.6  # importance-weight exponent, annealed linearly ...
+    beta_end: float = 1.0  # ... to this value over the run
+    eps: float = 1e-6  # added to |TD| so no transition gets priority 0
+    min_fill: int = 1000  # transitions stored before learning starts
+    samples_per_insert: float = 0.0  # rate limit (0 = off): sampled transitions per inserted transition
+    shards: int = 2  # replay shard processes (distributed runs)
+
+    def __post_init__(self) -> None:
+        _check(_is_int(self.capacity) and self.capacity >= 1, "capacity", self.capacity, "must be an integer >= 1")
+        _check(_is_num(self.alpha) and 0 <= self.alpha <= 1, "alpha", self.alpha, "must be in [0, 1]")
+        _check(_is_num(self.beta_start) and 0 <= self.beta_start <= 1, "beta_start", self.beta_start,
+               "must be in [0, 1]")
+        _check(_is_num(self.beta_end) and 0 <= self.beta_end <= 1, "beta_end", self.beta_end, "must be in [0, 1]")
+        _check(_is_pos(self.eps), "eps", self.eps, "must be a number > 0")
+        _check(_is_int(self.min_fill) and self.min_fill >= 1, "min_fill", self.min_fill, "must be an integer >= 1")
+        _check(_is_num(self.samples_per_insert) and self.samples_per_insert >= 0, "samples_per_insert",
+               self.samples_per_insert, "must be a number >= 0")
+        _check(_is_int(self.shards) and self.shards >= 1, "shards", self.shards, "must be an integer >= 1")
+
+
+@dataclasses.dataclass(frozen=True)
+class LearnerConfig:
+    """The DQN update (Table 2 of the paper as defaults)."""
+
+    lr: float = 1e-4
+    batch_size: int = 64
+    gamma: float = 0.99
+    n_step: int = 1
+    target_update: int = 1000  # hard copy of the online net into the target net every this many updates
+    double_dqn: bool = True  # False: the public code's plain max target
+    loss: str = "mse"  # or "huber"
+    grad_clip: float = 0.0  # max gradient norm; 0 = no clipping
+    epsilon_start: float = 1.0  # epsilon-greedy (only when network.noisy is False) ...
+    epsilon_end: float = 0.05
+    epsilon_fraction: float = 0.33  # ... annealed over this fraction of training
+    device: str = "cpu"
+
+    def __post_init__(self) -> None:
+        _check(_is_pos(self.lr), "lr", self.lr, "must be a number > 0")
+        _check(_is_int(self.batch_size) and self.batch_size >= 1, "batch_size", self.batch_size,
+               "must be an integer >= 1")
+        _check(_is_num(self.gamma) and 0 <= self.gamma <= 1, "gamma", self.gamma, "must be in [0, 1]")
+        _check(_is_int(self.n_step) and self.n_step >= 1, "n_step", self.n_step, "must be an integer >= 1")
+        _check(_is_int(self.target_update) and self.target_update >= 1, "target_update", self.target_update,
+               "must be an integer >= 1")
+        _check(isinstance(self.double_dqn, bool), "double_dqn", self.double_dqn, "must be true or false")
+        _check(self.loss in LOSSES, "loss", self.loss, f"must be one of {LOSSES}")
+        _check(_is_num(self.grad_clip) and self.grad_clip >= 0, "grad_clip", self.grad_clip, "must be >= 0")
+        for name in ("epsilon_start", "epsilon_end", "epsilon_fraction"):
+            value = getattr(self, name)
+            _check(_is_num(value) and 0 <= value <= 1, name, value, "must be in [0, 1]")
+        _check(isinstance(self.device, str) and (self.device == "cpu" or self.device.startswith("cuda")),
+               "device", self.device, "must be 'cpu' or 'cuda[:N]'")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Everything a training run needs; written resolved into the run directory."""
+
+    env: EnvSettings = dataclasses.field(default_factory=EnvSettings)
+    network: NetworkConfig = dataclasses.field(default_factory=NetworkConfig)
+    replay: ReplayConfig = dataclasses.field(default_factory=ReplayConfig)
+    learner: LearnerConfig = dataclasses.field(default_factory=LearnerConfig)
+    episodes: int = 50_000
+    updates_per_step: float = 1.0  # learner updates per fleet step (in-process trainer)
+    seed: int = 0
+    checkpoint_every: int = 500  # episodes between checkpoints (in-process trainer)
+    keep_checkpoints: int = 3
+
+    def __post_init__(self) -> None:
+        _check(_is_int(self.episodes) and self.episodes >= 1, "episodes", self.episodes, "must be an integer >= 1")
+        _check(_is_num(self.updates_per_step) and self.updates_per_step >= 0, "updates_per_step",
+               self.updates_per_step, "must be a number >= 0")
+        _check(_is_int(self.seed) and self.seed >= 0, "seed", self.seed, "must be an integer >= 0")
+        _check(_is_int(self.checkpoint_every) and self.checkpoint_every >= 1, "checkpoint_every",
+               self.checkpoint_every, "must be an integer >= 1")
+        _check(_is_int(self.keep_checkpoints) and self.keep_checkpoints >= 1, "keep_checkpoints",
+               self.keep_checkpoints, "must be an integer >= 1")

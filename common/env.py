@@ -1,0 +1,499 @@
+"""The lake: a gymnasium environment for a fleet of boats reducing a GP's uncertainty, and its vectorised form.
+
+Rules (units: cells; a cell ``(r, c)`` is the point with integer coordinates ``(r, c)``):
+
+- Positions are continuous ``(row, col)``; a start cell ``[r, c]`` is the position ``(r, c)``. A move adds
+  ``step_length * HEADINGS[action]`` (rounded to 12 decimals, so that floating-point noise never moves a
+  boat into a neighbouring cell). The cell of a position is its floor.
+- ``HEADINGS`` is ``(8, 2)`` unit ``(d_row, d_col)`` vectors, index = action, clockwise from north:
+  ``N, NE, E, SE, S, SW, W, NW``; north is row 0's side (decreasing row).
+- A move whose target cell is land or off the grid leaves the boat in place and counts one collision.
+  Every move, collided or not, adds ``step_length`` to the boat's travelled distance.
+- After ``reset`` and after every step every boat samples at its position (in boat order).
+- Truncated when the fleet's mean travelled distance exceeds ``distance_budget`` (101 steps by default);
+  terminated when the fleet's total collisions exceed ``max_collisions``.
+- ``model="gp"``: the uncertainty map is the GP posterior variance on water cells (see ``common.gp``);
+  ``model="legacy"``: the public code's shortcut.
+- Reward of boat ``i`` (Eq. 11-12): ``U_i / normaliser - distance_weight * sum_j clip((d_max - d_ij) /
+  (d_max - d_min), 0, 1)``, or ``collision_reward`` if it collided. ``U_i`` is the reduction of the map's
+  sum that boat i's sample alone would have made from the previous step's map. The GP normaliser is the
+  reduction one sample makes on an empty, land-free lattice (``common.gp.single_sample_reduction``, 1.561 at
+  the defaults); the legacy one is the public code's constant (1.786). In the legacy model the three
+  terms are added (``U_i / norm + collision_reward * collided - crowding``), as the public code does.
+  ``reward="coupled"`` replaces ``U_i`` by the fleet's total reduction divided by ``n_agents``.
+- ``step`` returns the mean of the boats' rewards as ``reward`` (so an episode's return is the paper's
+  AER); ``info["rewards"]`` holds the per-boat rewards ``(n_agents,)``.
+- Ground truth: ``1-5`` positive minus ``1-5`` negative Shekel peaks ``1 / (0.1 + |x - a|^2)`` with the map
+  scaled to ``[0, 1]^2`` (``x = (r / (H - 1), c / (W - 1))``), z-scored over the water cells, drawn from the
+  lake's generator (or from ``options["ground_truth_seed"]``). A sample reads it at the boat's cell.
+
+``LakeBatch`` steps ``B`` lakes at once with the same compiled code (lake ``b`` seeded with ``seed + b``
+behaves exactly like ``LakeEnv`` seeded with ``seed + b``) and resets finished lakes automatically: the
+returned observation of such a lake is the first one of its new episode, while the last observation of the
+finished episode is in ``info["final_observation"]`` (stacked for the lakes in ``info["final_lakes"]``);
+``info``'s metrics (uncertainty, positions, collisions, ...) describe the step just taken, before reset.
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import scipy.linalg
+from gymnasium.utils import seeding
+
+from common import fleet
+from common.config import EnvSettings, env_settings
+from common.fleet import HEADING_NAMES, HEADINGS, MODEL_GP, MODEL_LEGACY
+from common.gp import kernel_radius, legacy_normaliser, matern_matrix, single_sample_reduction
+from common.maps import load_map
+from common.obs import LakeGeometry
+
+__all__ = ["HEADINGS", "HEADING_NAMES", "LakeEnv", "LakeBatch", "ground_truth", "EnvSettings"]
+
+SHEKEL_C = 0.1
+
+
+def ground_truth(nav: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A synthetic water-quality field ``(H, W)`` float64: z-scored over water, 0 on land."""
+    height, width = nav.shape
+    n_pos = int(rng.integers(1, 6))
+    n_neg = int(rng.integers(1, 6))
+    centres = rng.uniform(0.0, 1.0, size=(n_pos + n_neg, 2))
+    rows = np.arange(height) / max(height - 1, 1)
+    cols = np.arange(width) / max(width - 1, 1)
+    grid = np.stack(np.meshgrid(rows, cols, indexing="ij"), axis=-1)  # (H, W, 2) in [0, 1]^2
+    d2 = ((grid[:, :, None, :] - centres[None, None, :, :]) ** 2).sum(-1)  # (H, W, n_peaks)
+    peaks = 1.0 / (SHEKEL_C + d2)
+    field = peaks[..., :n_pos].sum(-1) - peaks[..., n_pos:].sum(-1)
+    water = nav.astype(bool)
+    values = field[water]
+    std = values.std()
+    out = np.zeros_like(field)
+    out[water] = (values - values.mean()) / (std if std > 0 else 1.0)
+    return out
+
+
+class _Regression:
+    """GP regression of the field from the samples (for the RMSE metric), updated incrementally.
+
+    Same Matérn family as the uncertainty model, unit amplitude, fixed lengthscale ``rmse_lengthscale``,
+    noise variance ``noise``, zero prior mean; inputs are the sampled cells, targets the field there.
+    """
+
+    def __init__(self, cells: np.ndarray, truth: np.ndarray, max_samples: int, s: EnvSettings) -> None:
+        self.cells = cells.astype(float)
+        self.truth = truth
+        self.nu, self.ls, self.noise = s.nu, s.rmse_lengthscale, s.noise
+        self.L = np.zeros((max_samples, max_samples))
+        self.k_xd = np.zeros((len(cells), max_samples))
+        self.points = np.zeros((max_samples, 2))
+        self.z = np.zeros(max_samples)
+        self.m = 0
+
+    def add(self, points: np.ndarray, values: np.ndarray) -> None:
+        m, p = self.m, len(points)
+        k_dp = matern_matrix(self.points[:m], points, self.nu, self.ls)
+        v = scipy.linalg.solve_triangular(self.L[:m, :m], k_dp, lower=True) if m else np.zeros((0, p))
+        block = matern_matrix(points, points, self.nu, self.ls) + self.noise * np.eye(p) - v.T @ v
+        l_pp = np.linalg.cholesky(block)
+        self.L[m : m + p, :m] = v.T
+        self.L[m : m + p, m : m + p] = l_pp
+        self.z[m : m + p] = scipy.linalg.solve_triangular(l_pp, values - v.T @ self.z[:m], lower=True)
+        self.k_xd[:, m : m + p] = matern_matrix(self.cells, points, self.nu, self.ls)
+        self.points[m : m + p] = points
+        self.m = m + p
+
+    def rmse(self) -> float:
+        m = self.m
+        alpha = scipy.linalg.solve_triangular(self.L[:m, :m].T, self.z[:m], lower=False)
+        mean = self.k_xd[:, :m] @ alpha
+        return float(np.sqrt(np.mean((mean - self.truth) ** 2)))
+
+
+class _Lakes:
+    """The state of ``n_lakes`` lakes of one map and settings, stepped together."""
+
+    def __init__(self, n_lakes: int, settings: EnvSettings) -> None:
+        self.settings = s = settings
+        self.n_lakes = n_lakes
+        self.nav = np.ascontiguousarray(load_map(s.map))
+        self.geometry = LakeGeometry.from_map(self.nav)
+        self.height, self.width = self.nav.shape
+        self.n_agents = s.n_agents
+        if self.geometry.n_water < s.n_agents:
+            raise ValueError(f"n_agents: {s.n_agents} boats do not fit on {self.geometry.n_water} water cells")
+        self.cell_index = np.full(self.nav.shape, -1, dtype=np.int64)
+        self.cell_index.ravel()[self.geometry.water_flat] = np.arange(self.geometry.n_water)
+        self.model = MODEL_GP if s.model == "gp" else MODEL_LEGACY
+        self.radius = kernel_radius(s.nu, s.lengthscale, s.kernel_cutoff)
+        if self.model == MODEL_GP:
+            self.normaliser = single_sample_reduction(s.nu, s.lengthscale, s.noise, s.kernel_cutoff)
+        else:
+            self.normaliser = legacy_normaliser(s.nu, s.lengthscale, s.kernel_cutoff)
+        self.max_steps = s.max_steps
+        self.max_samples = s.n_agents * (self.max_steps + 1)
+        B, A, n = n_lakes, s.n_agents, self.geometry.n_water
+        self.pos = np.zeros((B, A, 2))
+        self.moves = np.zeros((B, A), dtype=np.int64)
+        self.collisions = np.zeros((B, A), dtype=np.int64)
+        self.collided = np.zeros((B, A), dtype=np.bool_)
+        self.var = np.ones((B, n))
+        self.steps = np.zeros(B, dtype=np.int64)
+        self.done = np.zeros(B, dtype=np.bool_)
+        self.truth = np.zeros((B, self.height, self.width))
+        if self.model == MODEL_GP:
+            M = self.max_samples
+            self.gp_L = np.zeros((B, M, M))
+            self.gp_W = np.zeros((B, M, n))
+            self.gp_pos = np.zeros((B, M, 2))
+        else:  # unused by the legacy model; tiny placeholders keep the compiled signature
+            self.gp_L = np.zeros((B, 1, 1))
+            self.gp_W = np.zeros((B, 1, 1))
+            self.gp_pos = np.zeros((B, 1, 2))
+        self.gp_m = np.zeros(B, dtype=np.int64)
+        self.regressions: list[_Regression | None] = [None] * B
+        # scratch for the compiled kernels
+        self._win_idx = np.zeros((A, n), dtype=np.int64)
+        self._win_k = np.zeros((A, n))
+        self._n_win = np.zeros(A, dtype=np.int64)
+        self._cov = np.zeros((A, n))
+        self._near = np.zeros((A, self.max_samples), dtype=np.int64)
+        self._v = np.zeros((A, self.max_samples))
+        self._alone = np.zeros(A)
+        self._rewards = np.zeros((B, A))
+
+    # -- checks ------------------------------------------------------------------------------------------
+    def check_start(self, start: Any) -> np.ndarray:
+        """Validate ``options["start"]``: ``n_agents`` distinct water cells ``[row, col]``."""
+        field = "options['start']"
+        try:
+            cells = np.asarray(start)
+        except Exception as err:  # noqa: BLE001 - anything unparsable is a bad value
+            raise ValueError(f"{field}: not an array of [row, col] cells ({err})") from None
+        if cells.ndim != 2 or cells.shape[1] != 2:
+            raise ValueError(f"{field}: expected {self.n_agents} cells [row, col], got shape {cells.shape}")
+        if cells.shape[0] != self.n_agents:
+            raise ValueError(f"{field}: expected {self.n_agents} cells (one per boat), got {cells.shape[0]}")
+        if cells.dtype.kind not in "iuf" or (cells.dtype.kind == "f" and not np.all(cells == np.round(cells))):
+            raise ValueError(f"{field}: cells must be integers, got {cells.tolist()}")
+        cells = cells.astype(np.int64)
+        for r, c in cells:
+            if not (0 <= r < self.height and 0 <= c < self.width):
+                raise ValueError(f"{field}: cell {[int(r), int(c)]} is off the {self.height}x{self.width} map")
+            if self.nav[r, c] == 0:
+                raise ValueError(f"{field}: cell {[int(r), int(c)]} is on land")
+        if len({(int(r), int(c)) for r, c in cells}) != len(cells):
+            raise ValueError(f"{field}: cells must be distinct, got {cells.tolist()}")
+        return cells
+
+    def check_actions(self, actions: Any, shape: tuple[int, ...]) -> np.ndarray:
+        a = np.asarray(actions)
+        if a.dtype.kind not in "iu":
+            raise ValueError(f"actions: expected integer heading indices, got dtype {a.dtype}")
+        if a.shape != shape:
+            raise ValueError(f"actions: expected shape {shape}, got {a.shape}")
+        if a.size and (a.min() < 0 or a.max() >= len(HEADINGS)):
+            bad = a[(a < 0) | (a >= len(HEADINGS))].ravel()[0]
+            raise ValueError(f"actions: heading index must be in [0, {len(HEADINGS)}), got {int(bad)}")
+        return a.astype(np.int64)
+
+    @staticmethod
+    def check_options(options: dict[str, Any] | None) -> dict[str, Any]:
+        options = dict(options or {})
+        unknown = sorted(set(options) - {"start", "ground_truth_seed"})
+        if unknown:
+            raise ValueError(f"options['{unknown[0]}']: unknown reset option (known: start, ground_truth_seed)")
+        seed = options.get("ground_truth_seed")
+        if seed is not None and (not isinstance(seed, int | np.integer) or isinstance(seed, bool) or seed < 0):
+            raise ValueError(f"options['ground_truth_seed']: must be an integer >= 0, got {seed!r}")
+        return options
+
+    # -- episode -----------------------------------------------------------------------------------------
+    def reset_lake(self, b: int, rng: np.random.Generator, options: dict[str, Any]) -> None:
+        """Start a new episode in lake ``b`` (options already checked)."""
+        if options.get("start") is not None:
+            cells = self.check_start(options["start"])
+        else:
+            pick = rng.choice(self.geometry.n_water, size=self.n_agents, replace=False)
+            cells = self.geometry.water_cells[pick]
+        gt_seed = options.get("ground_truth_seed")
+        self.truth[b] = ground_truth(self.nav, rng if gt_seed is None else np.random.default_rng(int(gt_seed)))
+        self.pos[b] = cells
+        self.moves[b] = 0
+        self.collisions[b] = 0
+        self.collided[b] = False
+        self.var[b] = 1.0
+        self.gp_m[b] = 0
+        self.steps[b] = 0
+        self.done[b] = False
+        fleet.sample_fleet(self.model, b, self.pos, self.var, self.gp_L, self.gp_W, self.gp_pos, self.gp_m,
+                           self.cell_index, self.settings.nu, self.settings.lengthscale, self.settings.noise,
+                           self.radius, self._alone, self._win_idx, self._win_k, self._n_win, self._cov, self._near,
+                           self._v)
+        if self.settings.track_rmse:
+            reg = _Regression(self.geometry.water_cells, self.truth[b].ravel()[self.geometry.water_flat],
+                              self.max_samples, self.settings)
+            self.regressions[b] = reg
+            self._add_regression_samples(b)
+
+    def _add_regression_samples(self, b: int) -> None:
+        cells = np.floor(self.pos[b]).astype(np.int64)
+        self.regressions[b].add(cells.astype(float), self.truth[b][cells[:, 0], cells[:, 1]])
+
+    def step(self, actions: np.ndarray, lakes: np.ndarray) -> np.ndarray:
+        """Advance ``lakes``; return per-boat rewards ``(B, n_agents)`` (rows of other lakes untouched)."""
+        s = self.settings
+        fleet.fleet_step(lakes, actions, self.model, s.reward == "coupled", HEADINGS, s.step_length, self.nav,
+                         self.pos, self.moves, self.collisions, self.var, self.gp_L, self.gp_W, self.gp_pos,
+                         self.gp_m, self.cell_index, s.nu, s.lengthscale, s.noise, self.radius, self.normaliser,
+                         s.distance_weight, s.d_min, s.d_max, s.collision_reward, self._rewards, self.collided,
+                         self._win_idx, self._win_k, self._n_win, self._cov, self._near, self._v)
+        self.steps[lakes] += 1
+        if s.track_rmse:
+            for b in lakes:
+                self._add_regression_samples(int(b))
+        return self._rewards
+
+    def terminated(self) -> np.ndarray:
+        return self.collisions.sum(axis=1) > self.settings.max_collisions
+
+    def truncated(self) -> np.ndarray:
+        return self.moves.mean(axis=1) * self.settings.step_length > self.settings.distance_budget
+
+    # -- views -------------------------------------------------------------------------------------------
+    def observations(self, lakes: np.ndarray) -> np.ndarray:
+        out = np.empty((len(lakes), self.n_agents, 4, self.height, self.width), dtype=np.float32)
+        fleet.build_obs(np.asarray(lakes, dtype=np.int64), self.nav, self.geometry.water_flat, self.var, self.pos,
+                        out)
+        return out
+
+    def cells(self) -> np.ndarray:
+        """Every boat's cell ``(B, n_agents, 2)`` int64."""
+        return np.floor(self.pos).astype(np.int64)
+
+    def metrics(self) -> dict[str, np.ndarray]:
+        """Per-lake metrics after the last step (arrays with a leading lake axis)."""
+        distance = np.zeros(self.n_lakes)
+        fleet.mean_pairwise_distance(self.pos, distance)
+        out = {
+            "mean_uncertainty": self.var.sum(axis=1) / (self.height * self.width),
+            "water_uncertainty": self.var.mean(axis=1),
+            "positions": self.pos.copy(),
+            "collisions": self.collisions.copy(),
+            "distance": distance,
+        }
+        if self.settings.track_rmse:
+            out["rmse"] = np.array([r.rmse() if r is not None else np.nan for r in self.regressions])
+        return out
+
+    def uncertainty_map(self, b: int) -> np.ndarray:
+        """The uncertainty map ``(H, W)`` float64 of lake ``b`` (0 on land)."""
+        out = np.zeros(self.height * self.width)
+        out[self.geometry.water_flat] = self.var[b]
+        return out.reshape(self.height, self.width)
+
+
+def _observation_space(s: EnvSettings, shape: tuple[int, int]) -> gym.spaces.Box:
+    high = float(max(1, s.n_agents - 1))
+    return gym.spaces.Box(0.0, high, shape=(s.n_agents, 4, *shape), dtype=np.float32)
+
+
+class LakeEnv(gym.Env):
+    """A fleet of ``n_agents`` boats on one lake. Observation ``(n_agents, 4, H, W)`` float32 (see
+    ``common.obs``); action: one heading index per boat (``MultiDiscrete([8] * n_agents)``)."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(self, render_mode: str | None = None, **settings: Any) -> None:
+        self.settings = env_settings(**settings)
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode: must be None or 'rgb_array', got {render_mode!r}")
+        self.render_mode = render_mode
+        self._lakes = _Lakes(1, self.settings)
+        self._index = np.zeros(1, dtype=np.int64)
+        self.observation_space = _observation_space(self.settings, self._lakes.nav.shape)
+        self.action_space = gym.spaces.MultiDiscrete([len(HEADINGS)] * self.settings.n_agents)
+        self._started = False
+
+    # -- gymnasium API -----------------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        options = self._lakes.check_options(options)
+        if options.get("start") is not None:
+            self._lakes.check_start(options["start"])  # refuse before touching any state
+        super().reset(seed=seed)
+        self._lakes.reset_lake(0, self.np_random, options)
+        self._started = True
+        return self._lakes.observations(self._index)[0], self._info(np.zeros(self.settings.n_agents))
+
+    def step(self, actions: Any):
+        if not self._started or self._lakes.done[0]:
+            raise RuntimeError("step() called before reset() or after the episode ended; call reset()")
+        a = self._lakes.check_actions(actions, (self.settings.n_agents,))
+        rewards = self._lakes.step(a[None, :], self._index)[0].copy()
+        terminated = bool(self._lakes.terminated()[0])
+        truncated = bool(self._lakes.truncated()[0])
+        self._lakes.done[0] = terminated or truncated
+        obs = self._lakes.observations(self._index)[0]
+        return obs, float(rewards.mean()), terminated, truncated, self._info(rewards)
+
+    def render(self) -> np.ndarray | None:
+        if self.render_mode != "rgb_array":
+            return None
+        lakes = self._lakes
+        image = np.zeros((lakes.height, lakes.width, 3), dtype=np.uint8)
+        unc = lakes.uncertainty_map(0)
+        image[..., 2] = (lakes.nav * (80 + 175 * unc)).astype(np.uint8)
+        image[..., 1] = (lakes.nav * 60).astype(np.uint8)
+        for r, c in lakes.cells()[0]:
+            image[r, c] = (255, 255, 0)
+        return image
+
+    # -- extras ------------------------------------------------------------------------------------------
+    def _info(self, rewards: np.ndarray) -> dict[str, Any]:
+        info = {key: value[0] for key, value in self._lakes.metrics().items()}
+        for key in ("mean_uncertainty", "water_uncertainty", "distance", "rmse"):
+            if key in info:
+                info[key] = float(info[key])
+        info["rewards"] = np.asarray(rewards, dtype=np.float64)
+        info["step"] = int(self._lakes.steps[0])
+        return info
+
+    @property
+    def geometry(self) -> LakeGeometry:
+        return self._lakes.geometry
+
+    @property
+    def ground_truth(self) -> np.ndarray:
+        """The current episode's water-quality field ``(H, W)`` (0 on land)."""
+        return self._lakes.truth[0].copy()
+
+    @property
+    def uncertainty(self) -> np.ndarray:
+        """The current uncertainty map ``(H, W)`` float64 (0 on land)."""
+        return self._lakes.uncertainty_map(0)
+
+    @property
+    def positions(self) -> np.ndarray:
+        return self._lakes.pos[0].copy()
+
+    @property
+    def cells(self) -> np.ndarray:
+        return self._lakes.cells()[0]
+
+    @property
+    def steps(self) -> int:
+        return int(self._lakes.steps[0])
+
+    @property
+    def done(self) -> bool:
+        return bool(self._lakes.done[0])
+
+    @property
+    def normaliser(self) -> float:
+        return self._lakes.normaliser
+
+    def safe_headings(self) -> np.ndarray:
+        """``(n_agents, 8)`` bool: which headings keep each boat on water this step."""
+        lakes = self._lakes
+        target = lakes.pos[0][:, None, :] + self.settings.step_length * HEADINGS[None, :, :]
+        cells = np.floor(np.round(target, fleet.POSITION_DECIMALS)).astype(np.int64)
+        inside = (cells[..., 0] >= 0) & (cells[..., 0] < lakes.height) & (cells[..., 1] >= 0) & (
+            cells[..., 1] < lakes.width)
+        safe = np.zeros(inside.shape, dtype=bool)
+        safe[inside] = lakes.nav[cells[inside][:, 0], cells[inside][:, 1]] == 1
+        return safe
+
+    def clone(self) -> LakeEnv:
+        """An independent copy (state, generator and all): stepping it leaves this one untouched."""
+        return copy.deepcopy(self)
+
+
+class LakeBatch:
+    """``n_lakes`` lakes stepped together (what an actor uses). Shapes carry a leading lake axis ``B``."""
+
+    def __init__(self, n_lakes: int, **settings: Any) -> None:
+        if not isinstance(n_lakes, int | np.integer) or isinstance(n_lakes, bool) or n_lakes < 1:
+            raise ValueError(f"n_lakes: must be an integer >= 1, got {n_lakes!r}")
+        self.settings = env_settings(**settings)
+        self.n_lakes = int(n_lakes)
+        self._lakes = _Lakes(self.n_lakes, self.settings)
+        self._all = np.arange(self.n_lakes, dtype=np.int64)
+        self._rngs: list[np.random.Generator] = [seeding.np_random(None)[0] for _ in range(self.n_lakes)]
+        self.single_observation_space = _observation_space(self.settings, self._lakes.nav.shape)
+        self.episode_returns = np.zeros(self.n_lakes)
+        self._started = False
+
+    @property
+    def geometry(self) -> LakeGeometry:
+        return self._lakes.geometry
+
+    @property
+    def n_agents(self) -> int:
+        return self.settings.n_agents
+
+    def reset(self, seed: int | list[int] | None = None,
+              options: dict[str, Any] | list[dict[str, Any] | None] | None = None):
+        """Reset every lake; lake ``b`` is seeded with ``seed + b`` (or ``seed[b]``). ``options`` is one dict
+        for all lakes or a list with one per lake. Returns ``(obs (B, A, 4, H, W), info)``."""
+        per_lake = options if isinstance(options, list) else [options] * self.n_lakes
+        if len(per_lake) != self.n_lakes:
+            raise ValueError(f"options: expected {self.n_lakes} entries (one per lake), got {len(per_lake)}")
+        checked = [self._lakes.check_options(o) for o in per_lake]
+        for o in checked:
+            if o.get("start") is not None:
+                self._lakes.check_start(o["start"])
+        if seed is not None:
+            seeds = list(seed) if isinstance(seed, list | tuple | np.ndarray) else [int(seed) + b for b in self._all]
+            if len(seeds) != self.n_lakes:
+                raise ValueError(f"seed: expected {self.n_lakes} seeds, got {len(seeds)}")
+            self._rngs = [seeding.np_random(int(s))[0] for s in seeds]
+        for b in range(self.n_lakes):
+            self._lakes.reset_lake(b, self._rngs[b], checked[b])
+        self.episode_returns[:] = 0.0
+        self._started = True
+        return self._lakes.observations(self._all), self._info(np.zeros((self.n_lakes, self.n_agents)))
+
+    def step(self, actions: Any):
+        """Step every lake with ``actions (B, n_agents)``. Returns ``obs, rewards (B, n_agents), terminated (B,),
+        truncated (B,), info``; finished lakes are reset (see the module docstring)."""
+        if not self._started:
+            raise RuntimeError("step() called before reset()")
+        a = self._lakes.check_actions(actions, (self.n_lakes, self.n_agents))
+        rewards = self._lakes.step(a, self._all).copy()
+        terminated = self._lakes.terminated()
+        truncated = self._lakes.truncated()
+        info = self._info(rewards)
+        self.episode_returns += rewards.mean(axis=1)
+        done = np.flatnonzero(terminated | truncated)
+        info["final_lakes"] = done
+        if len(done):
+            info["final_observation"] = self._lakes.observations(done)
+            info["final_uncertainty_water"] = self._lakes.var[done].copy()
+            info["final_cells"] = self._lakes.cells()[done]
+            info["episode_return"] = self.episode_returns[done].copy()
+            info["episode_length"] = self._lakes.steps[done].copy()
+            for b in done:
+                self._lakes.reset_lake(int(b), self._rngs[b], {})
+            self.episode_returns[done] = 0.0
+        obs = self._lakes.observations(self._all)
+        return obs, rewards, terminated, truncated, info
+
+    def _info(self, rewards: np.ndarray) -> dict[str, Any]:
+        info: dict[str, Any] = dict(self._lakes.metrics())
+        info["rewards"] = rewards
+        info["step"] = self._lakes.steps.copy()
+        return info
+
+    def compact(self) -> tuple[np.ndarray, np.ndarray]:
+        """The current compact observation: uncertainty on water ``(B, n_water)`` float64, cells ``(B, A, 2)``."""
+        return self._lakes.var.copy(), self._lakes.cells()
+
+    def observations(self) -> np.ndarray:
+        return self._lakes.observations(self._all)
+
+
+if "lakefleet/Lake-v0" not in gym.registry:
+    gym.register(id="lakefleet/Lake-v0", entry_point="common.env:LakeEnv")

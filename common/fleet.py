@@ -1,0 +1,183 @@
+"""The fleet's step for a batch of lakes, compiled: kinematics, collisions, sampling, rewards, observations.
+
+Pure functions over the batch's state arrays (one leading lake axis); ``common.env`` owns the state and
+wraps these into the gymnasium environment and its vectorised form. Units: positions and distances in cells.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from common.gp import gp_commit, gp_conditional, gp_extend, legacy_commit, legacy_reduction, window
+
+# Eight unit headings (d_row, d_col), clockwise from north; row 0 is the top (north) of the map.
+_D = math.sqrt(0.5)
+HEADINGS = np.array(
+    [
+        [-1.0, 0.0],  # 0 N
+        [-_D, _D],  # 1 NE
+        [0.0, 1.0],  # 2 E
+        [_D, _D],  # 3 SE
+        [1.0, 0.0],  # 4 S
+        [_D, -_D],  # 5 SW
+        [0.0, -1.0],  # 6 W
+        [-_D, -_D],  # 7 NW
+    ]
+)
+HEADINGS.setflags(write=False)
+HEADING_NAMES = ("N", "NE", "E", "SE", "S", "SW", "W", "NW")
+
+MODEL_GP = 0
+MODEL_LEGACY = 1
+POSITION_DECIMALS = 12  # positions are rounded so that e.g. a move there and back lands exactly home
+
+
+@njit(cache=True)
+def cell_of(p0: float, p1: float) -> tuple[int, int]:
+    return int(math.floor(p0)), int(math.floor(p1))
+
+
+@njit(cache=True)
+def sample_fleet(model: int, lake: int, pos: np.ndarray, var: np.ndarray, gp_L: np.ndarray, gp_W: np.ndarray,
+                 gp_pos: np.ndarray, gp_m: np.ndarray, cell_index: np.ndarray, nu: float, lengthscale: float,
+                 noise: float, radius: float, alone: np.ndarray, win_idx: np.ndarray, win_k: np.ndarray,
+                 n_win: np.ndarray, cov: np.ndarray, near: np.ndarray, v: np.ndarray) -> float:
+    """Every boat of ``lake`` samples at its position. Writes into ``alone[i]`` the reduction of the map's
+    sum that boat i's sample alone would make from the map before this step (Eq. 11), then adds the
+    samples one after the other (boat order) and returns the fleet's total reduction.
+
+    Scratch (one row per boat): ``win_idx, win_k, cov (A, n_water)``, ``near, v (A, max_samples)``."""
+    n_agents = pos.shape[1]
+    lv = var[lake]
+    n_near = np.zeros(n_agents, dtype=np.int64)
+    s = np.zeros(n_agents)
+    for i in range(n_agents):
+        x0 = pos[lake, i, 0]
+        x1 = pos[lake, i, 1]
+        n_win[i] = window(x0, x1, cell_index, radius, nu, lengthscale, win_idx[i], win_k[i])
+        if model == MODEL_GP:
+            n_near[i], s[i] = gp_conditional(gp_L[lake], gp_W[lake], gp_pos[lake], gp_m[lake], x0, x1, nu,
+                                             lengthscale, noise, radius, win_idx[i], win_k[i], n_win[i], cov[i],
+                                             near[i], v[i])
+            red = 0.0
+            for w in range(n_win[i]):
+                red += min(lv[win_idx[i, w]], cov[i, w] * cov[i, w] / s[i])
+            alone[i] = red
+        else:
+            alone[i] = legacy_reduction(lv, win_idx[i], win_k[i], n_win[i])
+    total = 0.0
+    m0 = gp_m[lake]
+    for i in range(n_agents):
+        x0 = pos[lake, i, 0]
+        x1 = pos[lake, i, 1]
+        if model == MODEL_GP:
+            # condition boat i's sample also on this step's earlier samples, then add it
+            for k in range(i):
+                n_near[i], s[i] = gp_extend(gp_L[lake], gp_W[lake], gp_pos[lake], m0 + k, x0, x1, nu, lengthscale,
+                                            win_idx[i], n_win[i], cov[i], near[i], v[i], n_near[i], s[i], noise)
+            total += gp_commit(lv, gp_L[lake], gp_W[lake], gp_pos[lake], m0 + i, x0, x1, n_win[i], n_near[i], s[i],
+                               win_idx[i], cov[i], near[i], v[i])
+        else:
+            total += legacy_commit(lv, win_idx[i], win_k[i], n_win[i])
+    if model == MODEL_GP:
+        gp_m[lake] = m0 + n_agents
+    return total
+
+
+@njit(cache=True)
+def fleet_step(lakes: np.ndarray, actions: np.ndarray, model: int, coupled: bool, headings: np.ndarray,
+               step_length: float, nav: np.ndarray, pos: np.ndarray, moves: np.ndarray, collisions: np.ndarray,
+               var: np.ndarray, gp_L: np.ndarray, gp_W: np.ndarray, gp_pos: np.ndarray, gp_m: np.ndarray,
+               cell_index: np.ndarray, nu: float, lengthscale: float, noise: float, radius: float,
+               normaliser: float, distance_weight: float, d_min: float, d_max: float, collision_reward: float,
+               rewards: np.ndarray, collided: np.ndarray, win_idx: np.ndarray, win_k: np.ndarray,
+               n_win: np.ndarray, cov: np.ndarray, near: np.ndarray, v: np.ndarray) -> None:
+    """Advance the lakes listed in ``lakes`` by one fleet step with ``actions (B, n_agents)``.
+
+    Writes per-boat ``rewards (B, n_agents)`` and ``collided (B, n_agents)`` for those lakes.
+    """
+    height, width = nav.shape
+    n_agents = pos.shape[1]
+    alone = np.zeros(n_agents)
+    for lake in lakes:
+        # kinematics: a move onto land or off the grid leaves the boat where it was and counts a collision
+        for i in range(n_agents):
+            a = actions[lake, i]
+            t0 = round(pos[lake, i, 0] + step_length * headings[a, 0], POSITION_DECIMALS)
+            t1 = round(pos[lake, i, 1] + step_length * headings[a, 1], POSITION_DECIMALS)
+            r, c = cell_of(t0, t1)
+            hit = r < 0 or c < 0 or r >= height or c >= width
+            if not hit:
+                hit = nav[r, c] == 0
+            if hit:
+                collisions[lake, i] += 1
+                collided[lake, i] = True
+            else:
+                pos[lake, i, 0] = t0
+                pos[lake, i, 1] = t1
+                collided[lake, i] = False
+            moves[lake, i] += 1
+        total = sample_fleet(model, lake, pos, var, gp_L, gp_W, gp_pos, gp_m, cell_index, nu, lengthscale, noise,
+                             radius, alone, win_idx, win_k, n_win, cov, near, v)
+        # rewards (Eq. 12): uncertainty term minus crowding penalty, or the collision reward
+        for i in range(n_agents):
+            crowd = 0.0
+            for j in range(n_agents):
+                if j != i:
+                    d = math.sqrt((pos[lake, i, 0] - pos[lake, j, 0]) ** 2 + (pos[lake, i, 1] - pos[lake, j, 1]) ** 2)
+                    crowd += min(1.0, max(0.0, (d_max - d) / (d_max - d_min)))
+            term = (total / n_agents if coupled else alone[i]) / normaliser
+            if model == MODEL_GP:
+                if collided[lake, i]:
+                    rewards[lake, i] = collision_reward
+                else:
+                    rewards[lake, i] = term - distance_weight * crowd
+            else:
+                # the public code adds the three terms
+                hit = 1.0 if collided[lake, i] else 0.0
+                rewards[lake, i] = term + collision_reward * hit - distance_weight * crowd
+
+
+@njit(cache=True)
+def build_obs(lakes: np.ndarray, nav: np.ndarray, water_flat: np.ndarray, var: np.ndarray, pos: np.ndarray,
+              out: np.ndarray) -> None:
+    """Observations of every boat of the listed lakes into ``out (len(lakes), n_agents, 4, H, W)`` float32."""
+    height, width = nav.shape
+    n_agents = pos.shape[1]
+    for k in range(lakes.shape[0]):
+        lake = lakes[k]
+        for i in range(n_agents):
+            o = out[k, i]
+            for r in range(height):
+                for c in range(width):
+                    o[0, r, c] = nav[r, c]
+                    o[1, r, c] = 0.0
+                    o[2, r, c] = 0.0
+                    o[3, r, c] = 0.0
+            for w in range(water_flat.shape[0]):
+                f = water_flat[w]
+                o[1, f // width, f % width] = var[lake, w]
+            for j in range(n_agents):
+                r = int(math.floor(pos[lake, j, 0]))
+                c = int(math.floor(pos[lake, j, 1]))
+                if j == i:
+                    o[2, r, c] = 1.0
+                else:
+                    o[3, r, c] += 1.0
+
+
+@njit(cache=True)
+def mean_pairwise_distance(pos: np.ndarray, out: np.ndarray) -> None:
+    """Mean distance over boat pairs for every lake (0 for a single boat)."""
+    n_agents = pos.shape[1]
+    for lake in range(pos.shape[0]):
+        total = 0.0
+        pairs = 0
+        for i in range(n_agents):
+            for j in range(i + 1, n_agents):
+                total += math.sqrt((pos[lake, i, 0] - pos[lake, j, 0]) ** 2 + (pos[lake, i, 1] - pos[lake, j, 1]) ** 2)
+                pairs += 1
+        out[lake] = total / pairs if pairs else 0.0

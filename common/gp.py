@@ -1,0 +1,271 @@
+"""The uncertainty models: the Gaussian-process posterior variance (the paper's Eq. 4) and the public code's
+shortcut, as pure functions over plain arrays.
+
+Geometry: cell ``(r, c)`` is the point with integer coordinates ``(r, c)``; samples sit at continuous
+positions ``(row, col)``. The kernel is Matérn with unit amplitude,
+
+    nu = 0.5:  k(d) = exp(-d / l)
+    nu = 1.5:  k(d) = (1 + a) exp(-a),            a = sqrt(3) d / l
+    nu = 2.5:  k(d) = (1 + a + a^2 / 3) exp(-a),  a = sqrt(5) d / l
+
+Exact incremental GP (``gp_conditional`` + ``gp_commit``)
+----------------------------------------------------------
+With samples ``D`` and ``K = k(D, D) + noise * I = L L^T`` the posterior variance of cell ``a`` is
+``1 - sum_j W[j, a]^2`` with ``W = L^-1 k(D, X)``. A new sample at ``x`` adds one row to ``L`` and ``W``:
+
+    v = L^-1 k(D, x)                 (triangular solve)
+    s = 1 + noise - v.v              (posterior variance at x, plus noise)
+    C(a) = k(a, x) - W[:, a].v       (posterior covariance of cell a with x)
+    W[m, a] = C(a) / sqrt(s);  L[m, :] = (v, sqrt(s));  var(a) -= C(a)^2 / s
+
+Row ``j`` of ``W`` is the posterior covariance of sample ``j`` with the map (given the earlier samples),
+scaled; like the kernel it vanishes beyond a few lengthscales. We use that: every quantity is computed
+only within ``radius`` of the new sample, the distance beyond which the kernel is below
+``kernel_cutoff`` (1e-9 by default: 10.2 cells at nu 1.5, l 0.75; measured errors against the dense solve
+stay below 1e-11). Entries outside are exact zeros of the
+stored rows, so the cost of a sample is O(samples near x * cells near x), independent of the map's size
+and growing at most linearly with the number of samples taken. Tests check the result against a direct
+dense solve of Eq. 4 to 1e-8 on random trajectories (``posterior_variance_dense``).
+
+Legacy model (``legacy_conditional`` / ``legacy_commit``)
+---------------------------------------------------------
+The map starts at 1 on water; each sample subtracts ``0.75 * k(x, a)`` from every water cell, clipped at 0.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+LEGACY_FACTOR = 0.75  # (1 - 0.25) in the public code
+
+
+@njit(cache=True, inline="always")
+def matern(d: float, nu: float, lengthscale: float) -> float:
+    """Matérn kernel of unit amplitude at distance ``d`` (cells)."""
+    if nu == 0.5:
+        return math.exp(-d / lengthscale)
+    if nu == 1.5:
+        a = math.sqrt(3.0) * d / lengthscale
+        return (1.0 + a) * math.exp(-a)
+    a = math.sqrt(5.0) * d / lengthscale
+    return (1.0 + a + a * a / 3.0) * math.exp(-a)
+
+
+def matern_matrix(a: np.ndarray, b: np.ndarray, nu: float, lengthscale: float) -> np.ndarray:
+    """Dense kernel matrix between point sets ``a (n, 2)`` and ``b (m, 2)`` -> ``(n, m)`` (numpy, for references)."""
+    d = np.sqrt(((np.asarray(a, float)[:, None, :] - np.asarray(b, float)[None, :, :]) ** 2).sum(-1))
+    if nu == 0.5:
+        return np.exp(-d / lengthscale)
+    if nu == 1.5:
+        s = np.sqrt(3.0) * d / lengthscale
+        return (1.0 + s) * np.exp(-s)
+    s = np.sqrt(5.0) * d / lengthscale
+    return (1.0 + s + s * s / 3.0) * np.exp(-s)
+
+
+def kernel_radius(nu: float, lengthscale: float, cutoff: float) -> float:
+    """Smallest distance (cells) beyond which ``k < cutoff`` (the kernel decreases monotonically)."""
+    lo, hi = 0.0, lengthscale
+    while matern(hi, nu, lengthscale) >= cutoff:
+        hi *= 2.0
+    for _ in range(80):
+        mid = 0.5 * (lo + hi)
+        if matern(mid, nu, lengthscale) >= cutoff:
+            lo = mid
+        else:
+            hi = mid
+    return hi
+
+
+def single_sample_reduction(nu: float, lengthscale: float, noise: float, cutoff: float) -> float:
+    """The GP model's reward normaliser: the reduction of the variance sum that one sample at a cell point
+    makes when nothing else was sampled and no land is near (an infinite open-water lattice):
+    ``sum over integer offsets o of k(|o|)^2 / (1 + noise)``."""
+    r = int(math.ceil(kernel_radius(nu, lengthscale, cutoff))) + 1
+    o = np.arange(-r, r + 1, dtype=float)
+    d = np.sqrt(o[:, None] ** 2 + o[None, :] ** 2)
+    k = matern_matrix(np.zeros((1, 2)), np.stack(np.meshgrid(o, o, indexing="ij"), -1).reshape(-1, 2), nu,
+                      lengthscale)
+    del d
+    return float((k**2).sum() / (1.0 + noise))
+
+
+def legacy_normaliser(nu: float, lengthscale: float, cutoff: float) -> float:
+    """The public code's constant: ``sum over cells x of clip(k(p + (1, 0), x) - k(p, x), 0, 1)`` for an
+    interior point ``p`` (about 1.786 at nu 1.5, l 0.75)."""
+    r = int(math.ceil(kernel_radius(nu, lengthscale, cutoff))) + 2
+    o = np.arange(-r, r + 1, dtype=float)
+    grid = np.stack(np.meshgrid(o, o, indexing="ij"), -1).reshape(-1, 2)
+    k0 = matern_matrix(np.zeros((1, 2)), grid, nu, lengthscale)[0]
+    k1 = matern_matrix(np.array([[1.0, 0.0]]), grid, nu, lengthscale)[0]
+    return float(np.clip(k1 - k0, 0.0, 1.0).sum())
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Local window of water cells around a point.
+
+
+@njit(cache=True)
+def window(x0: float, x1: float, cell_index: np.ndarray, radius: float, nu: float, lengthscale: float,
+           win_idx: np.ndarray, win_k: np.ndarray) -> int:
+    """Fill ``win_idx`` with the water-cell indices within ``radius`` of ``(x0, x1)`` and ``win_k`` with their
+    kernel values; return how many."""
+    height, width = cell_index.shape
+    r_lo = max(0, int(math.floor(x0 - radius)))
+    r_hi = min(height - 1, int(math.ceil(x0 + radius)))
+    c_lo = max(0, int(math.floor(x1 - radius)))
+    c_hi = min(width - 1, int(math.ceil(x1 + radius)))
+    n = 0
+    for r in range(r_lo, r_hi + 1):
+        for c in range(c_lo, c_hi + 1):
+            idx = cell_index[r, c]
+            if idx >= 0:
+                d = math.sqrt((r - x0) ** 2 + (c - x1) ** 2)
+                if d <= radius:
+                    win_idx[n] = idx
+                    win_k[n] = matern(d, nu, lengthscale)
+                    n += 1
+    return n
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Exact GP, incremental.
+
+
+@njit(cache=True)
+def gp_conditional(L: np.ndarray, W: np.ndarray, spos: np.ndarray, m: int, x0: float, x1: float, nu: float,
+                   lengthscale: float, noise: float, radius: float, win_idx: np.ndarray, win_k: np.ndarray,
+                   n_win: int, cov: np.ndarray, near: np.ndarray, v: np.ndarray) -> tuple[int, float]:
+    """Posterior covariance of a new sample at ``(x0, x1)`` with the water cells of its window (``win_idx``,
+    kernel values ``win_k``, from ``window``), given the ``m`` samples in ``spos[:m]``.
+
+    Writes the covariances into ``cov[:n_win]`` and the solve into ``near`` (indices of the samples within
+    ``radius``) and ``v``; returns ``(n_near, s)`` with ``s = posterior variance at x + noise``. The variance
+    reduction this sample makes at window cell ``w`` is ``cov[w]^2 / s``."""
+    n_near = 0
+    r2 = radius * radius
+    for j in range(m):
+        d2 = (spos[j, 0] - x0) ** 2 + (spos[j, 1] - x1) ** 2
+        if d2 <= r2:
+            near[n_near] = j
+            v[n_near] = matern(math.sqrt(d2), nu, lengthscale)
+            n_near += 1
+    # forward substitution restricted to the nearby samples (the others' terms vanish)
+    s = 1.0 + noise
+    for t in range(n_near):
+        j = near[t]
+        acc = v[t]
+        for u in range(t):
+            acc -= L[j, near[u]] * v[u]
+        acc /= L[j, j]
+        v[t] = acc
+        s -= acc * acc
+    for w in range(n_win):
+        cov[w] = win_k[w]
+    for t in range(n_near):
+        row = W[near[t]]
+        vt = v[t]
+        for w in range(n_win):
+            cov[w] -= row[win_idx[w]] * vt
+    if s < noise:  # rounding guard: the posterior variance is never negative
+        s = noise
+    return n_near, s
+
+
+@njit(cache=True)
+def gp_extend(L: np.ndarray, W: np.ndarray, spos: np.ndarray, row: int, x0: float, x1: float, nu: float,
+              lengthscale: float, win_idx: np.ndarray, n_win: int, cov: np.ndarray, near: np.ndarray,
+              v: np.ndarray, n_near: int, s: float, noise: float) -> tuple[int, float]:
+    """Update a conditional from ``gp_conditional`` for one more sample, number ``row`` (committed after it
+    was computed): one more step of the forward substitution and a rank-one correction of ``cov``.
+    Returns the new ``(n_near, s)``."""
+    d = math.sqrt((spos[row, 0] - x0) ** 2 + (spos[row, 1] - x1) ** 2)
+    acc = matern(d, nu, lengthscale)
+    for u in range(n_near):
+        acc -= L[row, near[u]] * v[u]
+    acc /= L[row, row]
+    near[n_near] = row
+    v[n_near] = acc
+    s -= acc * acc
+    w_row = W[row]
+    for w in range(n_win):
+        cov[w] -= w_row[win_idx[w]] * acc
+    if s < noise:
+        s = noise
+    return n_near + 1, s
+
+
+@njit(cache=True)
+def gp_commit(var: np.ndarray, L: np.ndarray, W: np.ndarray, spos: np.ndarray, m: int, x0: float, x1: float,
+              n_win: int, n_near: int, s: float, win_idx: np.ndarray, cov: np.ndarray, near: np.ndarray,
+              v: np.ndarray) -> float:
+    """Add the sample prepared by ``gp_conditional`` as number ``m``; return the variance reduction."""
+    l_mm = math.sqrt(s)
+    L[m, : m + 1] = 0.0
+    for t in range(n_near):
+        L[m, near[t]] = v[t]
+    L[m, m] = l_mm
+    W[m, :] = 0.0
+    reduction = 0.0
+    for w in range(n_win):
+        a = win_idx[w]
+        value = cov[w] / l_mm
+        W[m, a] = value
+        new = var[a] - value * value
+        if new < 0.0:
+            new = 0.0
+        reduction += var[a] - new
+        var[a] = new
+    spos[m, 0] = x0
+    spos[m, 1] = x1
+    return reduction
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Legacy shortcut.
+
+
+@njit(cache=True)
+def legacy_reduction(var: np.ndarray, win_idx: np.ndarray, win_k: np.ndarray, n_win: int) -> float:
+    total = 0.0
+    for w in range(n_win):
+        total += min(var[win_idx[w]], LEGACY_FACTOR * win_k[w])
+    return total
+
+
+@njit(cache=True)
+def legacy_commit(var: np.ndarray, win_idx: np.ndarray, win_k: np.ndarray, n_win: int) -> float:
+    total = 0.0
+    for w in range(n_win):
+        a = win_idx[w]
+        new = max(0.0, var[a] - LEGACY_FACTOR * win_k[w])
+        total += var[a] - new
+        var[a] = new
+    return total
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Slow, obviously right references (tests).
+
+
+def posterior_variance_dense(cells: np.ndarray, samples: np.ndarray, nu: float, lengthscale: float,
+                             noise: float) -> np.ndarray:
+    """Eq. 4 by a direct dense solve: ``diag(K_XX - K_XD (K_DD + noise I)^-1 K_DX)`` -> ``(n_cells,)``."""
+    samples = np.asarray(samples, float).reshape(-1, 2)
+    if samples.shape[0] == 0:
+        return np.ones(len(cells))
+    k_xd = matern_matrix(cells, samples, nu, lengthscale)
+    k_dd = matern_matrix(samples, samples, nu, lengthscale) + noise * np.eye(len(samples))
+    solved = np.linalg.solve(k_dd, k_xd.T)
+    return 1.0 - np.einsum("ij,ji->i", k_xd, solved)
+
+
+def legacy_map_dense(cells: np.ndarray, samples: np.ndarray, nu: float, lengthscale: float) -> np.ndarray:
+    """The legacy map after the given samples, computed over every cell (no window)."""
+    out = np.ones(len(cells))
+    for x in np.asarray(samples, float).reshape(-1, 2):
+        out = np.clip(out - LEGACY_FACTOR * matern_matrix(cells, x[None], nu, lengthscale)[:, 0], 0.0, 1.0)
+    return out

@@ -1,0 +1,401 @@
+"""The prioritized replay store, each behaviour checked against a plain numpy reference."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from common.transition import TransitionBatch
+from replay.store import PrioritizedStore, importance_weights, storage_bytes, td_priorities
+from replay.sumtree import PriorityTree
+
+N_WATER, N_AGENTS, GRID = 13, 3, (6, 5)
+P_THRESHOLD = 1e-3  # chi-square p-value below which sampling frequencies are declared wrong
+
+
+def random_cells(n: int, n_agents: int, rng: np.random.Generator) -> np.ndarray:
+    rows, cols = rng.integers(0, GRID[0], (n, n_agents)), rng.integers(0, GRID[1], (n, n_agents))
+    return np.stack([rows, cols], axis=-1).astype(np.int16)
+
+
+def random_batch(n: int, rng: np.random.Generator, n_water: int = N_WATER,
+                 n_agents: int = N_AGENTS) -> TransitionBatch:
+    return TransitionBatch(
+        uncertainty=rng.random((n, n_water)).astype(np.float16),
+        cells=random_cells(n, n_agents, rng),
+        agent=rng.integers(0, n_agents, n).astype(np.int16),
+        action=rng.integers(0, 8, n).astype(np.uint8),
+        reward=rng.normal(size=n).astype(np.float32),
+        next_uncertainty=rng.random((n, n_water)).astype(np.float16),
+        next_cells=random_cells(n, n_agents, rng),
+        discount=rng.choice([0.0, 0.99], n).astype(np.float32),
+    )
+
+
+def make_store(capacity: int = 64, **kwargs) -> PrioritizedStore:
+    return PrioritizedStore(capacity, N_WATER, N_AGENTS, grid_shape=GRID, seed=0, **kwargs)
+
+
+def filled_store(n: int, capacity: int, seed: int = 1, alpha: float = 0.4):
+    rng = np.random.default_rng(seed)
+    store = make_store(capacity, alpha=alpha)
+    batch = random_batch(n, rng)
+    priorities = rng.exponential(size=n) + 1e-3
+    ids = store.insert(batch, priorities)
+    return store, batch, priorities, ids
+
+
+def sample_counts(store: PrioritizedStore, ids: np.ndarray, draws: int, batch_size: int = 64) -> np.ndarray:
+    rng = np.random.default_rng(123)
+    got = np.concatenate([store.sample_indices(batch_size, rng)[0] for _ in range(draws // batch_size)])
+    position = {int(i): k for k, i in enumerate(ids)}
+    return np.bincount([position[int(i)] for i in got], minlength=len(ids))
+
+
+def assert_states_equal(a: dict, b: dict) -> None:
+    assert a.keys() == b.keys()
+    for key in a:
+        if isinstance(a[key], np.ndarray):
+            assert a[key].dtype == b[key].dtype and np.array_equal(a[key], b[key]), key
+        else:
+            assert a[key] == b[key], key
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Sampling
+
+
+def test_sampling_frequencies_match_priorities_to_the_alpha():
+    store, _, priorities, ids = filled_store(40, capacity=64)  # 24 empty slots must never come up
+    expected = priorities**0.4 / np.sum(priorities**0.4)
+    counts = sample_counts(store, ids, draws=64 * 800)
+    assert counts.sum() == 64 * 800
+    assert stats.chisquare(counts, expected * counts.sum()).pvalue > P_THRESHOLD
+
+
+def test_sample_indices_is_the_stratified_inverse_cdf():
+    store, _, priorities, ids = filled_store(200, capacity=256, seed=5)
+    scaled = priorities**0.4
+    for seed in range(5):
+        got_ids, got_p = store.sample_indices(64, np.random.default_rng(seed))
+        # Reference: one uniform draw per equal segment of the total mass, looked up in the cumulative sum.
+        u = (np.arange(64) + np.random.default_rng(seed).random(64)) * (scaled.sum() / 64)
+        want = np.searchsorted(np.cumsum(scaled), u, side="right")
+        assert np.array_equal(got_ids, ids[want])
+        np.testing.assert_allclose(got_p, scaled[want] / scaled.sum(), rtol=1e-12)
+
+
+def test_equal_priorities_and_full_batch_samples_every_item_once():
+    store = make_store(32)
+    ids = store.insert(random_batch(32, np.random.default_rng(0)), np.full(32, 0.5))
+    got, _ = store.sample_indices(32, np.random.default_rng(9))
+    assert np.array_equal(np.sort(got), np.sort(ids))
+
+
+def test_probabilities_match_priorities():
+    store, _, priorities, ids = filled_store(50, capacity=50)
+    sampled = store.sample(64, beta=0.6)
+    position = np.searchsorted(ids, sampled.ids)
+    np.testing.assert_allclose(sampled.probabilities, priorities[position] ** 0.4 / np.sum(priorities**0.4),
+                               rtol=1e-12)
+
+
+def test_sample_fetches_the_stored_transitions():
+    store, batch, _, ids = filled_store(30, capacity=32)
+    sampled = store.sample(64, beta=1.0)
+    want = batch.take(np.searchsorted(ids, sampled.ids))
+    for name in TransitionBatch.field_names():
+        assert np.array_equal(getattr(sampled.transitions, name), getattr(want, name)), name
+    sampled.transitions.validate(N_WATER, N_AGENTS, GRID)
+
+
+@pytest.mark.parametrize("beta", [0.0, 0.6, 1.0])
+def test_weights_match_the_formula(beta):
+    store, _, priorities, ids = filled_store(70, capacity=100)
+    sampled = store.sample(64, beta=beta)
+    scaled = priorities**0.4
+    p_all = scaled / scaled.sum()
+    p = p_all[np.searchsorted(ids, sampled.ids)]
+    w = (len(ids) * p) ** -beta
+    w_max = (len(ids) * p_all.min()) ** -beta
+    assert sampled.weights.dtype == np.float32
+    np.testing.assert_allclose(sampled.weights, w / w_max, rtol=1e-6)
+    assert np.all(sampled.weights <= 1.0)
+
+
+def test_importance_weights_normalise_across_shards():
+    rng = np.random.default_rng(2)
+    p = rng.random(10) * 1e-3
+    w = importance_weights(p, n_total=5000, min_probability=1e-5, beta=0.7)
+    np.testing.assert_allclose(w, (5000 * p) ** -0.7 / (5000 * 1e-5) ** -0.7, rtol=1e-6)
+    with pytest.raises(ValueError, match="beta"):
+        importance_weights(p, 5000, 1e-5, beta=float("nan"))
+    with pytest.raises(ValueError, match="min_probability"):
+        importance_weights(p, 5000, 0.0, beta=0.5)
+
+
+def test_empty_slots_are_never_sampled_even_with_extreme_priorities():
+    rng = np.random.default_rng(11)
+    store = make_store(1000, alpha=1.0)
+    ids = store.insert(random_batch(700, rng), 10.0 ** rng.uniform(-6, 6, 700))
+    got = np.concatenate([store.sample_indices(64, rng)[0] for _ in range(200)])
+    assert np.all(np.isin(got, ids))
+
+
+def test_a_store_of_one_slot():
+    store = make_store(1)
+    rng = np.random.default_rng(0)
+    store.insert(random_batch(1, rng), np.array([2.0]))
+    newest = store.insert(random_batch(1, rng))
+    sampled = store.sample(4, beta=1.0)
+    assert np.array_equal(sampled.ids, np.repeat(newest, 4))
+    np.testing.assert_array_equal(sampled.probabilities, 1.0)
+    np.testing.assert_array_equal(sampled.weights, 1.0)
+
+
+def test_sampling_an_empty_store_is_refused():
+    with pytest.raises(ValueError, match="empty"):
+        make_store().sample(8, beta=0.5)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Priorities
+
+
+def test_updated_priorities_change_sampling_frequencies():
+    store, _, priorities, ids = filled_store(20, capacity=32)
+    rng = np.random.default_rng(4)
+    new = rng.exponential(size=10) * 5 + 1e-3
+    assert store.update_priorities(ids[:10], new) == 10
+    current = priorities.copy()
+    current[:10] = new
+    np.testing.assert_allclose(store.priorities(ids), current**0.4, rtol=1e-12)
+    counts = sample_counts(store, ids, draws=64 * 500)
+    assert stats.chisquare(counts, current**0.4 / np.sum(current**0.4) * counts.sum()).pvalue > P_THRESHOLD
+    # A strong change the old distribution would fail the test for.
+    old_expected = priorities**0.4 / np.sum(priorities**0.4) * counts.sum()
+    store.update_priorities(ids[:1], np.array([1e4]))
+    counts = sample_counts(store, ids, draws=64 * 100)
+    assert stats.chisquare(counts, old_expected / 5).pvalue < P_THRESHOLD
+
+
+def test_repeated_id_in_an_update_keeps_the_last_priority():
+    store, _, _, ids = filled_store(8, capacity=8)
+    store.update_priorities(np.array([ids[3], ids[3], ids[3]]), np.array([1.0, 2.0, 3.0]))
+    assert store.priorities(ids[3:4])[0] == pytest.approx(3.0**0.4)
+
+
+def test_new_items_get_the_current_max_priority():
+    store = make_store(16)
+    rng = np.random.default_rng(0)
+    first = store.insert(random_batch(3, rng))
+    np.testing.assert_array_equal(store.priorities(first), 1.0)  # empty store: priority 1
+    given = store.insert(random_batch(4, rng), np.array([0.2, 7.0, 3.0, 0.5]))
+    assert store.max_priority == pytest.approx(7.0**0.4)
+    later = store.insert(random_batch(5, rng))
+    np.testing.assert_allclose(store.priorities(later), 7.0**0.4, rtol=1e-12)
+    # The max is over what is stored now: lower the largest ones and new items follow.
+    lowered = np.concatenate([given[1:2], later])
+    store.update_priorities(lowered, np.full(len(lowered), 0.1))
+    assert store.max_priority == pytest.approx(3.0**0.4)
+    np.testing.assert_allclose(store.priorities(store.insert(random_batch(2, rng))), 3.0**0.4, rtol=1e-12)
+
+
+def test_stale_ids_are_dropped_and_never_reach_the_newcomer():
+    store, _, _, ids = filled_store(8, capacity=8)
+    rng = np.random.default_rng(3)
+    newer = store.insert(random_batch(3, rng), np.array([1.0, 2.0, 3.0]))
+    assert np.array_equal(newer % 8, ids[:3] % 8)  # same slots, new generation
+    assert store.update_priorities(ids, np.full(8, 100.0)) == 5
+    np.testing.assert_allclose(store.priorities(newer), np.array([1.0, 2.0, 3.0]) ** 0.4, rtol=1e-12)
+    with pytest.raises(ValueError, match="stale"):
+        store.get(ids[:1])
+
+
+def test_ids_never_issued_are_refused():
+    store, _, _, ids = filled_store(5, capacity=8)
+    for bad in ([-1], [6], [ids[0] + 8], [3.0]):
+        with pytest.raises(ValueError, match="ids"):
+            store.update_priorities(np.array(bad), np.ones(1))
+
+
+def test_sumtree_totals_match_numpy_after_many_updates():
+    rng = np.random.default_rng(8)
+    tree = PriorityTree(1000)
+    reference = np.zeros(1000)
+    for _ in range(300):
+        slots = rng.choice(1000, size=rng.integers(1, 80), replace=False)
+        values = rng.exponential(size=slots.size) * 10.0 ** rng.integers(-3, 4)
+        tree.set(slots, values)
+        reference[slots] = values
+    assert tree.total == pytest.approx(reference.sum(), rel=1e-12)
+    assert tree.min == reference[reference > 0].min()
+    assert tree.max == reference.max()
+    tree.set_all(reference[:500])
+    assert tree.total == pytest.approx(reference[:500].sum(), rel=1e-12)
+
+
+def test_store_totals_match_numpy_after_many_updates():
+    store, _, priorities, ids = filled_store(300, capacity=300)
+    rng = np.random.default_rng(6)
+    current = priorities.copy()
+    for _ in range(200):
+        pick = rng.choice(300, size=64, replace=False)
+        new = rng.exponential(size=64) + 1e-6
+        store.update_priorities(ids[pick], new)
+        current[pick] = new
+    assert store.total_priority == pytest.approx(np.sum(current**0.4), rel=1e-12)
+    assert store.min_priority == pytest.approx(np.min(current**0.4), rel=1e-15)
+    assert store.max_priority == pytest.approx(np.max(current**0.4), rel=1e-15)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Capacity and contents
+
+
+@pytest.mark.parametrize("sizes", [[10, 10, 10, 10, 10], [7, 64], [100], [1] * 70, [25, 50, 3]])
+def test_wraparound_keeps_the_newest_capacity_transitions(sizes):
+    capacity = 48
+    store = make_store(capacity)
+    rng = np.random.default_rng(sum(sizes))
+    batches, all_ids = [], []
+    for n in sizes:
+        batch = random_batch(n, rng)
+        batches.append(batch)
+        all_ids.append(store.insert(batch, rng.random(n) + 0.1))
+    everything = TransitionBatch.concatenate(batches)
+    ids = np.concatenate(all_ids)
+    n_total = len(ids)
+    assert store.size == min(capacity, n_total)
+    assert len(np.unique(ids)) == n_total  # every id ever issued is distinct
+    newest = np.arange(max(0, n_total - capacity), n_total)
+    got = store.get(ids[newest])
+    for name in TransitionBatch.field_names():
+        assert getattr(got, name).tobytes() == getattr(everything, name)[newest].tobytes(), name
+    # Every older id is stale: updates are dropped.
+    older = ids[: max(0, n_total - capacity)]
+    assert store.update_priorities(older, np.ones(len(older))) == 0
+    assert store.update_priorities(ids[newest], np.ones(len(newest))) == len(newest)
+
+
+def test_bad_transitions_are_refused_and_the_store_is_unchanged():
+    store, _, _, _ = filled_store(20, capacity=32)
+    before = store.state_dict()
+    rng = np.random.default_rng(0)
+
+    def spoiled(name, value):
+        batch = random_batch(4, rng)
+        setattr(batch, name, value(getattr(batch, name)))
+        return batch
+
+    cases = {
+        "reward": spoiled("reward", lambda r: np.where(np.arange(4) == 2, np.nan, r).astype(np.float32)),
+        "uncertainty": spoiled("uncertainty", lambda u: u.astype(np.float32)),
+        "next_uncertainty": spoiled("next_uncertainty", lambda u: u[:, :-1]),
+        "cells": spoiled("cells", lambda c: c + np.int16(GRID[0])),
+        "action": spoiled("action", lambda a: np.full_like(a, 8)),
+        "agent": spoiled("agent", lambda a: a[:3]),
+        "discount": spoiled("discount", lambda d: d + np.float32(1.5)),
+    }
+    for field, batch in cases.items():
+        with pytest.raises(ValueError, match=field):
+            store.insert(batch, np.ones(4))
+    for bad in (np.array([1.0, 0.0, 1.0, 1.0]), np.array([1.0, -2.0, 1.0, 1.0]), np.array([np.nan] * 4),
+                np.array([np.inf] * 4), np.ones(3), np.ones((4, 1))):
+        with pytest.raises(ValueError, match="priorities"):
+            store.insert(random_batch(4, rng), bad)
+    with pytest.raises(ValueError, match="batch"):
+        store.insert({"reward": np.zeros(4)})  # type: ignore[arg-type]
+    assert_states_equal(before, store.state_dict())
+
+
+def test_bad_priority_updates_are_refused_and_the_store_is_unchanged():
+    store, _, _, ids = filled_store(20, capacity=32)
+    before = store.state_dict()
+    for bad in (np.array([1.0, 0.0]), np.array([np.nan, 1.0]), np.ones(3)):
+        with pytest.raises(ValueError, match="priorities"):
+            store.update_priorities(ids[:2], bad)
+    with pytest.raises(ValueError, match="ids"):
+        store.update_priorities(np.array([ids[0], 10_000]), np.ones(2))
+    assert_states_equal(before, store.state_dict())
+
+
+def test_inserting_an_empty_batch_changes_nothing():
+    store, _, _, _ = filled_store(5, capacity=8)
+    before = store.state_dict()
+    assert store.insert(random_batch(0, np.random.default_rng(0)), np.ones(0)).shape == (0,)
+    assert_states_equal(before, store.state_dict())
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Snapshots
+
+
+@pytest.mark.parametrize("n", [0, 13, 70])
+def test_state_dict_round_trip(n):
+    rng = np.random.default_rng(n)
+    store = make_store(32)
+    halves = (n // 2, n - n // 2)
+    ids = np.concatenate([store.insert(random_batch(k, rng), rng.random(k) + 0.1) for k in halves])
+    state = store.state_dict()
+    assert all(isinstance(v, np.ndarray | int | float) for v in state.values())
+    copy = make_store(32)
+    copy.insert(random_batch(5, rng))  # contents to be replaced
+    copy.load_state_dict(state)
+    assert_states_equal(state, copy.state_dict())
+    assert copy.total_priority == pytest.approx(store.total_priority, rel=1e-12)
+    if n:
+        live = ids[-min(n, 32):]
+        a, b = store.sample(16, 0.5, np.random.default_rng(1)), copy.sample(16, 0.5, np.random.default_rng(1))
+        assert np.array_equal(a.ids, b.ids) and np.array_equal(a.weights, b.weights)
+        # Ids issued before the snapshot keep working, and later inserts keep the generations going.
+        assert copy.update_priorities(live, np.ones(len(live))) == len(live)
+        newer = copy.insert(random_batch(40, rng))
+        assert copy.update_priorities(live, np.ones(len(live))) == 0
+        assert len(np.intersect1d(newer, ids)) == 0
+
+
+def test_load_state_dict_refuses_a_bad_state_without_half_loading():
+    source, _, _, _ = filled_store(20, capacity=32, seed=2)
+    target, _, _, _ = filled_store(10, capacity=32, seed=3)
+    before = target.state_dict()
+    good = source.state_dict()
+
+    def broken(**changes):
+        state = dict(good)
+        state.update(changes)
+        return state
+
+    bad_uncertainty = good["uncertainty"].copy()
+    bad_uncertainty[-1, 0] = np.float16(np.nan)
+    cases = {
+        "capacity": broken(capacity=64),
+        "alpha": broken(alpha=0.6),
+        "n_water": broken(n_water=N_WATER + 1),
+        "size": broken(size=40),
+        "cursor": broken(cursor=3),
+        "writes": broken(writes=good["writes"].astype(np.int32)),
+        "priorities_alpha": broken(priorities_alpha=-good["priorities_alpha"]),
+        "reward": broken(reward=good["reward"][:-1]),
+        "uncertainty": broken(uncertainty=bad_uncertainty),
+        "discount": {k: v for k, v in good.items() if k != "discount"},
+        "extra": broken(extra=np.zeros(1)),
+    }
+    for field, state in cases.items():
+        with pytest.raises(ValueError, match=field):
+            target.load_state_dict(state)
+    assert_states_equal(before, target.state_dict())
+
+
+def test_storage_cost_of_the_lake():
+    # 58x38 Ypacarai map: 827 water cells, 4 boats -> about 3.4 KB per transition, 3.2 GiB for a million.
+    per_transition = storage_bytes(1_000_000, 827, 4) / 1_000_000
+    assert per_transition <= 5000
+    assert storage_bytes(1_000_000, 827, 4) < 8 * 2**30
+    store = PrioritizedStore(1000, 827, 4)
+    assert store.nbytes == storage_bytes(1000, 827, 4)
+
+
+def test_td_priorities_add_eps():
+    np.testing.assert_allclose(td_priorities(np.array([-2.0, 0.0, 0.5]), 1e-6), [2.000001, 1e-6, 0.500001])
