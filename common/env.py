@@ -64,10 +64,9 @@ def ground_truth(nav: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     centres = rng.uniform(0.0, 1.0, size=(n_pos + n_neg, 2))
     rows = np.arange(height) / max(height - 1, 1)
     cols = np.arange(width) / max(width - 1, 1)
-    grid = np.stack(np.meshgrid(rows, cols, indexing="ij"), axis=-1)  # (H, W, 2) in [0, 1]^2
-    d2 = ((grid[:, :, None, :] - centres[None, None, :, :]) ** 2).sum(-1)  # (H, W, n_peaks)
-    peaks = 1.0 / (SHEKEL_C + d2)
-    field = peaks[..., :n_pos].sum(-1) - peaks[..., n_pos:].sum(-1)
+    d2 = ((rows[:, None] - centres[:, 0]) ** 2)[:, None, :] + ((cols[:, None] - centres[:, 1]) ** 2)[None, :, :]
+    sign = np.where(np.arange(n_pos + n_neg) < n_pos, 1.0, -1.0)
+    field = (sign / (SHEKEL_C + d2)).sum(-1)  # (H, W)
     water = nav.astype(bool)
     values = field[water]
     std = values.std()
@@ -128,7 +127,9 @@ class _Lakes:
         self.cell_index = np.full(self.nav.shape, -1, dtype=np.int64)
         self.cell_index.ravel()[self.geometry.water_flat] = np.arange(self.geometry.n_water)
         self.model = MODEL_GP if s.model == "gp" else MODEL_LEGACY
-        self.radius = kernel_radius(s.nu, s.lengthscale, s.kernel_cutoff)
+        # The legacy map adds every sample's dropped kernel tail to the error, so it cuts 1e4 times lower.
+        cutoff = s.kernel_cutoff if self.model == MODEL_GP else s.kernel_cutoff * 1e-4
+        self.radius = kernel_radius(s.nu, s.lengthscale, cutoff)
         if self.model == MODEL_GP:
             self.normaliser = single_sample_reduction(s.nu, s.lengthscale, s.noise, s.kernel_cutoff)
         else:

@@ -84,7 +84,9 @@ class TransitionBatch:
         if n and self.action.max() >= N_HEADINGS:
             raise ValueError(f"action: heading index must be < {N_HEADINGS}, got {int(self.action.max())}")
         if n and (self.agent.min() < 0 or self.agent.max() >= n_agents):
-            raise ValueError(f"agent: boat index must be in [0, {n_agents}), got {self.agent.min()}..{self.agent.max()}")
+            raise ValueError(
+                f"agent: boat index must be in [0, {n_agents}), got {self.agent.min()}..{self.agent.max()}"
+            )
         if n and (self.discount.min() < 0 or self.discount.max() > 1):
             raise ValueError("discount: values must lie in [0, 1]")
         if shape is not None and n:

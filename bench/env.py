@@ -1,0 +1,84 @@
+"""Environment throughput: fleet-steps per second on one core, both models, single and vectorised.
+
+A fleet step is one step of 4 boats on the 58x38 lake including building all 4 observations. Boats follow
+random *safe* headings (random safe search), so episodes run their whole budget as in real training.
+BLAS is pinned to one thread. Also reports the GP model's cost per step against the step index: the cost
+of a step grows with the samples already taken and must not grow faster than linearly.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from common.env import HEADINGS, LakeBatch
+
+
+def _safe_random_actions(batch: LakeBatch, rng: np.random.Generator) -> np.ndarray:
+    lakes = batch._lakes
+    target = lakes.pos[:, :, None, :] + batch.settings.step_length * HEADINGS[None, None]
+    cells = np.floor(np.round(target, 12)).astype(np.int64)
+    rows_ok = (cells[..., 0] >= 0) & (cells[..., 0] < lakes.height)
+    inside = rows_ok & (cells[..., 1] >= 0) & (cells[..., 1] < lakes.width)
+    rows = np.clip(cells[..., 0], 0, lakes.height - 1)
+    cols = np.clip(cells[..., 1], 0, lakes.width - 1)
+    safe = inside & (lakes.nav[rows, cols] == 1)
+    score = rng.random(safe.shape) + safe  # safe headings score >= 1, so argmax picks a random safe one
+    return score.argmax(axis=-1)
+
+
+def measure(model: str, n_lakes: int, steps: int, map_name: str = "ypacarai_58x38") -> dict[str, Any]:
+    batch = LakeBatch(n_lakes, model=model, map=map_name)
+    batch.reset(seed=0)
+    rng = np.random.default_rng(0)
+    batch.step(_safe_random_actions(batch, rng))  # compile / warm up
+    batch.reset(seed=1)
+    done = 0
+    start = time.perf_counter()
+    while done < steps:
+        batch.step(_safe_random_actions(batch, rng))
+        done += n_lakes
+    elapsed = time.perf_counter() - start
+    return {"model": model, "map": map_name, "lakes": n_lakes, "fleet_steps": done,
+            "fleet_steps_per_s": done / elapsed}
+
+
+def cost_per_step(model: str = "gp", episodes: int = 6) -> list[dict[str, Any]]:
+    """Mean seconds of one fleet step by step index (bins of 10), over several full episodes."""
+    batch = LakeBatch(1, model=model)
+    rng = np.random.default_rng(2)
+    batch.reset(seed=2)
+    batch.step(_safe_random_actions(batch, rng))
+    per_step: dict[int, list[float]] = {}
+    for e in range(episodes):
+        batch.reset(seed=10 + e)
+        for t in range(batch.settings.max_steps - 1):  # the last step also resets the lake: not timed here
+            actions = _safe_random_actions(batch, rng)
+            start = time.perf_counter()
+            batch.step(actions)
+            per_step.setdefault(t // 10, []).append(time.perf_counter() - start)
+    rows = []
+    for k in sorted(per_step):
+        samples = batch.n_agents * (10 * k + 5)
+        rows.append({"model": model, "steps": f"{10 * k}-{10 * k + 9}", "samples_taken": samples,
+                     "us_per_step": 1e6 * float(np.median(per_step[k]))})
+    return rows
+
+
+def run(quick: bool = False) -> dict[str, list[dict[str, Any]]]:
+    steps = 2_000 if quick else 12_000
+    rows = []
+    with threadpool_limits(limits=1):
+        for model in ("legacy", "gp"):
+            for n_lakes in (1, 4, 16):
+                rows.append(measure(model, n_lakes, steps))
+        rows.append(measure("gp", 4, steps // 4, map_name="ypacarai_150x121"))
+        curve = cost_per_step("gp", episodes=2 if quick else 6)
+    first, last = curve[0], curve[-1]
+    growth = (last["us_per_step"] - first["us_per_step"]) / max(last["samples_taken"] - first["samples_taken"], 1)
+    for row in curve:
+        row["linear_fit_us"] = first["us_per_step"] + growth * (row["samples_taken"] - first["samples_taken"])
+    return {"fleet-steps per second, one core": rows, "gp cost per step against samples taken": curve}

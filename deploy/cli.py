@@ -1,0 +1,124 @@
+"""The ``lakefleet`` command: one entry point, one subcommand per job.
+
+Subcommands import their modules lazily so that ``lakefleet --help`` and light commands start fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable
+
+
+def _demo(args: argparse.Namespace) -> int:
+    """A random safe fleet on the lake, printing each episode's metrics."""
+    import numpy as np
+
+    from common.env import LakeEnv
+
+    env = LakeEnv(map=args.map, model=args.model, n_agents=args.agents, track_rmse=True)
+    rng = np.random.default_rng(args.seed)
+    print(f"random safe search: {args.agents} boats on {args.map}, model {args.model}")
+    for episode in range(args.episodes):
+        env.reset(seed=args.seed + episode)
+        total = 0.0
+        while True:
+            safe = env.safe_headings()
+            actions = np.array([rng.choice(np.flatnonzero(s)) if s.any() else 0 for s in safe])
+            _, reward, terminated, truncated, info = env.step(actions)
+            total += reward
+            if terminated or truncated:
+                break
+        print(f"episode {episode}: steps {info['step']}  return {total:7.3f}  mean uncertainty "
+              f"{info['mean_uncertainty']:.4f}  water uncertainty {info['water_uncertainty']:.4f}  "
+              f"rmse {info['rmse']:.4f}  collisions {int(info['collisions'].sum())}")
+    return 0
+
+
+BENCHMARKS = {
+    "env": "bench.env",
+    "agent": "bench.agent",
+    "replay": "bench.replay",
+    "pipeline": "bench.pipeline",
+}
+
+
+def _bench(args: argparse.Namespace) -> int:
+    import importlib
+    import os
+    import time
+
+    from bench.report import print_table, write_json
+
+    module = importlib.import_module(BENCHMARKS[args.name])
+    start = time.perf_counter()
+    kwargs = {"quick": True} if args.quick else {}
+    if args.device and args.name == "agent":
+        kwargs["device"] = args.device
+    rows = module.run(**kwargs)
+    tables = rows if isinstance(rows, dict) else {f"lakefleet bench {args.name}": rows}
+    for title, table in tables.items():
+        print_table(title, table)
+    path = args.json or os.path.join("runs", "bench", f"{args.name}.json")
+    write_json(path, args.name, rows, seconds=time.perf_counter() - start, quick=bool(args.quick))
+    print(f"wrote {path}")
+    return 0
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from evaluation import harness
+
+    return harness.run(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="lakefleet", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    demo = sub.add_parser("demo", help="a random safe fleet on the lake, printing the metrics")
+    demo.add_argument("--map", default="ypacarai_58x38")
+    demo.add_argument("--model", default="gp", choices=("gp", "legacy"))
+    demo.add_argument("--agents", type=int, default=4)
+    demo.add_argument("--episodes", type=int, default=3)
+    demo.add_argument("--seed", type=int, default=0)
+    demo.set_defaults(func=_demo)
+
+    bench = sub.add_parser("bench", help="run a benchmark: print a table and write JSON")
+    bench.add_argument("name", choices=sorted(BENCHMARKS))
+    bench.add_argument("--json", help="where to write the JSON (default runs/bench/NAME.json)")
+    bench.add_argument("--quick", action="store_true", help="shorter timings")
+    bench.add_argument("--device", help="torch device for the agent benchmark (default: cpu, and cuda if present)")
+    bench.set_defaults(func=_bench)
+
+    try:
+        from evaluation import harness
+    except ImportError:  # the evaluation package is optional at import time
+        harness = None
+    if harness is not None and hasattr(harness, "add_arguments"):
+        evaluate = sub.add_parser("evaluate", help="run policies on scenarios; write the comparison table")
+        harness.add_arguments(evaluate)
+        evaluate.set_defaults(func=_evaluate)
+
+    for register in _EXTRA_COMMANDS:
+        register(sub)
+    return parser
+
+
+# Later parts of the system add their subcommands here (train, up, status, actor, replay, learner, view).
+_EXTRA_COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = []
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except ValueError as err:  # bad settings and inputs: a clear message, no traceback
+        print(f"lakefleet: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,418 @@
+"""The lake environment: maps, kinematics, both uncertainty models against references, rewards, ground truth,
+the vectorised form, determinism and bad input."""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from common.config import EnvSettings
+from common.env import HEADINGS, LakeBatch, LakeEnv, ground_truth
+from common.gp import (
+    legacy_map_dense,
+    legacy_normaliser,
+    matern,
+    matern_matrix,
+    posterior_variance_dense,
+    single_sample_reduction,
+)
+from common.maps import load_map, validate_map
+from common.obs import build_observations
+
+
+def open_water(height: int = 14, width: int = 12) -> np.ndarray:
+    grid = np.zeros((height, width), dtype=np.uint8)
+    grid[1:-1, 1:-1] = 1
+    return grid
+
+
+@pytest.fixture
+def small_map(tmp_path):
+    path = tmp_path / "open.npy"
+    np.save(path, open_water())
+    return str(path)
+
+
+def rollout(env: LakeEnv, rng: np.random.Generator, p_random: float = 0.3) -> tuple[list[np.ndarray], dict]:
+    """Mostly-safe random headings, sometimes any heading (so boats collide and resample in place)."""
+    samples = [env.positions.copy()]
+    info: dict = {}
+    while True:
+        safe = env.safe_headings()
+        actions = np.array(
+            [rng.integers(8) if rng.random() < p_random or not s.any() else rng.choice(np.flatnonzero(s)) for s in safe]
+        )
+        _, _, terminated, truncated, info = env.step(actions)
+        samples.append(env.positions.copy())
+        if terminated or truncated:
+            return samples, info
+
+
+# ----------------------------------------------------------------------------------------------------------
+# maps
+
+
+def test_builtin_maps_load_with_their_water_counts():
+    for name, shape, water in [("ypacarai_58x38", (58, 38), 827), ("ypacarai_75x60", (75, 60), 1723),
+                               ("ypacarai_150x121", (150, 121), 6636)]:
+        grid = load_map(name)
+        assert grid.shape == shape and int(grid.sum()) == water
+
+
+def test_user_maps_load_from_csv_txt_and_npy(tmp_path):
+    grid = open_water(6, 5)
+    np.savetxt(tmp_path / "m.csv", grid, delimiter=",", fmt="%.18e")
+    np.savetxt(tmp_path / "m.txt", grid, fmt="%d")
+    np.save(tmp_path / "m.npy", grid)
+    for name in ("m.csv", "m.txt", "m.npy"):
+        assert np.array_equal(load_map(str(tmp_path / name)), grid)
+
+
+def test_bad_maps_are_refused_saying_why():
+    with pytest.raises(ValueError, match="binary"):
+        validate_map(np.array([[0, 2], [1, 1]]))
+    with pytest.raises(ValueError, match="no water"):
+        validate_map(np.zeros((4, 4)))
+    split = np.zeros((5, 7))
+    split[1:4, 1:3] = 1
+    split[1:4, 4:6] = 1
+    with pytest.raises(ValueError, match="8-connected"):
+        validate_map(split)
+    diagonal = np.eye(4)  # touching corners are one 8-connected region
+    assert validate_map(diagonal).sum() == 4
+    with pytest.raises(ValueError, match="neither a built-in"):
+        load_map("no_such_map")
+
+
+# ----------------------------------------------------------------------------------------------------------
+# kinematics
+
+
+def test_headings_are_unit_vectors_clockwise_from_north():
+    assert HEADINGS.shape == (8, 2)
+    np.testing.assert_allclose(np.linalg.norm(HEADINGS, axis=1), 1.0)
+    np.testing.assert_allclose(HEADINGS[0], [-1, 0])
+    np.testing.assert_allclose(HEADINGS[2], [0, 1])
+    np.testing.assert_allclose(HEADINGS[4], [1, 0])
+    np.testing.assert_allclose(HEADINGS[6], [0, -1])
+    np.testing.assert_allclose(HEADINGS[1], [-math.sqrt(0.5), math.sqrt(0.5)])
+
+
+def test_moves_add_step_length_times_heading_and_land_stops_the_boat(small_map):
+    env = LakeEnv(map=small_map, n_agents=2, step_length=1.0)
+    env.reset(seed=0, options={"start": [[5, 5], [1, 1]]})
+    np.testing.assert_array_equal(env.positions, [[5, 5], [1, 1]])
+    _, _, _, _, info = env.step([3, 0])  # boat 0 SE, boat 1 N into the border
+    np.testing.assert_allclose(env.positions[0], [5 + math.sqrt(0.5), 5 + math.sqrt(0.5)])
+    np.testing.assert_array_equal(env.positions[1], [1, 1])
+    np.testing.assert_array_equal(info["collisions"], [0, 1])
+    np.testing.assert_array_equal(env.cells[0], [5, 5])  # floor of 5.707
+    env.step([7, 4])  # back NW: exactly home again
+    np.testing.assert_array_equal(env.positions, [[5, 5], [2, 1]])
+
+
+def test_half_steps_and_off_grid_moves(tmp_path):
+    grid = np.ones((4, 4), dtype=np.uint8)  # water up to the edge: leaving the grid is a collision
+    path = tmp_path / "full.npy"
+    np.save(path, grid)
+    env = LakeEnv(map=str(path), n_agents=1, step_length=0.5)
+    env.reset(seed=0, options={"start": [[0, 0]]})
+    _, _, _, _, info = env.step([0])
+    assert info["collisions"][0] == 1 and np.array_equal(env.positions[0], [0, 0])
+    env.step([4])
+    np.testing.assert_array_equal(env.positions[0], [0.5, 0])
+    np.testing.assert_array_equal(env.cells[0], [0, 0])
+
+
+def test_episode_truncates_after_budget_and_terminates_on_collisions(small_map):
+    env = LakeEnv(map=small_map, n_agents=1)
+    env.reset(seed=0, options={"start": [[3, 3]]})
+    steps = 0
+    while True:
+        a = 4 if steps % 2 == 0 else 0  # S, N, S, N: never collides
+        _, _, terminated, truncated, _ = env.step([a])
+        steps += 1
+        if terminated or truncated:
+            break
+    assert steps == 101 and truncated and not terminated
+    with pytest.raises(RuntimeError):
+        env.step([0])
+    env = LakeEnv(map=small_map, n_agents=2, max_collisions=5)
+    env.reset(seed=0, options={"start": [[1, 1], [1, 2]]})
+    for k in range(6):  # noqa: B007 - k is checked after the loop
+        _, _, terminated, _, info = env.step([0, 0])  # both into the north border
+        if terminated:
+            break
+    assert terminated and info["collisions"].sum() == 6 and k == 2
+
+
+def test_distance_budget_with_fractional_step_length(small_map):
+    env = LakeEnv(map=small_map, n_agents=1, step_length=0.1, distance_budget=2.0)
+    env.reset(seed=0, options={"start": [[4, 4]]})
+    for steps in range(1, 100):
+        _, _, _, truncated, _ = env.step([4 if steps % 20 < 10 else 0])
+        if truncated:
+            break
+    assert steps == 21 == env.settings.max_steps
+
+
+# ----------------------------------------------------------------------------------------------------------
+# uncertainty models against their references
+
+
+@pytest.mark.parametrize("nu", [0.5, 1.5, 2.5])
+@pytest.mark.parametrize("lengthscale", [0.75, 2.0])
+def test_gp_map_matches_direct_dense_solve(nu, lengthscale):
+    env = LakeEnv(nu=nu, lengthscale=lengthscale, max_collisions=1000)
+    env.reset(seed=int(nu * 10 + lengthscale))
+    samples, _ = rollout(env, np.random.default_rng(3), p_random=0.35)
+    assert env.settings.max_steps == len(samples) - 1  # collisions included, the whole budget ran
+    reference = posterior_variance_dense(env.geometry.water_cells, np.concatenate(samples), nu, lengthscale,
+                                         env.settings.noise)
+    np.testing.assert_allclose(env._lakes.var[0], reference, atol=1e-8, rtol=0)
+    unc = env.uncertainty
+    assert np.all(unc[env.geometry.nav == 0] == 0)
+
+
+def test_gp_map_stays_right_when_a_boat_resamples_one_place_many_times(small_map):
+    env = LakeEnv(map=small_map, n_agents=2, max_collisions=10_000)
+    env.reset(seed=0, options={"start": [[1, 1], [6, 6]]})
+    samples = [env.positions.copy()]
+    for t in range(60):
+        env.step([0, 2 if t % 2 else 6])  # boat 0 hits the border every step
+        samples.append(env.positions.copy())
+    reference = posterior_variance_dense(env.geometry.water_cells, np.concatenate(samples), 1.5, 0.75, 1e-4)
+    np.testing.assert_allclose(env._lakes.var[0], reference, atol=1e-8, rtol=0)
+
+
+def test_legacy_map_matches_dense_reference():
+    env = LakeEnv(model="legacy", max_collisions=1000)
+    env.reset(seed=5)
+    samples, info = rollout(env, np.random.default_rng(1))
+    reference = legacy_map_dense(env.geometry.water_cells, np.concatenate(samples), 1.5, 0.75)
+    np.testing.assert_allclose(env._lakes.var[0], reference, atol=1e-9, rtol=0)
+    assert info["mean_uncertainty"] == pytest.approx(reference.sum() / (58 * 38))
+
+
+def test_normalisers():
+    assert legacy_normaliser(1.5, 0.75, 1e-12) == pytest.approx(1.78604, abs=1e-4)
+    lattice = np.stack(np.meshgrid(np.arange(-20, 21), np.arange(-20, 21), indexing="ij"), -1).reshape(-1, 2)
+    k = matern_matrix(np.zeros((1, 2)), lattice, 1.5, 0.75)[0]
+    assert single_sample_reduction(1.5, 0.75, 1e-4, 1e-12) == pytest.approx((k**2).sum() / (1 + 1e-4), rel=1e-9)
+
+
+def test_matern_closed_forms_match_bessel_definition():
+    from scipy.special import gamma, kv
+
+    for nu in (0.5, 1.5, 2.5):
+        for d in (0.1, 0.75, 2.3):
+            z = math.sqrt(2 * nu) * d / 0.75
+            bessel = 2 ** (1 - nu) / gamma(nu) * z**nu * kv(nu, z)
+            assert matern(d, nu, 0.75) == pytest.approx(bessel, rel=1e-10)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# rewards on hand-built cases
+
+
+def reduction_alone(cells, previous_samples, new_sample, settings: EnvSettings) -> float:
+    before = posterior_variance_dense(cells, previous_samples, settings.nu, settings.lengthscale, settings.noise)
+    after = posterior_variance_dense(cells, np.vstack([previous_samples, new_sample]), settings.nu,
+                                     settings.lengthscale, settings.noise)
+    return float(before.sum() - after.sum())
+
+
+def test_decoupled_reward_is_own_reduction_minus_crowding(small_map):
+    env = LakeEnv(map=small_map, n_agents=2)
+    env.reset(seed=0, options={"start": [[4, 4], [4, 7]]})  # 3 cells apart
+    start = env.positions.copy()
+    _, reward, _, _, info = env.step([0, 0])  # both north: still 3 apart
+    cells, s = env.geometry.water_cells, env.settings
+    crowd = 0.25 * (5 - 3) / (5 - 2)
+    for i in range(2):
+        own = reduction_alone(cells, start, env.positions[i][None], s) / env.normaliser
+        assert info["rewards"][i] == pytest.approx(own - crowd, abs=1e-10)
+    assert reward == pytest.approx(info["rewards"].mean())
+
+
+def test_collided_boat_gets_collision_reward(small_map):
+    env = LakeEnv(map=small_map, n_agents=2, collision_reward=-1.0)
+    env.reset(seed=0, options={"start": [[1, 3], [8, 8]]})
+    _, _, _, _, info = env.step([0, 0])
+    assert info["rewards"][0] == -1.0 and info["rewards"][1] > 0
+
+
+def test_legacy_reward_adds_the_three_terms(small_map):
+    env = LakeEnv(map=small_map, n_agents=2, model="legacy")
+    env.reset(seed=0, options={"start": [[1, 3], [1, 5]]})
+    before = env._lakes.var[0].copy()
+    _, _, _, _, info = env.step([0, 2])  # boat 0 collides (stays at (1, 3)), boat 1 east to (1, 6)
+    cells = env.geometry.water_cells
+    d = 3.0
+    crowd = 0.25 * (5 - d) / 3
+    for i, hit in ((0, 1.0), (1, 0.0)):
+        k = matern_matrix(cells, env.positions[i][None], 1.5, 0.75)[:, 0]
+        own = np.minimum(before, 0.75 * k).sum() / legacy_normaliser(1.5, 0.75, 1e-9)
+        assert info["rewards"][i] == pytest.approx(own - hit - crowd, abs=1e-9)
+
+
+def test_coupled_reward_shares_the_fleet_reduction(small_map):
+    env = LakeEnv(map=small_map, n_agents=2, reward="coupled")
+    env.reset(seed=0, options={"start": [[3, 3], [8, 8]]})
+    before = env._lakes.var[0].sum()
+    _, _, _, _, info = env.step([4, 4])
+    total = (before - env._lakes.var[0].sum()) / env.normaliser
+    np.testing.assert_allclose(info["rewards"], [total / 2, total / 2], atol=1e-12)  # 5+ cells apart
+
+
+# ----------------------------------------------------------------------------------------------------------
+# observations, info, ground truth
+
+
+def test_observation_channels(small_map):
+    env = LakeEnv(map=small_map, n_agents=3)
+    obs, info = env.reset(seed=0, options={"start": [[2, 2], [2, 3], [5, 5]]})
+    assert obs.shape == (3, 4, 14, 12) and obs.dtype == np.float32
+    np.testing.assert_array_equal(obs[:, 0], np.broadcast_to(env.geometry.nav, (3, 14, 12)))
+    np.testing.assert_allclose(obs[0, 1], env.uncertainty.astype(np.float32))
+    assert obs[1, 2, 2, 3] == 1 and obs[1, 2].sum() == 1
+    assert obs[1, 3, 2, 2] == 1 and obs[1, 3, 5, 5] == 1 and obs[1, 3].sum() == 2
+    rebuilt = build_observations(env.geometry, env._lakes.var[0][None].repeat(3, 0), env.cells[None].repeat(3, 0),
+                                 np.arange(3))
+    np.testing.assert_allclose(rebuilt, obs)
+    assert set(info) >= {"mean_uncertainty", "water_uncertainty", "positions", "collisions", "distance", "rewards"}
+    assert info["distance"] == pytest.approx((1 + math.hypot(3, 3) + math.hypot(3, 2)) / 3)
+
+
+def test_ground_truth_is_z_scored_on_water_and_seeded():
+    nav = load_map("ypacarai_58x38")
+    fields = [ground_truth(nav, np.random.default_rng(s)) for s in range(20)]
+    for f in fields:
+        water = f[nav == 1]
+        assert abs(water.mean()) < 1e-12 and water.std() == pytest.approx(1.0)
+        assert np.all(f[nav == 0] == 0)
+    assert np.array_equal(fields[3], ground_truth(nav, np.random.default_rng(3)))
+    assert not np.array_equal(fields[3], fields[4])
+    # positive and negative peaks: both signs reach well beyond one std somewhere
+    assert np.mean([f.max() > 1 and f.min() < -1 for f in fields]) > 0.5
+    env = LakeEnv()
+    env.reset(seed=1, options={"ground_truth_seed": 7})
+    gt_a = env.ground_truth
+    env.reset(seed=2, options={"ground_truth_seed": 7})
+    assert np.array_equal(gt_a, env.ground_truth)
+
+
+def test_rmse_matches_direct_regression(small_map):
+    env = LakeEnv(map=small_map, n_agents=2, track_rmse=True)
+    env.reset(seed=0)
+    cells_seen = [env.cells.copy()]
+    for a in ([4, 2], [4, 2], [3, 5]):
+        _, _, _, _, info = env.step(a)
+        cells_seen.append(env.cells.copy())
+    x = np.concatenate(cells_seen).astype(float)
+    y = env.ground_truth[x[:, 0].astype(int), x[:, 1].astype(int)]
+    s = env.settings
+    cells = env.geometry.water_cells
+    k_dd = matern_matrix(x, x, s.nu, s.rmse_lengthscale) + s.noise * np.eye(len(x))
+    mean = matern_matrix(cells, x, s.nu, s.rmse_lengthscale) @ np.linalg.solve(k_dd, y)
+    truth = env.ground_truth[cells[:, 0], cells[:, 1]]
+    assert info["rmse"] == pytest.approx(np.sqrt(np.mean((mean - truth) ** 2)), rel=1e-8)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# gymnasium, vectorised form, determinism
+
+
+def test_passes_gymnasium_checker_and_is_registered():
+    env = LakeEnv()
+    check_env(env, skip_render_check=True)
+    made = gym.make("lakefleet/Lake-v0", n_agents=2)
+    assert made.unwrapped.settings.n_agents == 2
+    assert isinstance(made.unwrapped.settings, EnvSettings)
+    made.reset(seed=0)
+    made.step(made.action_space.sample())
+
+
+def test_same_seed_same_episode_bit_for_bit():
+    runs = []
+    for _ in range(2):
+        env = LakeEnv(track_rmse=True, max_collisions=1000)
+        obs, _ = env.reset(seed=11)
+        rng = np.random.default_rng(0)
+        trace = [obs]
+        for _ in range(30):
+            obs, reward, *_, info = env.step(rng.integers(0, 8, 4))
+            trace += [obs, np.array([reward, info["rmse"]])]
+        runs.append(trace)
+    for a, b in zip(*runs, strict=True):
+        assert np.array_equal(a, b)
+
+
+@pytest.mark.parametrize("model", ["gp", "legacy"])
+def test_batch_matches_single_environments_lake_for_lake(model):
+    n_lakes, seed = 3, 20
+    batch = LakeBatch(n_lakes, model=model, distance_budget=15)
+    singles = [LakeEnv(model=model, distance_budget=15) for _ in range(n_lakes)]
+    obs_b, _ = batch.reset(seed=seed)
+    obs_s = [env.reset(seed=seed + b)[0] for b, env in enumerate(singles)]
+    np.testing.assert_array_equal(obs_b, np.stack(obs_s))
+    rng = np.random.default_rng(0)
+    finished = 0
+    for _ in range(40):
+        actions = rng.integers(0, 8, (n_lakes, 4))
+        obs_b, rewards, terminated, truncated, info = batch.step(actions)
+        for b, env in enumerate(singles):
+            obs, _, term, trunc, single_info = env.step(actions[b])
+            np.testing.assert_array_equal(rewards[b], single_info["rewards"])
+            assert (term, trunc) == (terminated[b], truncated[b])
+            assert info["mean_uncertainty"][b] == single_info["mean_uncertainty"]
+            if term or trunc:
+                k = list(info["final_lakes"]).index(b)
+                np.testing.assert_array_equal(info["final_observation"][k], obs)
+                obs, _ = env.reset()
+                finished += 1
+            np.testing.assert_array_equal(obs_b[b], obs)
+    assert finished >= 3
+
+
+# ----------------------------------------------------------------------------------------------------------
+# bad input
+
+
+def test_bad_actions_are_refused_and_nothing_changes(small_map):
+    env = LakeEnv(map=small_map, n_agents=2)
+    env.reset(seed=0)
+    state = (env.positions.copy(), env._lakes.var.copy(), env.steps)
+    for bad, field in (([0, 8], "actions"), ([0, -1], "actions"), ([0], "actions"), ([0.0, 1.0], "dtype"),
+                       ([[0, 1]], "shape")):
+        with pytest.raises(ValueError, match=field):
+            env.step(bad)
+    assert np.array_equal(state[0], env.positions) and np.array_equal(state[1], env._lakes.var)
+    assert state[2] == env.steps
+
+
+def test_bad_start_cells_are_refused(small_map):
+    env = LakeEnv(map=small_map, n_agents=2)
+    env.reset(seed=0, options={"start": [[3, 3], [4, 4]]})
+    before = env.positions.copy()
+    for start, why in (([[0, 0], [4, 4]], "land"), ([[3, 3], [40, 4]], "off the"), ([[3, 3], [3, 3]], "distinct"),
+                       ([[3, 3]], "one per boat"), ([[3.5, 3], [4, 4]], "integers")):
+        with pytest.raises(ValueError, match=r"options\['start'\].*" + why):
+            env.reset(options={"start": start})
+    assert np.array_equal(before, env.positions)
+    with pytest.raises(ValueError, match="unknown reset option"):
+        env.reset(options={"begin": [[3, 3], [4, 4]]})
+
+
+@pytest.mark.parametrize("field,value", [("lengthscale", -1.0), ("nu", 1.0), ("n_agents", 0), ("model", "exact"),
+                                         ("noise", 0.0), ("max_collisions", -1), ("reward", "shared"),
+                                         ("d_max", 1.0), ("map", "nowhere.csv")])
+def test_bad_settings_name_the_field(field, value):
+    with pytest.raises(ValueError, match=field if field != "map" else "map"):
+        LakeEnv(**{field: value})
+    with pytest.raises(ValueError, match="unknown environment setting"):
+        LakeEnv(lenghtscale=1.0)
