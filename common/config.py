@@ -195,6 +195,29 @@ def to_dict(config: Any) -> dict[str, Any]:
     return dataclasses.asdict(config)
 
 
+def dump_toml(config: Any) -> str:
+    """TOML text of a (nested) dataclass of scalars; ``load_config`` reads it back to the same value."""
+    flat: list[str] = []
+    tables: list[str] = []
+    for key, value in dataclasses.asdict(config).items():
+        if isinstance(value, dict):
+            body = "\n".join(f"{k} = {_toml_scalar(v)}" for k, v in value.items())
+            tables.append(f"[{key}]\n{body}\n")
+        else:
+            flat.append(f"{key} = {_toml_scalar(value)}")
+    return "\n".join(flat) + "\n\n" + "\n".join(tables)
+
+
+def _toml_scalar(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int | float):
+        return repr(value)
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    raise ValueError(f"cannot write {value!r} as a TOML scalar")
+
+
 # ----------------------------------------------------------------------------------------------------------
 # The agent: network, replay, learner, and the in-process trainer that ties them to the lake.
 
@@ -291,6 +314,7 @@ class TrainConfig:
     replay: ReplayConfig = dataclasses.field(default_factory=ReplayConfig)
     learner: LearnerConfig = dataclasses.field(default_factory=LearnerConfig)
     episodes: int = 50_000
+    lakes: int = 4  # lakes each actor steps at once (one forward pass serves them all)
     updates_per_step: float = 1.0  # learner updates per fleet step (in-process trainer)
     seed: int = 0
     checkpoint_every: int = 500  # episodes between checkpoints (in-process trainer)
@@ -298,6 +322,7 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         _check(_is_int(self.episodes) and self.episodes >= 1, "episodes", self.episodes, "must be an integer >= 1")
+        _check(_is_int(self.lakes) and self.lakes >= 1, "lakes", self.lakes, "must be an integer >= 1")
         _check(_is_num(self.updates_per_step) and self.updates_per_step >= 0, "updates_per_step",
                self.updates_per_step, "must be a number >= 0")
         _check(_is_int(self.seed) and self.seed >= 0, "seed", self.seed, "must be an integer >= 0")

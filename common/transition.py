@@ -74,13 +74,15 @@ class TransitionBatch:
                 raise ValueError(f"{name}: expected dtype {np.dtype(self.DTYPES[name])}, got {value.dtype}")
             if value.shape != want:
                 raise ValueError(f"{name}: expected shape {want}, got {value.shape}")
-        for name in ("uncertainty", "next_uncertainty", "reward", "discount"):
+        for name in ("reward", "discount"):
             if not np.all(np.isfinite(getattr(self, name))):
                 raise ValueError(f"{name}: contains NaN or infinite values")
         for name in ("uncertainty", "next_uncertainty"):
-            value = getattr(self, name)
-            if value.size and (value.min() < 0 or value.max() > 1):
-                raise ValueError(f"{name}: values must lie in [0, 1]")
+            # float16 arithmetic is slow in numpy; on the bit patterns, "finite and in [0, 1]" is
+            # "sign bit clear (or -0.0) and magnitude bits <= those of 1.0" (NaN and inf are above).
+            bits = getattr(self, name).view(np.uint16)
+            if bits.size and (bits.max() > 0x8000 or (bits & 0x7FFF).max() > 0x3C00):
+                raise ValueError(f"{name}: values must be finite and lie in [0, 1]")
         if n and self.action.max() >= N_HEADINGS:
             raise ValueError(f"action: heading index must be < {N_HEADINGS}, got {int(self.action.max())}")
         if n and (self.agent.min() < 0 or self.agent.max() >= n_agents):

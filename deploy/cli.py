@@ -65,6 +65,37 @@ def _bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _train(args: argparse.Namespace) -> int:
+    from common.config import TrainConfig, load_config, parse_overrides
+
+    if not args.local:
+        print("lakefleet train runs in one process with --local; the distributed stack is `lakefleet up`")
+        return 2
+    overrides = parse_overrides(args.set)
+    if args.network:
+        overrides["network.kind"] = args.network
+    if args.episodes is not None:
+        overrides["episodes"] = args.episodes
+    if args.device:
+        overrides["learner.device"] = args.device
+    config = load_config(TrainConfig, args.config, overrides)
+    from deploy.local import LocalTrainer, configure_threads
+
+    configure_threads(args.threads)
+    out = args.out or _default_run_dir("local")
+    print(f"training in one process: network {config.network.kind}, {config.episodes} episodes, run directory {out}")
+    result = LocalTrainer(config, out).run(max_seconds=args.max_seconds)
+    print(f"done: {result['episodes']} episodes, {result['updates']} updates, {result['env_steps']} fleet steps "
+          f"in {result['seconds']:.0f} s; checkpoint {result['checkpoint']}")
+    return 0
+
+
+def _default_run_dir(kind: str) -> str:
+    import time
+
+    return f"runs/{kind}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
 def _evaluate(args: argparse.Namespace) -> int:
     from evaluation import harness
 
@@ -89,6 +120,19 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--quick", action="store_true", help="shorter timings")
     bench.add_argument("--device", help="torch device for the agent benchmark (default: cpu, and cuda if present)")
     bench.set_defaults(func=_bench)
+
+    train = sub.add_parser("train", help="train in one process (--local): env + agent + replay")
+    train.add_argument("--local", action="store_true", help="run every part in this process")
+    train.add_argument("--config", help="TOML file of settings (a run's config.toml works)")
+    train.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                       help="override a setting, e.g. --set env.lengthscale=1.0 --set learner.lr=3e-4")
+    train.add_argument("--network", choices=("paper", "compact"))
+    train.add_argument("--episodes", type=int)
+    train.add_argument("--device", help="torch device: cpu (default) or cuda")
+    train.add_argument("--threads", type=int, help="torch threads (default 1)")
+    train.add_argument("--max-seconds", type=float, help="stop (cleanly, with a checkpoint) after this long")
+    train.add_argument("--out", help="run directory (default runs/local-TIMESTAMP)")
+    train.set_defaults(func=_train)
 
     try:
         from evaluation import harness

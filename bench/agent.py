@@ -1,0 +1,120 @@
+"""Benchmark of the agent: network size and cost, policy latency and learner update rate.
+
+For each network kind and CPU thread count (and once on CUDA when there is a GPU) ``run()`` reports:
+
+    parameters       learnable scalars of the Q-network
+    macs_per_forward multiply-adds of one observation's forward pass (FLOPs ~= 2x)
+    forward_ms       latency of one fleet step: fresh noise + Q of a batch of 4 observations of 58x38
+    updates_per_s    learner updates per second: batch 64, double DQN, Adam (``DQNLearner.update``)
+
+Rows are ``{"name", "value", "unit"}`` dicts like ``bench.replay``'s, with ``network``, ``device``,
+``threads`` and ``metric`` added for tables. Each timing runs for about ``seconds`` (a paper-sized update on
+a CPU takes about a second, so only a handful are timed). The replay benchmark's rows follow when
+``bench/replay.py`` is there.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import inspect
+import statistics
+import time
+from collections.abc import Callable, Sequence
+
+import numpy as np
+import torch
+
+from common.config import LearnerConfig, NetworkConfig
+from common.network import flops_per_forward, parameter_count
+from learner.update import DQNLearner
+
+OBS_SHAPE = (4, 58, 38)
+FLEET = 4
+BATCH = 64
+
+
+def _timings(step: Callable[[], None], seconds: float, min_runs: int, max_runs: int, sync: Callable[[], None],
+             warmup: int = 1) -> list[float]:
+    """Seconds per call of ``step`` after ``warmup`` calls: at least ``min_runs``, until ``seconds`` pass."""
+    for _ in range(warmup):
+        step()
+    sync()
+    times: list[float] = []
+    start = time.perf_counter()
+    while len(times) < max_runs and (len(times) < min_runs or time.perf_counter() - start < seconds):
+        t0 = time.perf_counter()
+        step()
+        sync()
+        times.append(time.perf_counter() - t0)
+    return times
+
+
+def _measure(learner: DQNLearner, seconds: float) -> tuple[float, float]:
+    """(median forward ms for a fleet step, updates per second)."""
+    device = learner.device
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+    rng = np.random.default_rng(0)
+    fleet_obs = torch.as_tensor(rng.random((FLEET, *OBS_SHAPE), dtype=np.float32), device=device)
+    batch = {
+        "obs": rng.random((BATCH, *OBS_SHAPE), dtype=np.float32),
+        "actions": rng.integers(0, 8, BATCH),
+        "rewards": rng.normal(size=BATCH).astype(np.float32),
+        "next_obs": rng.random((BATCH, *OBS_SHAPE), dtype=np.float32),
+        "discounts": np.full(BATCH, 0.99, np.float32),
+        "weights": np.ones(BATCH, np.float32),
+    }
+
+    def forward() -> None:
+        learner.online.reset_noise(learner.generator)
+        with torch.no_grad():
+            learner.online(fleet_obs).argmax(dim=1)
+
+    def update() -> None:
+        learner.update(**batch)
+
+    forward_s = _timings(forward, seconds / 2, min_runs=5, max_runs=500, sync=sync, warmup=5)
+    update_s = _timings(update, seconds, min_runs=2, max_runs=500, sync=sync)
+    return 1e3 * statistics.median(forward_s), len(update_s) / sum(update_s)
+
+
+def _rows(network: str, device: str, threads: int, values: dict[str, tuple[float, str]]) -> list[dict]:
+    return [{"name": f"agent {network} {device} x{threads} {metric}", "value": value, "unit": unit,
+             "network": network, "device": device, "threads": threads, "metric": metric}
+            for metric, (value, unit) in values.items()]
+
+
+def run(networks: Sequence[str] = ("paper", "compact"), threads: Sequence[int] = (1, 2), device: str = "cpu",
+        quick: bool = False) -> list[dict]:
+    """Measure every network on ``device`` for each CPU thread count, then on CUDA when available."""
+    seconds = 0.5 if quick else 2.0
+    devices = [device] + (["cuda"] if device == "cpu" and torch.cuda.is_available() else [])
+    rows: list[dict] = []
+    previous_threads = torch.get_num_threads()
+    try:
+        for dev in devices:
+            for network in networks:
+                learner = DQNLearner(NetworkConfig(kind=network), LearnerConfig(device=dev, double_dqn=True),
+                                     OBS_SHAPE, seed=0)
+                macs = flops_per_forward(learner.online, OBS_SHAPE)
+                size = {"parameters": (float(parameter_count(learner.online)), "count"),
+                        "macs_per_forward": (float(macs), "multiply-adds")}
+                for n_threads in threads if dev == "cpu" else [previous_threads]:
+                    torch.set_num_threads(n_threads)
+                    forward_ms, updates_per_s = _measure(learner, seconds)
+                    rows += _rows(network, dev, n_threads, {**size, "forward_ms": (forward_ms, "ms"),
+                                                            "updates_per_s": (updates_per_s, "1/s")})
+    finally:
+        torch.set_num_threads(previous_threads)
+    rows += _replay_rows(quick)
+    return rows
+
+
+def _replay_rows(quick: bool) -> list[dict]:
+    """The replay benchmark's rows, when its module is there."""
+    if importlib.util.find_spec("bench.replay") is None:
+        return []
+    from bench import replay
+
+    if quick and "seconds" in inspect.signature(replay.run).parameters:
+        return list(replay.run(seconds=0.5))
+    return list(replay.run())

@@ -1,0 +1,305 @@
+"""The Q-network: convolutions over the (4, H, W) observation, noisy dense layers and a dueling head.
+
+Two variants, chosen by ``NetworkConfig.kind``:
+
+``paper`` (Fig. 9 of the paper)
+    Three 3x3 convolutions of 64, 32 and 16 filters, stride 1, no padding ("valid": every lake map has a
+    land border, and a 3-layer stack of valid convolutions still sees every input cell), so a 58x38 map
+    flattens to 16 x 52 x 32 = 26,624 features. Then three dense layers of ``hidden`` (256) units, and the
+    dueling head: a value stream (256 -> 1) and an advantage stream (256 -> 8), each with its own hidden
+    layer of 256 units (the two lone ``[256]`` boxes of Fig. 9). We follow the figure, not the public code
+    (which puts a 1024-wide plain linear layer after the flatten).
+
+``compact`` (for CPU-only runs)
+    The first two convolutions have stride 2 and padding 1 (58x38 -> 29x19 -> 15x10) and the channels are
+    16, 32, 16, so the flatten is 16 x 15 x 10 = 2,400 features; one 3x3 feature cell covers 4x4 lake cells,
+    and the boats' one-hot channels still land on distinct taps of the strided kernels, so a boat's cell is
+    recoverable. Then one shared dense layer and the same dueling head (hidden layer per stream).
+
+Sizes on the 58x38 lake (noisy layers count mu and sigma; ``noisy=False`` halves the dense part):
+
+    kind      flatten   parameters (noisy / plain)   multiply-adds per observation
+    paper      26,624   14,188,418 / 7,106,937        53.2 M
+    compact     2,400    1,506,962 /   758,409         2.45 M
+
+On the 2-core development machine (1 thread) a batch-64 double-DQN update takes ~0.7-0.8 s with ``paper``
+and ~30-35 ms with ``compact``; a fleet step's forward (batch 4, fresh noise) ~15-18 ms and ~1.2-1.5 ms.
+
+Every activation is a Leaky-ReLU. The dueling head combines the streams as ``Q = V + A - mean_a(A)``.
+
+Noise (``NetworkConfig.noisy``): every dense layer, heads included, is a ``NoisyLinear`` with factorised
+Gaussian noise (Fortunato et al. 2018). The noise sample is kept until ``reset_noise()`` draws a new one;
+callers resample it before each action selection and each update. ``net.set_noise(False)`` (or the
+``noise_off(net)`` context, or ``net.eval()``) acts with the mean weights, for greedy evaluation. With
+``noisy=False`` the dense layers are plain ``nn.Linear`` and exploration is epsilon-greedy
+(``epsilon_at``, ``select_actions``).
+
+Broadcasting weights: ``state_to_arrays`` / ``load_arrays`` turn the network's state into named numpy arrays
+(float16 by default) and back; the noise samples are not part of the state.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from collections.abc import Iterator
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from common.config import LearnerConfig, NetworkConfig
+
+N_ACTIONS = 8
+SMALL_BATCH = 32  # below this many rows a noisy layer applies its noise without forming the noisy weight
+
+
+def scaled_noise(x: torch.Tensor) -> torch.Tensor:
+    """The factorised-noise transform ``f(x) = sign(x) sqrt(|x|)``."""
+    return x.sign() * x.abs().sqrt()
+
+
+class NoisyLinear(nn.Module):
+    """``y = (mu_w + sigma_w * eps_w) x + mu_b + sigma_b * eps_b`` with factorised noise.
+
+    ``eps_w = f(eps_out) f(eps_in)^T`` (an ``(out, in)`` outer product) and ``eps_b = f(eps_out)``, with
+    ``eps_in ~ N(0, I_in)``, ``eps_out ~ N(0, I_out)``. Initialisation: ``mu ~ U(-1/sqrt(in), 1/sqrt(in))``
+    and ``sigma = sigma0 / sqrt(in)``. The noise vectors are non-persistent buffers (not in ``state_dict``).
+    """
+
+    def __init__(self, in_features: int, out_features: int, sigma0: float = 0.5) -> None:
+        super().__init__()
+        self.in_features = in_features
+        self.out_features = out_features
+        self.sigma0 = sigma0
+        self.noise_enabled = True
+        self.weight_mu = nn.Parameter(torch.empty(out_features, in_features))
+        self.weight_sigma = nn.Parameter(torch.empty(out_features, in_features))
+        self.bias_mu = nn.Parameter(torch.empty(out_features))
+        self.bias_sigma = nn.Parameter(torch.empty(out_features))
+        self.register_buffer("eps_in", torch.zeros(in_features), persistent=False)
+        self.register_buffer("eps_out", torch.zeros(out_features), persistent=False)
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        bound = 1.0 / math.sqrt(self.in_features)
+        nn.init.uniform_(self.weight_mu, -bound, bound)
+        nn.init.uniform_(self.bias_mu, -bound, bound)
+        nn.init.constant_(self.weight_sigma, self.sigma0 / math.sqrt(self.in_features))
+        nn.init.constant_(self.bias_sigma, self.sigma0 / math.sqrt(self.in_features))
+
+    @torch.no_grad()
+    def reset_noise(self, generator: torch.Generator | None = None) -> None:
+        """Draw new ``f(eps_in)`` and ``f(eps_out)``."""
+        device = self.eps_in.device
+        self.eps_in.copy_(scaled_noise(torch.randn(self.in_features, generator=generator, device=device)))
+        self.eps_out.copy_(scaled_noise(torch.randn(self.out_features, generator=generator, device=device)))
+
+    @property
+    def noisy(self) -> bool:
+        return self.noise_enabled and self.training
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x: ``(B, in)`` -> ``(B, out)``."""
+        if not self.noisy:
+            return F.linear(x, self.weight_mu, self.bias_mu)
+        bias = torch.addcmul(self.bias_mu, self.bias_sigma, self.eps_out)  # mu_b + sigma_b * eps_out
+        if x.shape[0] < SMALL_BATCH:
+            # Acting: (mu_w + sigma_w * eps_out eps_in^T) x = mu_w x + eps_out * (sigma_w (eps_in * x)), with
+            # no (out, in) temporary; 2-6x faster at batch 1-4 on the paper net's 26,624 x 256 layer.
+            noise = F.linear(x * self.eps_in, self.weight_sigma) * self.eps_out
+            return F.linear(x, self.weight_mu, bias) + noise
+        # Learning: forming the noisy weight once is cheaper than the second matmul (forward and backward).
+        weight = torch.addcmul(self.weight_mu, self.weight_sigma, torch.outer(self.eps_out, self.eps_in))
+        return F.linear(x, weight, bias)
+
+    def extra_repr(self) -> str:
+        return f"in_features={self.in_features}, out_features={self.out_features}, sigma0={self.sigma0}"
+
+
+class QNetwork(nn.Module):
+    """``forward(obs (B, 4, H, W) float32) -> Q (B, n_actions)`` with a dueling head."""
+
+    def __init__(self, config: NetworkConfig, obs_shape: tuple[int, int, int],
+                 n_actions: int = N_ACTIONS) -> None:
+        super().__init__()
+        self.config = config
+        self.obs_shape = tuple(int(s) for s in obs_shape)
+        self.n_actions = n_actions
+        channels = self.obs_shape[0]
+        act = nn.LeakyReLU(config.negative_slope)
+        if config.kind == "paper":
+            self.features = nn.Sequential(
+                nn.Conv2d(channels, 64, 3), act,
+                nn.Conv2d(64, 32, 3), act,
+                nn.Conv2d(32, 16, 3), act,
+                nn.Flatten(),
+            )
+            n_trunk = 3
+        elif config.kind == "compact":
+            self.features = nn.Sequential(
+                nn.Conv2d(channels, 16, 3, stride=2, padding=1), act,
+                nn.Conv2d(16, 32, 3, stride=2, padding=1), act,
+                nn.Conv2d(32, 16, 3, padding=1), act,
+                nn.Flatten(),
+            )
+            n_trunk = 1
+        else:
+            raise ValueError(f"kind: unknown network {config.kind!r}")
+        with torch.no_grad():
+            self.flat_features = int(self.features(torch.zeros(1, *self.obs_shape)).shape[1])
+
+        def dense(n_in: int, n_out: int) -> nn.Module:
+            return NoisyLinear(n_in, n_out, config.sigma0) if config.noisy else nn.Linear(n_in, n_out)
+
+        hidden = config.hidden
+        trunk: list[nn.Module] = []
+        for i in range(n_trunk):
+            trunk += [dense(self.flat_features if i == 0 else hidden, hidden), act]
+        self.trunk = nn.Sequential(*trunk)
+        self.value = nn.Sequential(dense(hidden, hidden), act, dense(hidden, 1))
+        self.advantage = nn.Sequential(dense(hidden, hidden), act, dense(hidden, n_actions))
+
+    def streams(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The dueling streams: V ``(B, 1)`` and A ``(B, n_actions)``."""
+        h = self.trunk(self.features(obs))
+        return self.value(h), self.advantage(h)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """obs ``(B, 4, H, W)`` float32 -> Q ``(B, n_actions)``: ``Q = V + A - mean_a A`` (Eq. 19)."""
+        value, advantage = self.streams(obs)
+        return value + advantage - advantage.mean(dim=1, keepdim=True)
+
+    def noisy_layers(self) -> list[NoisyLinear]:
+        return [m for m in self.modules() if isinstance(m, NoisyLinear)]
+
+    def reset_noise(self, generator: torch.Generator | None = None) -> None:
+        """Draw a new noise sample in every noisy layer (no-op for a plain network)."""
+        for layer in self.noisy_layers():
+            layer.reset_noise(generator)
+
+    def set_noise(self, enabled: bool) -> None:
+        """``False``: the noisy layers use their mean weights (greedy evaluation)."""
+        for layer in self.noisy_layers():
+            layer.noise_enabled = enabled
+
+
+def build_network(
+    config: NetworkConfig, obs_shape: tuple[int, int, int], n_actions: int = N_ACTIONS, device: str = "cpu"
+) -> QNetwork:
+    """The Q-network for observations of ``obs_shape`` = (4, H, W), float32 on ``device``."""
+    return QNetwork(config, obs_shape, n_actions).to(device)
+
+
+@contextlib.contextmanager
+def noise_off(network: QNetwork) -> Iterator[QNetwork]:
+    """Act with mean weights inside the block; the previous noise setting comes back afterwards."""
+    before = [layer.noise_enabled for layer in network.noisy_layers()]
+    network.set_noise(False)
+    try:
+        yield network
+    finally:
+        for layer, enabled in zip(network.noisy_layers(), before, strict=True):
+            layer.noise_enabled = enabled
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Exploration without noise: epsilon-greedy.
+
+
+def epsilon_at(progress: float, config: LearnerConfig) -> float:
+    """Epsilon after ``progress`` (fraction of training done, 0..1): linear from ``epsilon_start`` to
+    ``epsilon_end`` over the first ``epsilon_fraction`` of training, then constant (Table 2: 1 -> 0.05 over
+    the first 33%)."""
+    if config.epsilon_fraction <= 0:
+        return config.epsilon_end
+    t = min(max(progress / config.epsilon_fraction, 0.0), 1.0)
+    return config.epsilon_start + t * (config.epsilon_end - config.epsilon_start)
+
+
+@torch.no_grad()
+def select_actions(network: nn.Module, obs: torch.Tensor | np.ndarray, epsilon: float,
+                   rng: np.random.Generator) -> np.ndarray:
+    """Greedy actions of ``network`` on obs ``(B, 4, H, W)``, each replaced by a uniformly random action
+    with probability ``epsilon``. Returns ``(B,)`` int64. Does not resample noise (the caller does)."""
+    device = next(network.parameters()).device
+    q = network(torch.as_tensor(obs, dtype=torch.float32, device=device))
+    actions = q.argmax(dim=1).cpu().numpy().astype(np.int64)
+    if epsilon > 0:
+        explore = rng.random(actions.shape[0]) < epsilon
+        actions[explore] = rng.integers(0, q.shape[1], size=int(explore.sum()))
+    return actions
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Size and cost.
+
+
+def parameter_count(network: nn.Module) -> int:
+    """Number of learnable scalars (a noisy layer counts its mu and sigma), frozen or not."""
+    return sum(p.numel() for p in network.parameters())
+
+
+def flops_per_forward(network: nn.Module, obs_shape: tuple[int, int, int]) -> int:
+    """Multiply-adds of the convolutions and dense layers for one observation (FLOPs ~= 2x this).
+
+    Counted with forward hooks on a batch of one: a convolution costs
+    ``out elements x (in/groups) x kh x kw``, a dense layer ``in x out``. Activations, biases and the noise
+    arithmetic are not counted.
+    """
+    total = 0
+
+    def count(module: nn.Module, inputs: tuple[torch.Tensor, ...], output: torch.Tensor) -> None:
+        nonlocal total
+        if isinstance(module, nn.Conv2d):
+            kh, kw = module.kernel_size
+            total += output[0].numel() * (module.in_channels // module.groups) * kh * kw
+        elif isinstance(module, nn.Linear | NoisyLinear):
+            total += module.in_features * module.out_features
+
+    hooks = [m.register_forward_hook(count) for m in network.modules()
+             if isinstance(m, nn.Conv2d | nn.Linear | NoisyLinear)]
+    try:
+        device = next(network.parameters()).device
+        with torch.no_grad():
+            network(torch.zeros(1, *obs_shape, device=device))
+    finally:
+        for hook in hooks:
+            hook.remove()
+    return total
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Weights as named arrays, for broadcasting to the actors.
+
+
+def check_state_shapes(expected: dict[str, torch.Tensor], given: dict[str, object],
+                       what: str = "weights") -> None:
+    """Raise ``ValueError`` naming the first missing key, extra key, or key whose shape differs."""
+    missing = [k for k in expected if k not in given]
+    if missing:
+        raise ValueError(f"{what}: missing parameter {missing[0]!r} ({len(missing)} missing)")
+    extra = [k for k in given if k not in expected]
+    if extra:
+        raise ValueError(f"{what}: unexpected parameter {extra[0]!r} ({len(extra)} unexpected)")
+    for key, want in expected.items():
+        got = tuple(getattr(given[key], "shape", ()))
+        if got != tuple(want.shape):
+            raise ValueError(f"{what}: parameter {key!r} has shape {got}, "
+                             f"the network expects {tuple(want.shape)}")
+
+
+def state_to_arrays(network: nn.Module, dtype: type = np.float16) -> dict[str, np.ndarray]:
+    """The network's state as ``{name: array}`` in ``dtype`` (contiguous, on the CPU)."""
+    return {name: np.ascontiguousarray(t.detach().cpu().numpy().astype(dtype))
+            for name, t in network.state_dict().items()}
+
+
+def load_arrays(network: nn.Module, arrays: dict[str, np.ndarray]) -> None:
+    """Copy named arrays (any float dtype) into the network; strict about keys and shapes."""
+    state = network.state_dict()
+    check_state_shapes(state, arrays)
+    with torch.no_grad():
+        for name, tensor in state.items():
+            tensor.copy_(torch.from_numpy(np.asarray(arrays[name], dtype=np.float32)))

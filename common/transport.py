@@ -1,0 +1,372 @@
+"""Zenoh sessions, the key-expression layout, and the few helpers every process uses to talk.
+
+Key layout (``keys.*`` builds each one; ``<run>`` and ``<role>`` are single chunks, ``<shard>`` and ``<id>``
+integers >= 0). Payloads are ``common.wire`` messages.
+
+    lakefleet/<run>/replay/<shard>/insert      put        actor -> shard       wire.Transitions
+    lakefleet/<run>/replay/<shard>/sample      queryable  learner <-> shard    SampleRequest -> SampleReply
+    lakefleet/<run>/replay/<shard>/priorities  put        learner -> shard     wire.PriorityUpdate
+    lakefleet/<run>/weights                    put        learner -> actors    wire.Weights
+    lakefleet/<run>/weights/latest             queryable  learner's last       wire.Weights (for late joiners)
+    lakefleet/<run>/weights/version            put        learner -> actors    wire.WeightsVersion
+    lakefleet/<run>/status/<role>/<id>         put        any, each period     wire.Status
+    lakefleet/<run>/alive/<role>/<id>          liveliness token while the process is up
+
+A subscriber on ``lakefleet/<run>/weights`` does not see ``weights/latest`` or ``weights/version`` (key
+expressions match whole chunks); ``keys.status_all(run)`` and ``keys.alive_all(run)`` are the wildcards.
+
+Sessions (``open_session``): peer mode, loopback TCP only (an endpoint elsewhere is refused unless
+``allow_remote=True``), multicast scouting off (it would send UDP multicast on every interface). Gossip
+scouting is ON: in peer mode a peer does not forward traffic between two others, so with gossip off every
+pair of processes that talk would need an explicit ``connect``. With it on, each process connects to one
+seed (say the launcher's or the learner's ``tcp/127.0.0.1:DEFAULT_PORT``), learns the other peers' listening
+endpoints from it and connects to them directly; the endpoints exchanged are the loopback ones each process
+listens on (``endpoint(0)`` lets the OS pick a port). A connect endpoint that is not up yet is retried in
+the background, so start order does not matter.
+
+Fork: zenoh runs its own threads, which a forked child does not get. Open sessions after the process has
+started (in ``main()``), never before a fork; a child of ``fork`` cannot open one once its parent had
+(``open_session`` raises). Start worker processes with ``subprocess`` or the ``spawn`` context.
+
+Data goes out with ``CongestionControl.BLOCK`` and reliable reliability: zenoh's default, ``DROP``, silently
+throws away messages when a queue is full, which large puts hit first. Queries (``query_one``) ask for BLOCK
+too, and the replies follow the query's QoS.
+
+Bytes: ``ZBytes`` does not expose the buffer protocol, so getting Python bytes costs one copy;
+``payload_bytes`` uses ``ZBytes.to_bytes``, a memcpy (``bytes(zbytes)`` took 15 us for 35 KB, ``to_bytes``
+1 us). Pass Python ``bytes`` to ``put`` (one copy into zenoh). Zenoh's shared-memory transport stays on (its
+default): between processes of one machine it carried 35 KB puts about 4x faster than TCP alone, and zenoh
+falls back to TCP where shared memory is unavailable. Copying the payload out at once (as ``subscribe``
+does) returns the shared buffer to the sender's pool.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import re
+import socket
+import time
+from collections.abc import Callable
+
+import zenoh
+
+from common import wire
+
+DEFAULT_PORT = 7461  # not zenohd's 7447, so a router on the same machine does not collide
+LOOPBACK = "127.0.0.1"
+QUERY_TIMEOUT_S = 5.0
+
+log = logging.getLogger(__name__)
+
+_CHUNK_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}")
+_ENDPOINT_RE = re.compile(r"tcp/(?P<host>[^:/]+):(?P<port>\d{1,5})")
+
+_opened_in_pid: int | None = None
+_forked_after_open = False
+
+
+def _after_fork_in_child() -> None:
+    global _forked_after_open
+    if _opened_in_pid is not None:
+        _forked_after_open = True
+
+
+os.register_at_fork(after_in_child=_after_fork_in_child)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Key expressions.
+
+
+def _chunk(what: str, value: str) -> str:
+    if not isinstance(value, str) or not _CHUNK_RE.fullmatch(value):
+        raise ValueError(f"{what}: must match {_CHUNK_RE.pattern}, got {value!r}")
+    return value
+
+
+def _index(what: str, value: int) -> str:
+    if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+        raise ValueError(f"{what}: must be an integer >= 0, got {value!r}")
+    return str(value)
+
+
+class keys:  # noqa: N801 (a namespace, read as keys.insert(run, shard))
+    """The key expressions of a run (see the module docstring)."""
+
+    ROOT = "lakefleet"
+
+    @staticmethod
+    def run(run: str) -> str:
+        return f"{keys.ROOT}/{_chunk('run', run)}"
+
+    @staticmethod
+    def insert(run: str, shard: int) -> str:
+        return f"{keys.run(run)}/replay/{_index('shard', shard)}/insert"
+
+    @staticmethod
+    def sample(run: str, shard: int) -> str:
+        return f"{keys.run(run)}/replay/{_index('shard', shard)}/sample"
+
+    @staticmethod
+    def priorities(run: str, shard: int) -> str:
+        return f"{keys.run(run)}/replay/{_index('shard', shard)}/priorities"
+
+    @staticmethod
+    def weights(run: str) -> str:
+        return f"{keys.run(run)}/weights"
+
+    @staticmethod
+    def weights_latest(run: str) -> str:
+        return f"{keys.run(run)}/weights/latest"
+
+    @staticmethod
+    def weights_version(run: str) -> str:
+        return f"{keys.run(run)}/weights/version"
+
+    @staticmethod
+    def status(run: str, role: str, id: int) -> str:
+        return f"{keys.run(run)}/status/{_chunk('role', role)}/{_index('id', id)}"
+
+    @staticmethod
+    def status_all(run: str) -> str:
+        return f"{keys.run(run)}/status/*/*"
+
+    @staticmethod
+    def alive(run: str, role: str, id: int) -> str:
+        return f"{keys.run(run)}/alive/{_chunk('role', role)}/{_index('id', id)}"
+
+    @staticmethod
+    def alive_all(run: str) -> str:
+        return f"{keys.run(run)}/alive/*/*"
+
+    @staticmethod
+    def role_and_id(key: str) -> tuple[str, int]:
+        """``(role, id)`` from a ``status`` or ``alive`` key; ``ValueError`` for any other key."""
+        parts = str(key).split("/")
+        if len(parts) != 5 or parts[0] != keys.ROOT or parts[2] not in ("status", "alive"):
+            raise ValueError(f"not a status or alive key: {key!r}")
+        if not _CHUNK_RE.fullmatch(parts[3]) or not parts[4].isdigit():
+            raise ValueError(f"bad role or id in {key!r}")
+        return parts[3], int(parts[4])
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Sessions.
+
+
+def endpoint(port: int, host: str = LOOPBACK) -> str:
+    """``tcp/<host>:<port>``; port 0 lets the OS choose when listening."""
+    return f"tcp/{host}:{int(port)}"
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago (for tests; another process may take it)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+        probe.bind((LOOPBACK, 0))
+        return int(probe.getsockname()[1])
+
+
+def _check_endpoints(what: str, endpoints: list[str], allow_remote: bool) -> list[str]:
+    if isinstance(endpoints, str) or not all(isinstance(e, str) for e in endpoints):
+        raise ValueError(f"{what}: expected a list of endpoint strings, got {endpoints!r}")
+    for e in endpoints:
+        match = _ENDPOINT_RE.fullmatch(e)
+        if match is None and not allow_remote:
+            raise ValueError(f"{what}: expected tcp/<host>:<port>, got {e!r}")
+        if match is not None and not allow_remote and match["host"] != LOOPBACK:
+            raise ValueError(f"{what}: {e!r} is not on {LOOPBACK} (pass allow_remote=True to allow it)")
+    return list(endpoints)
+
+
+def session_config(
+    listen: list[str] | None = None, connect: list[str] | None = None, *, allow_remote: bool = False
+) -> zenoh.Config:
+    """The zenoh configuration ``open_session`` uses (see the module docstring for the choices)."""
+    config = zenoh.Config()
+    settings = {
+        "mode": "peer",
+        "listen/endpoints": _check_endpoints("listen", [endpoint(DEFAULT_PORT)] if listen is None else listen,
+                                             allow_remote),
+        "connect/endpoints": _check_endpoints("connect", connect or [], allow_remote),
+        "scouting/multicast/enabled": False,
+        "scouting/gossip/enabled": True,
+        "scouting/gossip/multihop": False,
+        # zenoh refuses bigger messages itself, before they reach wire.decode
+        "transport/link/rx/max_message_size": wire.MAX_MESSAGE_BYTES + 4096,
+    }
+    for key, value in settings.items():
+        config.insert_json5(key, json.dumps(value))
+    return config
+
+
+def open_session(
+    listen: list[str] | None = None, connect: list[str] | None = None, *, allow_remote: bool = False
+) -> zenoh.Session:
+    """Open a peer session listening on ``listen`` (default ``[endpoint(DEFAULT_PORT)]``) and connecting to
+    ``connect`` (retried in the background until they are up). Close it with ``session.close()``.
+
+    Call it in the process that uses it, after start-up; raises ``RuntimeError`` in a forked child whose
+    parent had opened a session (zenoh's threads do not survive a fork).
+    """
+    global _opened_in_pid
+    if _forked_after_open:
+        raise RuntimeError("open_session: this process was forked after a zenoh session was opened; "
+                           "start it with subprocess or the 'spawn' context instead")
+    session = zenoh.open(session_config(listen, connect, allow_remote=allow_remote))
+    _opened_in_pid = os.getpid()
+    return session
+
+
+def wait_for_peers(session: zenoh.Session, count: int = 1, timeout: float = 10.0) -> bool:
+    """Wait until ``session`` is connected to at least ``count`` peers; returns whether it is."""
+    deadline = time.monotonic() + timeout
+    while len(session.info.peers_zid()) < count:
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.01)
+    return True
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Puts, subscriptions and queries.
+
+
+def payload_bytes(payload: zenoh.ZBytes | None) -> bytes:
+    """Python bytes of a sample's or query's payload (one copy; empty for None)."""
+    return b"" if payload is None else payload.to_bytes()
+
+
+def declare_data_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """A publisher that blocks rather than drops when the queue is full, with reliable delivery."""
+    return session.declare_publisher(
+        key, congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE
+    )
+
+
+def put(session: zenoh.Session, key: str, payload: bytes) -> None:
+    """One blocking put (for occasional messages; declare a publisher for a stream)."""
+    session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+
+
+def is_matched(entity: zenoh.Publisher | zenoh.Querier) -> bool:
+    """Whether a subscriber (for a publisher) or a queryable (for a querier) matches ``entity``'s key."""
+    return bool(entity.matching_status.matching)
+
+
+def wait_matched(entity: zenoh.Publisher | zenoh.Querier, timeout: float = 10.0) -> bool:
+    """Wait until ``is_matched(entity)``; returns whether it is. Declarations take a moment to reach the
+    other peers, so a put or get right after start-up may find nobody yet."""
+    deadline = time.monotonic() + timeout
+    while not is_matched(entity):
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.01)
+    return True
+
+
+def subscribe(
+    session: zenoh.Session, key: str, on_payload: Callable[[str, bytes], None]
+) -> zenoh.Subscriber:
+    """Call ``on_payload(key, payload_bytes)`` for each sample on ``key`` (on a zenoh thread: keep it short,
+    hand work to the process's own loop). An exception in it is logged, not raised."""
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        try:
+            on_payload(str(sample.key_expr), payload_bytes(sample.payload))
+        except Exception:
+            log.exception("subscriber on %s: handler failed", key)
+
+    return session.declare_subscriber(key, on_sample)
+
+
+class QueryError(RuntimeError):
+    """The queryable answered with an error reply."""
+
+
+def declare_responder(
+    session: zenoh.Session, key: str, respond: Callable[[bytes], bytes]
+) -> zenoh.Queryable:
+    """A queryable on ``key`` answering each query's payload with ``respond(payload)``.
+
+    ``respond`` runs on a zenoh thread; an exception in it becomes an error reply (``QueryError`` at the
+    querier) and a log line. For slow answers, declare the queryable with a channel and ``recv`` instead.
+    """
+
+    def on_query(query: zenoh.Query) -> None:
+        with query:  # finalises the query on exit, so the querier does not wait for its timeout
+            try:
+                answer = respond(payload_bytes(query.payload))
+            except Exception as err:
+                log.warning("queryable %s: %s: %s", key, type(err).__name__, err)
+                query.reply_err(f"{type(err).__name__}: {err}"[:200])
+                return
+            query.reply(key, answer)  # our keys are concrete; a query's may hold wildcards
+
+    return session.declare_queryable(key, on_query)
+
+
+def query_one(
+    session: zenoh.Session, key: str, payload: bytes | None = None, timeout: float = QUERY_TIMEOUT_S
+) -> bytes:
+    """Send a query to ``key`` and return the first reply's payload.
+
+    Raises ``TimeoutError`` when no reply comes within ``timeout`` seconds (or nothing answers ``key``)
+    and ``QueryError`` for an error reply.
+    """
+    started = time.monotonic()
+    replies = session.get(
+        key,
+        payload=payload,
+        timeout=timeout,
+        congestion_control=zenoh.CongestionControl.BLOCK,
+        consolidation=zenoh.ConsolidationMode.NONE,  # deliver the first reply at once, do not wait for more
+    )
+    for reply in replies:
+        if reply.ok is not None:
+            return payload_bytes(reply.ok.payload)
+        if reply.replier_id is None:  # zenoh's own "Timeout" error: no queryable sent it
+            break
+        problem = payload_bytes(reply.err.payload if reply.err else None).decode(errors="replace")
+        raise QueryError(f"{key}: {problem}")
+    elapsed = time.monotonic() - started
+    raise TimeoutError(f"{key}: no reply after {elapsed:.2f} s (timeout {timeout} s)")
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Liveliness.
+
+
+def declare_alive(session: zenoh.Session, run: str, role: str, id: int) -> zenoh.LivelinessToken:
+    """A liveliness token at ``keys.alive(run, role, id)``; it disappears when undeclared, when the session
+    closes, or when the process dies (after zenoh's lease, 10 s by default)."""
+    return session.liveliness().declare_token(keys.alive(run, role, id))
+
+
+def list_alive(session: zenoh.Session, run: str, timeout: float = 1.0) -> set[tuple[str, int]]:
+    """``(role, id)`` of every process of ``run`` whose liveliness token is up (this session's included)."""
+    found: set[tuple[str, int]] = set()
+    for reply in session.liveliness().get(keys.alive_all(run), timeout=timeout):
+        if reply.ok is not None:
+            try:
+                found.add(keys.role_and_id(str(reply.ok.key_expr)))
+            except ValueError:
+                log.warning("list_alive: ignoring token %s", reply.ok.key_expr)
+    return found
+
+
+def watch_alive(
+    session: zenoh.Session, run: str, on_change: Callable[[str, int, bool], None]
+) -> zenoh.Subscriber:
+    """Call ``on_change(role, id, alive)`` when a process of ``run`` comes up (True) or goes (False),
+    starting with those already up."""
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        try:
+            role, id = keys.role_and_id(str(sample.key_expr))
+            on_change(role, id, sample.kind == zenoh.SampleKind.PUT)
+        except Exception:
+            log.exception("watch_alive: handler failed for %s", sample.key_expr)
+
+    return session.liveliness().declare_subscriber(keys.alive_all(run), on_sample, history=True)

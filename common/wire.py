@@ -1,0 +1,724 @@
+"""The wire format: every message the processes exchange, as msgpack, in one place with one version number.
+
+A message is a msgpack map ``{"v": FORMAT_VERSION, "kind": <kind>, <field>: <value>, ...}`` with an optional
+``"crc32"`` (see below). Each kind is a dataclass here; its fields and their checks are declared once, in the
+field's ``wire`` metadata, and both ``encode`` and ``decode`` read them from there.
+
+Values on the wire:
+
+    int, float, str          msgpack scalars (ints never bool; floats finite)
+    numpy array              {"dtype": "<f2", "shape": [n, m], "data": <raw little-endian bytes, C order>}
+    TransitionBatch          {"uncertainty_codec": "f16" | "u8", ["uncertainty_scale": float,] <field>: array}
+    name -> array            a map (the network weights)
+    name -> number           a map (the status counters and rates)
+
+The two uncertainty fields of a batch travel as float16 (``"f16"``, the default: exact) or as uint8 with one
+scale per batch (``"u8"``: half the bytes, absolute error <= scale / 2 <= 1/510); ``decode`` always returns
+float16. The navigation map and the position channels are not sent: the map is fixed per run and the
+position one-hots are rebuilt from ``cells`` (``common.obs.build_observations``).
+
+``"crc32"`` (optional, ``encode(..., checksum=True)``) is ``zlib.crc32`` chained over the raw bytes of every
+array of the message, in field order (a batch in ``TransitionBatch`` field order, weights by sorted name).
+
+``decode`` trusts nothing: it checks the size, the msgpack structure (with msgpack's own length limits), the
+version and kind, that exactly the declared keys are present, every type, every dtype against the field's
+allow-list, every declared shape against the data length and ``MAX_ARRAY_ELEMENTS`` before an array is built,
+finiteness and ranges, the cross-field lengths, and ``TransitionBatch.validate``. Any problem raises
+``WireError`` naming the field. Decoded arrays are read-only views into the payload; copy one to write it.
+
+The limits are module constants, read at each call, so a process (or a test) may change them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import math
+import re
+import time
+import zlib
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, TypeVar
+
+import msgpack
+import numpy as np
+
+from common.obs import LakeGeometry
+from common.transition import TransitionBatch
+
+FORMAT_VERSION = 1
+
+# Size limits, checked before anything is allocated. A 64-transition batch of the 58x38 lake is ~215 KB;
+# the limits leave room for the network weights and a few-thousand-transition sample.
+MAX_MESSAGE_BYTES = 128 * 2**20
+MAX_ARRAY_ELEMENTS = 64 * 2**20  # per array, and in total over the weights
+MAX_STR_LEN = 256  # any msgpack string, map keys included
+MAX_LIST_LEN = 64  # any msgpack list (only shapes are lists)
+MAX_MAP_LEN = 1024  # any msgpack map: weight tensors, status values
+MAX_NDIM = 8
+MAX_BATCH = 65536  # transitions in one message, and the largest sample request
+
+UNCERTAINTY_CODECS = ("f16", "u8")
+U8_LEVELS = 255
+
+_ARRAY_KEYS = frozenset(("dtype", "shape", "data"))
+_UNCERTAINTY_FIELDS = ("uncertainty", "next_uncertainty")
+_NAME_RE = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.:\-]{0,127}")  # weight and status-value names
+_ROLE_RE = re.compile(r"[a-z][a-z0-9_]{0,31}")
+_NETWORK_RE = re.compile(r"[A-Za-z0-9_.:\-]{1,64}")
+_SIGNATURE_RE = re.compile(r"[0-9a-f]{16}")
+
+log = logging.getLogger(__name__)
+_Buffers = list[memoryview | bytes]  # the arrays' raw bytes, in checksum order
+
+
+class WireError(ValueError):
+    """A message that cannot be decoded or encoded. ``field`` names where (``kind.field[.sub]``)."""
+
+    def __init__(self, field: str, problem: str) -> None:
+        super().__init__(f"{field}: {problem}")
+        self.field = field
+        self.problem = problem
+
+
+def _short(value: Any, limit: int = 40) -> str:
+    """A bounded repr for error messages (the value may come from anyone)."""
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Field specifications: how one field travels and what a decoder accepts.
+
+
+@dataclass(frozen=True)
+class Int:
+    """An integer in ``[lo, hi]`` (bool is not an integer here)."""
+
+    lo: int = 0
+    hi: int = 2**63 - 1
+
+    def encode(self, name: str, value: Any) -> int:
+        return int(value)
+
+    def decode(self, name: str, value: Any) -> int:
+        if type(value) is not int:
+            raise WireError(name, f"expected an integer, got {type(value).__name__}")
+        if not self.lo <= value <= self.hi:
+            raise WireError(name, f"must lie in [{self.lo}, {self.hi}], got {value}")
+        return value
+
+
+@dataclass(frozen=True)
+class Float:
+    """A finite number in ``[lo, hi]``."""
+
+    lo: float = -math.inf
+    hi: float = math.inf
+
+    def encode(self, name: str, value: Any) -> float:
+        return float(value)
+
+    def decode(self, name: str, value: Any) -> float:
+        if type(value) not in (float, int):
+            raise WireError(name, f"expected a number, got {type(value).__name__}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise WireError(name, f"must be finite, got {value}")
+        if not self.lo <= value <= self.hi:
+            raise WireError(name, f"must lie in [{self.lo}, {self.hi}], got {value}")
+        return value
+
+
+@dataclass(frozen=True)
+class Str:
+    """A string matching ``pattern`` in full."""
+
+    pattern: re.Pattern[str]
+
+    def encode(self, name: str, value: Any) -> str:
+        return str(value)
+
+    def decode(self, name: str, value: Any) -> str:
+        if type(value) is not str:
+            raise WireError(name, f"expected a string, got {type(value).__name__}")
+        if not self.pattern.fullmatch(value):
+            raise WireError(name, f"must match {self.pattern.pattern}, got {_short(value)}")
+        return value
+
+
+@dataclass(frozen=True)
+class Array:
+    """A numpy array: dtype from ``dtypes`` (the first is what ``encode`` casts other dtypes to), ``ndim``
+    dimensions (None: any up to ``MAX_NDIM``), values finite (float dtypes) and within ``[lo, hi]``."""
+
+    dtypes: tuple[str, ...]
+    ndim: int | None = 1
+    lo: float | None = None
+    hi: float | None = None
+
+    def encode(self, name: str, value: Any, crc: _Buffers) -> dict[str, Any]:
+        array = np.asarray(value)
+        if array.dtype.newbyteorder("<").str not in self.dtypes:
+            array = array.astype(self.dtypes[0])
+        return _encode_array(array, crc)
+
+    def decode(self, name: str, value: Any, crc: _Buffers) -> np.ndarray:
+        array = _decode_array(name, value, self.dtypes, self.ndim, crc)
+        _check_values(name, array, self.lo, self.hi)
+        return array
+
+
+@dataclass(frozen=True)
+class Batch:
+    """A ``TransitionBatch`` (see the module docstring); checked against the decoder's ``BatchShape``."""
+
+
+@dataclass(frozen=True)
+class ArrayMap:
+    """``name -> array`` with float dtypes from ``dtypes``, at least one entry, finite values."""
+
+    dtypes: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class NumberMap:
+    """``name -> int | float``, finite values."""
+
+
+Spec = Int | Float | Str | Array | Batch | ArrayMap | NumberMap
+
+
+# A u8 scale <= 1/255 keeps 255 * scale <= 1, inside the uncertainty's range.
+_U8_SCALE = Float(lo=0.0, hi=1.0 / U8_LEVELS)
+
+
+def _spec(spec: Spec) -> Any:
+    """A dataclass field carrying its wire specification."""
+    return field(metadata={"wire": spec})
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Arrays.
+
+
+def _encode_array(array: np.ndarray, crc: _Buffers) -> dict[str, Any]:
+    little = array.dtype.newbyteorder("<")
+    if array.dtype != little or not array.flags.c_contiguous:
+        array = np.ascontiguousarray(array, dtype=little).reshape(array.shape)
+    # A byte view, not a copy: msgpack copies it once into the message.
+    raw: memoryview | bytes = memoryview(array).cast("B") if array.size and array.ndim else array.tobytes()
+    crc.append(raw)
+    return {"dtype": little.str, "shape": list(array.shape), "data": raw}
+
+
+def _decode_array(
+    name: str, value: Any, dtypes: tuple[str, ...], ndim: int | None, crc: _Buffers
+) -> np.ndarray:
+    """Check an encoded array and return a read-only view of its bytes; nothing is allocated before the
+    declared shape has been checked against the limits and the data length."""
+    if type(value) is not dict:
+        raise WireError(name, f"expected an array map, got {type(value).__name__}")
+    if value.keys() != _ARRAY_KEYS:
+        missing = sorted(_ARRAY_KEYS - value.keys())
+        extra = sorted(map(_short, value.keys() - _ARRAY_KEYS))
+        raise WireError(name, f"array map keys: missing {missing}, unknown {extra}")
+    dtype, shape, data = value["dtype"], value["shape"], value["data"]
+    if type(dtype) is not str or dtype not in dtypes:
+        raise WireError(name, f"dtype must be one of {list(dtypes)}, got {_short(dtype)}")
+    if type(shape) is not list or not all(type(d) is int and d >= 0 for d in shape):
+        raise WireError(name, f"shape must be a list of integers >= 0, got {_short(shape)}")
+    if (ndim is not None and len(shape) != ndim) or len(shape) > MAX_NDIM:
+        raise WireError(name, f"expected {ndim if ndim is not None else f'<= {MAX_NDIM}'} dimensions, "
+                        f"got shape {shape}")
+    count = math.prod(shape)  # Python ints: a huge declared shape cannot overflow
+    if count > MAX_ARRAY_ELEMENTS:
+        raise WireError(name, f"{count} elements exceed the limit of {MAX_ARRAY_ELEMENTS}")
+    if type(data) is not bytes:
+        raise WireError(name, f"data must be bytes, got {type(data).__name__}")
+    itemsize = np.dtype(dtype).itemsize
+    if len(data) != count * itemsize:
+        raise WireError(name, f"shape {shape} of {dtype} needs {count * itemsize} bytes, got {len(data)}")
+    crc.append(data)
+    return np.frombuffer(data, dtype=dtype).reshape(shape)
+
+
+def _check_values(name: str, array: np.ndarray, lo: float | None, hi: float | None) -> None:
+    if not array.size:
+        return
+    if array.dtype.kind == "f" and not np.all(np.isfinite(array)):
+        raise WireError(name, "contains NaN or infinite values")
+    if lo is not None and array.min() < lo:
+        raise WireError(name, f"values must be >= {lo}, got {array.min()}")
+    if hi is not None and array.max() > hi:
+        raise WireError(name, f"values must be <= {hi}, got {array.max()}")
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Transition batches.
+
+
+@dataclass(frozen=True)
+class BatchShape:
+    """What a decoder checks a ``TransitionBatch`` against: ``n_water`` cells, ``n_agents`` boats and (when
+    given) the ``(H, W)`` grid the cells must lie on."""
+
+    n_water: int
+    n_agents: int
+    grid_shape: tuple[int, int] | None = None
+
+    @classmethod
+    def of(cls, geometry: LakeGeometry, n_agents: int) -> BatchShape:
+        return cls(geometry.n_water, n_agents, geometry.shape)
+
+
+_BATCH_NDIM = {"uncertainty": 2, "cells": 3, "next_uncertainty": 2, "next_cells": 3}
+
+
+def _batch_dtype(name: str) -> str:
+    return np.dtype(TransitionBatch.DTYPES[name]).newbyteorder("<").str
+
+
+def _encode_batch(name: str, batch: TransitionBatch, codec: str, crc: _Buffers) -> dict[str, Any]:
+    if not isinstance(batch, TransitionBatch):
+        raise WireError(name, f"expected a TransitionBatch, got {type(batch).__name__}")
+    if codec not in UNCERTAINTY_CODECS:
+        raise WireError(f"{name}.uncertainty_codec", _codec_problem(codec))
+    out: dict[str, Any] = {"uncertainty_codec": codec}
+    arrays = {f: getattr(batch, f) for f in TransitionBatch.field_names()}
+    for f, array in arrays.items():
+        if not isinstance(array, np.ndarray) or array.dtype != TransitionBatch.DTYPES[f]:
+            raise WireError(f"{name}.{f}", f"expected a {np.dtype(TransitionBatch.DTYPES[f])} array, "
+                            f"got {getattr(array, 'dtype', type(array).__name__)}")
+    if codec == "u8":
+        scale, quantized = _quantize({f: arrays[f] for f in _UNCERTAINTY_FIELDS}, name)
+        out["uncertainty_scale"] = scale
+        arrays.update(quantized)
+    for f, array in arrays.items():
+        out[f] = _encode_array(array, crc)
+    return out
+
+
+# float16 arithmetic is slow in numpy, so the u8 codec works on float16 bit patterns: for values in [0, 1]
+# the patterns 0x0000..0x3C00 sort like the values (and -0.0, 0x8000, is 0).
+_F16_ONE_BITS = 0x3C00
+_F16_VALUES = np.arange(_F16_ONE_BITS + 1, dtype=np.uint16).view(np.float16).astype(np.float64)
+
+
+def _quantize(fields: dict[str, np.ndarray], name: str) -> tuple[float, dict[str, np.ndarray]]:
+    """float16 uncertainty in [0, 1] -> (scale, uint8 arrays) with ``value ~= q * scale``, one scale for all
+    ``fields`` (so that ``uncertainty`` and ``next_uncertainty`` compare exactly)."""
+    bits = {}
+    for f, values in fields.items():
+        raw = values.view(np.uint16)
+        magnitude = raw & np.uint16(0x7FFF)
+        # quantising would hide bad values from the receiver's checks: refuse them here
+        if raw.size and (raw.max() > 0x8000 or magnitude.max() > _F16_ONE_BITS):
+            raise WireError(f"{name}.{f}", "the u8 codec needs finite values in [0, 1]")
+        bits[f] = magnitude
+    peak_bits = max((int(b.max()) for b in bits.values() if b.size), default=0)
+    scale = float(_F16_VALUES[peak_bits]) / U8_LEVELS if peak_bits else 1.0 / U8_LEVELS
+    table = np.minimum(np.rint(_F16_VALUES / scale), U8_LEVELS).astype(np.uint8)
+    return scale, {f: np.take(table, b) for f, b in bits.items()}
+
+
+def _expand(quantized: np.ndarray, scale: float) -> np.ndarray:
+    """uint8 -> float16 ``min(q * scale, 1)``, by table."""
+    table = np.minimum(np.arange(U8_LEVELS + 1) * scale, 1.0).astype(np.float16)
+    return np.take(table, quantized)
+
+
+def _codec_problem(codec: Any) -> str:
+    return f"must be one of {UNCERTAINTY_CODECS}, got {_short(codec)}"
+
+
+def _decode_batch(name: str, value: Any, shape: BatchShape, crc: _Buffers) -> TransitionBatch:
+    if type(value) is not dict:
+        raise WireError(name, f"expected a batch map, got {type(value).__name__}")
+    codec = value.get("uncertainty_codec")
+    if type(codec) is not str or codec not in UNCERTAINTY_CODECS:
+        raise WireError(f"{name}.uncertainty_codec", _codec_problem(codec))
+    expected = {"uncertainty_codec", *TransitionBatch.field_names()}
+    if codec == "u8":
+        expected.add("uncertainty_scale")
+    _check_keys(name, value, expected)
+    arrays: dict[str, np.ndarray] = {}
+    for f in TransitionBatch.field_names():
+        dtype = "|u1" if codec == "u8" and f in _UNCERTAINTY_FIELDS else _batch_dtype(f)
+        arrays[f] = _decode_array(f"{name}.{f}", value[f], (dtype,), _BATCH_NDIM.get(f, 1), crc)
+    if codec == "u8":
+        scale = _U8_SCALE.decode(f"{name}.uncertainty_scale", value["uncertainty_scale"])
+        if scale <= 0.0:
+            raise WireError(f"{name}.uncertainty_scale", "must be > 0")
+        for f in _UNCERTAINTY_FIELDS:
+            if arrays[f].shape[1:] != (shape.n_water,):  # check before expanding, which allocates
+                raise WireError(f"{name}.{f}", f"expected shape (N, {shape.n_water}), got {arrays[f].shape}")
+            arrays[f] = _expand(arrays[f], scale)
+    batch = TransitionBatch(**arrays)
+    try:
+        batch.validate(shape.n_water, shape.n_agents, shape.grid_shape)
+    except ValueError as err:
+        bad = str(err).split(":", 1)
+        raise WireError(f"{name}.{bad[0]}", bad[1].strip() if len(bad) > 1 else str(err)) from None
+    return batch
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Maps.
+
+
+def _encode_array_map(name: str, spec: ArrayMap, value: Mapping[str, np.ndarray], crc: _Buffers) -> dict:
+    tensor = Array(spec.dtypes, ndim=None)
+    return {key: tensor.encode(f"{name}.{key}", value[key], crc) for key in sorted(value)}
+
+
+def _decode_array_map(name: str, spec: ArrayMap, value: Any, crc: list) -> dict[str, np.ndarray]:
+    if type(value) is not dict or not value:
+        raise WireError(name, f"expected a non-empty map of arrays, got {_short(value)}")
+    out: dict[str, np.ndarray] = {}
+    total = 0
+    for key in sorted(value):
+        if not _NAME_RE.fullmatch(key):
+            raise WireError(name, f"bad array name {_short(key)}")
+        out[key] = Array(spec.dtypes, ndim=None).decode(f"{name}.{key}", value[key], crc)
+        total += out[key].size
+        if total > MAX_ARRAY_ELEMENTS:
+            raise WireError(name, f"more than {MAX_ARRAY_ELEMENTS} elements in all")
+    return out
+
+
+def _decode_number_map(name: str, value: Any) -> dict[str, int | float]:
+    if type(value) is not dict:
+        raise WireError(name, f"expected a map of numbers, got {type(value).__name__}")
+    out: dict[str, int | float] = {}
+    for key, number in value.items():
+        if not _NAME_RE.fullmatch(key):
+            raise WireError(name, f"bad value name {_short(key)}")
+        if type(number) is int:
+            out[key] = number
+        elif type(number) is float and math.isfinite(number):
+            out[key] = number
+        else:
+            raise WireError(f"{name}.{key}", f"expected a finite number, got {_short(number)}")
+    return out
+
+
+def _check_keys(name: str, value: dict, expected: set[str], optional: tuple[str, ...] = ()) -> None:
+    missing = sorted(expected - value.keys())
+    if missing:
+        raise WireError(f"{name}.{missing[0]}", "missing")
+    unknown = value.keys() - expected - set(optional)
+    if unknown:
+        raise WireError(name, f"unknown keys {_short(sorted(map(str, unknown)))}")
+
+
+# ----------------------------------------------------------------------------------------------------------
+# The messages. Fields are declared once, with their wire specification.
+
+_F32 = ("<f4",)
+_F64 = ("<f8",)
+_I64 = ("<i8",)
+
+
+@dataclass
+class Transitions:
+    """Actor -> replay shard: ``N`` transitions with their initial priorities.
+
+    ``weights_version`` is the version of the weights the actor acted with; ``seq`` counts this actor's
+    messages from 0, so a shard can spot gaps and duplicates.
+    """
+
+    KIND: ClassVar[str] = "transitions"
+    SAME_LENGTH: ClassVar[tuple[str, ...]] = ("priorities", "batch")
+
+    actor_id: int = _spec(Int())
+    seq: int = _spec(Int())
+    weights_version: int = _spec(Int())
+    priorities: np.ndarray = _spec(Array(_F32, lo=0.0))  # (N,) float32, >= 0
+    batch: TransitionBatch = _spec(Batch())
+
+
+@dataclass
+class SampleRequest:
+    """Learner -> replay shard (a query): sample ``batch_size`` transitions with priorities^alpha; ``beta``
+    is the learner's current importance-sampling exponent (for the shard's own statistics)."""
+
+    KIND: ClassVar[str] = "sample_request"
+    SAME_LENGTH: ClassVar[tuple[str, ...]] = ()
+
+    request_id: int = _spec(Int())
+    batch_size: int = _spec(Int(lo=1, hi=MAX_BATCH))
+    beta: float = _spec(Float(lo=0.0, hi=1.0))
+
+
+@dataclass
+class SampleReply:
+    """Replay shard -> learner: the answer to a ``SampleRequest``.
+
+    ``ids`` are the shard's slot ids (for ``PriorityUpdate``); ``probabilities`` are each sample's
+    probability within the shard, ``priority / total_priority``; ``min_priority`` and ``size`` (transitions
+    held) let the learner normalise importance weights over all shards.
+    """
+
+    KIND: ClassVar[str] = "sample_reply"
+    SAME_LENGTH: ClassVar[tuple[str, ...]] = ("ids", "probabilities", "batch")
+
+    request_id: int = _spec(Int())
+    shard: int = _spec(Int())
+    ids: np.ndarray = _spec(Array(_I64, lo=0))  # (N,) int64
+    probabilities: np.ndarray = _spec(Array(_F64, lo=0.0, hi=1.0))  # (N,) float64
+    total_priority: float = _spec(Float(lo=0.0))
+    min_priority: float = _spec(Float(lo=0.0))
+    size: int = _spec(Int())
+    batch: TransitionBatch = _spec(Batch())
+
+
+@dataclass
+class PriorityUpdate:
+    """Learner -> replay shard: new priorities for slot ids the shard sent in a ``SampleReply``."""
+
+    KIND: ClassVar[str] = "priority_update"
+    SAME_LENGTH: ClassVar[tuple[str, ...]] = ("ids", "priorities")
+
+    ids: np.ndarray = _spec(Array(_I64, lo=0))  # (N,) int64
+    priorities: np.ndarray = _spec(Array(_F64, lo=0.0))  # (N,) float64, >= 0
+
+
+def weights_signature(network: str, arrays: Mapping[str, np.ndarray]) -> str:
+    """16 hex digits naming the network kind and every tensor's name and shape (not its dtype: float16 and
+    float32 copies of one network share a signature)."""
+    layout = [network, [[name, list(np.shape(arrays[name]))] for name in sorted(arrays)]]
+    return hashlib.sha256(json.dumps(layout).encode()).hexdigest()[:16]
+
+
+@dataclass
+class Weights:
+    """Learner -> actors: the network weights, ``name -> array`` (float16 or float32, any shape).
+
+    ``signature`` is ``weights_signature(network, arrays)``; the decoder checks it, and an actor compares it
+    with its own network's before loading. Build one with ``Weights.build``.
+    """
+
+    KIND: ClassVar[str] = "weights"
+    SAME_LENGTH: ClassVar[tuple[str, ...]] = ()
+
+    version: int = _spec(Int())
+    network: str = _spec(Str(_NETWORK_RE))
+    signature: str = _spec(Str(_SIGNATURE_RE))
+    arrays: dict[str, np.ndarray] = _spec(ArrayMap(("<f2", "<f4")))
+
+    @classmethod
+    def build(cls, version: int, network: str, arrays: Mapping[str, np.ndarray]) -> Weights:
+        return cls(version, network, weights_signature(network, arrays), dict(arrays))
+
+
+@dataclass
+class WeightsVersion:
+    """Learner -> actors: a small announcement that ``version`` of the weights is out."""
+
+    KIND: ClassVar[str] = "weights_version"
+    SAME_LENGTH: ClassVar[tuple[str, ...]] = ()
+
+    version: int = _spec(Int())
+    network: str = _spec(Str(_NETWORK_RE))
+    signature: str = _spec(Str(_SIGNATURE_RE))
+
+
+@dataclass
+class Status:
+    """Any process -> whoever listens: one period's counters and rates, ``name -> number``."""
+
+    KIND: ClassVar[str] = "status"
+    SAME_LENGTH: ClassVar[tuple[str, ...]] = ()
+
+    role: str = _spec(Str(_ROLE_RE))
+    id: int = _spec(Int())
+    values: dict[str, int | float] = _spec(NumberMap())
+
+
+Message = Transitions | SampleRequest | SampleReply | PriorityUpdate | Weights | WeightsVersion | Status
+MESSAGE_TYPES: dict[str, type] = {
+    cls.KIND: cls
+    for cls in (Transitions, SampleRequest, SampleReply, PriorityUpdate, Weights, WeightsVersion, Status)
+}
+M = TypeVar("M", Transitions, SampleRequest, SampleReply, PriorityUpdate, Weights, WeightsVersion, Status)
+
+
+def _fields(cls: type) -> list[tuple[str, Spec]]:
+    return [(f.name, f.metadata["wire"]) for f in dataclasses.fields(cls)]
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Encode and decode.
+
+
+def encode(message: Message, *, uncertainty_codec: str = "f16", checksum: bool = False) -> bytes:
+    """The msgpack bytes of ``message``. ``uncertainty_codec`` ("f16" | "u8") applies to a batch;
+    ``checksum`` adds ``crc32``. Arrays of other dtypes are cast to the field's dtype; a batch must already
+    have ``TransitionBatch.DTYPES``. Raises ``WireError`` for what cannot be encoded."""
+    cls = type(message)
+    if MESSAGE_TYPES.get(getattr(cls, "KIND", None)) is not cls:
+        raise WireError("message", f"not a wire message: {cls.__name__}")
+    kind = cls.KIND
+    crc: _Buffers = []
+    out: dict[str, Any] = {"v": FORMAT_VERSION, "kind": kind}
+    for name, spec in _fields(cls):
+        value = getattr(message, name)
+        where = f"{kind}.{name}"
+        if isinstance(spec, Array):
+            out[name] = spec.encode(where, value, crc)
+        elif isinstance(spec, Batch):
+            out[name] = _encode_batch(where, value, uncertainty_codec, crc)
+        elif isinstance(spec, ArrayMap):
+            out[name] = _encode_array_map(where, spec, value, crc)
+        elif isinstance(spec, NumberMap):
+            out[name] = {str(k): int(v) if isinstance(v, int | np.integer) else float(v)
+                         for k, v in value.items()}
+        else:
+            out[name] = spec.encode(where, value)
+    if checksum:
+        out["crc32"] = _crc32(crc)
+    try:
+        payload = msgpack.packb(out, use_bin_type=True)
+    except (TypeError, ValueError, OverflowError) as err:
+        raise WireError(kind, f"cannot pack: {err}") from None
+    if len(payload) > MAX_MESSAGE_BYTES:
+        raise WireError(kind, f"{len(payload)} bytes exceed MAX_MESSAGE_BYTES={MAX_MESSAGE_BYTES}")
+    return payload
+
+
+def _crc32(buffers: _Buffers) -> int:
+    value = 0
+    for buffer in buffers:
+        value = zlib.crc32(buffer, value)
+    return value
+
+
+def unpack(payload: bytes | bytearray | memoryview) -> dict[str, Any]:
+    """Payload -> the top-level msgpack map, with size and structure limits; no field checks."""
+    if not isinstance(payload, bytes | bytearray | memoryview):
+        raise WireError("message", f"expected bytes, got {type(payload).__name__}")
+    if len(payload) > MAX_MESSAGE_BYTES:
+        raise WireError("message", f"{len(payload)} bytes exceed MAX_MESSAGE_BYTES={MAX_MESSAGE_BYTES}")
+    try:
+        value = msgpack.unpackb(
+            payload, raw=False, strict_map_key=True, use_list=True, max_bin_len=MAX_MESSAGE_BYTES,
+            max_str_len=MAX_STR_LEN, max_array_len=MAX_LIST_LEN, max_map_len=MAX_MAP_LEN, max_ext_len=0,
+        )
+    except (ValueError, TypeError, msgpack.UnpackException) as err:  # every msgpack error is one of these
+        problem = f"not valid msgpack ({type(err).__name__}: {_short(str(err), 80)})"
+        raise WireError("message", problem) from None
+    if type(value) is not dict:
+        raise WireError("message", f"expected a map, got {type(value).__name__}")
+    version = value.get("v")
+    if type(version) is not int or version != FORMAT_VERSION:
+        raise WireError("v", f"expected format version {FORMAT_VERSION}, got {_short(version)}")
+    if type(value.get("kind")) is not str or value["kind"] not in MESSAGE_TYPES:
+        raise WireError("kind", f"unknown message kind {_short(value.get('kind'))}")
+    return value
+
+
+def decode(payload: bytes | bytearray | memoryview, expect: type[M], *, shape: BatchShape | None = None) -> M:
+    """Check ``payload`` in full and return it as an ``expect`` message (see the module docstring).
+
+    ``shape`` is required for the kinds that carry a batch (``Transitions``, ``SampleReply``).
+    Raises ``WireError`` naming the field on any problem.
+    """
+    if any(isinstance(spec, Batch) for _, spec in _fields(expect)) and shape is None:
+        raise TypeError(f"decode: shape=BatchShape(...) is required to decode {expect.KIND}")
+    value = unpack(payload)
+    kind = value["kind"]
+    if kind != expect.KIND:
+        raise WireError("kind", f"expected {expect.KIND}, got {kind}")
+    specs = _fields(expect)
+    _check_keys(kind, value, {"v", "kind", *(name for name, _ in specs)}, optional=("crc32",))
+    crc: _Buffers = []
+    fields: dict[str, Any] = {}
+    for name, spec in specs:
+        where = f"{kind}.{name}"
+        if isinstance(spec, Array):
+            fields[name] = spec.decode(where, value[name], crc)
+        elif isinstance(spec, Batch):
+            assert shape is not None
+            fields[name] = _decode_batch(where, value[name], shape, crc)
+        elif isinstance(spec, ArrayMap):
+            fields[name] = _decode_array_map(where, spec, value[name], crc)
+        elif isinstance(spec, NumberMap):
+            fields[name] = _decode_number_map(where, value[name])
+        else:
+            fields[name] = spec.decode(where, value[name])
+    if "crc32" in value:
+        sent = Int(hi=2**32 - 1).decode(f"{kind}.crc32", value["crc32"])
+        if sent != _crc32(crc):
+            raise WireError(f"{kind}.crc32", "checksum mismatch: the arrays were corrupted")
+    lengths = {name: len(fields[name]) for name in expect.SAME_LENGTH}
+    if len(set(lengths.values())) > 1:
+        raise WireError(kind, f"fields must have the same length, got {lengths}")
+    if lengths and next(iter(lengths.values())) > MAX_BATCH:
+        raise WireError(kind, f"more than MAX_BATCH={MAX_BATCH} transitions")
+    message = expect(**fields)
+    if isinstance(message, Weights):
+        if message.signature != weights_signature(message.network, message.arrays):
+            raise WireError(f"{kind}.signature", "does not match the network and the arrays' shapes")
+    return message
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Counting what gets dropped.
+
+
+class BadInputCounter:
+    """Counts rejected inputs per reason and logs at most one line per reason per ``period_s``.
+
+    Use: ``except WireError as err: bad.reject(err)``; the reason is the error's field (the problem varies
+    with the input, the field does not). At most ``max_reasons`` distinct reasons are kept; the rest are
+    counted as ``"other"``. ``counts`` (reason -> rejects) is meant for the process's status report.
+    """
+
+    def __init__(
+        self,
+        source: str,
+        logger: logging.Logger | None = None,
+        period_s: float = 10.0,
+        max_reasons: int = 64,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.source = source
+        self.logger = logger or log
+        self.period_s = period_s
+        self.max_reasons = max_reasons
+        self.clock = clock
+        self.counts: dict[str, int] = {}
+        self._since_log: dict[str, int] = {}
+        self._last_log: dict[str, float] = {}
+
+    @property
+    def total(self) -> int:
+        return sum(self.counts.values())
+
+    def reject(self, error: BaseException | str) -> bool:
+        """Count one rejected input; returns whether a log line was written."""
+        if isinstance(error, WireError):
+            reason = error.field
+        elif isinstance(error, BaseException):
+            reason = type(error).__name__
+        else:
+            reason = str(error)
+        if reason not in self.counts and len(self.counts) >= self.max_reasons:
+            reason = "other"
+        self.counts[reason] = self.counts.get(reason, 0) + 1
+        self._since_log[reason] = self._since_log.get(reason, 0) + 1
+        now = self.clock()
+        last = self._last_log.get(reason)
+        if last is not None and now - last < self.period_s:
+            return False
+        self.logger.warning(
+            "%s: dropped %d bad input(s) since the last line (%s); %d for this reason so far",
+            self.source, self._since_log[reason], _short(str(error), 200), self.counts[reason],
+        )
+        self._last_log[reason] = now
+        self._since_log[reason] = 0
+        return True

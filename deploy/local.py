@@ -1,0 +1,204 @@
+"""The in-process trainer: lakes + actor + prioritized replay + learner in one process.
+
+The same components as the distributed system (``actors.actor.FleetActor``, ``replay.store.PrioritizedStore``,
+``learner.update.DQNLearner``), wired in one loop; it is the reference the distributed run is checked against.
+The actor acts with the learner's online network itself (no weight copies in one process).
+
+Run directory: ``config.toml`` (resolved; ``--config`` reads it back), ``metrics.csv`` (one row per episode),
+``checkpoints/ckpt-*.pt``, ``curves.png`` (reward and final uncertainty against episodes).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import time
+from collections import deque
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from actors.actor import EpisodeRecord, FleetActor
+from common.config import TrainConfig, dump_toml
+from common.env import LakeBatch
+from common.network import epsilon_at
+from learner.checkpoint import checkpoint_path, prune_checkpoints, save_checkpoint
+from learner.update import DQNLearner
+from replay.store import PrioritizedStore
+
+METRIC_COLUMNS = ("episode", "reward", "length", "final_uncertainty", "final_water_uncertainty", "collisions",
+                  "distance", "env_steps", "updates", "wall_seconds", "weights_version", "loss", "mean_q")
+
+
+def beta_at(progress: float, config: TrainConfig) -> float:
+    """Importance-weight exponent, annealed linearly over the run (0.6 -> 1.0)."""
+    p = min(max(progress, 0.0), 1.0)
+    return config.replay.beta_start + p * (config.replay.beta_end - config.replay.beta_start)
+
+
+class MetricsWriter:
+    """Appends one CSV row per episode (flushed, so a crash loses at most the row being written)."""
+
+    def __init__(self, path: Path, columns: tuple[str, ...] = METRIC_COLUMNS) -> None:
+        self.columns = columns
+        new = not path.exists()
+        self._file = path.open("a", newline="")
+        self._writer = csv.DictWriter(self._file, fieldnames=columns, extrasaction="ignore")
+        if new:
+            self._writer.writeheader()
+
+    def write(self, row: dict[str, Any]) -> None:
+        self._writer.writerow(row)
+        self._file.flush()
+
+    def close(self) -> None:
+        self._file.close()
+
+
+class LocalTrainer:
+    """Everything of a run in one process; ``run()`` trains until ``config.episodes`` (or ``max_seconds``)."""
+
+    def __init__(self, config: TrainConfig, out_dir: str | Path) -> None:
+        self.config = config
+        self.out = Path(out_dir)
+        self.out.mkdir(parents=True, exist_ok=True)
+        (self.out / "config.toml").write_text(dump_toml(config))
+        settings = dataclasses.asdict(config.env)
+        self.lakes = LakeBatch(config.lakes, **settings)
+        geometry = self.lakes.geometry
+        self.geometry = geometry
+        obs_shape = (4, *geometry.shape)
+        self.learner = DQNLearner(config.network, config.learner, obs_shape, seed=config.seed)
+        self.actor = FleetActor(self.lakes, self.learner.online, gamma=config.learner.gamma,
+                                n_step=config.learner.n_step, priority_eps=config.replay.eps,
+                                epsilon=0.0 if config.network.noisy else config.learner.epsilon_start,
+                                seed=config.seed, device=config.learner.device)
+        self.store = PrioritizedStore(config.replay.capacity, geometry.n_water, config.env.n_agents,
+                                      alpha=config.replay.alpha, eps=config.replay.eps, grid_shape=geometry.shape,
+                                      seed=config.seed)
+        self.rng = np.random.default_rng(config.seed + 1)
+        self.episodes = 0
+        self.recent: deque[EpisodeRecord] = deque(maxlen=50)
+        self.last_loss = float("nan")
+        self.last_q = float("nan")
+        self.start = time.perf_counter()
+
+    @property
+    def progress(self) -> float:
+        return self.episodes / self.config.episodes
+
+    def train_step(self) -> None:
+        """One learner update from replay, priorities back."""
+        sample = self.store.sample(self.config.learner.batch_size, beta_at(self.progress, self.config), self.rng)
+        result = self.learner.update_from_batch(self.geometry, sample.transitions, sample.weights)
+        self.store.update_priorities(sample.ids, result.abs_td + self.config.replay.eps)
+        self.last_loss, self.last_q = result.loss, result.mean_q
+
+    def checkpoint(self) -> Path:
+        path = checkpoint_path(self.out / "checkpoints", self.learner.updates)
+        save_checkpoint(path, self.learner, {"episodes": self.episodes, "env_steps": self.actor.env_steps,
+                                             "config": dataclasses.asdict(self.config)})
+        prune_checkpoints(self.out / "checkpoints", self.config.keep_checkpoints)
+        return path
+
+    def run(self, max_seconds: float | None = None, show_progress: bool = True) -> dict[str, Any]:
+        config = self.config
+        metrics = MetricsWriter(self.out / "metrics.csv")
+        owed = 0.0
+        progress = _Progress(config.episodes, enabled=show_progress)
+        try:
+            while self.episodes < config.episodes:
+                if max_seconds is not None and time.perf_counter() - self.start > max_seconds:
+                    break
+                if not config.network.noisy:
+                    self.actor.epsilon = epsilon_at(self.progress, config.learner)
+                batch, priorities, finished = self.actor.step()
+                if batch is not None:
+                    self.store.insert(batch, priorities)
+                if self.store.size >= config.replay.min_fill:
+                    owed += config.updates_per_step * self.lakes.n_lakes
+                    while owed >= 1.0:
+                        self.train_step()
+                        owed -= 1.0
+                for record in finished:
+                    self.episodes += 1
+                    self.recent.append(record)
+                    metrics.write({**dataclasses.asdict(record), "episode": self.episodes,
+                                   "env_steps": self.actor.env_steps, "updates": self.learner.updates,
+                                   "wall_seconds": round(time.perf_counter() - self.start, 3),
+                                   "weights_version": self.learner.updates, "loss": self.last_loss,
+                                   "mean_q": self.last_q})
+                    if self.episodes % config.checkpoint_every == 0:
+                        self.checkpoint()
+                    progress.update(self.episodes, self.recent)
+                    if self.episodes >= config.episodes:
+                        break
+        finally:
+            metrics.close()
+            progress.close()
+            final = self.checkpoint()
+        plot_curves(self.out / "metrics.csv", self.out / "curves.png")
+        return {"episodes": self.episodes, "updates": self.learner.updates, "env_steps": self.actor.env_steps,
+                "checkpoint": str(final), "seconds": time.perf_counter() - self.start}
+
+
+class _Progress:
+    def __init__(self, total: int, enabled: bool) -> None:
+        self.bar = None
+        if enabled:
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+            self.bar = Progress(TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(),
+                                TextColumn("{task.fields[stats]}"), TimeElapsedColumn())
+            self.task = self.bar.add_task("episodes", total=total, stats="")
+            self.bar.start()
+
+    def update(self, episodes: int, recent: deque[EpisodeRecord]) -> None:
+        if self.bar is None:
+            return
+        reward = np.mean([r.reward for r in recent])
+        unc = np.mean([r.final_uncertainty for r in recent])
+        self.bar.update(self.task, completed=episodes, stats=f"reward {reward:7.3f}  final uncertainty {unc:.4f}")
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.stop()
+
+
+def plot_curves(metrics_csv: Path, png: Path, x: str = "episode") -> None:
+    """Reward and final uncertainty against episodes (raw and a moving mean)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = list(csv.DictReader(metrics_csv.open()))
+    if not rows:
+        return
+    xs = np.array([float(r[x]) for r in rows])
+    fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    for ax, key, label in ((axes[0], "reward", "episode reward (AER)"),
+                           (axes[1], "final_uncertainty", "final mean uncertainty")):
+        ys = np.array([float(r[key]) for r in rows])
+        ax.plot(xs, ys, alpha=0.3, lw=0.8)
+        window = max(1, len(ys) // 20)
+        if len(ys) >= window:
+            smooth = np.convolve(ys, np.ones(window) / window, mode="valid")
+            ax.plot(xs[window - 1:], smooth, lw=2)
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[1].set_xlabel(x.replace("_", " "))
+    fig.tight_layout()
+    fig.savefig(png, dpi=100)
+    plt.close(fig)
+
+
+def configure_threads(threads: int | None = None) -> None:
+    """Torch threads as asked (default 1: with other busy processes on the cores, OpenMP spin-waits made a
+    2-thread compact update 6x slower than 1 thread here), BLAS pinned to one thread."""
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(limits=1)
+    torch.set_num_threads(threads or 1)

@@ -1,0 +1,212 @@
+"""The DQN update: double-DQN target, importance-weighted loss, Adam, periodic hard target copy.
+
+For a sampled batch of transitions ``(s, a, r, s', d)`` with ``d = gamma**n`` (0 when the episode
+terminated) and prioritized-replay importance weights ``w``:
+
+    a*  = argmax_a' Q_online(s', a')              (double DQN; the plain variant uses max_a' Q_target)
+    y   = r + d * Q_target(s', a*)
+    td  = Q_online(s, a) - y
+    L   = mean_i( w_i * td_i**2 )                 (Eq. 18 of the paper; Huber instead of the square as option)
+
+Every update draws a fresh noise sample in both networks, takes one Adam step (optionally clipping the
+gradient norm), and every ``target_update`` updates copies the online weights into the target network.
+The new priorities are ``|td|`` (the replay store adds its ``eps``).
+
+``DQNLearner`` is saveable (Acme style): ``state_dict()`` returns everything a checkpoint holds (both
+networks, Adam, the update counter, RNG states, the configs as plain dicts) and ``load_state_dict()`` takes
+it back. Everything in it loads with ``torch.load(..., weights_only=True)``.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from common.config import LearnerConfig, NetworkConfig
+from common.network import (
+    N_ACTIONS,
+    build_network,
+    check_state_shapes,
+    noise_off,
+    select_actions,
+    state_to_arrays,
+)
+from common.obs import LakeGeometry, build_observations
+from common.transition import TransitionBatch
+
+ArrayLike = np.ndarray | torch.Tensor
+
+
+@dataclasses.dataclass(frozen=True)
+class UpdateResult:
+    """What one update reports. ``abs_td`` is ``(B,)`` float64: the new priorities before the store's eps."""
+
+    abs_td: np.ndarray
+    loss: float
+    mean_q: float  # mean of Q_online(s, a) over the batch
+    mean_abs_td: float
+    grad_norm: float  # total gradient norm before clipping
+
+
+class DQNLearner:
+    """Online and target Q-networks with their Adam optimizer.
+
+    obs_shape: ``(4, H, W)``. ``seed`` fixes the initial weights, the noise samples and the epsilon-greedy
+    draws of ``act`` (the learner owns its generators; the global RNGs are left alone).
+    """
+
+    def __init__(self, network_config: NetworkConfig, learner_config: LearnerConfig,
+                 obs_shape: tuple[int, int, int], seed: int = 0, n_actions: int = N_ACTIONS) -> None:
+        self.network_config = network_config
+        self.config = learner_config
+        self.obs_shape = tuple(int(s) for s in obs_shape)
+        self.n_actions = n_actions
+        self.seed = seed
+        self.device = torch.device(learner_config.device)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            self.online = build_network(network_config, self.obs_shape, n_actions)
+        self.online.to(self.device)
+        self.target = copy.deepcopy(self.online)
+        self.target.requires_grad_(False)
+        # fused: one kernel for all parameters; ~2 ms of a ~35 ms compact update on one CPU thread
+        self.optimizer = torch.optim.Adam(self.online.parameters(), lr=learner_config.lr, fused=True)
+        self.generator = torch.Generator(device=self.device)
+        self.generator.manual_seed(seed)
+        self.rng = np.random.default_rng(seed)
+        self.updates = 0
+
+    # ------------------------------------------------------------------------------------------------------
+    # The update.
+
+    def update(self, obs: ArrayLike, actions: ArrayLike, rewards: ArrayLike, next_obs: ArrayLike,
+               discounts: ArrayLike, weights: ArrayLike) -> UpdateResult:
+        """One gradient step on a batch.
+
+        obs, next_obs: ``(B, 4, H, W)`` float32; actions: ``(B,)`` int; rewards, discounts, weights: ``(B,)``.
+        """
+        obs, next_obs = self._floats(obs), self._floats(next_obs)
+        rewards, discounts, weights = self._floats(rewards), self._floats(discounts), self._floats(weights)
+        actions = torch.as_tensor(actions, device=self.device).long()
+        self.online.reset_noise(self.generator)
+        self.target.reset_noise(self.generator)
+
+        q = self.online(obs).gather(1, actions[:, None]).squeeze(1)  # Q(s, a)
+        with torch.no_grad():
+            if self.config.double_dqn:
+                next_actions = self.online(next_obs).argmax(dim=1, keepdim=True)
+                next_q = self.target(next_obs).gather(1, next_actions).squeeze(1)
+            else:
+                next_q = self.target(next_obs).max(dim=1).values
+            target_q = rewards + discounts * next_q  # y = r + gamma^n Q_target(s', a*)
+        td = q - target_q
+        if self.config.loss == "huber":
+            per_sample = F.huber_loss(q, target_q, reduction="none", delta=1.0)
+        else:
+            per_sample = td.pow(2)
+        loss = (weights * per_sample).mean()
+
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        parameters = list(self.online.parameters())
+        if self.config.grad_clip > 0:
+            grad_norm = torch.nn.utils.clip_grad_norm_(parameters, self.config.grad_clip)
+        else:
+            grad_norm = torch.nn.utils.get_total_norm([p.grad for p in parameters if p.grad is not None])
+        self.optimizer.step()
+
+        self.updates += 1
+        if self.updates % self.config.target_update == 0:
+            self.target.load_state_dict(self.online.state_dict())
+
+        abs_td = td.detach().abs()
+        return UpdateResult(
+            abs_td=abs_td.cpu().numpy().astype(np.float64),
+            loss=float(loss.detach()),
+            mean_q=float(q.detach().mean()),
+            mean_abs_td=float(abs_td.mean()),
+            grad_norm=float(grad_norm),
+        )
+
+    def update_from_batch(self, geometry: LakeGeometry, batch: TransitionBatch,
+                          weights: ArrayLike) -> UpdateResult:
+        """``update`` on compact transitions: the full observations are built here."""
+        obs = build_observations(geometry, batch.uncertainty, batch.cells, batch.agent)
+        next_obs = build_observations(geometry, batch.next_uncertainty, batch.next_cells, batch.agent)
+        return self.update(obs, batch.action, batch.reward, next_obs, batch.discount, weights)
+
+    # ------------------------------------------------------------------------------------------------------
+    # Acting (the in-process trainer) and publishing weights.
+
+    def act(self, obs: ArrayLike, epsilon: float = 0.0, greedy: bool = False) -> np.ndarray:
+        """Actions ``(B,)`` int64 for obs ``(B, 4, H, W)``: fresh noise, forward, argmax.
+
+        ``epsilon``: probability of a uniformly random action (pass ``epsilon_at(progress, config)`` when the
+        network is not noisy). ``greedy``: mean weights and no random actions (evaluation).
+        """
+        obs = self._floats(obs)
+        if greedy:
+            with noise_off(self.online):
+                return select_actions(self.online, obs, 0.0, self.rng)
+        self.online.reset_noise(self.generator)
+        return select_actions(self.online, obs, epsilon, self.rng)
+
+    def weights(self, dtype: type = np.float16) -> dict[str, np.ndarray]:
+        """The online network's weights as named arrays, for broadcasting to the actors."""
+        return state_to_arrays(self.online, dtype)
+
+    def _floats(self, x: ArrayLike) -> torch.Tensor:
+        return torch.as_tensor(x, dtype=torch.float32, device=self.device)
+
+    # ------------------------------------------------------------------------------------------------------
+    # Saveable.
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything a checkpoint holds; tensors, plain numbers, strings and dicts only."""
+        return {
+            "online": self.online.state_dict(),
+            "target": self.target.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "updates": self.updates,
+            "torch_rng": self.generator.get_state(),
+            "torch_rng_device": self.device.type,
+            "numpy_rng": json.dumps(self.rng.bit_generator.state),  # holds 128-bit integers: kept as text
+            "network_config": dataclasses.asdict(self.network_config),
+            "learner_config": dataclasses.asdict(self.config),
+            "obs_shape": list(self.obs_shape),
+            "n_actions": self.n_actions,
+            "seed": self.seed,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore ``state_dict()``'s output. Raises ``ValueError`` naming a parameter whose shape differs.
+
+        The configs in ``state`` are not applied (this learner keeps its own); the noise generator's state is
+        restored only when it was saved on the same kind of device.
+        """
+        check_state_shapes(self.online.state_dict(), state["online"], "checkpoint online network")
+        check_state_shapes(self.target.state_dict(), state["target"], "checkpoint target network")
+        self.online.load_state_dict(state["online"])
+        self.target.load_state_dict(state["target"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.updates = int(state["updates"])
+        if state["torch_rng_device"] == self.device.type:  # a CPU generator state does not fit a CUDA one
+            self.generator.set_state(state["torch_rng"])
+        self.rng.bit_generator.state = json.loads(state["numpy_rng"])
+
+    @classmethod
+    def from_state(cls, state: dict[str, Any], device: str | None = None) -> DQNLearner:
+        """A learner built from the configs stored in ``state`` and restored from it."""
+        learner_values = dict(state["learner_config"])
+        if device is not None:
+            learner_values["device"] = device
+        learner = cls(NetworkConfig(**state["network_config"]), LearnerConfig(**learner_values),
+                      tuple(state["obs_shape"]), seed=int(state["seed"]), n_actions=int(state["n_actions"]))
+        learner.load_state_dict(state)
+        return learner

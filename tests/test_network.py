@@ -1,0 +1,220 @@
+"""The Q-network: shapes, dueling head, factorised noise, epsilon-greedy, sizes, weight export."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from common.config import LearnerConfig, NetworkConfig
+from common.network import (
+    NoisyLinear,
+    build_network,
+    epsilon_at,
+    flops_per_forward,
+    load_arrays,
+    noise_off,
+    parameter_count,
+    scaled_noise,
+    select_actions,
+    state_to_arrays,
+)
+
+LAKE = (4, 58, 38)
+SMALL = (4, 12, 10)
+
+
+def _obs(batch: int, shape: tuple[int, int, int], seed: int = 0) -> torch.Tensor:
+    return torch.rand(batch, *shape, generator=torch.Generator().manual_seed(seed))
+
+
+@pytest.mark.parametrize("kind", ["paper", "compact"])
+@pytest.mark.parametrize("shape", [LAKE, SMALL])
+def test_q_has_one_value_per_heading(kind: str, shape: tuple[int, int, int]) -> None:
+    net = build_network(NetworkConfig(kind=kind), shape)
+    q = net(_obs(3, shape))
+    assert q.shape == (3, 8) and q.dtype == torch.float32
+    assert torch.isfinite(q).all()
+
+
+def test_flatten_sizes_match_the_documented_architecture() -> None:
+    assert build_network(NetworkConfig(kind="paper"), LAKE).flat_features == 16 * 52 * 32
+    assert build_network(NetworkConfig(kind="compact"), LAKE).flat_features == 16 * 15 * 10
+
+
+@pytest.mark.parametrize("kind", ["paper", "compact"])
+def test_dueling_q_averages_to_value_and_centres_advantage(kind: str) -> None:
+    net = build_network(NetworkConfig(kind=kind), SMALL)
+    net.reset_noise()
+    obs = _obs(5, SMALL)
+    with torch.no_grad():
+        q = net(obs)
+        value, advantage = net.streams(obs)
+    torch.testing.assert_close(q.mean(dim=1, keepdim=True), value)
+    torch.testing.assert_close(q - value, advantage - advantage.mean(dim=1, keepdim=True))
+
+
+def test_noise_changes_output_only_when_resampled() -> None:
+    net = build_network(NetworkConfig(kind="compact"), SMALL)
+    obs = _obs(4, SMALL)
+    with torch.no_grad():
+        net.reset_noise()
+        first, again = net(obs), net(obs)
+        net.reset_noise()
+        resampled = net(obs)
+    assert torch.equal(first, again)
+    assert not torch.allclose(first, resampled)
+
+
+def test_noise_off_uses_mean_weights_and_restores_noise() -> None:
+    net = build_network(NetworkConfig(kind="compact"), SMALL)
+    obs = _obs(4, SMALL)
+    with torch.no_grad():
+        net.reset_noise()
+        noisy = net(obs)
+        with noise_off(net):
+            mean_a = net(obs)
+            net.reset_noise()
+            mean_b = net(obs)
+        after = net(obs)
+        net.eval()  # eval mode also means mean weights
+        mean_eval = net(obs)
+        net.train()
+    assert torch.equal(mean_a, mean_b) and torch.equal(mean_a, mean_eval)
+    assert not torch.allclose(mean_a, noisy)
+    assert not torch.allclose(after, mean_a)  # noise is back on (with the sample drawn inside the block)
+
+
+def test_noisy_sigma_starts_at_sigma0_over_sqrt_fan_in() -> None:
+    layer = NoisyLinear(100, 7, sigma0=0.5)
+    assert torch.allclose(layer.weight_sigma, torch.full((7, 100), 0.5 / math.sqrt(100)))
+    assert torch.allclose(layer.bias_sigma, torch.full((7,), 0.05))
+    assert layer.weight_mu.abs().max() <= 1 / math.sqrt(100)
+    net = build_network(NetworkConfig(kind="compact", sigma0=0.3), SMALL)
+    first = net.trunk[0]
+    assert isinstance(first, NoisyLinear)
+    assert torch.allclose(first.weight_sigma, torch.full_like(first.weight_sigma, 0.3 / math.sqrt(144)))
+
+
+def test_scaled_noise_is_signed_square_root() -> None:
+    x = torch.tensor([4.0, -9.0, 0.0, 0.25])
+    assert torch.equal(scaled_noise(x), torch.tensor([2.0, -3.0, 0.0, 0.5]))
+
+
+def test_noise_is_factorised_outer_product() -> None:
+    layer = NoisyLinear(6, 3)
+    layer.reset_noise(torch.Generator().manual_seed(7))
+    draws = torch.Generator().manual_seed(7)
+    eps_in = scaled_noise(torch.randn(6, generator=draws))
+    eps_out = scaled_noise(torch.randn(3, generator=draws))
+    with torch.no_grad():
+        bias = layer(torch.zeros(1, 6))[0]
+        weight = (layer(torch.eye(6)) - bias).T  # (out, in): column j is the response to unit input j
+    torch.testing.assert_close(bias, layer.bias_mu + layer.bias_sigma * eps_out)
+    torch.testing.assert_close(weight, layer.weight_mu + layer.weight_sigma * torch.outer(eps_out, eps_in))
+
+
+def test_small_and_large_batches_apply_the_same_noisy_weight() -> None:
+    layer = NoisyLinear(50, 9)
+    layer.reset_noise()
+    x = torch.randn(40, 50)  # 40 rows: the formed-weight path; 8 rows: the factored path
+    with torch.no_grad():
+        torch.testing.assert_close(layer(x)[:8], layer(x[:8]))
+        weight = layer.weight_mu + layer.weight_sigma * torch.outer(layer.eps_out, layer.eps_in)
+        torch.testing.assert_close(layer(x), x @ weight.T + layer.bias_mu + layer.bias_sigma * layer.eps_out)
+
+
+def test_plain_network_has_no_noisy_layers_and_is_deterministic() -> None:
+    net = build_network(NetworkConfig(kind="paper", noisy=False), SMALL)
+    assert not any(isinstance(m, NoisyLinear) for m in net.modules())
+    obs = _obs(2, SMALL)
+    with torch.no_grad():
+        before = net(obs)
+        net.reset_noise()
+        assert torch.equal(before, net(obs))
+
+
+def test_epsilon_anneals_over_the_first_third() -> None:
+    config = LearnerConfig()
+    assert epsilon_at(0.0, config) == pytest.approx(1.0)
+    assert epsilon_at(0.33 / 2, config) == pytest.approx(0.525)
+    assert epsilon_at(0.33, config) == pytest.approx(0.05)
+    assert epsilon_at(0.9, config) == pytest.approx(0.05)
+
+
+class _FixedQ(nn.Module):
+    """Q = the same row for every observation; heading 5 is the best."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.q = nn.Parameter(torch.tensor([0.0, 1.0, 2.0, 3.0, 4.0, 9.0, 1.0, 0.5]))
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.q.expand(obs.shape[0], -1)
+
+
+def test_select_actions_is_greedy_at_epsilon_zero_and_uniform_at_one() -> None:
+    rng = np.random.default_rng(0)
+    obs = torch.zeros(4000, 1)
+    greedy = select_actions(_FixedQ(), obs, 0.0, rng)
+    assert greedy.dtype == np.int64 and np.all(greedy == 5)
+    random = select_actions(_FixedQ(), obs, 1.0, rng)
+    counts = np.bincount(random, minlength=8) / len(random)
+    assert np.all(np.abs(counts - 1 / 8) < 0.03)
+
+
+def test_parameter_count_matches_layer_sizes() -> None:
+    net = build_network(NetworkConfig(kind="paper", noisy=False), SMALL)
+    convs = (4 * 9 + 1) * 64 + (64 * 9 + 1) * 32 + (32 * 9 + 1) * 16
+    flat = 16 * 6 * 4
+    dense = (flat + 1) * 256 + 2 * 257 * 256 + 2 * 257 * 256 + 257 * 1 + 257 * 8
+    assert parameter_count(net) == convs + dense
+    noisy = build_network(NetworkConfig(kind="paper"), SMALL)
+    assert parameter_count(noisy) == convs + 2 * dense
+
+
+def test_flops_count_conv_and_dense_multiply_adds() -> None:
+    net = build_network(NetworkConfig(kind="paper"), SMALL)
+    convs = 10 * 8 * 64 * 4 * 9 + 8 * 6 * 32 * 64 * 9 + 6 * 4 * 16 * 32 * 9
+    dense = 384 * 256 + 2 * 256 * 256 + 2 * 256 * 256 + 256 + 256 * 8
+    assert flops_per_forward(net, SMALL) == convs + dense
+    compact = build_network(NetworkConfig(kind="compact"), LAKE)
+    paper = build_network(NetworkConfig(kind="paper"), LAKE)
+    assert flops_per_forward(compact, LAKE) < flops_per_forward(paper, LAKE) / 10
+
+
+def test_weights_round_trip_through_arrays() -> None:
+    source = build_network(NetworkConfig(kind="compact"), SMALL)
+    arrays = state_to_arrays(source, dtype=np.float32)
+    assert not any("eps" in name for name in arrays)  # noise samples are not shipped
+    assert state_to_arrays(source)["trunk.0.weight_mu"].dtype == np.float16
+    copy = build_network(NetworkConfig(kind="compact"), SMALL)
+    load_arrays(copy, arrays)
+    obs = _obs(3, SMALL)
+    with torch.no_grad(), noise_off(source), noise_off(copy):
+        assert torch.equal(source(obs), copy(obs))
+
+
+def test_load_arrays_names_missing_extra_and_misshapen_keys() -> None:
+    net = build_network(NetworkConfig(kind="compact"), SMALL)
+    arrays = state_to_arrays(net)
+    missing = dict(arrays)
+    del missing["value.2.bias_mu"]
+    with pytest.raises(ValueError, match="value.2.bias_mu"):
+        load_arrays(net, missing)
+    with pytest.raises(ValueError, match="surplus"):
+        load_arrays(net, {**arrays, "surplus": np.zeros(3)})
+    wrong = {**arrays, "features.0.weight": np.zeros((16, 4, 5, 5), np.float16)}
+    with pytest.raises(ValueError, match=r"features\.0\.weight.*\(16, 4, 5, 5\).*\(16, 4, 3, 3\)"):
+        load_arrays(net, wrong)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_network_runs_on_cuda() -> None:
+    net = build_network(NetworkConfig(kind="compact"), LAKE, device="cuda")
+    net.reset_noise()
+    q = net(_obs(4, LAKE).cuda())
+    assert q.device.type == "cuda" and q.shape == (4, 8)

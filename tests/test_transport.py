@@ -1,0 +1,298 @@
+"""Transport over real zenoh sessions on 127.0.0.1: puts, queries, liveliness, a mesh through one seed, and
+a second process sending wire messages that all arrive intact."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from common import transport, wire
+from common.transition import TransitionBatch
+from common.transport import keys
+
+REPO = Path(__file__).resolve().parents[1]
+RUN = "test"
+N_WATER, N_AGENTS, GRID = 827, 4, (58, 38)
+SHAPE = wire.BatchShape(N_WATER, N_AGENTS, GRID)
+
+
+def poll(condition: Callable[[], bool], timeout: float = 10.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.02)
+    return True
+
+
+@pytest.fixture
+def pair() -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
+    """A session listening on a free loopback port and one connected to it."""
+    port = transport.free_port()
+    listener = transport.open_session(listen=[transport.endpoint(port)])
+    connector = None
+    try:
+        connector = transport.open_session(listen=[transport.endpoint(0)], connect=[transport.endpoint(port)])
+        assert transport.wait_for_peers(connector, 1, timeout=10.0)
+        yield listener, connector
+    finally:
+        if connector is not None:
+            connector.close()
+        listener.close()
+
+
+# ------------------------------------------------------------------------------------------------ the keys
+
+
+def test_key_layout():
+    assert keys.insert("r1", 0) == "lakefleet/r1/replay/0/insert"
+    assert keys.sample("r1", 2) == "lakefleet/r1/replay/2/sample"
+    assert keys.priorities("r1", 2) == "lakefleet/r1/replay/2/priorities"
+    assert keys.weights("r1") == "lakefleet/r1/weights"
+    assert keys.weights_latest("r1") == "lakefleet/r1/weights/latest"
+    assert keys.weights_version("r1") == "lakefleet/r1/weights/version"
+    assert keys.status("r1", "actor", 7) == "lakefleet/r1/status/actor/7"
+    assert keys.alive("r1", "learner", 0) == "lakefleet/r1/alive/learner/0"
+    assert keys.role_and_id(keys.alive("r1", "replay", 3)) == ("replay", 3)
+    assert zenoh.KeyExpr(keys.alive_all("r1")).intersects(keys.alive("r1", "actor", 1))
+    assert not zenoh.KeyExpr(keys.weights("r1")).intersects(keys.weights_version("r1"))
+
+
+@pytest.mark.parametrize("run", ["", "a/b", "*", "**", "$x", "a?b", "-lead"])
+def test_keys_refuse_bad_chunks(run: str):
+    with pytest.raises(ValueError, match="run"):
+        keys.insert(run, 0)
+
+
+def test_keys_refuse_bad_indices():
+    for shard in (-1, True, 1.0, "0"):
+        with pytest.raises(ValueError, match="shard"):
+            keys.insert("r", shard)  # type: ignore[arg-type]
+    with pytest.raises(ValueError):
+        keys.role_and_id("lakefleet/r/weights/latest")
+
+
+@pytest.mark.parametrize("listen, connect", [
+    (["tcp/0.0.0.0:7461"], None),
+    (["tcp/[::]:7461"], None),
+    (None, ["tcp/10.1.2.3:7461"]),
+    (None, ["udp/127.0.0.1:7461"]),
+    ("tcp/127.0.0.1:7461", None),
+])
+def test_open_session_refuses_non_loopback_endpoints(listen, connect):
+    with pytest.raises(ValueError, match="listen|connect"):
+        transport.open_session(listen=listen, connect=connect)
+
+
+# ---------------------------------------------------------------------------------------------- in process
+
+
+def test_blocking_puts_between_two_sessions_all_arrive_in_order(pair):
+    listener, connector = pair
+    received: list[bytes] = []
+    subscriber = transport.subscribe(listener, keys.insert(RUN, 0), lambda key, data: received.append(data))
+    publisher = transport.declare_data_publisher(connector, keys.insert(RUN, 0))
+    assert publisher.congestion_control == zenoh.CongestionControl.BLOCK
+    assert transport.wait_matched(publisher)
+    sent = [i.to_bytes(4, "little") * 8750 for i in range(200)]  # 35 KB each
+    for payload in sent:
+        publisher.put(payload)
+    assert poll(lambda: len(received) == len(sent))
+    assert received == sent
+    subscriber.undeclare()
+
+
+def test_queryable_answers_a_get(pair):
+    listener, connector = pair
+
+    def respond(payload: bytes) -> bytes:
+        request = wire.decode(payload, wire.SampleRequest)
+        if request.batch_size > 100:
+            raise ValueError("too many")
+        n = request.batch_size
+        return wire.encode(wire.PriorityUpdate(ids=np.arange(n), priorities=np.ones(n)))
+
+    responder = transport.declare_responder(listener, keys.sample(RUN, 0), respond)
+    querier = connector.declare_querier(keys.sample(RUN, 0))
+    assert transport.wait_matched(querier)
+    reply = transport.query_one(connector, keys.sample(RUN, 0), wire.encode(wire.SampleRequest(1, 5, 0.4)))
+    assert wire.decode(reply, wire.PriorityUpdate).ids.tolist() == [0, 1, 2, 3, 4]
+    with pytest.raises(transport.QueryError, match="ValueError: too many"):
+        transport.query_one(connector, keys.sample(RUN, 0), wire.encode(wire.SampleRequest(2, 500, 0.4)))
+    started = time.monotonic()
+    with pytest.raises(TimeoutError):  # nobody answers this key
+        transport.query_one(connector, keys.sample(RUN, 9), b"", timeout=0.5)
+    assert time.monotonic() - started < 2.0
+    responder.undeclare()
+    querier.undeclare()
+
+
+def test_query_to_a_silent_queryable_times_out(pair):
+    listener, connector = pair
+    silent = listener.declare_queryable(keys.weights_latest(RUN))  # a channel nobody reads
+    querier = connector.declare_querier(keys.weights_latest(RUN))
+    assert transport.wait_matched(querier)
+    started = time.monotonic()
+    with pytest.raises(TimeoutError, match="no reply"):
+        transport.query_one(connector, keys.weights_latest(RUN), b"", timeout=0.3)
+    assert 0.25 < time.monotonic() - started < 3.0
+    silent.undeclare()
+    querier.undeclare()
+
+
+def test_liveliness_token_appears_and_disappears(pair):
+    listener, connector = pair
+    events: list[tuple[str, int, bool]] = []
+    watcher = transport.watch_alive(listener, RUN, lambda role, id, up: events.append((role, id, up)))
+    other_run = transport.declare_alive(connector, "other", "actor", 1)
+    token = transport.declare_alive(connector, RUN, "actor", 3)
+    assert poll(lambda: transport.list_alive(listener, RUN) == {("actor", 3)})
+    token.undeclare()
+    assert poll(lambda: transport.list_alive(listener, RUN) == set())
+    shard_token = transport.declare_alive(connector, RUN, "replay", 0)
+    assert poll(lambda: transport.list_alive(listener, RUN) == {("replay", 0)})
+    connector.close()  # closing the session drops its tokens
+    assert poll(lambda: transport.list_alive(listener, RUN) == set())
+    assert poll(lambda: len(events) == 4)
+    assert events == [("actor", 3, True), ("actor", 3, False), ("replay", 0, True), ("replay", 0, False)]
+    del shard_token, other_run
+    watcher.undeclare()
+
+
+def test_peers_meet_through_one_seed_with_gossip():
+    port = transport.free_port()
+    seed = transport.open_session(listen=[transport.endpoint(port)])
+    sessions = [seed]
+    try:
+        for _ in range(2):  # each listens on an OS-chosen port and knows only the seed
+            sessions.append(transport.open_session(listen=[transport.endpoint(0)],
+                                                   connect=[transport.endpoint(port)]))
+        actor, shard = sessions[1], sessions[2]
+        assert poll(lambda: len(actor.info.peers_zid()) == 2 and len(shard.info.peers_zid()) == 2)
+        received: list[bytes] = []
+        transport.subscribe(shard, keys.insert(RUN, 0), lambda key, payload: received.append(payload))
+        publisher = transport.declare_data_publisher(actor, keys.insert(RUN, 0))
+        assert transport.wait_matched(publisher)
+        publisher.put(b"hello")
+        assert poll(lambda: received == [b"hello"])
+    finally:
+        for session in reversed(sessions):
+            session.close()
+
+
+def test_open_session_refuses_in_a_forked_child(pair):
+    pid = os.fork()
+    if pid == 0:  # the child: must never return into pytest
+        code = 1
+        try:
+            transport.open_session(listen=[transport.endpoint(0)])
+        except RuntimeError:
+            code = 0
+        except BaseException:
+            code = 2
+        os._exit(code)
+    deadline = time.monotonic() + 10.0
+    while True:
+        done, status = os.waitpid(pid, os.WNOHANG)
+        if done:
+            break
+        if time.monotonic() > deadline:
+            os.kill(pid, 9)
+            os.waitpid(pid, 0)
+            pytest.fail("forked child hung")
+        time.sleep(0.02)
+    assert os.waitstatus_to_exitcode(status) == 0
+
+
+# ----------------------------------------------------------------------------------------- two processes
+
+TRANSITIONS_PER_MESSAGE = 10  # ~33.7 KB per message with n_water = 827
+
+
+def make_message(seq: int) -> wire.Transitions:
+    """The ``seq``-th message of the sender: content fixed by ``seq``, so the receiver can rebuild it."""
+    rng = np.random.default_rng(seq % 16)
+    n = TRANSITIONS_PER_MESSAGE
+    cells = np.stack([rng.integers(0, GRID[0], (n, N_AGENTS)), rng.integers(0, GRID[1], (n, N_AGENTS))], -1)
+    batch = TransitionBatch(
+        uncertainty=rng.random((n, N_WATER)).astype(np.float16), cells=cells.astype(np.int16),
+        agent=rng.integers(0, N_AGENTS, n).astype(np.int16), action=rng.integers(0, 8, n).astype(np.uint8),
+        reward=rng.standard_normal(n).astype(np.float32),
+        next_uncertainty=rng.random((n, N_WATER)).astype(np.float16),
+        next_cells=cells.astype(np.int16), discount=np.full(n, 0.97, np.float32),
+    )
+    return wire.Transitions(actor_id=1, seq=seq, weights_version=seq // 10,
+                            priorities=rng.random(n).astype(np.float32), batch=batch)
+
+
+def run_sender(port: int, count: int) -> None:
+    """The second process: connect, send ``count`` messages, wait for the receiver's ack, close."""
+    session = transport.open_session(listen=[transport.endpoint(0)], connect=[transport.endpoint(port)])
+    acked = threading.Event()
+    ack = transport.subscribe(session, f"{keys.run(RUN)}/ack", lambda key, payload: acked.set())
+    publisher = transport.declare_data_publisher(session, keys.insert(RUN, 0))
+    if not transport.wait_matched(publisher, timeout=20.0):
+        sys.exit("sender: no subscriber")
+    payloads = [wire.encode(make_message(seq), checksum=True) for seq in range(count)]
+    started = time.perf_counter()
+    for payload in payloads:
+        publisher.put(payload)
+    print(f"sender: {count} puts in {time.perf_counter() - started:.3f} s", flush=True)
+    ok = acked.wait(30.0)
+    ack.undeclare()
+    session.close()
+    sys.exit(0 if ok else "sender: no ack")
+
+
+@pytest.fixture
+def receiver() -> Iterator[tuple[zenoh.Session, int]]:
+    port = transport.free_port()
+    session = transport.open_session(listen=[transport.endpoint(port)])
+    try:
+        yield session, port
+    finally:
+        session.close()
+
+
+def test_second_process_sends_35kb_messages_that_all_arrive_intact(receiver):
+    session, port = receiver
+    count = 300
+    arrivals: list[tuple[float, bytes]] = []
+    subscriber = transport.subscribe(session, keys.insert(RUN, 0),
+                                     lambda key, payload: arrivals.append((time.perf_counter(), payload)))
+    child = subprocess.Popen(
+        [sys.executable, "-c", f"import test_transport; test_transport.run_sender({port}, {count})"],
+        cwd=REPO, env={**os.environ, "PYTHONPATH": f"{REPO}{os.pathsep}{REPO / 'tests'}"},
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )
+    try:
+        assert poll(lambda: len(arrivals) >= count or child.poll() is not None, timeout=40.0)
+        assert len(arrivals) == count, child.communicate(timeout=5)[0] if child.poll() is not None else ""
+        transport.put(session, f"{keys.run(RUN)}/ack", b"ok")
+        output, _ = child.communicate(timeout=20.0)
+        assert child.returncode == 0, output
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait()
+        subscriber.undeclare()
+    sizes = {len(payload) for _, payload in arrivals}
+    for seq, (_, payload) in enumerate(arrivals):
+        message = wire.decode(payload, wire.Transitions, shape=SHAPE)  # verifies the crc32
+        assert message.seq == seq
+        expected = make_message(seq)
+        assert message.priorities.tobytes() == expected.priorities.tobytes()
+        assert message.batch.uncertainty.tobytes() == expected.batch.uncertainty.tobytes()
+    elapsed = arrivals[-1][0] - arrivals[0][0]
+    megabytes = sum(len(p) for _, p in arrivals) / 1e6
+    print(f"\n{count} messages of {min(sizes)}-{max(sizes)} bytes from a second process: "
+          f"{(count - 1) / elapsed:,.0f} messages/s, {megabytes / elapsed:.0f} MB/s ({output.strip()})")

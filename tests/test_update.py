@@ -1,0 +1,299 @@
+"""The DQN update against a slow per-transition reference, the target copy, saving and checkpoints."""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from common.config import LearnerConfig, NetworkConfig
+from common.network import QNetwork, noise_off
+from common.obs import LakeGeometry, build_observations
+from common.transition import TransitionBatch
+from learner.checkpoint import (
+    checkpoint_path,
+    latest_checkpoint,
+    load_checkpoint,
+    prune_checkpoints,
+    save_checkpoint,
+)
+from learner.update import DQNLearner
+
+SHAPE = (4, 12, 10)
+NET = NetworkConfig(kind="paper", hidden=32)
+
+
+def _learner(seed: int = 0, network: NetworkConfig = NET, shape: tuple[int, int, int] = SHAPE,
+             **settings: object) -> DQNLearner:
+    return DQNLearner(network, LearnerConfig(**settings), shape, seed=seed)
+
+
+def _batch(n: int = 40, seed: int = 1, terminal: bool = False) -> dict[str, np.ndarray]:
+    """40 transitions: the update's noisy layers form their weights, the one-by-one reference does not."""
+    rng = np.random.default_rng(seed)
+    return {
+        "obs": rng.random((n, *SHAPE), dtype=np.float32),
+        "actions": rng.integers(0, 8, n),
+        "rewards": rng.normal(size=n).astype(np.float32),
+        "next_obs": rng.random((n, *SHAPE), dtype=np.float32),
+        "discounts": np.zeros(n, np.float32) if terminal else np.full(n, 0.99, np.float32),
+        "weights": rng.uniform(0.2, 1.0, n).astype(np.float32),
+    }
+
+
+def _frozen_copies(learner: DQNLearner) -> tuple[QNetwork, QNetwork]:
+    """Online and target nets carrying the noise sample that the learner's next update will draw."""
+    online, target = copy.deepcopy(learner.online), copy.deepcopy(learner.target)
+    generator = torch.Generator().set_state(learner.generator.get_state())
+    online.reset_noise(generator)
+    target.reset_noise(generator)
+    return online, target
+
+
+def _reference_td(online: QNetwork, target: QNetwork, batch: dict[str, np.ndarray],
+                  double: bool) -> np.ndarray:
+    """TD errors one transition at a time, in plain python."""
+    tds = []
+    with torch.no_grad():
+        for i in range(len(batch["actions"])):
+            s = torch.from_numpy(batch["obs"][i : i + 1])
+            s_next = torch.from_numpy(batch["next_obs"][i : i + 1])
+            q_next_target = target(s_next)[0]
+            if double:
+                best = int(online(s_next)[0].argmax())
+                bootstrap = float(q_next_target[best])
+            else:
+                bootstrap = float(q_next_target.max())
+            y = float(batch["rewards"][i]) + float(batch["discounts"][i]) * bootstrap
+            tds.append(float(online(s)[0, int(batch["actions"][i])]) - y)
+    return np.array(tds)
+
+
+@pytest.mark.parametrize("double", [True, False])
+def test_td_and_priorities_match_the_reference(double: bool) -> None:
+    learner = _learner(double_dqn=double)
+    learner.update(**_batch(seed=5))  # move away from the initial weights first
+    batch = _batch()
+    online, target = _frozen_copies(learner)
+    td = _reference_td(online, target, batch, double)
+    result = learner.update(**batch)
+    assert result.abs_td.dtype == np.float64 and result.abs_td.shape == (40,)
+    np.testing.assert_allclose(result.abs_td, np.abs(td), rtol=1e-4, atol=1e-5)
+    assert result.mean_abs_td == pytest.approx(np.abs(td).mean(), rel=1e-4)
+    # the two targets really differ on these nets, so each test pins its own rule
+    other = _reference_td(online, target, batch, not double)
+    assert not np.allclose(td, other)
+
+
+def test_weighted_mse_loss_is_mean_of_weight_times_square() -> None:
+    learner = _learner()
+    batch = _batch()
+    td = _reference_td(*_frozen_copies(learner), batch, double=True)
+    result = learner.update(**batch)
+    assert result.loss == pytest.approx(np.mean(batch["weights"] * td**2), rel=1e-4)
+
+
+def test_huber_loss_option() -> None:
+    learner = _learner(loss="huber")
+    batch = _batch()
+    batch["rewards"] *= 3.0  # some |td| above 1, some below
+    td = _reference_td(*_frozen_copies(learner), batch, double=True)
+    assert np.any(np.abs(td) > 1) and np.any(np.abs(td) < 1)
+    huber = np.where(np.abs(td) <= 1, 0.5 * td**2, np.abs(td) - 0.5)
+    result = learner.update(**batch)
+    assert result.loss == pytest.approx(np.mean(batch["weights"] * huber), rel=1e-4)
+
+
+def test_zero_discount_does_not_bootstrap() -> None:
+    learner = _learner()
+    batch = _batch(terminal=True)
+    online, _ = _frozen_copies(learner)
+    with torch.no_grad():
+        actions = torch.from_numpy(batch["actions"])[:, None]
+        q = online(torch.from_numpy(batch["obs"])).gather(1, actions)[:, 0]
+    result = learner.update(**batch)
+    np.testing.assert_allclose(result.abs_td, np.abs(q.numpy() - batch["rewards"]), rtol=1e-5, atol=1e-6)
+
+
+def _same(a: torch.nn.Module, b: torch.nn.Module) -> bool:
+    pairs = zip(a.state_dict().values(), b.state_dict().values(), strict=True)
+    return all(torch.equal(x, y) for x, y in pairs)
+
+
+def test_target_is_copied_every_target_update_updates_and_not_before() -> None:
+    learner = _learner(target_update=3, lr=1e-3)
+    initial = copy.deepcopy(learner.target)
+    batch = _batch()
+    for _ in range(2):
+        learner.update(**batch)
+        assert _same(learner.target, initial) and not _same(learner.target, learner.online)
+    learner.update(**batch)
+    assert learner.updates == 3 and _same(learner.target, learner.online)
+    copied = copy.deepcopy(learner.target)
+    learner.update(**batch)
+    assert _same(learner.target, copied) and not _same(learner.target, learner.online)
+
+
+def test_gradient_clipping_bounds_the_norm() -> None:
+    learner = _learner(grad_clip=0.1)
+    batch = _batch()
+    batch["rewards"] *= 100.0
+    result = learner.update(**batch)
+    grads = [p.grad for p in learner.online.parameters() if p.grad is not None]
+    assert result.grad_norm > 0.1
+    assert float(torch.nn.utils.get_total_norm(grads)) <= 0.1 * (1 + 1e-4)
+
+
+@pytest.mark.parametrize("noisy", [False, True])
+def test_loss_decreases_on_a_fixed_batch(noisy: bool) -> None:
+    learner = _learner(network=dataclasses.replace(NET, noisy=noisy), lr=1e-3)
+    batch = _batch(n=16, terminal=True)  # pure regression of Q(s, a) onto r
+    losses = [learner.update(**batch).loss for _ in range(50)]
+    # the weight noise (sigma still near its initial value after 50 steps) keeps the noisy net's loss higher
+    assert np.mean(losses[-5:]) < (0.85 if noisy else 0.1) * np.mean(losses[:5])
+
+
+def _geometry_and_transitions(n: int = 8) -> tuple[LakeGeometry, TransitionBatch]:
+    nav = np.zeros(SHAPE[1:], np.uint8)
+    nav[1:-1, 1:-1] = 1
+    geometry = LakeGeometry.from_map(nav)
+    rng = np.random.default_rng(3)
+    cells = geometry.water_cells[rng.integers(0, geometry.n_water, (n, 4))].astype(np.int16)
+    next_cells = geometry.water_cells[rng.integers(0, geometry.n_water, (n, 4))].astype(np.int16)
+    batch = TransitionBatch(
+        uncertainty=rng.random((n, geometry.n_water)).astype(np.float16),
+        cells=cells,
+        agent=rng.integers(0, 4, n).astype(np.int16),
+        action=rng.integers(0, 8, n).astype(np.uint8),
+        reward=rng.normal(size=n).astype(np.float32),
+        next_uncertainty=rng.random((n, geometry.n_water)).astype(np.float16),
+        next_cells=next_cells,
+        discount=np.full(n, 0.99, np.float32),
+    )
+    batch.validate(geometry.n_water, 4, geometry.shape)
+    return geometry, batch
+
+
+def test_update_from_batch_equals_update_on_built_observations() -> None:
+    geometry, batch = _geometry_and_transitions()
+    weights = np.ones(len(batch), np.float32)
+    a, b = _learner(), _learner()
+    from_batch = a.update_from_batch(geometry, batch, weights)
+    obs = build_observations(geometry, batch.uncertainty, batch.cells, batch.agent)
+    next_obs = build_observations(geometry, batch.next_uncertainty, batch.next_cells, batch.agent)
+    direct = b.update(obs, batch.action, batch.reward, next_obs, batch.discount, weights)
+    np.testing.assert_array_equal(from_batch.abs_td, direct.abs_td)
+
+
+def test_act_returns_headings_greedy_is_deterministic_and_epsilon_explores() -> None:
+    learner = _learner(network=dataclasses.replace(NET, noisy=False))
+    obs = _batch(n=200)["obs"]
+    greedy = learner.act(obs, greedy=True)
+    assert greedy.shape == (200,) and greedy.dtype == np.int64 and greedy.min() >= 0 and greedy.max() < 8
+    np.testing.assert_array_equal(greedy, learner.act(obs))
+    assert np.mean(learner.act(obs, epsilon=1.0) != greedy) > 0.6
+    noisy = _learner()
+    noisy.act(obs)
+    first = noisy.online.trunk[0].eps_in.clone()
+    noisy.act(obs)
+    assert not torch.equal(first, noisy.online.trunk[0].eps_in)  # fresh noise at every call
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Saving and checkpoints.
+
+
+def _assert_same_learners(a: DQNLearner, b: DQNLearner) -> None:
+    assert a.updates == b.updates
+    assert _same(a.online, b.online) and _same(a.target, b.target)
+    state_a, state_b = a.optimizer.state_dict()["state"], b.optimizer.state_dict()["state"]
+    assert state_a.keys() == state_b.keys()
+    for key in state_a:
+        for name in ("step", "exp_avg", "exp_avg_sq"):
+            assert torch.equal(state_a[key][name], state_b[key][name])
+
+
+def test_state_dict_round_trip_continues_identically() -> None:
+    a = _learner(seed=0)
+    for seed in range(3):
+        a.update(**_batch(seed=seed))
+    b = _learner(seed=99)
+    b.load_state_dict(a.state_dict())
+    _assert_same_learners(a, b)
+    batch = _batch(seed=10)
+    np.testing.assert_array_equal(a.update(**batch).abs_td, b.update(**batch).abs_td)
+    np.testing.assert_array_equal(a.act(batch["obs"], epsilon=0.5), b.act(batch["obs"], epsilon=0.5))
+
+
+def test_checkpoint_round_trip_restores_outputs_optimizer_and_counters(tmp_path) -> None:
+    a = _learner(seed=0)
+    for seed in range(2):
+        a.update(**_batch(seed=seed))
+    path = save_checkpoint(checkpoint_path(tmp_path, 7), a, extra={"episode": 7, "returns": [1.5, 2.0]})
+    assert [p.name for p in tmp_path.iterdir()] == ["checkpoint_000000007.pt"]  # no temp file left
+    raw = torch.load(path, weights_only=True)
+    assert raw["learner"]["network_config"]["kind"] == "paper"
+    b = _learner(seed=5)
+    contents = load_checkpoint(path, b)
+    assert contents["extra"] == {"episode": 7, "returns": [1.5, 2.0]}
+    _assert_same_learners(a, b)
+    obs = torch.from_numpy(_batch()["obs"])
+    with torch.no_grad(), noise_off(a.online), noise_off(b.online):
+        assert torch.equal(a.online(obs), b.online(obs))
+    batch = _batch(seed=4)
+    np.testing.assert_array_equal(a.update(**batch).abs_td, b.update(**batch).abs_td)
+    rebuilt = DQNLearner.from_state(contents["learner"])  # built from the configs the file carries
+    assert rebuilt.updates == 2 and rebuilt.network_config == NET
+    assert rebuilt.config == a.config and rebuilt.obs_shape == SHAPE
+
+
+def test_checkpoint_of_another_shape_is_refused(tmp_path) -> None:
+    path = save_checkpoint(tmp_path / "small.pt", _learner())
+    other = _learner(shape=(4, 14, 10))
+    with pytest.raises(ValueError, match=r"trunk\.0\.weight_mu.*\(32, 384\).*\(32, 512\)"):
+        load_checkpoint(path, other)
+
+
+def test_failed_write_leaves_previous_checkpoint_and_no_temp_file(tmp_path, monkeypatch) -> None:
+    learner = _learner()
+    path = save_checkpoint(tmp_path / "c.pt", learner, extra={"n": 1})
+
+    def broken_save(*args: object, **kwargs: object) -> None:
+        raise OSError("disk full")
+
+    monkeypatch.setattr(torch, "save", broken_save)
+    with pytest.raises(OSError):
+        save_checkpoint(path, learner, extra={"n": 2})
+    monkeypatch.undo()
+    assert [p.name for p in tmp_path.iterdir()] == ["c.pt"]
+    assert load_checkpoint(path)["extra"] == {"n": 1}
+
+
+def test_extra_must_be_plain_values(tmp_path) -> None:
+    with pytest.raises(ValueError, match=r"extra\.when"):
+        save_checkpoint(tmp_path / "c.pt", _learner(), extra={"when": object()})
+
+
+def test_latest_and_pruning_follow_the_index(tmp_path) -> None:
+    learner = _learner()
+    for index in (3, 10, 2, 40):
+        save_checkpoint(checkpoint_path(tmp_path, index), learner)
+    (tmp_path / "notes.txt").write_text("not a checkpoint")
+    assert latest_checkpoint(tmp_path) == checkpoint_path(tmp_path, 40)
+    removed = prune_checkpoints(tmp_path, keep=2)
+    assert sorted(p.name for p in removed) == ["checkpoint_000000002.pt", "checkpoint_000000003.pt"]
+    kept = sorted(p.name for p in tmp_path.iterdir())
+    assert kept == ["checkpoint_000000010.pt", "checkpoint_000000040.pt", "notes.txt"]
+    assert latest_checkpoint(tmp_path / "missing") is None
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_update_runs_on_cuda_and_loads_into_cpu() -> None:
+    gpu = _learner(device="cuda")
+    result = gpu.update(**_batch())
+    assert result.abs_td.shape == (40,)
+    cpu = DQNLearner.from_state(gpu.state_dict(), device="cpu")
+    assert cpu.updates == 1

@@ -1,0 +1,435 @@
+"""The wire format: every kind round-trips exactly, and every malformed input is refused with a WireError
+that names the field."""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from typing import Any
+
+import msgpack
+import numpy as np
+import pytest
+
+from common import wire
+from common.transition import TransitionBatch
+
+N_WATER, N_AGENTS, GRID = 827, 4, (58, 38)
+SHAPE = wire.BatchShape(N_WATER, N_AGENTS, GRID)
+
+
+def make_batch(n: int, seed: int = 0) -> TransitionBatch:
+    rng = np.random.default_rng(seed)
+    cells = np.stack([rng.integers(0, GRID[0], (n, N_AGENTS)), rng.integers(0, GRID[1], (n, N_AGENTS))], -1)
+    return TransitionBatch(
+        uncertainty=rng.random((n, N_WATER)).astype(np.float16),
+        cells=cells.astype(np.int16),
+        agent=rng.integers(0, N_AGENTS, n).astype(np.int16),
+        action=rng.integers(0, 8, n).astype(np.uint8),
+        reward=rng.standard_normal(n).astype(np.float32),
+        next_uncertainty=rng.random((n, N_WATER)).astype(np.float16),
+        next_cells=cells[::-1].astype(np.int16),
+        discount=np.where(rng.random(n) < 0.1, 0.0, 0.99**3).astype(np.float32),
+    )
+
+
+def make_transitions(n: int = 64, seed: int = 0) -> wire.Transitions:
+    rng = np.random.default_rng(seed + 1)
+    return wire.Transitions(actor_id=3, seq=17, weights_version=42,
+                            priorities=rng.random(n).astype(np.float32), batch=make_batch(n, seed))
+
+
+def make_sample_reply(n: int = 32) -> wire.SampleReply:
+    rng = np.random.default_rng(5)
+    return wire.SampleReply(request_id=9, shard=1, ids=rng.integers(0, 10**6, n).astype(np.int64),
+                            probabilities=rng.random(n) / n, total_priority=123.5, min_priority=0.01,
+                            size=50_000, batch=make_batch(n, 2))
+
+
+def make_weights() -> wire.Weights:
+    rng = np.random.default_rng(7)
+    arrays = {"conv1.weight": rng.standard_normal((16, 4, 3, 3)).astype(np.float16),
+              "conv1.bias": rng.standard_normal(16).astype(np.float32),
+              "head.weight": rng.standard_normal((8, 64)).astype(np.float16),
+              "scale": np.array(0.5, dtype=np.float32)}
+    return wire.Weights.build(version=12, network="qnet-v1", arrays=arrays)
+
+
+def assert_same_batch(a: TransitionBatch, b: TransitionBatch) -> None:
+    for name in TransitionBatch.field_names():
+        x, y = getattr(a, name), getattr(b, name)
+        assert x.dtype == y.dtype and x.shape == y.shape and x.tobytes() == y.tobytes(), name
+
+
+def tamper(payload: bytes, change: Callable[[dict[str, Any]], None]) -> bytes:
+    """Unpack, let ``change`` edit the map in place, pack again (to build malformed messages)."""
+    value = msgpack.unpackb(payload, raw=False)
+    change(value)
+    return msgpack.packb(value, use_bin_type=True)
+
+
+# ---------------------------------------------------------------------------------------------- round trips
+
+
+def test_transitions_round_trip_is_byte_identical():
+    message = make_transitions()
+    for checksum in (False, True):
+        back = wire.decode(wire.encode(message, checksum=checksum), wire.Transitions, shape=SHAPE)
+        assert (back.actor_id, back.seq, back.weights_version) == (3, 17, 42)
+        assert back.priorities.dtype == np.float32
+        assert back.priorities.tobytes() == message.priorities.tobytes()
+        assert_same_batch(back.batch, message.batch)
+
+
+def test_transitions_u8_codec_is_half_the_size_and_close():
+    message = make_transitions()
+    f16, u8 = wire.encode(message), wire.encode(message, uncertainty_codec="u8")
+    assert len(u8) < 0.55 * len(f16)
+    back = wire.decode(u8, wire.Transitions, shape=SHAPE)
+    assert back.batch.uncertainty.dtype == np.float16
+    error = np.abs(back.batch.uncertainty.astype(np.float32) - message.batch.uncertainty.astype(np.float32))
+    assert error.max() <= 0.5 / 255 + 1e-3  # half a quantisation step, plus float16 rounding
+    for name in ("cells", "agent", "action", "reward", "next_cells", "discount"):
+        assert getattr(back.batch, name).tobytes() == getattr(message.batch, name).tobytes()
+
+
+def test_u8_codec_of_an_all_zero_uncertainty():
+    message = make_transitions(4)
+    message.batch.uncertainty[:] = 0
+    message.batch.next_uncertainty[:] = 0
+    back = wire.decode(wire.encode(message, uncertainty_codec="u8"), wire.Transitions, shape=SHAPE)
+    assert not back.batch.uncertainty.any() and not back.batch.next_uncertainty.any()
+
+
+def test_empty_batch_round_trips():
+    message = make_transitions(0)
+    back = wire.decode(wire.encode(message, checksum=True), wire.Transitions, shape=SHAPE)
+    assert len(back.batch) == 0 and back.priorities.shape == (0,)
+
+
+def test_sample_request_and_reply_round_trip():
+    request = wire.SampleRequest(request_id=5, batch_size=256, beta=0.4)
+    assert wire.decode(wire.encode(request), wire.SampleRequest) == request
+    reply = make_sample_reply()
+    back = wire.decode(wire.encode(reply), wire.SampleReply, shape=SHAPE)
+    scalars = (back.request_id, back.shard, back.total_priority, back.min_priority, back.size)
+    assert scalars == (9, 1, 123.5, 0.01, 50_000)
+    assert back.ids.dtype == np.int64 and back.ids.tobytes() == reply.ids.tobytes()
+    assert back.probabilities.dtype == np.float64
+    assert back.probabilities.tobytes() == reply.probabilities.tobytes()
+    assert_same_batch(back.batch, reply.batch)
+
+
+def test_priority_update_round_trip_and_cast():
+    ids = np.arange(10, dtype=np.int32)  # the encoder casts to the field's dtype
+    update = wire.PriorityUpdate(ids=ids, priorities=np.linspace(0, 2, 10))
+    back = wire.decode(wire.encode(update), wire.PriorityUpdate)
+    assert back.ids.dtype == np.int64 and np.array_equal(back.ids, ids)
+    assert back.priorities.tobytes() == update.priorities.tobytes()
+
+
+def test_weights_round_trip_keeps_dtypes_and_signature():
+    weights = make_weights()
+    back = wire.decode(wire.encode(weights, checksum=True), wire.Weights)
+    assert (back.version, back.network, back.signature) == (12, "qnet-v1", weights.signature)
+    assert back.arrays.keys() == weights.arrays.keys()
+    for name, array in weights.arrays.items():
+        assert back.arrays[name].dtype == array.dtype and back.arrays[name].shape == array.shape
+        assert back.arrays[name].tobytes() == array.tobytes()
+    as_f32 = {name: a.astype(np.float32) for name, a in weights.arrays.items()}
+    assert wire.weights_signature("qnet-v1", as_f32) == weights.signature
+    assert wire.weights_signature("qnet-v2", as_f32) != weights.signature
+
+
+def test_weights_version_and_status_round_trip():
+    announce = wire.WeightsVersion(version=12, network="qnet-v1", signature=make_weights().signature)
+    assert wire.decode(wire.encode(announce), wire.WeightsVersion) == announce
+    status = wire.Status(role="actor", id=2, values={"steps": 1200, "steps_per_s": 310.5, "bad_input.x": 0})
+    back = wire.decode(wire.encode(status), wire.Status)
+    assert back == status and type(back.values["steps"]) is int
+
+
+def test_decoded_arrays_are_read_only_views():
+    back = wire.decode(wire.encode(make_transitions(4)), wire.Transitions, shape=SHAPE)
+    assert not back.batch.uncertainty.flags.writeable
+
+
+def test_encode_refuses_a_batch_with_wrong_dtypes():
+    message = make_transitions(4)
+    message.batch.cells = message.batch.cells.astype(np.int64)
+    with pytest.raises(wire.WireError, match=r"transitions\.batch\.cells"):
+        wire.encode(message)
+    with pytest.raises(wire.WireError, match="uncertainty_codec"):
+        wire.encode(make_transitions(4), uncertainty_codec="bf16")
+    message = make_transitions(4)
+    message.batch.next_uncertainty[1, 2] = np.nan  # u8 would hide it: refused at the sender
+    with pytest.raises(wire.WireError, match=r"^transitions\.batch\.next_uncertainty: the u8 codec needs"):
+        wire.encode(message, uncertainty_codec="u8")
+
+
+def test_decode_needs_the_batch_shape():
+    with pytest.raises(TypeError, match="shape"):
+        wire.decode(wire.encode(make_transitions(2)), wire.Transitions)
+
+
+# ----------------------------------------------------------------------------------------------- rejections
+
+
+def _set(path: tuple[str, ...], value: Any) -> Callable[[dict], None]:
+    def change(message: dict) -> None:
+        target = message
+        for key in path[:-1]:
+            target = target[key]
+        target[path[-1]] = value
+    return change
+
+
+def _delete(*path: str) -> Callable[[dict], None]:
+    def change(message: dict) -> None:
+        target = message
+        for key in path[:-1]:
+            target = target[key]
+        del target[path[-1]]
+    return change
+
+
+def _array_bytes(array: np.ndarray) -> dict[str, Any]:
+    return {"dtype": array.dtype.str, "shape": list(array.shape), "data": array.tobytes()}
+
+
+def _poison(path: tuple[str, ...], index: int, value: float) -> Callable[[dict], None]:
+    """Overwrite one element of the array at ``path`` (keeping its dtype)."""
+    def change(message: dict) -> None:
+        target = message
+        for key in path:
+            target = target[key]
+        array = np.frombuffer(target["data"], dtype=target["dtype"]).copy()
+        array.flat[index] = value
+        target["data"] = array.tobytes()
+    return change
+
+
+def _u8(message: dict) -> None:
+    message["batch"]["uncertainty_codec"] = "u8"
+    message["batch"]["uncertainty_scale"] = 0.5  # > 1/255: 255 * scale would leave [0, 1]
+    for name in ("uncertainty", "next_uncertainty"):
+        shape = message["batch"][name]["shape"]
+        message["batch"][name] = _array_bytes(np.zeros(shape, dtype=np.uint8))
+
+
+TRANSITION_CASES = {
+    "wrong version": (_set(("v",), 2), r"^v: "),
+    "version as string": (_set(("v",), "1"), r"^v: "),
+    "wrong kind": (_set(("kind",), "sample_request"), r"^kind: expected transitions"),
+    "unknown kind": (_set(("kind",), "gossip"), r"^kind: unknown"),
+    "missing field": (_delete("seq"), r"^transitions\.seq: missing"),
+    "extra field": (_set(("colour",), 1), r"^transitions: unknown keys \['colour'\]"),
+    "extra batch field": (_set(("batch", "nav"), 1), r"^transitions\.batch: unknown keys"),
+    "missing batch field": (_delete("batch", "reward"), r"^transitions\.batch\.reward: missing"),
+    "int as string": (_set(("seq",), "17"), r"^transitions\.seq: expected an integer"),
+    "bool as int": (_set(("actor_id",), True), r"^transitions\.actor_id: expected an integer"),
+    "negative int": (_set(("weights_version",), -1), r"^transitions\.weights_version: must lie in"),
+    "wrong dtype": (_set(("priorities", "dtype"), "<f8"), r"^transitions\.priorities: dtype must be"),
+    "big-endian dtype": (_set(("priorities", "dtype"), ">f4"), r"^transitions\.priorities: dtype must be"),
+    "object dtype": (_set(("priorities", "dtype"), "|O"), r"^transitions\.priorities: dtype must be"),
+    "batch wrong dtype": (_set(("batch", "cells", "dtype"), "<i4"), r"^transitions\.batch\.cells: dtype"),
+    "wrong ndim": (_set(("priorities", "shape"), [8, 8]), r"^transitions\.priorities: expected 1 dim"),
+    "shape not a list": (_set(("priorities", "shape"), 64), r"^transitions\.priorities: shape must be"),
+    "negative dim": (_set(("priorities", "shape"), [-64]), r"^transitions\.priorities: shape must be"),
+    "data shorter than shape": (_set(("priorities", "shape"), [65]), r"^transitions\.priorities: shape \[65"),
+    "data as string": (_set(("priorities", "data"), "abcd"), r"^transitions\.priorities: data must be bytes"),
+    "array not a map": (_set(("priorities",), [1.0, 2.0]), r"^transitions\.priorities: expected an array"),
+    "array map extra key": (_set(("priorities", "order"), "F"), r"^transitions\.priorities: array map keys"),
+    "huge declared shape": (_set(("priorities", "shape"), [2**62]), r"^transitions\.priorities: \d+ elem"),
+    "huge 2-d declared shape": (_set(("batch", "uncertainty", "shape"), [2**40, 2**40]),
+                                r"^transitions\.batch\.uncertainty: \d+ elements exceed"),
+    "wrong n_water": (_set(("batch", "uncertainty"), _array_bytes(np.zeros((64, 826), np.float16))),
+                      r"^transitions\.batch\.uncertainty: expected shape"),
+    "lengths disagree": (_set(("priorities",), _array_bytes(np.ones(63, np.float32))),
+                         r"^transitions: fields must have the same length"),
+    "NaN priority": (_poison(("priorities",), 3, np.nan), r"^transitions\.priorities: contains NaN"),
+    "negative priority": (_poison(("priorities",), 3, -1.0), r"^transitions\.priorities: values must be >="),
+    "inf reward": (_poison(("batch", "reward"), 0, np.inf), r"^transitions\.batch\.reward: contains NaN"),
+    "NaN uncertainty": (_poison(("batch", "uncertainty"), 5, np.nan), r"^transitions\.batch\.uncertainty"),
+    "uncertainty above 1": (_poison(("batch", "next_uncertainty"), 5, 2.0), r"^transitions\.batch\.next_unc"),
+    "cell off the grid": (_poison(("batch", "cells"), 0, 58), r"^transitions\.batch\.cells: cells must lie"),
+    "boat index too big": (_poison(("batch", "agent"), 0, 4), r"^transitions\.batch\.agent"),
+    "heading too big": (_poison(("batch", "action"), 0, 8), r"^transitions\.batch\.action"),
+    "bad codec": (_set(("batch", "uncertainty_codec"), "png"), r"^transitions\.batch\.uncertainty_codec"),
+    "u8 scale too big": (_u8, r"^transitions\.batch\.uncertainty_scale: must lie in"),
+    "crc as string": (_set(("crc32",), "0"), r"^transitions\.crc32: expected an integer"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(TRANSITION_CASES))
+def test_transitions_decode_rejects(case: str):
+    change, field = TRANSITION_CASES[case]
+    bad = tamper(wire.encode(make_transitions()), change)
+    with pytest.raises(wire.WireError, match=field):
+        wire.decode(bad, wire.Transitions, shape=SHAPE)
+
+
+def test_checksum_catches_a_flipped_bit():
+    message = make_transitions(8)
+    payload = bytearray(wire.encode(message, checksum=True))
+    offset = payload.find(message.batch.reward.tobytes())
+    assert offset > 0
+    payload[offset] ^= 0x01  # lowest mantissa bit of reward[0]: still a valid, finite float
+    with pytest.raises(wire.WireError, match=r"^transitions\.crc32: checksum mismatch"):
+        wire.decode(bytes(payload), wire.Transitions, shape=SHAPE)
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_random_bytes_are_rejected(seed: int):
+    payload = np.random.default_rng(seed).integers(0, 256, 1 + seed * 37, dtype=np.uint8).tobytes()
+    with pytest.raises(wire.WireError, match=r"^(message|v|kind): "):
+        wire.decode(payload, wire.Transitions, shape=SHAPE)
+
+
+def test_truncated_messages_are_rejected():
+    payload = wire.encode(make_transitions(8))
+    for cut in (0, 1, 5, 40, len(payload) // 2, len(payload) - 1):
+        with pytest.raises(wire.WireError, match=r"^message: "):
+            wire.decode(payload[:cut], wire.Transitions, shape=SHAPE)
+    with pytest.raises(wire.WireError, match=r"^message: not valid msgpack \(ExtraData"):
+        wire.decode(payload + b"\x00", wire.Transitions, shape=SHAPE)
+
+
+@pytest.mark.parametrize("payload, problem", [
+    (b"\xdd\xff\xff\xff\xff", "exceeds max_array_len"),  # a list declaring 4G items
+    (b"\xdf\xff\xff\xff\xff", "exceeds max_map_len"),  # a map declaring 4G entries
+    (b"\xc6\xff\xff\xff\xf0" + b"x" * 16, "incomplete input"),  # bin declaring 4 GB, 16 bytes present
+    (b"\xdb\x00\x01\x00\x00" + b"x" * 2**16, "exceeds max_str_len"),  # a 64 KB string
+    (msgpack.packb(msgpack.ExtType(1, b"obj")), "exceeds max_ext_len"),  # no ext types at all
+    (msgpack.packb({1: 2}), "int is not allowed for map key"),
+    (b"\x91" * 5000, "StackError"),  # nesting too deep
+    (msgpack.packb([1, 2]), "expected a map"),
+])
+def test_msgpack_level_garbage_is_rejected_before_allocating(payload: bytes, problem: str):
+    with pytest.raises(wire.WireError, match=r"^message: ") as caught:
+        wire.decode(payload, wire.Status)
+    assert problem in str(caught.value)
+
+
+def test_oversized_message_is_rejected(monkeypatch):
+    payload = wire.encode(make_transitions(8))
+    monkeypatch.setattr(wire, "MAX_MESSAGE_BYTES", len(payload) - 1)
+    with pytest.raises(wire.WireError, match=r"^message: \d+ bytes exceed MAX_MESSAGE_BYTES"):
+        wire.decode(payload, wire.Transitions, shape=SHAPE)
+    with pytest.raises(wire.WireError, match=r"^transitions: \d+ bytes exceed"):
+        wire.encode(make_transitions(8))
+    with pytest.raises(wire.WireError, match=r"^message: expected bytes"):
+        wire.decode("not bytes", wire.Transitions, shape=SHAPE)  # type: ignore[arg-type]
+
+
+def test_too_many_elements_is_rejected(monkeypatch):
+    payload = wire.encode(make_transitions(8))
+    monkeypatch.setattr(wire, "MAX_ARRAY_ELEMENTS", 8 * N_WATER - 1)
+    with pytest.raises(wire.WireError, match=r"^transitions\.batch\.uncertainty: 6616 elements exceed"):
+        wire.decode(payload, wire.Transitions, shape=SHAPE)
+
+
+def test_sample_messages_reject_bad_values():
+    request = wire.encode(wire.SampleRequest(request_id=1, batch_size=64, beta=0.4))
+    for change, field in [(_set(("beta",), float("nan")), r"sample_request\.beta: must be finite"),
+                          (_set(("beta",), 1.5), r"sample_request\.beta: must lie in"),
+                          (_set(("batch_size",), 0), r"sample_request\.batch_size: must lie in"),
+                          (_set(("batch_size",), 10**9), r"sample_request\.batch_size: must lie in")]:
+        with pytest.raises(wire.WireError, match=field):
+            wire.decode(tamper(request, change), wire.SampleRequest)
+    reply = wire.encode(make_sample_reply(8))
+    for change, field in [(_poison(("probabilities",), 0, 1.5), r"^sample_reply\.probabilities: values must"),
+                          (_poison(("ids",), 0, -3), r"^sample_reply\.ids: values must be >= 0"),
+                          (_set(("total_priority",), float("inf")), r"^sample_reply\.total_priority: must"),
+                          (_set(("ids",), _array_bytes(np.arange(7))), r"^sample_reply: fields must have")]:
+        with pytest.raises(wire.WireError, match=field):
+            wire.decode(tamper(reply, change), wire.SampleReply, shape=SHAPE)
+
+
+def test_priority_update_rejects_nan_and_mismatch():
+    update = wire.encode(wire.PriorityUpdate(ids=np.arange(4), priorities=np.ones(4)))
+    with pytest.raises(wire.WireError, match=r"^priority_update\.priorities: contains NaN"):
+        wire.decode(tamper(update, _poison(("priorities",), 1, np.nan)), wire.PriorityUpdate)
+    with pytest.raises(wire.WireError, match=r"^priority_update: fields must have the same length"):
+        wire.decode(tamper(update, _set(("ids",), _array_bytes(np.arange(5)))), wire.PriorityUpdate)
+
+
+def test_weights_reject_bad_arrays_and_signature():
+    payload = wire.encode(make_weights())
+    cases = [
+        (_poison(("arrays", "conv1.bias"), 0, np.inf), r"^weights\.arrays\.conv1\.bias: contains NaN"),
+        (_set(("arrays", "conv1.bias", "dtype"), "<f8"), r"^weights\.arrays\.conv1\.bias: dtype must be"),
+        (_set(("arrays", "conv1.bias", "shape"), [1] * 9), r"^weights\.arrays\.conv1\.bias: expected <= 8"),
+        (_set(("arrays", "../etc"), _array_bytes(np.ones(2, np.float32))), r"^weights\.arrays: bad array"),
+        (_set(("arrays",), {}), r"^weights\.arrays: expected a non-empty map"),
+        (_set(("arrays", "conv1.bias", "shape"), [4, 4]), r"^weights\.signature: does not match"),
+        (_set(("signature",), "0" * 16), r"^weights\.signature: does not match"),
+        (_set(("signature",), "xyz"), r"^weights\.signature: must match"),
+        (_set(("network",), "a/b"), r"^weights\.network: must match"),
+    ]
+    for change, field in cases:
+        with pytest.raises(wire.WireError, match=field):
+            wire.decode(tamper(payload, change), wire.Weights)
+
+
+def test_weights_total_elements_are_limited(monkeypatch):
+    payload = wire.encode(make_weights())
+    monkeypatch.setattr(wire, "MAX_ARRAY_ELEMENTS", 600)  # each tensor fits, all of them do not
+    with pytest.raises(wire.WireError, match=r"^weights\.arrays: more than 600 elements in all"):
+        wire.decode(payload, wire.Weights)
+
+
+def test_status_rejects_bad_values():
+    payload = wire.encode(wire.Status(role="replay", id=0, values={"inserts_per_s": 10.0}))
+    for change, field in [(_set(("values", "x"), float("nan")), r"^status\.values\.x: expected a finite"),
+                          (_set(("values", "x"), True), r"^status\.values\.x: expected a finite"),
+                          (_set(("values", "x"), "fast"), r"^status\.values\.x: expected a finite"),
+                          (_set(("values", "a b"), 1), r"^status\.values: bad value name"),
+                          (_set(("values",), [1, 2]), r"^status\.values: expected a map"),
+                          (_set(("role",), "Actor/1"), r"^status\.role: must match")]:
+        with pytest.raises(wire.WireError, match=field):
+            wire.decode(tamper(payload, change), wire.Status)
+
+
+# ------------------------------------------------------------------------------------------- bad input log
+
+
+def test_bad_input_counter_counts_every_reject_and_logs_once_per_period(caplog):
+    now = [100.0]
+    counter = wire.BadInputCounter("shard 0 insert", period_s=10.0, max_reasons=2, clock=lambda: now[0])
+    errors = [wire.WireError("transitions.batch.cells", "cells must lie on the 58x38 grid"),
+              wire.WireError("transitions.seq", "missing")]
+    with caplog.at_level(logging.WARNING, logger="common.wire"):
+        logged = [counter.reject(errors[0]) for _ in range(5)] + [counter.reject(errors[1])]
+        assert logged == [True, False, False, False, False, True]
+        now[0] += 10.5
+        assert counter.reject(errors[0]) is True
+        assert counter.reject(ValueError("third reason")) is True  # counted as "other"
+    assert counter.counts == {"transitions.batch.cells": 6, "transitions.seq": 1, "other": 1}
+    assert counter.total == 8
+    lines = [r.getMessage() for r in caplog.records]
+    assert len(lines) == 4
+    assert "transitions.batch.cells: cells must lie" in lines[0] and lines[0].startswith("shard 0 insert")
+    assert "dropped 5 bad input(s) since the last line" in lines[2]  # the 4 suppressed plus this one
+
+
+# --------------------------------------------------------------------------------------------- throughput
+
+
+def test_transitions_encode_decode_throughput():
+    message = make_transitions(64)
+    repeats = 200
+    for codec in ("f16", "u8"):
+        payload = wire.encode(message, uncertainty_codec=codec, checksum=True)
+        started = time.perf_counter()
+        for _ in range(repeats):
+            wire.encode(message, uncertainty_codec=codec, checksum=True)
+        encode_s = (time.perf_counter() - started) / repeats
+        started = time.perf_counter()
+        for _ in range(repeats):
+            wire.decode(payload, wire.Transitions, shape=SHAPE)
+        decode_s = (time.perf_counter() - started) / repeats
+        print(f"\n{codec}: {len(payload)} bytes ({len(payload) / 64:.0f} per transition); "
+              f"encode {64 / encode_s:,.0f} transitions/s, decode {64 / decode_s:,.0f} transitions/s")
+        assert 64 / encode_s > 5_000 and 64 / decode_s > 5_000  # loose: a shared CPU core
