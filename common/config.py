@@ -306,6 +306,37 @@ class LearnerConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class DistributedConfig:
+    """The actor-learner system (``lakefleet up``): process counts, message sizes, periods."""
+
+    actors: int = 0  # actor processes; 0 = one per spare core (cores - shards - 1, at least 1)
+    message_size: int = 64  # transitions per insert message
+    weights_every: int = 100  # learner updates between weight publications
+    weights_check_every: int = 20  # actor steps between looks for newer weights (never blocks stepping)
+    weights_dtype: str = "float16"  # on the wire
+    prefetch: int = 4  # sampled batches the learner keeps ready
+    status_period_s: float = 2.0  # every process reports its rates this often
+    checkpoint_every: int = 2000  # learner updates between checkpoints
+    shard_snapshot_s: float = 60.0  # seconds between replay-shard snapshots (0 = only on shutdown)
+    port: int = 0  # the learner's (seed) port on 127.0.0.1; 0 = pick a free one at launch
+    ape_x_epsilon: float = 0.4  # epsilon mode: actor i of N explores with 0.4 ** (1 + 7 i / (N - 1))
+
+    def __post_init__(self) -> None:
+        _check(_is_int(self.actors) and self.actors >= 0, "actors", self.actors, "must be an integer >= 0")
+        for name in ("message_size", "weights_every", "weights_check_every", "prefetch", "checkpoint_every"):
+            value = getattr(self, name)
+            _check(_is_int(value) and value >= 1, name, value, "must be an integer >= 1")
+        _check(self.weights_dtype in ("float16", "float32"), "weights_dtype", self.weights_dtype,
+               "must be float16 or float32")
+        _check(_is_pos(self.status_period_s), "status_period_s", self.status_period_s, "must be a number > 0")
+        _check(_is_num(self.shard_snapshot_s) and self.shard_snapshot_s >= 0, "shard_snapshot_s",
+               self.shard_snapshot_s, "must be a number >= 0")
+        _check(_is_int(self.port) and 0 <= self.port < 65536, "port", self.port, "must be in [0, 65535]")
+        _check(_is_num(self.ape_x_epsilon) and 0 <= self.ape_x_epsilon <= 1, "ape_x_epsilon",
+               self.ape_x_epsilon, "must be in [0, 1]")
+
+
+@dataclasses.dataclass(frozen=True)
 class TrainConfig:
     """Everything a training run needs; written resolved into the run directory."""
 
@@ -313,6 +344,7 @@ class TrainConfig:
     network: NetworkConfig = dataclasses.field(default_factory=NetworkConfig)
     replay: ReplayConfig = dataclasses.field(default_factory=ReplayConfig)
     learner: LearnerConfig = dataclasses.field(default_factory=LearnerConfig)
+    distributed: DistributedConfig = dataclasses.field(default_factory=DistributedConfig)
     episodes: int = 50_000
     lakes: int = 4  # lakes each actor steps at once (one forward pass serves them all)
     updates_per_step: float = 1.0  # learner updates per fleet step (in-process trainer)

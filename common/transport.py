@@ -10,6 +10,7 @@ integers >= 0). Payloads are ``common.wire`` messages.
     lakefleet/<run>/weights/latest             queryable  learner's last       wire.Weights (for late joiners)
     lakefleet/<run>/weights/version            put        learner -> actors    wire.WeightsVersion
     lakefleet/<run>/status/<role>/<id>         put        any, each period     wire.Status
+    lakefleet/<run>/episodes/<actor>           put        actor -> learner     wire.Status (one finished episode)
     lakefleet/<run>/alive/<role>/<id>          liveliness token while the process is up
 
 A subscriber on ``lakefleet/<run>/weights`` does not see ``weights/latest`` or ``weights/version`` (key
@@ -128,6 +129,14 @@ class keys:  # noqa: N801 (a namespace, read as keys.insert(run, shard))
     @staticmethod
     def status(run: str, role: str, id: int) -> str:
         return f"{keys.run(run)}/status/{_chunk('role', role)}/{_index('id', id)}"
+
+    @staticmethod
+    def episodes(run: str, actor: int) -> str:
+        return f"{keys.run(run)}/episodes/{_index('actor', actor)}"
+
+    @staticmethod
+    def episodes_all(run: str) -> str:
+        return f"{keys.run(run)}/episodes/*"
 
     @staticmethod
     def status_all(run: str) -> str:
@@ -285,6 +294,10 @@ class QueryError(RuntimeError):
     """The queryable answered with an error reply."""
 
 
+class Refusal(RuntimeError):
+    """Raised by a responder to answer "not now" (e.g. replay not ready): an error reply, no log line."""
+
+
 def declare_responder(
     session: zenoh.Session, key: str, respond: Callable[[bytes], bytes]
 ) -> zenoh.Queryable:
@@ -298,6 +311,9 @@ def declare_responder(
         with query:  # finalises the query on exit, so the querier does not wait for its timeout
             try:
                 answer = respond(payload_bytes(query.payload))
+            except Refusal as err:
+                query.reply_err(str(err)[:200])
+                return
             except Exception as err:
                 log.warning("queryable %s: %s: %s", key, type(err).__name__, err)
                 query.reply_err(f"{type(err).__name__}: {err}"[:200])

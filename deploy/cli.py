@@ -96,6 +96,21 @@ def _default_run_dir(kind: str) -> str:
     return f"runs/{kind}-{time.strftime('%Y%m%d-%H%M%S')}"
 
 
+def _up(args: argparse.Namespace) -> int:
+    from deploy.up import up
+
+    return up(args)
+
+
+def _status(args: argparse.Namespace) -> int:
+    from deploy.up import status
+
+    return status(args)
+
+
+ROLE_MAINS = {"actor": "actors.service", "replay": "replay.service", "learner": "learner.service"}
+
+
 def _evaluate(args: argparse.Namespace) -> int:
     from evaluation import harness
 
@@ -134,6 +149,25 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--out", help="run directory (default runs/local-TIMESTAMP)")
     train.set_defaults(func=_train)
 
+    up = sub.add_parser("up", help="run a local training stack (learner, replay shards, actors) under supervisord")
+    up.add_argument("--actors", type=int, help="actor processes (default: one per spare core)")
+    up.add_argument("--shards", type=int, help="replay shard processes (default 2)")
+    up.add_argument("--config", help="TOML file of settings")
+    up.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    up.add_argument("--network", choices=("paper", "compact"), help="default: paper with CUDA, compact on CPU")
+    up.add_argument("--device", help="the learner's torch device (cuda or cpu)")
+    up.add_argument("--out", help="run directory (default runs/up-TIMESTAMP)")
+    up.add_argument("--duration", type=float, help="stop cleanly after this many seconds")
+    up.add_argument("--resume", metavar="RUN", help="continue a stopped run from its directory")
+    up.set_defaults(func=_up)
+
+    status = sub.add_parser("status", help="each process's state and latest rates of a run")
+    status.add_argument("run", metavar="RUN", help="the run directory")
+    status.set_defaults(func=_status)
+
+    for role, module in ROLE_MAINS.items():
+        sub.add_parser(role, help=f"run one {role} process (see `lakefleet {role} --help`)", add_help=False)
+
     try:
         from evaluation import harness
     except ImportError:  # the evaluation package is optional at import time
@@ -153,6 +187,11 @@ _EXTRA_COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = []
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv and argv[0] in ROLE_MAINS:  # a role process parses its own arguments
+        import importlib
+
+        return int(importlib.import_module(ROLE_MAINS[argv[0]]).main(argv[1:]) or 0)
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

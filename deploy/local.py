@@ -10,7 +10,6 @@ Run directory: ``config.toml`` (resolved; ``--config`` reads it back), ``metrics
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import time
 from collections import deque
@@ -25,36 +24,9 @@ from common.config import TrainConfig, dump_toml
 from common.env import LakeBatch
 from common.network import epsilon_at
 from learner.checkpoint import checkpoint_path, prune_checkpoints, save_checkpoint
+from learner.metrics import MetricsWriter, beta_at, plot_curves
 from learner.update import DQNLearner
 from replay.store import PrioritizedStore
-
-METRIC_COLUMNS = ("episode", "reward", "length", "final_uncertainty", "final_water_uncertainty", "collisions",
-                  "distance", "env_steps", "updates", "wall_seconds", "weights_version", "loss", "mean_q")
-
-
-def beta_at(progress: float, config: TrainConfig) -> float:
-    """Importance-weight exponent, annealed linearly over the run (0.6 -> 1.0)."""
-    p = min(max(progress, 0.0), 1.0)
-    return config.replay.beta_start + p * (config.replay.beta_end - config.replay.beta_start)
-
-
-class MetricsWriter:
-    """Appends one CSV row per episode (flushed, so a crash loses at most the row being written)."""
-
-    def __init__(self, path: Path, columns: tuple[str, ...] = METRIC_COLUMNS) -> None:
-        self.columns = columns
-        new = not path.exists()
-        self._file = path.open("a", newline="")
-        self._writer = csv.DictWriter(self._file, fieldnames=columns, extrasaction="ignore")
-        if new:
-            self._writer.writeheader()
-
-    def write(self, row: dict[str, Any]) -> None:
-        self._writer.writerow(row)
-        self._file.flush()
-
-    def close(self) -> None:
-        self._file.close()
 
 
 class LocalTrainer:
@@ -165,34 +137,6 @@ class _Progress:
     def close(self) -> None:
         if self.bar is not None:
             self.bar.stop()
-
-
-def plot_curves(metrics_csv: Path, png: Path, x: str = "episode") -> None:
-    """Reward and final uncertainty against episodes (raw and a moving mean)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    rows = list(csv.DictReader(metrics_csv.open()))
-    if not rows:
-        return
-    xs = np.array([float(r[x]) for r in rows])
-    fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
-    for ax, key, label in ((axes[0], "reward", "episode reward (AER)"),
-                           (axes[1], "final_uncertainty", "final mean uncertainty")):
-        ys = np.array([float(r[key]) for r in rows])
-        ax.plot(xs, ys, alpha=0.3, lw=0.8)
-        window = max(1, len(ys) // 20)
-        if len(ys) >= window:
-            smooth = np.convolve(ys, np.ones(window) / window, mode="valid")
-            ax.plot(xs[window - 1:], smooth, lw=2)
-        ax.set_ylabel(label)
-        ax.grid(alpha=0.3)
-    axes[1].set_xlabel(x.replace("_", " "))
-    fig.tight_layout()
-    fig.savefig(png, dpi=100)
-    plt.close(fig)
 
 
 def configure_threads(threads: int | None = None) -> None:

@@ -1,0 +1,216 @@
+"""An actor process: steps ``lakes`` lakes with its own copy of the policy, sends transitions to the shards.
+
+- One torch thread and one BLAS thread (threadpoolctl): actors are spread over the cores, one each.
+- Noisy layers sampled at every step; in epsilon mode actor ``i`` of ``N`` explores with
+  ``ape_x_epsilon ** (1 + 7 i / (N - 1))`` (Ape-X).
+- Transitions are grouped into messages of ``distributed.message_size`` and sent round-robin over the
+  shards through BLOCK publishers: when a shard is full of work the put blocks (backpressure), nothing is
+  dropped.
+- Weights: the learner announces each version (``weights/version``). A background thread notices a newer
+  version and downloads it from ``weights/latest``; the stepping loop looks every
+  ``distributed.weights_check_every`` steps and swaps the new weights in if they arrived — it never waits for
+  them. At start it fetches the current weights before acting (so a restarted actor acts with the current
+  policy). The version it acts with goes into every message and status report.
+- Each finished episode is reported on ``lakefleet/<run>/episodes/<id>``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import threading
+import time
+
+import numpy as np
+import torch
+
+from actors.actor import EpisodeRecord, FleetActor
+from common import transport, wire
+from common.env import LakeBatch
+from common.network import build_network, state_to_arrays
+from common.service import Service, add_service_arguments
+from common.transition import TransitionBatch
+
+log = logging.getLogger("lakefleet.actor")
+
+
+def ape_x_epsilon(index: int, n_actors: int, base: float) -> float:
+    if n_actors <= 1:
+        return base
+    return base ** (1 + 7 * index / (n_actors - 1))
+
+
+class WeightsFetcher(threading.Thread):
+    """Downloads announced weights in the background; ``take()`` hands over the newest, if any."""
+
+    def __init__(self, session, run: str, stop: threading.Event, rates) -> None:
+        super().__init__(daemon=True, name="weights")
+        self.session, self.run_name, self.stop, self.rates = session, run, stop, rates
+        self.announced = -1
+        self.have = -1
+        self._ready: wire.Weights | None = None
+        self._lock = threading.Lock()
+        self._wake = threading.Event()
+        self.subscriber = transport.subscribe(session, transport.keys.weights_version(run), self.on_version)
+
+    def on_version(self, _key: str, payload: bytes) -> None:
+        try:
+            message = wire.decode(payload, wire.WeightsVersion)
+        except wire.WireError:
+            self.rates.add("bad_weights_version")
+            return
+        if message.version > self.announced:
+            self.announced = message.version
+            self._wake.set()
+
+    def fetch(self, timeout: float = 10.0) -> wire.Weights | None:
+        try:
+            raw = transport.query_one(self.session, transport.keys.weights_latest(self.run_name), b"", timeout)
+            message = wire.decode(raw, wire.Weights)
+        except (TimeoutError, transport.QueryError, wire.WireError) as err:
+            log.debug("weights fetch failed: %s", err)
+            return None
+        self.rates.add("weights_downloads")
+        self.rates.add("weights_bytes", len(raw))
+        return message
+
+    def run(self) -> None:
+        while not self.stop.is_set():
+            self._wake.wait(timeout=1.0)
+            self._wake.clear()
+            if self.announced <= self.have:
+                continue
+            message = self.fetch()
+            if message is not None and message.version > self.have:
+                with self._lock:
+                    self._ready = message
+                    self.have = message.version
+
+    def take(self) -> wire.Weights | None:
+        with self._lock:
+            message, self._ready = self._ready, None
+        return message
+
+
+class ActorNode:
+    def __init__(self, service: Service, index: int, n_actors: int) -> None:
+        self.service = service
+        self.index = index
+        config = self.config = service.config
+        self.lakes = LakeBatch(config.lakes, **dataclasses.asdict(config.env))
+        obs_shape = (4, *self.lakes.geometry.shape)
+        self.network = build_network(config.network, obs_shape)
+        epsilon = 0.0 if config.network.noisy else ape_x_epsilon(index, n_actors, config.distributed.ape_x_epsilon)
+        seed = config.seed * 1000 + 17 * index + 1
+        self.actor = FleetActor(self.lakes, self.network, gamma=config.learner.gamma, n_step=config.learner.n_step,
+                                priority_eps=config.replay.eps, epsilon=epsilon, seed=seed)
+        run, session = service.run, service.session
+        self.publishers = [transport.declare_data_publisher(session, transport.keys.insert(run, k))
+                           for k in range(config.replay.shards)]
+        self.episode_pub = transport.declare_data_publisher(session, transport.keys.episodes(run, index))
+        self.fetcher = WeightsFetcher(session, run, service.stop, service.rates)
+        self.signature = wire.weights_signature(config.network.kind, state_to_arrays(self.network))
+        self._wait_for_first_weights()
+        self.fetcher.start()
+        self.pending: list[tuple[TransitionBatch, np.ndarray]] = []
+        self.pending_count = 0
+        self.seq = [0] * config.replay.shards  # per shard, so a shard can spot a lost message
+        self.steps = 0
+        self.next_shard = index % config.replay.shards
+        service.extra_status = self.status
+
+    def _wait_for_first_weights(self) -> None:
+        """Act with the learner's current weights from the first step (retrying until it answers)."""
+        while not self.service.stop.is_set():
+            message = self.fetcher.fetch(timeout=2.0)
+            if message is not None:
+                self._load(message)
+                return
+            log.info("waiting for the learner's weights")
+
+    def _load(self, message: wire.Weights) -> None:
+        if message.signature != self.signature:
+            self.service.bad_input.reject(wire.WireError("weights.signature", "does not match this actor's network"))
+            return
+        self.actor.load_weights({k: np.asarray(v, dtype=np.float32) for k, v in message.arrays.items()},
+                                message.version)
+        self.fetcher.have = max(self.fetcher.have, message.version)
+
+    def step(self) -> None:
+        if self.steps % self.config.distributed.weights_check_every == 0:
+            message = self.fetcher.take()
+            if message is not None:
+                self._load(message)
+        batch, priorities, finished = self.actor.step()
+        self.steps += 1
+        self.service.rates.add("env_steps", self.lakes.n_lakes)
+        if batch is not None:
+            self.pending.append((batch, priorities))
+            self.pending_count += len(batch)
+            if self.pending_count >= self.config.distributed.message_size:
+                self.flush()
+        for record in finished:
+            self.report_episode(record)
+
+    def flush(self) -> None:
+        if not self.pending:
+            return
+        batch = TransitionBatch.concatenate([b for b, _ in self.pending])
+        priorities = np.concatenate([p for _, p in self.pending]).astype(np.float32)
+        self.pending, self.pending_count = [], 0
+        size = self.config.distributed.message_size
+        for start in range(0, len(batch), size):
+            part = slice(start, start + size)
+            shard = self.next_shard
+            message = wire.Transitions(self.index, self.seq[shard], self.actor.weights_version, priorities[part],
+                                       batch.take(np.arange(len(batch))[part]))
+            self.publishers[shard].put(wire.encode(message))  # BLOCK: waits when the shard is busy
+            self.next_shard = (shard + 1) % len(self.publishers)
+            self.seq[shard] += 1
+            self.service.rates.add("sent", len(message.priorities))
+
+    def report_episode(self, record: EpisodeRecord) -> None:
+        values = {k: float(v) for k, v in dataclasses.asdict(record).items()}
+        values["actor"] = float(self.index)
+        values["env_steps"] = float(self.actor.env_steps)
+        self.episode_pub.put(wire.encode(wire.Status("actor", self.index, values)))
+        self.service.rates.add("episodes")
+
+    def status(self) -> dict[str, float]:
+        return {"weights_version": self.actor.weights_version, "announced_version": self.fetcher.announced,
+                "epsilon": self.actor.epsilon}
+
+    def close(self) -> None:
+        self.flush()
+        for entity in (*self.publishers, self.episode_pub, self.fetcher.subscriber):
+            try:
+                entity.undeclare()
+            except Exception:  # noqa: BLE001
+                pass
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="lakefleet actor", description="an actor process")
+    add_service_arguments(parser)
+    parser.add_argument("--id", type=int, required=True)
+    parser.add_argument("--actors", type=int, default=1, help="how many actors the run has (for epsilons)")
+    args = parser.parse_args(argv)
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(limits=1)
+    torch.set_num_threads(1)
+    service = Service("actor", args.id, args)
+    node = ActorNode(service, args.id, args.actors)
+    started = time.monotonic()
+    try:
+        service.loop(node.step)
+    finally:
+        node.close()
+        service.close()
+        log.info("stopped after %.0f s, %d fleet steps", time.monotonic() - started, node.actor.env_steps)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

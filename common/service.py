@@ -1,0 +1,148 @@
+"""What every long-running process of the distributed system shares: the run directory, its config,
+command-line endpoints, a Zenoh session with a liveliness token, periodic status reports, clean shutdown.
+
+A process (``actors.service``, ``replay.service``, ``learner.service``) builds a ``Service``, wires its role
+into it, and calls ``service.loop(step)``. Reports go three ways each ``status_period_s``: a log line with the
+rates, a ``wire.Status`` put on ``lakefleet/<run>/status/<role>/<id>``, and ``RUN/status/<role>-<id>.json``
+(written atomically) that ``lakefleet status RUN`` reads.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import signal
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from common import transport, wire
+from common.config import TrainConfig, load_config, parse_overrides
+
+log = logging.getLogger("lakefleet")
+
+
+def add_service_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--run-dir", required=True, help="the run directory (its config.toml is read)")
+    parser.add_argument("--run", help="run name in the key layout (default: the run directory's name)")
+    parser.add_argument("--config", help="TOML settings (default RUN_DIR/config.toml)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    parser.add_argument("--listen", action="append", help="zenoh endpoint to listen on (repeatable)")
+    parser.add_argument("--connect", action="append", help="zenoh endpoint to connect to (repeatable)")
+    parser.add_argument("--allow-remote", action="store_true",
+                        help="allow endpoints other than 127.0.0.1 (see deploy/README.md)")
+
+
+def run_name(run_dir: str | Path) -> str:
+    name = Path(run_dir).resolve().name
+    cleaned = "".join(ch if ch.isalnum() or ch in "_.-" else "-" for ch in name).lstrip("-_.") or "run"
+    return cleaned[:64]
+
+
+def read_config(args: argparse.Namespace) -> TrainConfig:
+    path = args.config or os.path.join(args.run_dir, "config.toml")
+    return load_config(TrainConfig, path if os.path.exists(path) else None, parse_overrides(args.set))
+
+
+def write_json_atomic(path: Path, document: dict[str, Any]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(document))
+    os.replace(tmp, path)
+
+
+class Rates:
+    """Counters with per-period rates: ``add(name, n)``, then ``snapshot()`` once per period."""
+
+    def __init__(self) -> None:
+        self.totals: dict[str, float] = {}
+        self._last: dict[str, float] = {}
+        self._last_time = time.monotonic()
+        self._lock = threading.Lock()
+
+    def add(self, name: str, n: float = 1) -> None:
+        with self._lock:
+            self.totals[name] = self.totals.get(name, 0) + n
+
+    def snapshot(self) -> dict[str, float]:
+        with self._lock:
+            now = time.monotonic()
+            dt = max(now - self._last_time, 1e-9)
+            out: dict[str, float] = {}
+            for name, total in self.totals.items():
+                out[name] = total
+                out[f"{name}_per_s"] = (total - self._last.get(name, 0)) / dt
+            self._last = dict(self.totals)
+            self._last_time = now
+            return out
+
+
+class Service:
+    """A process of the run: session, liveliness, status reports, SIGTERM handling."""
+
+    def __init__(self, role: str, index: int, args: argparse.Namespace, *, default_listen: list[str] | None = None):
+        logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {role}-{index} %(levelname)s %(message)s")
+        self.role, self.index = role, index
+        self.run_dir = Path(args.run_dir)
+        self.run = args.run or run_name(self.run_dir)
+        self.config = read_config(args)
+        self.stop = threading.Event()
+        signal.signal(signal.SIGTERM, lambda *_: self.stop.set())
+        signal.signal(signal.SIGINT, lambda *_: self.stop.set())
+        listen = args.listen if args.listen else (default_listen or [transport.endpoint(0)])
+        self.session = transport.open_session(listen, args.connect or [], allow_remote=args.allow_remote)
+        self.token = transport.declare_alive(self.session, self.run, role, index)
+        self.rates = Rates()
+        self.bad_input = wire.BadInputCounter(f"{role}-{index}", logger=log)
+        self.extra_status: Callable[[], dict[str, float]] = dict
+        self._status_path = self.run_dir / "status" / f"{role}-{index}.json"
+        self._started = time.time()
+
+    def report(self) -> dict[str, float]:
+        values = {**self.rates.snapshot(), **self.extra_status()}
+        values["rejected"] = float(self.bad_input.total)
+        values["uptime_s"] = time.time() - self._started
+        values = {k: float(v) for k, v in values.items() if isinstance(v, int | float) and _finite(v)}
+        try:
+            message = wire.encode(wire.Status(self.role, self.index, values))
+            transport.put(self.session, transport.keys.status(self.run, self.role, self.index), message)
+        except Exception as err:  # noqa: BLE001 - a report must never take the process down
+            log.warning("status put failed: %s", err)
+        write_json_atomic(self._status_path, {"role": self.role, "id": self.index, "pid": os.getpid(),
+                                              "time": time.time(), "values": values})
+        shown = ", ".join(f"{k} {v:.4g}" for k, v in values.items() if k.endswith("_per_s") or k in _SHOWN)
+        log.info(shown)
+        return values
+
+    def loop(self, step: Callable[[], None], idle_sleep: float = 0.0) -> None:
+        """Call ``step()`` until SIGTERM/SIGINT, reporting every ``status_period_s``; then clean up."""
+        period = self.config.distributed.status_period_s
+        next_report = time.monotonic() + period
+        try:
+            while not self.stop.is_set():
+                step()
+                if idle_sleep:
+                    time.sleep(idle_sleep)
+                if time.monotonic() >= next_report:
+                    self.report()
+                    next_report = time.monotonic() + period
+        finally:
+            self.report()  # the caller cleans up its role, then calls close()
+
+    def close(self) -> None:
+        try:
+            self.token.undeclare()
+        except Exception:  # noqa: BLE001
+            pass
+        self.session.close()
+
+
+_SHOWN = ("size", "weights_version", "updates", "episodes", "rejected")
+
+
+def _finite(v: float) -> bool:
+    return v == v and v not in (float("inf"), float("-inf"))

@@ -1,0 +1,253 @@
+"""``lakefleet up``: a local training stack under supervisord, and ``lakefleet status RUN``.
+
+``up`` resolves the config, writes ``RUN/config.toml`` and ``RUN/supervisord.conf`` (1 learner, K replay
+shards, N actors), and runs ``supervisord`` in the foreground (the ``supervisor`` package). supervisord
+restarts a process that dies. Ctrl-C or SIGTERM (or ``--duration``) stops everything: supervisord sends
+SIGTERM to every process group and waits for them; ``up`` returns when supervisord has exited, so nothing is
+left behind. While running, one progress line every few seconds shows the rates from the processes' own
+reports (``RUN/status/*.json``) and the recent episodes from ``RUN/metrics.csv``.
+
+The learner listens on ``tcp/127.0.0.1:<port>``; shards and actors connect to it and find each other by
+gossip (see ``common.transport``). Actors on other hosts join with ``lakefleet actor --connect`` (see
+``deploy/README.md``).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from common import transport
+from common.config import TrainConfig, dump_toml, load_config, parse_overrides
+
+
+def default_actors(shards: int) -> int:
+    """One actor per spare core: cores - shards - 1 (the learner), at least 1."""
+    return max(1, (os.cpu_count() or 1) - shards - 1)
+
+
+def resolve_config(args: Any) -> TrainConfig:
+    """The run's config from --config/--set and the launcher flags (flags win)."""
+    overrides = parse_overrides(getattr(args, "set", None))
+    if getattr(args, "shards", None):
+        overrides["replay.shards"] = args.shards
+    if getattr(args, "actors", None):
+        overrides["distributed.actors"] = args.actors
+    if getattr(args, "device", None):
+        overrides["learner.device"] = args.device
+    network = getattr(args, "network", None)
+    if network is None and "network.kind" not in overrides:
+        import torch
+
+        network = "paper" if torch.cuda.is_available() else "compact"
+        if not getattr(args, "config", None):
+            overrides["learner.device"] = overrides.get("learner.device", "cuda" if network == "paper" else "cpu")
+    if network:
+        overrides["network.kind"] = network
+    config = load_config(TrainConfig, getattr(args, "config", None), overrides)
+    if config.distributed.actors == 0:
+        config = dataclasses.replace(config, distributed=dataclasses.replace(
+            config.distributed, actors=default_actors(config.replay.shards)))
+    if config.distributed.port == 0:
+        config = dataclasses.replace(config, distributed=dataclasses.replace(
+            config.distributed, port=transport.free_port()))
+    return config
+
+
+def _socket_path(run_dir: Path) -> Path:
+    path = run_dir / "supervisor.sock"
+    if len(str(path)) < 100:  # unix socket paths are limited to ~108 bytes
+        return path
+    return Path(tempfile.mkdtemp(prefix="lakefleet-")) / "supervisor.sock"
+
+
+def supervisord_conf(config: TrainConfig, run_dir: Path, python: str = sys.executable) -> str:
+    """The supervisord configuration of a run (every path absolute)."""
+    run_dir = run_dir.resolve()
+    logs = run_dir / "logs"
+    seed = transport.endpoint(config.distributed.port)
+    base = f"{python} -m deploy.cli"
+    common = f"--run-dir {run_dir}"
+    env = 'OMP_NUM_THREADS="1",OPENBLAS_NUM_THREADS="1",MKL_NUM_THREADS="1",NUMBA_NUM_THREADS="1",PYTHONUNBUFFERED="1"'
+    sections = [
+        "[supervisord]\nnodaemon=true\n"
+        f"logfile={logs / 'supervisord.log'}\npidfile={run_dir / 'supervisord.pid'}\nchildlogdir={logs}\n"
+        "loglevel=info\n",
+        f"[unix_http_server]\nfile={_socket_path(run_dir)}\n",
+        "[rpcinterface:supervisor]\nsupervisor.rpcinterface_factory = supervisor.rpcinterface:make_main_rpcinterface\n",
+        f"[supervisorctl]\nserverurl=unix://{_socket_path(run_dir)}\n",
+    ]
+
+    def program(name: str, command: str, priority: int) -> str:
+        return (f"[program:{name}]\ncommand={command}\ndirectory={Path.cwd()}\npriority={priority}\n"
+                "autostart=true\nautorestart=true\nstartsecs=2\nstartretries=1000\n"
+                "stopsignal=TERM\nstopwaitsecs=30\nstopasgroup=true\nkillasgroup=true\n"
+                f"redirect_stderr=true\nstdout_logfile={logs / (name + '.log')}\nstdout_logfile_maxbytes=20MB\n"
+                f"stdout_logfile_backups=2\nenvironment={env}\n")
+
+    sections.append(program("learner", f"{base} learner {common} --listen {seed}", 10))
+    for k in range(config.replay.shards):
+        sections.append(program(f"replay-{k}", f"{base} replay {common} --shard {k} --connect {seed}", 20))
+    n = config.distributed.actors
+    for i in range(n):
+        sections.append(program(f"actor-{i}", f"{base} actor {common} --id {i} --actors {n} --connect {seed}", 30))
+    return "\n".join(sections)
+
+
+def read_status(run_dir: Path) -> dict[str, dict[str, Any]]:
+    out = {}
+    for path in sorted((run_dir / "status").glob("*.json")):
+        try:
+            out[path.stem] = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError):
+            continue
+    return out
+
+
+def recent_episodes(run_dir: Path, n: int = 50) -> list[dict[str, str]]:
+    path = run_dir / "metrics.csv"
+    if not path.exists():
+        return []
+    with path.open() as f:
+        rows = list(csv.DictReader(f))
+    return rows[-n:]
+
+
+def progress_line(run_dir: Path) -> str:
+    status = read_status(run_dir)
+    fresh = {k: v for k, v in status.items() if time.time() - v.get("time", 0) < 30}
+
+    def total(role: str, key: str) -> float:
+        return sum(v["values"].get(key, 0.0) for k, v in fresh.items() if k.startswith(role))
+
+    learner = fresh.get("learner-0", {}).get("values", {})
+    episodes = recent_episodes(run_dir)
+    reward = sum(float(r["reward"]) for r in episodes) / len(episodes) if episodes else float("nan")
+    unc = sum(float(r["final_uncertainty"]) for r in episodes) / len(episodes) if episodes else float("nan")
+    actors = sum(1 for k in fresh if k.startswith("actor"))
+    return (f"actors {actors}  env steps/s {total('actor', 'env_steps_per_s'):7.0f}  "
+            f"inserts/s {total('replay', 'inserts_per_s'):7.0f}  samples/s {total('replay', 'samples_per_s'):6.0f}  "
+            f"updates/s {learner.get('updates_per_s', 0):5.1f}  updates {learner.get('updates', 0):.0f}  "
+            f"version {learner.get('weights_version', 0):.0f}  replay {total('replay', 'size'):.0f}  "
+            f"episodes {learner.get('episodes', 0):.0f}  reward {reward:7.3f}  final uncertainty {unc:.4f}")
+
+
+def up(args: Any) -> int:
+    if getattr(args, "resume", None):
+        run_dir = Path(args.resume)
+        if not (run_dir / "config.toml").exists():
+            raise ValueError(f"--resume: {run_dir} has no config.toml")
+        config = load_config(TrainConfig, run_dir / "config.toml", parse_overrides(getattr(args, "set", None)))
+        config = dataclasses.replace(config, distributed=dataclasses.replace(config.distributed,
+                                                                             port=transport.free_port()))
+    else:
+        config = resolve_config(args)
+        run_dir = Path(args.out or f"runs/up-{time.strftime('%Y%m%d-%H%M%S')}")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "logs").mkdir(exist_ok=True)
+    (run_dir / "config.toml").write_text(dump_toml(config))
+    conf = run_dir / "supervisord.conf"
+    conf.write_text(supervisord_conf(config, run_dir))
+    print(f"lakefleet up: run directory {run_dir}")
+    print(f"  network {config.network.kind} on {config.learner.device} "
+          f"({'CUDA present' if config.learner.device.startswith('cuda') else 'no CUDA: the compact network'}), "
+          f"{config.distributed.actors} actors x {config.lakes} lakes, {config.replay.shards} replay shards, "
+          f"map {config.env.map}, {config.env.n_agents} boats, model {config.env.model}")
+    supervisord = shutil.which("supervisord", path=str(Path(sys.executable).parent)) or shutil.which("supervisord")
+    command = [supervisord, "-n", "-c", str(conf)] if supervisord else [sys.executable, "-m",
+                                                                       "supervisor.supervisord", "-n", "-c", str(conf)]
+    proc = subprocess.Popen(command, start_new_session=True)
+    stopping = {"flag": False}
+
+    def stop(*_: Any) -> None:
+        if not stopping["flag"]:
+            stopping["flag"] = True
+            print("\nstopping every process ...", flush=True)
+            try:
+                proc.send_signal(signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+
+    previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+    started = time.monotonic()
+    period = max(2.0, config.distributed.status_period_s)
+    next_line = started + period
+    try:
+        while proc.poll() is None:
+            time.sleep(0.2)
+            now = time.monotonic()
+            if args.duration is not None and now - started >= args.duration:
+                stop()
+            if now >= next_line and not stopping["flag"]:
+                print(f"[{now - started:6.0f} s] {progress_line(run_dir)}", flush=True)
+                next_line = now + period
+        code = proc.wait()
+    finally:
+        if proc.poll() is None:
+            stop()
+            try:
+                proc.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    print(f"stopped; {progress_line(run_dir)}")
+    return 0 if code in (0, -signal.SIGTERM) else code
+
+
+def status(args: Any) -> int:
+    run_dir = Path(args.run)
+    if not run_dir.exists():
+        raise ValueError(f"RUN: {run_dir} does not exist")
+    from rich.console import Console
+    from rich.table import Table
+
+    states = _supervisor_states(run_dir)
+    table = Table(title=f"lakefleet status {run_dir}")
+    for column in ("process", "state", "age s", "env steps/s", "inserts/s", "samples/s", "updates/s", "version",
+                   "lag", "size", "rejected"):
+        table.add_column(column)
+    reports = read_status(run_dir)
+    learner_version = reports.get("learner-0", {}).get("values", {}).get("weights_version", 0)
+    for name in sorted(set(reports) | set(states)):
+        v = reports.get(name, {}).get("values", {})
+        age = time.time() - reports[name]["time"] if name in reports else float("nan")
+        version = v.get("weights_version")
+        lag = learner_version - version if (version is not None and name.startswith("actor")) else None
+        table.add_row(name, states.get(name, "-"), f"{age:.0f}", _f(v.get("env_steps_per_s")),
+                      _f(v.get("inserts_per_s")), _f(v.get("samples_per_s")), _f(v.get("updates_per_s")),
+                      _f(version), _f(lag), _f(v.get("size")), _f(v.get("rejected")))
+    Console().print(table)
+    print(progress_line(run_dir))
+    return 0
+
+
+def _f(value: float | None) -> str:
+    return "" if value is None else f"{value:,.0f}" if abs(value) >= 100 else f"{value:.3g}"
+
+
+def _supervisor_states(run_dir: Path) -> dict[str, str]:
+    conf = run_dir / "supervisord.conf"
+    ctl = shutil.which("supervisorctl", path=str(Path(sys.executable).parent)) or shutil.which("supervisorctl")
+    if not conf.exists() or ctl is None:
+        return {}
+    try:
+        out = subprocess.run([ctl, "-c", str(conf), "status"], capture_output=True, text=True, timeout=5).stdout
+    except (OSError, subprocess.TimeoutExpired):
+        return {}
+    states = {}
+    for line in out.splitlines():
+        parts = line.split()
+        if len(parts) >= 2 and parts[1].isupper():
+            states[parts[0]] = parts[1]
+    return states

@@ -1,0 +1,259 @@
+"""The learner process: samples from the replay shards, trains, sends priorities back, publishes weights.
+
+- A background prefetcher keeps ``distributed.prefetch`` batches ready (``learner.sampling``: shards are
+  picked by their priority mass, weights normalised globally), so an update never waits on the network
+  unless replay is not ready (below ``min_fill``) or rate limited (actors lag: the learner waits).
+- After each update the new priorities ``|TD| + eps`` go back to the shard owning each item.
+- Every ``distributed.weights_every`` updates the weights are published with version = update count
+  (monotone): the encoded ``wire.Weights`` (float16 by default) becomes the answer of the queryable
+  ``weights/latest`` and a small ``WeightsVersion`` announcement goes out; actors download only when they
+  see a newer version (the big message never goes to anybody who did not ask).
+- Episodes reported by actors land in ``RUN/metrics.csv`` (the columns of ``train --local``); the
+  learner's own rates go to ``RUN/learner.csv``. Checkpoints every ``distributed.checkpoint_every`` updates
+  and on shutdown (``RUN/checkpoints``); on start the latest checkpoint is restored.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import logging
+import queue
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from common import transport, wire
+from common.env import LakeBatch
+from common.service import Service, add_service_arguments
+from learner.checkpoint import checkpoint_path, latest_checkpoint, load_checkpoint, prune_checkpoints, save_checkpoint
+from learner.metrics import MetricsWriter, beta_at
+from learner.sampling import ShardedBatch, combine, plan_counts
+from learner.update import DQNLearner
+
+log = logging.getLogger("lakefleet.learner")
+
+
+class Prefetcher(threading.Thread):
+    """Fills a bounded queue with ``ShardedBatch``es sampled across the shards."""
+
+    def __init__(self, session, run: str, n_shards: int, batch_size: int, beta, depth: int, stop: threading.Event,
+                 rates, seed: int = 0, timeout: float = 5.0) -> None:
+        super().__init__(daemon=True, name="prefetcher")
+        self.session, self.run_name, self.n_shards, self.batch_size = session, run, n_shards, batch_size
+        self.beta = beta  # callable: the current importance exponent
+        self.ready: queue.Queue[ShardedBatch] = queue.Queue(maxsize=depth)
+        self.stop = stop
+        self.rates = rates
+        self.rng = np.random.default_rng(seed)
+        self.timeout = timeout
+        self.masses = {k: 1.0 for k in range(n_shards)}  # unknown until the first replies: equal
+        self.sizes = {k: 0 for k in range(n_shards)}
+        self.min_priorities: dict[int, float] = {}
+        self.request_id = 0
+        self.waiting_s = 0.0
+
+    def sample_once(self) -> ShardedBatch | None:
+        masses = np.array([self.masses[k] for k in range(self.n_shards)])
+        if masses.sum() <= 0:
+            masses = np.ones(self.n_shards)
+        counts = plan_counts(masses, self.batch_size, self.rng)
+        beta = float(self.beta())
+        replies = []
+        for shard, count in enumerate(counts):
+            if count == 0:
+                continue
+            self.request_id += 1
+            request = wire.encode(wire.SampleRequest(self.request_id, int(count), beta))
+            try:
+                raw = transport.query_one(self.session, transport.keys.sample(self.run_name, shard), request, self.timeout)
+                reply = wire.decode(raw, wire.SampleReply, shape=self.shape)
+            except (TimeoutError, transport.QueryError, wire.WireError) as err:
+                if "not ready" in str(err):
+                    self.masses[shard] = 0.0 if sum(self.sizes.values()) else self.masses[shard]
+                self.rates.add("sample_retries")
+                log.debug("shard %d: %s", shard, err)
+                return None
+            replies.append(reply)
+            self.masses[shard] = reply.total_priority
+            self.sizes[shard] = reply.size
+            self.min_priorities[shard] = reply.min_priority
+        if not replies:
+            return None
+        self.rates.add("samples", self.batch_size)
+        return combine(replies, beta, self.masses, self.sizes, self.min_priorities)
+
+    def run(self) -> None:
+        while not self.stop.is_set():
+            started = time.monotonic()
+            batch = self.sample_once()
+            if batch is None:
+                time.sleep(0.05)  # replay not ready or rate limited: wait, do not overfit
+                self.waiting_s += time.monotonic() - started
+                # a shard we marked empty may have filled: probe it again now and then
+                for k, m in self.masses.items():
+                    if m == 0.0:
+                        self.masses[k] = 1e-12
+                continue
+            while not self.stop.is_set():
+                try:
+                    self.ready.put(batch, timeout=0.1)
+                    break
+                except queue.Full:
+                    continue
+
+
+class LearnerNode:
+    """The learner's role, wired to a ``Service``."""
+
+    def __init__(self, service: Service) -> None:
+        self.service = service
+        config = self.config = service.config
+        geometry = LakeBatch(1, **dataclasses.asdict(config.env)).geometry
+        self.geometry = geometry
+        self.shape = wire.BatchShape.of(geometry, config.env.n_agents)
+        self.learner = DQNLearner(config.network, config.learner, (4, *geometry.shape), seed=config.seed)
+        self.ckpt_dir = service.run_dir / "checkpoints"
+        self.episodes = 0
+        self.started = time.monotonic()
+        latest = latest_checkpoint(self.ckpt_dir)
+        if latest is not None:
+            extra = load_checkpoint(latest, self.learner)["extra"]
+            self.episodes = int(extra.get("episodes", 0))
+            log.info("resumed from %s at update %d", latest, self.learner.updates)
+        run, session = service.run, service.session
+        self.metrics = MetricsWriter(service.run_dir / "metrics.csv")
+        self.learner_csv = (service.run_dir / "learner.csv").open("a", newline="")
+        self.learner_rows = csv.writer(self.learner_csv)
+        if self.learner_csv.tell() == 0:
+            self.learner_rows.writerow(["wall_seconds", "updates", "updates_per_s", "samples_per_s", "weights_version",
+                                        "loss", "mean_q", "mean_abs_td", "replay_size", "waiting_s"])
+        self.priority_pubs = [transport.declare_data_publisher(session, transport.keys.priorities(run, k))
+                              for k in range(config.replay.shards)]
+        self.version_pub = transport.declare_data_publisher(session, transport.keys.weights_version(run))
+        self.latest_weights = b""
+        self.weights_version = -1
+        self.publish_weights()
+        self.weights_queryable = transport.declare_responder(session, transport.keys.weights_latest(run),
+                                                             lambda _payload: self.latest_weights)
+        self.episode_sub = transport.subscribe(session, transport.keys.episodes_all(run), self.on_episode)
+        self.episode_lock = threading.Lock()
+        self.last = None
+        self.prefetcher = Prefetcher(session, run, config.replay.shards, config.learner.batch_size,
+                                     lambda: beta_at(self.progress, config), config.distributed.prefetch,
+                                     service.stop, service.rates, seed=config.seed)
+        self.prefetcher.shape = self.shape
+        self.prefetcher.start()
+        service.extra_status = self.status
+
+    @property
+    def progress(self) -> float:
+        return min(1.0, self.episodes / self.config.episodes)
+
+    def publish_weights(self) -> None:
+        version = self.learner.updates
+        dtype = np.float16 if self.config.distributed.weights_dtype == "float16" else np.float32
+        started = time.perf_counter()
+        message = wire.Weights.build(version, self.config.network.kind, self.learner.weights(dtype))
+        self.latest_weights = wire.encode(message)
+        self.weights_version = version
+        self.version_pub.put(wire.encode(wire.WeightsVersion(version, message.network, message.signature)))
+        self.service.rates.add("weights_publish_s", time.perf_counter() - started)
+        self.service.rates.add("weights_bytes", len(self.latest_weights))
+
+    def on_episode(self, key: str, payload: bytes) -> None:
+        try:
+            message = wire.decode(payload, wire.Status)
+        except wire.WireError as err:
+            self.service.bad_input.reject(err)
+            return
+        with self.episode_lock:
+            self.episodes += 1
+            row = dict(message.values)
+            row.update(episode=self.episodes, updates=self.learner.updates,
+                       wall_seconds=round(time.monotonic() - self.started, 3),
+                       loss=getattr(self.last, "loss", float("nan")), mean_q=getattr(self.last, "mean_q", float("nan")))
+            self.metrics.write(row)
+        self.service.rates.add("episodes")
+
+    def step(self) -> None:
+        try:
+            batch = self.prefetcher.ready.get(timeout=0.1)
+        except queue.Empty:
+            return
+        result = self.learner.update_from_batch(self.geometry, batch.transitions, batch.weights)
+        self.last = result
+        self.service.rates.add("updates")
+        priorities = result.abs_td + self.config.replay.eps
+        for shard, pub in enumerate(self.priority_pubs):
+            mine = batch.shards == shard
+            if mine.any():
+                pub.put(wire.encode(wire.PriorityUpdate(batch.ids[mine], priorities[mine])))
+        updates = self.learner.updates
+        if updates % self.config.distributed.weights_every == 0:
+            self.publish_weights()
+        if updates % self.config.distributed.checkpoint_every == 0:
+            self.checkpoint()
+
+    def checkpoint(self) -> Path:
+        path = checkpoint_path(self.ckpt_dir, self.learner.updates)
+        save_checkpoint(path, self.learner, {"episodes": self.episodes,
+                                             "config": dataclasses.asdict(self.config)})
+        prune_checkpoints(self.ckpt_dir, self.config.keep_checkpoints)
+        return path
+
+    def status(self) -> dict[str, float]:
+        values = {"updates": self.learner.updates, "weights_version": self.weights_version,
+                  "episodes": self.episodes, "replay_size": sum(self.prefetcher.sizes.values()),
+                  "waiting_s": self.prefetcher.waiting_s, "prefetched": self.prefetcher.ready.qsize()}
+        if self.last is not None:
+            values.update(loss=self.last.loss, mean_q=self.last.mean_q, mean_abs_td=self.last.mean_abs_td)
+        rates = self.service.rates.totals
+        self.learner_rows.writerow([round(time.monotonic() - self.started, 3), self.learner.updates,
+                                    "", "", self.weights_version, values.get("loss", ""), values.get("mean_q", ""),
+                                    values.get("mean_abs_td", ""), values["replay_size"],
+                                    round(self.prefetcher.waiting_s, 3)])
+        self.learner_csv.flush()
+        del rates
+        return values
+
+    def close(self) -> None:
+        self.prefetcher.join(timeout=2.0)
+        self.checkpoint()
+        for entity in (self.weights_queryable, self.episode_sub, *self.priority_pubs, self.version_pub):
+            try:
+                entity.undeclare()
+            except Exception:  # noqa: BLE001
+                pass
+        self.metrics.close()
+        self.learner_csv.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="lakefleet learner", description="the learner process")
+    add_service_arguments(parser)
+    parser.add_argument("--device", help="torch device (overrides learner.device)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    args = parser.parse_args(argv)
+    if args.device:
+        args.set = [*args.set, f'learner.device="{args.device}"']
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(limits=1)
+    torch.set_num_threads(args.threads)
+    service = Service("learner", 0, args)
+    node = LearnerNode(service)
+    try:
+        service.loop(node.step)
+    finally:
+        node.close()
+        service.close()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

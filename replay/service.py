@@ -1,0 +1,271 @@
+"""A replay shard process: one ``PrioritizedStore`` (a slice of the capacity) served over Zenoh.
+
+    lakefleet/<run>/replay/<k>/insert      actors put ``wire.Transitions``        -> bounded queue -> store
+    lakefleet/<run>/replay/<k>/sample      queryable: ``SampleRequest`` -> ``SampleReply`` (or an error reply
+                                           "rate limited" / "not ready": the learner waits and retries)
+    lakefleet/<run>/replay/<k>/priorities  the learner puts ``PriorityUpdate``; ids of overwritten slots drop
+
+Rate control (Reverb's sample-to-insert ratio, ``RateLimiter``): with ``replay.samples_per_insert > 0`` the
+shard holds inserts while the learner lags (the insert queue fills, zenoh's BLOCK publishers then block the
+actors: backpressure, nothing dropped) and refuses samples while the actors lag (the learner waits rather
+than overfit). Below ``min_fill`` (this shard's share) it inserts freely and refuses samples.
+
+Every message is decoded and validated first (``common.wire``); a bad one is dropped, counted and logged at
+a limited rate, and the shard keeps serving. The store is snapshotted to ``RUN/replay/shard-<k>.npz`` every
+``distributed.shard_snapshot_s`` seconds and on shutdown, atomically; on start the latest is restored (a
+corrupt or mismatched snapshot is reported and skipped, never half-loaded).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import queue
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from common import transport, wire
+from common.config import TrainConfig
+from common.env import LakeBatch
+from common.service import Service, add_service_arguments
+from replay.store import PrioritizedStore
+
+log = logging.getLogger("lakefleet.replay")
+
+
+@dataclass
+class RateLimiter:
+    """Samples-per-insert ratio with a tolerance (``buffer``, in sampled transitions), after ``min_size``."""
+
+    samples_per_insert: float
+    min_size: int
+    buffer: float
+    inserts: int = 0
+    samples: int = 0
+
+    def _diff(self) -> float:
+        return max(0, self.inserts - self.min_size) * self.samples_per_insert - self.samples
+
+    def can_insert(self, n: int) -> bool:
+        if self.samples_per_insert <= 0 or self.inserts + n <= self.min_size:
+            return True
+        return self._diff() + n * self.samples_per_insert <= self.buffer
+
+    def can_sample(self, n: int, size: int) -> bool:
+        if size < max(self.min_size, 1):
+            return False
+        return self.samples_per_insert <= 0 or self._diff() - n >= -self.buffer
+
+
+def shard_capacity(config: TrainConfig, shard: int) -> int:
+    """This shard's slice of ``replay.capacity`` (the remainder goes to the first shards)."""
+    k = config.replay.shards
+    return config.replay.capacity // k + (1 if shard < config.replay.capacity % k else 0)
+
+
+class ShardServer:
+    """The shard's logic, independent of the process: callbacks for the three keys and a drain loop."""
+
+    def __init__(self, config: TrainConfig, shard: int, shape: wire.BatchShape, *, seed: int = 0,
+                 rates=None, bad_input: wire.BadInputCounter | None = None, queue_messages: int = 16) -> None:
+        self.config = config
+        self.shard = shard
+        self.shape = shape
+        self.store = PrioritizedStore(shard_capacity(config, shard), shape.n_water, shape.n_agents,
+                                      alpha=config.replay.alpha, eps=config.replay.eps, grid_shape=shape.grid_shape,
+                                      seed=seed)
+        spi = config.replay.samples_per_insert
+        per_shard_fill = -(-config.replay.min_fill // config.replay.shards)
+        buffer = max(4.0 * config.learner.batch_size, 8.0 * spi * config.distributed.message_size)
+        self.limiter = RateLimiter(spi, per_shard_fill, buffer)
+        self.lock = threading.Lock()
+        self.inbox: queue.Queue[wire.Transitions] = queue.Queue(maxsize=queue_messages)
+        self.rates = rates
+        self.bad_input = bad_input or wire.BadInputCounter(f"replay-{shard}", logger=log)
+        self.rng = np.random.default_rng(seed + 7919 * shard)
+        self.last_seq: dict[int, int] = {}
+
+    def _count(self, name: str, n: float = 1) -> None:
+        if self.rates is not None:
+            self.rates.add(name, n)
+
+    # -- zenoh callbacks (zenoh threads) --------------------------------------------------------------
+    def on_insert(self, _key: str, payload: bytes) -> None:
+        try:
+            message = wire.decode(payload, wire.Transitions, shape=self.shape)
+            if len(message.priorities) and not np.all(message.priorities > 0):
+                raise wire.WireError("transitions.priorities", "must be > 0")
+        except wire.WireError as err:
+            self.bad_input.reject(err)
+            return
+        self.inbox.put(message)  # blocks when full: backpressure onto the actors' BLOCK publishers
+
+    def on_priorities(self, _key: str, payload: bytes) -> None:
+        try:
+            message = wire.decode(payload, wire.PriorityUpdate)
+            if len(message.priorities) and not np.all(message.priorities > 0):
+                raise wire.WireError("priority_update.priorities", "must be > 0")
+            with self.lock:
+                applied = self.store.update_priorities(message.ids, message.priorities)
+        except ValueError as err:  # WireError, or ids the store refuses
+            self.bad_input.reject(err)
+            return
+        self._count("priority_updates", applied)
+        self._count("stale_updates", len(message.ids) - applied)
+
+    def on_sample(self, payload: bytes) -> bytes:
+        try:
+            request = wire.decode(payload, wire.SampleRequest)
+        except wire.WireError as err:
+            self.bad_input.reject(err)
+            raise
+        with self.lock:
+            if not self.limiter.can_sample(request.batch_size, self.store.size):
+                self._count("refused_samples")
+                raise transport.Refusal("not ready" if self.store.size < self.limiter.min_size else "rate limited")
+            ids, probabilities = self.store.sample_indices(request.batch_size, self.rng)
+            batch = self.store.get(ids)
+            reply = wire.SampleReply(request.request_id, self.shard, ids, probabilities, self.store.total_priority,
+                                     self.store.min_priority, self.store.size, batch)
+            self.limiter.samples += request.batch_size
+        self._count("samples", request.batch_size)
+        return wire.encode(reply)
+
+    # -- main thread ----------------------------------------------------------------------------------
+    def drain(self, timeout: float = 0.05, stop: threading.Event | None = None) -> int:
+        """Insert queued messages (waiting on the rate limiter); returns transitions inserted."""
+        inserted = 0
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                message = self.inbox.get(timeout=max(0.0, deadline - time.monotonic()))
+            except queue.Empty:
+                return inserted
+            n = len(message.batch)
+            waited = time.monotonic()
+            while True:
+                with self.lock:
+                    if self.limiter.can_insert(n):
+                        self.store.insert(message.batch, message.priorities.astype(np.float64))
+                        self.limiter.inserts += n
+                        break
+                if stop is not None and stop.is_set():  # shutting down: keep it (the snapshot has it)
+                    with self.lock:
+                        self.store.insert(message.batch, message.priorities.astype(np.float64))
+                        self.limiter.inserts += n
+                    break
+                time.sleep(0.002)  # the learner lags: hold this message (and, through the queue, the actors)
+            self._count("blocked_s", time.monotonic() - waited)
+            self._count("inserts", n)
+            previous = self.last_seq.get(message.actor_id)
+            if previous is not None and message.seq != previous + 1:
+                self._count("seq_gaps")
+            self.last_seq[message.actor_id] = message.seq
+            inserted += n
+            if time.monotonic() >= deadline:
+                return inserted
+
+    def status(self) -> dict[str, float]:
+        with self.lock:
+            values = {"size": self.store.size, "capacity": self.store.capacity,
+                      "total_priority": self.store.total_priority, "queue": self.inbox.qsize()}
+        return values
+
+    # -- snapshots -------------------------------------------------------------------------------------
+    def snapshot(self, path: Path) -> None:
+        with self.lock:
+            state = self.store.state_dict()
+            state["limiter_inserts"] = self.limiter.inserts
+            state["limiter_samples"] = self.limiter.samples
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.tmp")
+        with tmp.open("wb") as f:
+            np.savez(f, **{k: np.asarray(v) for k, v in state.items()})
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+
+    def restore(self, path: Path) -> bool:
+        """Load a snapshot; a corrupt or mismatched file is reported and skipped (the store stays empty)."""
+        if not path.exists():
+            return False
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                state = {k: data[k] for k in data.files}
+            limiter = (int(state.pop("limiter_inserts", 0)), int(state.pop("limiter_samples", 0)))
+            for key, value in list(state.items()):
+                if value.ndim == 0:
+                    state[key] = value.item()
+            with self.lock:
+                self.store.load_state_dict(state)
+                self.limiter.inserts, self.limiter.samples = limiter
+        except Exception as err:  # noqa: BLE001 - any unreadable snapshot is skipped, not half-loaded
+            log.error("snapshot %s not restored: %s: %s", path, type(err).__name__, err)
+            return False
+        log.info("restored %d transitions from %s", self.store.size, path)
+        return True
+
+
+def snapshot_path(run_dir: Path, shard: int) -> Path:
+    return run_dir / "replay" / f"shard-{shard}.npz"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="lakefleet replay", description="a replay shard process")
+    add_service_arguments(parser)
+    parser.add_argument("--shard", type=int, required=True)
+    args = parser.parse_args(argv)
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(limits=1)
+    service = Service("replay", args.shard, args)
+    config = service.config
+    if not 0 <= args.shard < config.replay.shards:
+        raise SystemExit(f"--shard: must be in [0, {config.replay.shards}), got {args.shard}")
+    geometry = LakeBatch(1, **_env_kwargs(config)).geometry
+    shape = wire.BatchShape.of(geometry, config.env.n_agents)
+    server = ShardServer(config, args.shard, shape, seed=config.seed, rates=service.rates,
+                         bad_input=service.bad_input)
+    path = snapshot_path(service.run_dir, args.shard)
+    server.restore(path)
+    service.extra_status = server.status
+    run, k, session = service.run, args.shard, service.session
+    subscribers = [
+        transport.subscribe(session, transport.keys.insert(run, k), server.on_insert),
+        transport.subscribe(session, transport.keys.priorities(run, k), server.on_priorities),
+        transport.declare_responder(session, transport.keys.sample(run, k), server.on_sample),
+    ]
+    period = config.distributed.shard_snapshot_s
+    next_snapshot = [time.monotonic() + period]
+
+    def step() -> None:
+        server.drain(timeout=0.05, stop=service.stop)
+        if period > 0 and time.monotonic() >= next_snapshot[0]:
+            server.snapshot(path)
+            next_snapshot[0] = time.monotonic() + period
+
+    try:
+        service.loop(step)
+    finally:
+        for entity in subscribers:
+            entity.undeclare()
+        while server.drain(timeout=0.01, stop=service.stop):
+            pass
+        server.snapshot(path)
+        service.close()
+    return 0
+
+
+def _env_kwargs(config: TrainConfig) -> dict:
+    import dataclasses
+
+    return dataclasses.asdict(config.env)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

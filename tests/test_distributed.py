@@ -1,0 +1,289 @@
+"""The distributed system with real parts: sharded sampling against one store, shards served over real
+Zenoh sessions on 127.0.0.1, a second process sending transitions, and the whole stack through the launcher."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import psutil
+import pytest
+from scipy import stats
+
+from common import transport, wire
+from common.config import TrainConfig, load_config, parse_overrides
+from common.transition import TransitionBatch
+from learner.sampling import combine, plan_counts
+from learner.service import Prefetcher
+from replay.service import RateLimiter, ShardServer
+from replay.store import PrioritizedStore, importance_weights
+
+REPO = Path(__file__).resolve().parents[1]
+N_WATER, N_AGENTS, GRID = 30, 2, (8, 7)
+SHAPE = wire.BatchShape(N_WATER, N_AGENTS, GRID)
+
+
+def transitions(n: int, rng: np.random.Generator, start: int = 0) -> TransitionBatch:
+    """``n`` random transitions; ``reward`` holds a running index so each one is recognisable."""
+    cells = np.stack([rng.integers(0, GRID[0], (n, N_AGENTS)), rng.integers(0, GRID[1], (n, N_AGENTS))], -1)
+    return TransitionBatch(
+        uncertainty=rng.random((n, N_WATER)).astype(np.float16),
+        cells=cells.astype(np.int16),
+        agent=rng.integers(0, N_AGENTS, n).astype(np.int16),
+        action=rng.integers(0, 8, n).astype(np.uint8),
+        reward=np.arange(start, start + n, dtype=np.float32),
+        next_uncertainty=rng.random((n, N_WATER)).astype(np.float16),
+        next_cells=cells.astype(np.int16),
+        discount=np.full(n, 0.99, dtype=np.float32),
+    )
+
+
+def small_config(**overrides) -> TrainConfig:
+    flat = {"replay.capacity": 400, "replay.shards": 2, "replay.min_fill": 1, **overrides}
+    return load_config(TrainConfig, overrides=flat)
+
+
+def reply_from(store: PrioritizedStore, shard: int, count: int, rng) -> wire.SampleReply:
+    ids, probabilities = store.sample_indices(count, rng)
+    return wire.SampleReply(0, shard, ids, probabilities, store.total_priority, store.min_priority, store.size,
+                            store.get(ids))
+
+
+# ----------------------------------------------------------------------------------------------------------
+# sharded sampling = one store
+
+
+def test_sharded_sampling_has_the_single_store_distribution_and_weights():
+    rng = np.random.default_rng(0)
+    shards = [PrioritizedStore(100, N_WATER, N_AGENTS, alpha=0.4, seed=s) for s in range(3)]
+    single = PrioritizedStore(300, N_WATER, N_AGENTS, alpha=0.4, seed=9)
+    sizes = (37, 80, 55)  # unequal shards, unequal masses
+    start = 0
+    for store, n in zip(shards, sizes, strict=True):
+        batch = transitions(n, rng, start)
+        priorities = rng.exponential(size=n) + 0.01
+        store.insert(batch, priorities)
+        single.insert(batch, priorities)
+        start += n
+    masses = np.array([s.total_priority for s in shards])
+    counts = np.zeros(start)
+    for _ in range(3000):
+        plan = plan_counts(masses, 64, rng)
+        replies = [reply_from(store, k, int(c), rng) for k, (store, c) in enumerate(zip(shards, plan, strict=True))
+                   if c]
+        batch = combine(replies, beta=0.6)
+        np.add.at(counts, batch.transitions.reward.astype(int), 1)
+        # importance weights exactly as one store holding everything computes them
+        single_p = single.priorities(np.arange(start)) / single.total_priority
+        expected = importance_weights(single_p[batch.transitions.reward.astype(int)], start,
+                                      single_p.min(), 0.6)
+        np.testing.assert_allclose(batch.weights, expected, rtol=1e-5)
+    p = single.priorities(np.arange(start)) / single.total_priority
+    _, p_value = stats.chisquare(counts, p * counts.sum())
+    assert p_value > 1e-3
+
+
+def test_rate_limiter_holds_the_ratio():
+    limiter = RateLimiter(samples_per_insert=2.0, min_size=10, buffer=20)
+    assert limiter.can_insert(10) and not limiter.can_sample(1, size=5)
+    limiter.inserts = 30  # 20 beyond min fill: 40 samples are owed
+    assert not limiter.can_insert(11)  # actors are 20 inserts ahead of the learner: hold them
+    assert limiter.can_sample(60, size=30)
+    limiter.samples = 61
+    assert not limiter.can_sample(1, size=30)  # the learner is ahead: it waits
+    assert RateLimiter(0.0, 1, 0).can_insert(10**6)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# shards over real Zenoh sessions
+
+
+@pytest.fixture
+def sessions():
+    port = transport.free_port()
+    server = transport.open_session(listen=[transport.endpoint(port)])
+    client = transport.open_session(listen=[transport.endpoint(0)], connect=[transport.endpoint(port)])
+    assert transport.wait_for_peers(client, 1)
+    yield server, client, port
+    client.close()
+    server.close()
+
+
+def serve(session, server: ShardServer, run: str):
+    k = server.shard
+    return [transport.subscribe(session, transport.keys.insert(run, k), server.on_insert),
+            transport.subscribe(session, transport.keys.priorities(run, k), server.on_priorities),
+            transport.declare_responder(session, transport.keys.sample(run, k), server.on_sample)]
+
+
+def test_learner_prefetcher_samples_shards_over_zenoh_and_stale_updates_drop(sessions):
+    server_session, client, _ = sessions
+    config = small_config(**{"replay.capacity": 40})
+    shards = [ShardServer(config, k, SHAPE, seed=k) for k in range(2)]
+    entities = [e for s in shards for e in serve(server_session, s, "t1")]
+    rng = np.random.default_rng(1)
+    for k, shard in enumerate(shards):
+        shard.store.insert(transitions(20, rng, 100 * k), rng.exponential(size=20) + 0.1)
+    import threading
+
+    from common.service import Rates
+
+    stop = threading.Event()
+    prefetcher = Prefetcher(client, "t1", 2, 16, lambda: 0.6, 2, stop, Rates(), seed=0)
+    prefetcher.shape = SHAPE
+    try:
+        batch = None
+        for _ in range(50):
+            batch = prefetcher.sample_once()
+            if batch is not None:
+                break
+            time.sleep(0.1)
+        assert batch is not None and len(batch.transitions) == 16
+        assert set(batch.shards) <= {0, 1}
+        # every item came from the shard it names, byte-identical
+        for shard, item_id, reward in zip(batch.shards, batch.ids, batch.transitions.reward, strict=True):
+            assert shards[shard].store.get(np.array([item_id])).reward[0] == reward
+        # overwrite shard 0 completely, then send priorities for the old ids: all stale, nothing applied
+        old_ids = batch.ids[batch.shards == 0]
+        shards[0].store.insert(transitions(20, rng, 500), np.ones(20))
+        before = shards[0].store.state_dict()["priorities_alpha"].copy()
+        pub = transport.declare_data_publisher(client, transport.keys.priorities("t1", 0))
+        assert transport.wait_matched(pub)
+        pub.put(wire.encode(wire.PriorityUpdate(old_ids, np.full(len(old_ids), 50.0))))
+        time.sleep(0.5)
+        np.testing.assert_array_equal(before, shards[0].store.state_dict()["priorities_alpha"])
+        pub.undeclare()
+    finally:
+        stop.set()
+        for e in entities:
+            e.undeclare()
+
+
+SENDER = r"""
+import sys, numpy as np
+sys.path.insert(0, {repo!r})
+from common import transport, wire
+from tests.test_distributed import transitions
+session = transport.open_session(listen=[transport.endpoint(0)], connect=[transport.endpoint({port})])
+pub = transport.declare_data_publisher(session, transport.keys.insert("t2", 0))
+assert transport.wait_matched(pub, 10)
+rng = np.random.default_rng(5)
+for seq in range({n_messages}):
+    batch = transitions(32, rng, 32 * seq)
+    message = wire.Transitions(7, seq, 3, np.full(32, 0.5, dtype=np.float32), batch)
+    pub.put(wire.encode(message, checksum=True))
+session.close()
+"""
+
+
+def test_every_transition_sent_arrives_once_byte_identical(sessions):
+    server_session, _, port = sessions
+    config = small_config(**{"replay.capacity": 10_000, "replay.shards": 1})
+    shard = ShardServer(config, 0, SHAPE, seed=0, queue_messages=4)
+    entities = serve(server_session, shard, "t2")
+    n_messages = 60
+    code = SENDER.format(repo=str(REPO), port=port, n_messages=n_messages)
+    sender = subprocess.Popen([sys.executable, "-c", code], cwd=REPO)
+    try:
+        deadline = time.monotonic() + 60
+        while shard.store.size < 32 * n_messages and time.monotonic() < deadline:
+            shard.drain(timeout=0.1)
+        assert sender.wait(timeout=30) == 0
+        shard.drain(timeout=0.2)
+    finally:
+        if sender.poll() is None:
+            sender.kill()
+        for e in entities:
+            e.undeclare()
+    assert shard.store.size == 32 * n_messages and shard.bad_input.total == 0
+    expected = TransitionBatch.concatenate([transitions(32, rng, 32 * s) for rng in [np.random.default_rng(5)]
+                                            for s in range(n_messages)])
+    stored = shard.store.get(np.arange(shard.store.size))
+    order = np.argsort(stored.reward)
+    for name in TransitionBatch.field_names():
+        assert getattr(stored, name)[order].tobytes() == getattr(expected, name).tobytes(), name
+
+
+def test_shard_drops_bad_messages_and_keeps_serving(sessions):
+    server_session, client, _ = sessions
+    shard = ShardServer(small_config(), 0, SHAPE, seed=0)
+    entities = serve(server_session, shard, "t3")
+    pub = transport.declare_data_publisher(client, transport.keys.insert("t3", 0))
+    assert transport.wait_matched(pub)
+    good = wire.Transitions(1, 0, 0, np.ones(4, dtype=np.float32), transitions(4, np.random.default_rng(0)))
+    for payload in (b"garbage", wire.encode(good)[:-5], wire.encode(good)):
+        pub.put(payload)
+    deadline = time.monotonic() + 10
+    while shard.store.size < 4 and time.monotonic() < deadline:
+        shard.drain(timeout=0.1)
+    assert shard.store.size == 4 and shard.bad_input.total == 2
+    with pytest.raises(transport.QueryError):
+        transport.query_one(client, transport.keys.sample("t3", 0), b"\x00\x01", timeout=5)
+    reply = wire.decode(transport.query_one(client, transport.keys.sample("t3", 0),
+                                            wire.encode(wire.SampleRequest(1, 3, 0.5))), wire.SampleReply, shape=SHAPE)
+    assert len(reply.ids) == 3
+    pub.undeclare()
+    for e in entities:
+        e.undeclare()
+
+
+def test_shard_snapshot_round_trip_and_corrupt_snapshot_is_skipped(tmp_path):
+    shard = ShardServer(small_config(), 0, SHAPE, seed=0)
+    shard.store.insert(transitions(15, np.random.default_rng(2)), np.ones(15))
+    path = tmp_path / "shard-0.npz"
+    shard.snapshot(path)
+    other = ShardServer(small_config(), 0, SHAPE, seed=0)
+    assert other.restore(path) and other.store.size == 15
+    np.testing.assert_array_equal(other.store.get(np.arange(15)).reward, shard.store.get(np.arange(15)).reward)
+    path.write_bytes(path.read_bytes()[:200])
+    third = ShardServer(small_config(), 0, SHAPE, seed=0)
+    assert not third.restore(path) and third.store.size == 0
+
+
+# ----------------------------------------------------------------------------------------------------------
+# the whole stack through the launcher
+
+
+def _processes_of(run_dir: Path) -> list[psutil.Process]:
+    found = []
+    for proc in psutil.process_iter(["cmdline"]):
+        try:
+            if any(str(run_dir) in part for part in proc.info["cmdline"] or []):
+                found.append(proc)
+        except (psutil.NoSuchProcess, psutil.AccessDenied):
+            continue
+    return found
+
+
+@pytest.mark.slow
+def test_stack_end_to_end_through_the_launcher(tmp_path):
+    grid = np.zeros((10, 9), dtype=np.uint8)
+    grid[1:-1, 1:-1] = 1
+    np.save(tmp_path / "lake.npy", grid)
+    run_dir = tmp_path / "run"
+    settings = [f'env.map="{tmp_path / "lake.npy"}"', "env.n_agents=2", "env.distance_budget=20",
+                "replay.min_fill=200", "replay.capacity=20000", "distributed.weights_every=20",
+                "distributed.status_period_s=1.0", "lakes=2"]
+    command = [sys.executable, "-m", "deploy.cli", "up", "--out", str(run_dir), "--duration", "45",
+               "--network", "compact", "--actors", "1", "--shards", "2"]
+    for s in settings:
+        command += ["--set", s]
+    proc = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=150)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    status = {p.stem: json.loads(p.read_text())["values"] for p in (run_dir / "status").glob("*.json")}
+    assert {"learner-0", "replay-0", "replay-1", "actor-0"} <= set(status)
+    assert status["replay-0"]["size"] > 0 and status["replay-1"]["size"] > 0
+    assert status["learner-0"]["updates"] > 0
+    assert status["actor-0"]["weights_version"] > 0
+    rows = list(csv.DictReader((run_dir / "metrics.csv").open()))
+    assert rows and all(0 < float(r["final_uncertainty"]) <= 1 for r in rows[-10:])
+    assert max(float(r["weights_version"]) for r in rows) > 0
+    assert list((run_dir / "checkpoints").glob("*.pt"))
+    time.sleep(1.0)
+    assert _processes_of(run_dir) == []
+    assert "network compact" in proc.stdout and "env steps/s" in proc.stdout
