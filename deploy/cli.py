@@ -165,7 +165,7 @@ def build_parser() -> argparse.ArgumentParser:
     status.add_argument("run", metavar="RUN", help="the run directory")
     status.set_defaults(func=_status)
 
-    for role, module in ROLE_MAINS.items():
+    for role in ROLE_MAINS:
         sub.add_parser(role, help=f"run one {role} process (see `lakefleet {role} --help`)", add_help=False)
 
     try:

@@ -70,7 +70,8 @@ class Prefetcher(threading.Thread):
             self.request_id += 1
             request = wire.encode(wire.SampleRequest(self.request_id, int(count), beta))
             try:
-                raw = transport.query_one(self.session, transport.keys.sample(self.run_name, shard), request, self.timeout)
+                key = transport.keys.sample(self.run_name, shard)
+                raw = transport.query_one(self.session, key, request, self.timeout)
                 reply = wire.decode(raw, wire.SampleReply, shape=self.shape)
             except (TimeoutError, transport.QueryError, wire.WireError) as err:
                 if "not ready" in str(err):
@@ -120,6 +121,7 @@ class LearnerNode:
         self.ckpt_dir = service.run_dir / "checkpoints"
         self.episodes = 0
         self.started = time.monotonic()
+        self._last_row = (self.started, 0, 0.0)
         latest = latest_checkpoint(self.ckpt_dir)
         if latest is not None:
             extra = load_checkpoint(latest, self.learner)["extra"]
@@ -212,13 +214,17 @@ class LearnerNode:
                   "waiting_s": self.prefetcher.waiting_s, "prefetched": self.prefetcher.ready.qsize()}
         if self.last is not None:
             values.update(loss=self.last.loss, mean_q=self.last.mean_q, mean_abs_td=self.last.mean_abs_td)
-        rates = self.service.rates.totals
-        self.learner_rows.writerow([round(time.monotonic() - self.started, 3), self.learner.updates,
-                                    "", "", self.weights_version, values.get("loss", ""), values.get("mean_q", ""),
-                                    values.get("mean_abs_td", ""), values["replay_size"],
+        now = time.monotonic()
+        totals = self.service.rates.totals
+        dt = max(now - self._last_row[0], 1e-9)
+        updates_rate = (self.learner.updates - self._last_row[1]) / dt
+        samples_rate = (totals.get("samples", 0) - self._last_row[2]) / dt
+        self._last_row = (now, self.learner.updates, totals.get("samples", 0))
+        self.learner_rows.writerow([round(now - self.started, 3), self.learner.updates, round(updates_rate, 3),
+                                    round(samples_rate, 1), self.weights_version, values.get("loss", ""),
+                                    values.get("mean_q", ""), values.get("mean_abs_td", ""), values["replay_size"],
                                     round(self.prefetcher.waiting_s, 3)])
         self.learner_csv.flush()
-        del rates
         return values
 
     def close(self) -> None:

@@ -16,7 +16,7 @@ import pytest
 from scipy import stats
 
 from common import transport, wire
-from common.config import TrainConfig, load_config, parse_overrides
+from common.config import TrainConfig, load_config
 from common.transition import TransitionBatch
 from learner.sampling import combine, plan_counts
 from learner.service import Prefetcher
