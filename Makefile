@@ -15,7 +15,7 @@ $(VENV)/.installed: pyproject.toml
 setup: $(VENV)/.installed
 
 run: setup
-	$(VENV)/bin/lakefleet demo $(ARGS)
+	$(VENV)/bin/lakefleet up $(ARGS)
 
 test: setup
 	$(PY) -m pytest -q $(ARGS)

@@ -1,0 +1,299 @@
+"""The distributed pipeline, measured in one run (ratios are what to quote):
+
+1. insert path vs raw Zenoh: a second process puts messages of one encoded 64-transition size; raw =
+   a subscriber that only counts them, lakefleet = the shard's decode + validate + store insert.
+2. learner fed over Zenoh vs from a local store: the same compact learner on the 58x38 lake, batches from a
+   shard process through the prefetcher vs sampled in-process.
+3. actor scaling: env-steps/s of 1..cores actor processes (each a ``FleetActor`` on 4 lakes, compact
+   network, one thread) against N x one actor.
+4. bytes per transition on the wire (f16 and u8 uncertainty), weights broadcast (encode + query) for the
+   compact and paper networks.
+5. CPU share of each role in a short ``lakefleet up`` on the default lake.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common import transport, wire
+from common.config import TrainConfig, load_config
+
+REPO = Path(__file__).resolve().parents[1]
+
+_SENDER = r"""
+import sys, time, numpy as np
+sys.path.insert(0, {repo!r})
+from common import transport, wire
+from bench.pipeline import random_batch
+session = transport.open_session(listen=[transport.endpoint(0)], connect=[transport.endpoint({port})])
+pub = transport.declare_data_publisher(session, {key!r})
+assert transport.wait_matched(pub, 10)
+rng = np.random.default_rng(0)
+# a few distinct messages, encoded before timing: the receiver's work is what is measured
+payloads = [wire.encode(wire.Transitions(0, k, 0, np.ones(64, dtype=np.float32), random_batch(64, rng)))
+            for k in range(8)]
+deadline = time.monotonic() + {seconds}
+n = 0
+while time.monotonic() < deadline:
+    pub.put(payloads[n % 8])
+    n += 1
+pub.put(b"END")
+print(n)
+session.close()
+"""
+
+
+def random_batch(n: int, rng: np.random.Generator, n_water: int = 827, n_agents: int = 4):
+    from common.transition import TransitionBatch
+
+    cells = np.stack([rng.integers(0, 58, (n, n_agents)), rng.integers(0, 38, (n, n_agents))], -1).astype(np.int16)
+    return TransitionBatch(uncertainty=rng.random((n, n_water)).astype(np.float16), cells=cells,
+                           agent=rng.integers(0, n_agents, n).astype(np.int16),
+                           action=rng.integers(0, 8, n).astype(np.uint8), reward=rng.normal(size=n).astype(np.float32),
+                           next_uncertainty=rng.random((n, n_water)).astype(np.float16), next_cells=cells,
+                           discount=np.full(n, 0.99, dtype=np.float32))
+
+
+def _config(**overrides: Any) -> TrainConfig:
+    return load_config(TrainConfig, overrides={"network.kind": "compact", **overrides})
+
+
+def insert_throughput(seconds: float) -> list[dict[str, Any]]:
+    from replay.service import ShardServer
+
+    # a capacity that wraps within the run: the steady state of a full shard (no first-touch page faults)
+    config = _config(**{"replay.capacity": 16_384, "replay.shards": 1})
+    shape = wire.BatchShape(827, 4, (58, 38))
+    rows = []
+    for raw in (True, False):
+        port = transport.free_port()
+        session = transport.open_session(listen=[transport.endpoint(port)])
+        key = transport.keys.insert("bench", 0)
+        done = threading.Event()
+        received = [0]
+        from common.service import Rates
+
+        server = ShardServer(config, 0, shape, queue_messages=16, rates=Rates())
+
+        def on_raw(_key: str, payload: bytes) -> None:
+            if payload == b"END":
+                done.set()
+            else:
+                received[0] += 1
+
+        def on_real(key_: str, payload: bytes) -> None:
+            if payload == b"END":
+                done.set()
+            else:
+                server.on_insert(key_, payload)
+
+        sub = transport.subscribe(session, key, on_raw if raw else on_real)
+        code = _SENDER.format(repo=str(REPO), port=port, key=key, raw=raw, seconds=seconds)
+        sender = subprocess.Popen([sys.executable, "-c", code], cwd=REPO, stdout=subprocess.PIPE, text=True)
+        started = None
+        while not done.is_set():
+            inserted = server.drain(timeout=0.05)
+            if started is None and (received[0] or inserted):
+                started = time.monotonic()
+        server.drain(timeout=0.2)
+        elapsed = time.monotonic() - (started or time.monotonic())
+        sender.wait(timeout=30)
+        sub.undeclare()
+        session.close()
+        count = received[0] * 64 if raw else int(server.rates.totals.get("inserts", 0))
+        rows.append({"what": "raw zenoh, same message size" if raw else "lakefleet insert path (decode+store)",
+                     "transitions_per_s": count / max(elapsed, 1e-9), "messages": count // 64})
+    rows[1]["ratio_to_raw"] = rows[1]["transitions_per_s"] / rows[0]["transitions_per_s"]
+    return rows
+
+
+def learner_feed(updates: int) -> list[dict[str, Any]]:
+    """Compact learner on 58x38: batches from a local store vs from a shard process over Zenoh."""
+    import torch
+
+    from common.env import LakeBatch
+    from learner.service import Prefetcher
+    from learner.update import DQNLearner
+    from replay.store import PrioritizedStore
+
+    torch.set_num_threads(1)
+    config = _config(**{"replay.shards": 1})
+    geometry = LakeBatch(1).geometry
+    rng = np.random.default_rng(0)
+    fill = [random_batch(512, rng) for _ in range(8)]
+    learner = DQNLearner(config.network, config.learner, (4, *geometry.shape), seed=0)
+    store = PrioritizedStore(10_000, 827, 4, seed=0)
+    for b in fill:
+        store.insert(b, np.ones(len(b)))
+    learner.update_from_batch(geometry, store.sample(64, 0.6).transitions, np.ones(64))
+    start = time.perf_counter()
+    for _ in range(updates):
+        sample = store.sample(64, 0.6, rng)
+        result = learner.update_from_batch(geometry, sample.transitions, sample.weights)
+        store.update_priorities(sample.ids, result.abs_td + 1e-6)
+    local = updates / (time.perf_counter() - start)
+    # the same over Zenoh: a shard process answering sample queries
+    run_dir = Path(tempfile.mkdtemp(prefix="lakefleet-bench-"))
+    from common.config import dump_toml
+
+    (run_dir / "config.toml").write_text(dump_toml(dataclasses.replace(
+        config, replay=dataclasses.replace(config.replay, min_fill=64, capacity=10_000))))
+    port = transport.free_port()
+    session = transport.open_session(listen=[transport.endpoint(port)])
+    shard = subprocess.Popen([sys.executable, "-m", "deploy.cli", "replay", "--run-dir", str(run_dir), "--shard", "0",
+                              "--connect", transport.endpoint(port)], cwd=REPO, stdout=subprocess.DEVNULL,
+                             stderr=subprocess.DEVNULL)
+    try:
+        pub = transport.declare_data_publisher(session, transport.keys.insert(run_dir.name, 0))
+        assert transport.wait_matched(pub, 30)
+        for k, b in enumerate(fill):
+            pub.put(wire.encode(wire.Transitions(0, k, 0, np.ones(len(b), dtype=np.float32), b)))
+        from common.service import Rates
+
+        stop = threading.Event()
+        prefetcher = Prefetcher(session, run_dir.name, 1, 64, lambda: 0.6, 4, stop, Rates())
+        prefetcher.shape = wire.BatchShape.of(geometry, 4)
+        prefetcher.start()
+        prio = transport.declare_data_publisher(session, transport.keys.priorities(run_dir.name, 0))
+        prefetcher.ready.get(timeout=60)
+        start = time.perf_counter()
+        for _ in range(updates):
+            batch = prefetcher.ready.get(timeout=30)
+            result = learner.update_from_batch(geometry, batch.transitions, batch.weights)
+            prio.put(wire.encode(wire.PriorityUpdate(batch.ids, result.abs_td + 1e-6)))
+        remote = updates / (time.perf_counter() - start)
+        stop.set()
+    finally:
+        shard.terminate()
+        shard.wait(timeout=30)
+        session.close()
+    return [{"what": "learner fed from a local store", "updates_per_s": local},
+            {"what": "learner fed over zenoh (prefetched)", "updates_per_s": remote, "ratio_to_local": remote / local}]
+
+
+_ACTOR_LOOP = r"""
+import sys, time, torch
+sys.path.insert(0, {repo!r})
+from threadpoolctl import threadpool_limits
+threadpool_limits(1); torch.set_num_threads(1)
+from common.config import NetworkConfig
+from common.env import LakeBatch
+from common.network import build_network
+from actors.actor import FleetActor
+lakes = LakeBatch(4)
+actor = FleetActor(lakes, build_network(NetworkConfig(kind="compact"), (4, 58, 38)), seed={seed})
+for _ in range(20): actor.step()
+start = time.perf_counter(); n = 0
+while time.perf_counter() - start < {seconds}:
+    actor.step(); n += 4
+print(n / (time.perf_counter() - start))
+"""
+
+
+def actor_scaling(seconds: float) -> list[dict[str, Any]]:
+    rows = []
+    single = None
+    for n in range(1, (os.cpu_count() or 1) + 1):
+        procs = [subprocess.Popen([sys.executable, "-c", _ACTOR_LOOP.format(repo=str(REPO), seed=i, seconds=seconds)],
+                                  cwd=REPO, stdout=subprocess.PIPE, text=True,
+                                  env={**os.environ, "OMP_NUM_THREADS": "1"}) for i in range(n)]
+        rates = [float(p.communicate(timeout=120)[0].strip().splitlines()[-1]) for p in procs]
+        total = sum(rates)
+        single = single or total
+        rows.append({"actors": n, "env_steps_per_s": total, "per_actor": total / n, "scaling": total / (n * single)})
+    return rows
+
+
+def wire_and_weights() -> list[dict[str, Any]]:
+    from common.config import NetworkConfig
+    from common.network import build_network, state_to_arrays
+
+    rng = np.random.default_rng(0)
+    batch = random_batch(64, rng)
+    rows = []
+    for codec in ("f16", "u8"):
+        size = len(wire.encode(wire.Transitions(0, 0, 0, np.ones(64, dtype=np.float32), batch), uncertainty_codec=codec))
+        rows.append({"what": f"bytes per transition on the wire ({codec} uncertainty)", "value": size / 64})
+    port = transport.free_port()
+    server = transport.open_session(listen=[transport.endpoint(port)])
+    client = transport.open_session(listen=[transport.endpoint(0)], connect=[transport.endpoint(port)])
+    transport.wait_for_peers(client, 1)
+    latest = {"payload": b""}
+    responder = transport.declare_responder(server, "lakefleet/bench/weights/latest", lambda _p: latest["payload"])
+    try:
+        for kind in ("compact", "paper"):
+            network = build_network(NetworkConfig(kind=kind), (4, 58, 38))
+            start = time.perf_counter()
+            latest["payload"] = wire.encode(wire.Weights.build(1, kind, state_to_arrays(network, np.float16)))
+            encode_s = time.perf_counter() - start
+            time.sleep(0.2)
+            start = time.perf_counter()
+            raw = transport.query_one(client, "lakefleet/bench/weights/latest", b"", timeout=30)
+            message = wire.decode(raw, wire.Weights)
+            fetch_s = time.perf_counter() - start
+            del message
+            rows.append({"what": f"weights broadcast, {kind} network (float16)", "value": len(raw) / 1e6,
+                         "unit": "MB", "encode_ms": 1e3 * encode_s, "fetch_decode_ms": 1e3 * fetch_s})
+    finally:
+        responder.undeclare()
+        client.close()
+        server.close()
+    return rows
+
+
+def cpu_shares(seconds: float) -> list[dict[str, Any]]:
+    import psutil
+
+    run_dir = Path(tempfile.mkdtemp(prefix="lakefleet-bench-up-")) / "run"
+    up = subprocess.Popen([sys.executable, "-m", "deploy.cli", "up", "--out", str(run_dir), "--duration",
+                           str(seconds + 25), "--network", "compact", "--actors", "1", "--set", "replay.min_fill=500"],
+                          cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    time.sleep(20)
+    procs = {}
+    for proc in psutil.process_iter(["cmdline"]):
+        cmd = " ".join(proc.info["cmdline"] or [])
+        if str(run_dir) in cmd and " deploy.cli " in cmd and " up " not in cmd:
+            role = cmd.split(" deploy.cli ")[1].split()[0]
+            ident = cmd.split("--shard ")[1].split()[0] if "--shard" in cmd else cmd.split("--id ")[1].split()[0] \
+                if "--id" in cmd else "0"
+            procs[f"{role}-{ident}"] = proc
+    for proc in procs.values():
+        proc.cpu_percent(None)
+    time.sleep(seconds)
+    rows = []
+    for name, proc in sorted(procs.items()):
+        try:
+            rows.append({"process": name, "cpu_percent": proc.cpu_percent(None),
+                         "rss_mb": proc.memory_info().rss / 1e6})
+        except psutil.NoSuchProcess:
+            continue
+    up.wait(timeout=120)
+    status = {p.stem: json.loads(p.read_text())["values"] for p in (run_dir / "status").glob("*.json")}
+    for row in rows:
+        values = status.get(row["process"], {})
+        for key in ("env_steps_per_s", "inserts_per_s", "samples_per_s", "updates_per_s"):
+            if values.get(key):
+                row[key] = values[key]
+    return rows
+
+
+def run(quick: bool = False) -> dict[str, list[dict[str, Any]]]:
+    seconds = 3.0 if quick else 8.0
+    return {
+        "insert path vs raw zenoh (64-transition messages, 58x38, 4 boats)": insert_throughput(seconds),
+        "learner updates/s: zenoh vs local store (compact network, batch 64)": learner_feed(40 if quick else 150),
+        "actor scaling (processes x 4 lakes, compact network, one thread each)": actor_scaling(seconds),
+        "wire and weights": wire_and_weights(),
+        "CPU share per role (lakefleet up, default lake, compact, 1 actor)": cpu_shares(seconds * 2),
+    }
