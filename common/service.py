@@ -97,10 +97,21 @@ class Service:
         self.session = transport.open_session(listen, args.connect or [], allow_remote=args.allow_remote)
         self.token = transport.declare_alive(self.session, self.run, role, index)
         self.rates = Rates()
+        self.previous = self._previous_report()
+        # counters continue across restarts (supervisord restarts a process that died): start from the last report
+        self.rates.totals.update({k: v for k, v in self.previous.items() if k in _PERSISTENT_COUNTERS})
+        self.rates._last = dict(self.rates.totals)
         self.bad_input = wire.BadInputCounter(f"{role}-{index}", logger=log)
         self.extra_status: Callable[[], dict[str, float]] = dict
         self._status_path = self.run_dir / "status" / f"{role}-{index}.json"
         self._started = time.time()
+
+    def _previous_report(self) -> dict[str, float]:
+        path = self.run_dir / "status" / f"{self.role}-{self.index}.json"
+        try:
+            return dict(json.loads(path.read_text())["values"])
+        except (OSError, ValueError, KeyError, TypeError):
+            return {}
 
     def report(self) -> dict[str, float]:
         values = {**self.rates.snapshot(), **self.extra_status()}
@@ -142,6 +153,9 @@ class Service:
 
 
 _SHOWN = ("size", "weights_version", "updates", "episodes", "rejected")
+# totals a restarted process carries on from its last report (rates would restart from zero otherwise)
+_PERSISTENT_COUNTERS = ("env_steps", "sent", "episodes", "inserts", "samples", "priority_updates", "stale_updates",
+                        "weights_downloads", "updates")
 
 
 def _finite(v: float) -> bool:

@@ -121,12 +121,17 @@ class LearnerNode:
         self.ckpt_dir = service.run_dir / "checkpoints"
         self.episodes = 0
         self.started = time.monotonic()
-        self._last_row = (self.started, 0, 0.0)
         latest = latest_checkpoint(self.ckpt_dir)
         if latest is not None:
             extra = load_checkpoint(latest, self.learner)["extra"]
             self.episodes = int(extra.get("episodes", 0))
             log.info("resumed from %s at update %d", latest, self.learner.updates)
+        # After a crash the model resumes from its last checkpoint, but the update count and the weights
+        # version it reports and publishes continue from the last report: they never go backwards.
+        previous = service.previous
+        self.offset = max(0, int(previous.get("updates", 0)) - self.learner.updates)
+        self.episodes = max(self.episodes, int(previous.get("episodes", 0)))
+        self._last_row = (self.started, self.updates, 0.0)  # (time, updates, samples) of the last learner.csv row
         run, session = service.run, service.session
         self.metrics = MetricsWriter(service.run_dir / "metrics.csv")
         self.learner_csv = (service.run_dir / "learner.csv").open("a", newline="")
@@ -156,8 +161,13 @@ class LearnerNode:
     def progress(self) -> float:
         return min(1.0, self.episodes / self.config.episodes)
 
+    @property
+    def updates(self) -> int:
+        """Updates made in this run, crashes included (monotone); also the weights version."""
+        return self.learner.updates + self.offset
+
     def publish_weights(self) -> None:
-        version = self.learner.updates
+        version = self.updates
         dtype = np.float16 if self.config.distributed.weights_dtype == "float16" else np.float32
         started = time.perf_counter()
         message = wire.Weights.build(version, self.config.network.kind, self.learner.weights(dtype))
@@ -176,7 +186,7 @@ class LearnerNode:
         with self.episode_lock:
             self.episodes += 1
             row = dict(message.values)
-            row.update(episode=self.episodes, updates=self.learner.updates,
+            row.update(episode=self.episodes, updates=self.updates,
                        wall_seconds=round(time.monotonic() - self.started, 3),
                        loss=getattr(self.last, "loss", float("nan")), mean_q=getattr(self.last, "mean_q", float("nan")))
             self.metrics.write(row)
@@ -195,7 +205,7 @@ class LearnerNode:
             mine = batch.shards == shard
             if mine.any():
                 pub.put(wire.encode(wire.PriorityUpdate(batch.ids[mine], priorities[mine])))
-        updates = self.learner.updates
+        updates = self.updates
         if updates % self.config.distributed.weights_every == 0:
             self.publish_weights()
         if updates % self.config.distributed.checkpoint_every == 0:
@@ -209,7 +219,7 @@ class LearnerNode:
         return path
 
     def status(self) -> dict[str, float]:
-        values = {"updates": self.learner.updates, "weights_version": self.weights_version,
+        values = {"updates": self.updates, "weights_version": self.weights_version,
                   "episodes": self.episodes, "replay_size": sum(self.prefetcher.sizes.values()),
                   "waiting_s": self.prefetcher.waiting_s, "prefetched": self.prefetcher.ready.qsize()}
         if self.last is not None:
@@ -217,10 +227,10 @@ class LearnerNode:
         now = time.monotonic()
         totals = self.service.rates.totals
         dt = max(now - self._last_row[0], 1e-9)
-        updates_rate = (self.learner.updates - self._last_row[1]) / dt
+        updates_rate = (self.updates - self._last_row[1]) / dt
         samples_rate = (totals.get("samples", 0) - self._last_row[2]) / dt
-        self._last_row = (now, self.learner.updates, totals.get("samples", 0))
-        self.learner_rows.writerow([round(now - self.started, 3), self.learner.updates, round(updates_rate, 3),
+        self._last_row = (now, self.updates, totals.get("samples", 0))
+        self.learner_rows.writerow([round(now - self.started, 3), self.updates, round(updates_rate, 3),
                                     round(samples_rate, 1), self.weights_version, values.get("loss", ""),
                                     values.get("mean_q", ""), values.get("mean_abs_td", ""), values["replay_size"],
                                     round(self.prefetcher.waiting_s, 3)])

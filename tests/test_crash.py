@@ -1,0 +1,125 @@
+"""Crash recovery with real processes: kill -9 each role of a running stack; supervisord restarts it and
+training goes on, counters never go backwards, a restarted shard comes back from its snapshot."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def read_status(run_dir: Path) -> dict[str, dict]:
+    out = {}
+    for path in (run_dir / "status").glob("*.json"):
+        try:
+            out[path.stem] = json.loads(path.read_text())
+        except (OSError, ValueError):
+            continue
+    return out
+
+
+class Watcher:
+    """Samples every process's counters and checks they never go backwards."""
+
+    COUNTERS = {"actor": ("env_steps", "sent", "weights_version"), "replay": ("inserts",),
+                "learner": ("updates", "weights_version", "episodes")}
+
+    def __init__(self, run_dir: Path) -> None:
+        self.run_dir = run_dir
+        self.last: dict[tuple[str, str], float] = {}
+        self.history: list[dict[str, dict]] = []
+
+    def sample(self) -> dict[str, dict]:
+        status = read_status(self.run_dir)
+        for name, report in status.items():
+            role = name.split("-")[0]
+            for counter in self.COUNTERS.get(role, ()):
+                value = report["values"].get(counter)
+                if value is None:
+                    continue
+                key = (name, counter)
+                assert value >= self.last.get(key, -1), f"{name} {counter} went back: {self.last[key]} -> {value}"
+                self.last[key] = value
+        self.history.append(status)
+        return status
+
+    def wait(self, condition, timeout: float = 60.0) -> dict[str, dict]:
+        deadline = time.monotonic() + timeout
+        while True:
+            status = self.sample()
+            try:
+                if condition(status):
+                    return status
+            except KeyError:
+                pass
+            assert time.monotonic() < deadline, f"timed out waiting; last status {json.dumps(status)[:1500]}"
+            time.sleep(0.5)
+
+
+def value(status: dict, name: str, key: str) -> float:
+    return status[name]["values"][key]
+
+
+@pytest.mark.slow
+def test_kill_each_role_and_training_goes_on(tmp_path):
+    grid = np.zeros((10, 9), dtype=np.uint8)
+    grid[1:-1, 1:-1] = 1
+    np.save(tmp_path / "lake.npy", grid)
+    run_dir = tmp_path / "run"
+    settings = [f'env.map="{tmp_path / "lake.npy"}"', "env.n_agents=2", "env.distance_budget=20", "lakes=2",
+                "replay.min_fill=200", "replay.capacity=200000", "distributed.weights_every=10",
+                "distributed.status_period_s=0.5", "distributed.checkpoint_every=20",
+                "distributed.shard_snapshot_s=2.0"]
+    command = [sys.executable, "-m", "deploy.cli", "up", "--out", str(run_dir), "--duration", "150",
+               "--network", "compact", "--actors", "1", "--shards", "2"]
+    for s in settings:
+        command += ["--set", s]
+    up = subprocess.Popen(command, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    watch = Watcher(run_dir)
+    try:
+        status = watch.wait(lambda s: value(s, "learner-0", "updates") > 30 and value(s, "replay-0", "size") > 0)
+        # 1. an actor dies: it comes back (new pid), fetches the current weights first, keeps stepping
+        pid = status["actor-0"]["pid"]
+        steps = value(status, "actor-0", "env_steps")
+        os.kill(pid, signal.SIGKILL)
+        status = watch.wait(lambda s: s["actor-0"]["pid"] != pid and value(s, "actor-0", "env_steps") > steps + 50)
+        assert value(status, "actor-0", "weights_version") > 0
+        # 2. a shard dies: it restores its snapshot; what it lost is bounded by the snapshot period
+        time.sleep(2.5)  # let at least one snapshot happen
+        status = watch.sample()
+        pid, size_before = status["replay-0"]["pid"], value(status, "replay-0", "size")
+        rate = max(value(status, "replay-0", "inserts_per_s"), 1.0)
+        os.kill(pid, signal.SIGKILL)
+        status = watch.wait(lambda s: s["replay-0"]["pid"] != pid and value(s, "replay-0", "uptime_s") < 30
+                            and value(s, "replay-0", "size") > 0)
+        restored = value(status, "replay-0", "size")
+        bound = rate * (2.0 + 3 * 0.5) + 64 * 16  # snapshot period + report lag, plus the bounded inbox
+        assert size_before - restored <= bound, (size_before, restored, bound)
+        # 3. the learner dies: it resumes from its checkpoint while the actors keep going
+        status = watch.sample()
+        pid, updates = status["learner-0"]["pid"], value(status, "learner-0", "updates")
+        os.kill(pid, signal.SIGKILL)
+        watch.wait(lambda s: s["learner-0"]["pid"] != pid and value(s, "learner-0", "updates") > updates + 20,
+                   timeout=90)
+        final = watch.wait(lambda s: value(s, "replay-1", "inserts") > 0)
+        assert value(final, "actor-0", "weights_version") > 0
+    finally:
+        up.send_signal(signal.SIGTERM)
+        try:
+            up.wait(timeout=90)
+        except subprocess.TimeoutExpired:
+            os.killpg(up.pid, signal.SIGKILL)
+            raise
+    assert up.returncode == 0
+    time.sleep(1.0)
+    leftovers = subprocess.run(["pgrep", "-f", str(run_dir)], capture_output=True, text=True).stdout.split()
+    assert leftovers == []
