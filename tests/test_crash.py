@@ -123,3 +123,30 @@ def test_kill_each_role_and_training_goes_on(tmp_path):
     time.sleep(1.0)
     leftovers = subprocess.run(["pgrep", "-f", str(run_dir)], capture_output=True, text=True).stdout.split()
     assert leftovers == []
+
+
+@pytest.mark.slow
+def test_up_resume_continues_a_stopped_run(tmp_path):
+    grid = np.zeros((9, 9), dtype=np.uint8)
+    grid[1:-1, 1:-1] = 1
+    np.save(tmp_path / "lake.npy", grid)
+    run_dir = tmp_path / "run"
+    settings = [f'env.map="{tmp_path / "lake.npy"}"', "env.n_agents=2", "env.distance_budget=15", "lakes=2",
+                "replay.min_fill=100", "distributed.weights_every=10", "distributed.status_period_s=0.5"]
+    first = [sys.executable, "-m", "deploy.cli", "up", "--out", str(run_dir), "--duration", "25", "--network",
+             "compact", "--actors", "1"]
+    for s in settings:
+        first += ["--set", s]
+    assert subprocess.run(first, cwd=REPO, capture_output=True, timeout=120).returncode == 0
+    before = read_status(run_dir)
+    updates = value(before, "learner-0", "updates")
+    sizes = [value(before, f"replay-{k}", "size") for k in range(2)]
+    assert updates > 0 and list((run_dir / "checkpoints").glob("*.pt"))
+    second = [sys.executable, "-m", "deploy.cli", "up", "--resume", str(run_dir), "--duration", "20"]
+    assert subprocess.run(second, cwd=REPO, capture_output=True, timeout=120).returncode == 0
+    after = read_status(run_dir)
+    assert value(after, "learner-0", "updates") > updates
+    assert value(after, "learner-0", "weights_version") >= value(before, "learner-0", "weights_version")
+    for k in range(2):  # replay came back from the shutdown snapshots and grew
+        assert value(after, f"replay-{k}", "size") >= sizes[k]
+    assert value(after, "learner-0", "episodes") > value(before, "learner-0", "episodes")
