@@ -5,13 +5,16 @@
   ``ape_x_epsilon ** (1 + 7 i / (N - 1))`` (Ape-X).
 - Transitions are grouped into messages of ``distributed.message_size`` and sent round-robin over the
   shards through BLOCK publishers: when a shard is full of work the put blocks (backpressure), nothing is
-  dropped.
+  dropped; while no shard subscribes to the key (not up yet, or its link is down) the actor waits too, since
+  a put would go nowhere.
 - Weights: the learner announces each version (``weights/version``). A background thread notices a newer
   version and downloads it from ``weights/latest``; the stepping loop looks every
   ``distributed.weights_check_every`` steps and swaps the new weights in if they arrived — it never waits for
   them. At start it fetches the current weights before acting (so a restarted actor acts with the current
   policy). The version it acts with goes into every message and status report.
 - Each finished episode is reported on ``lakefleet/<run>/episodes/<id>``.
+- Rerun (``--rerun``, ``common.viz``): one episode in every ``--rerun-every`` of lake 0 is logged under
+  ``actors/<id>/episode`` (``RUN/rerun/actor-<id>.rrd``, and live when the run serves).
 """
 
 from __future__ import annotations
@@ -26,13 +29,14 @@ import numpy as np
 import torch
 
 from actors.actor import EpisodeRecord, FleetActor
-from common import transport, wire
+from common import transport, viz, wire
 from common.env import LakeBatch
 from common.network import build_network, state_to_arrays
 from common.service import Service, add_service_arguments
 from common.transition import TransitionBatch
 
 log = logging.getLogger("lakefleet.actor")
+FLOW_STALE_S = 2.0
 
 
 def ape_x_epsilon(index: int, n_actors: int, base: float) -> float:
@@ -44,9 +48,12 @@ def ape_x_epsilon(index: int, n_actors: int, base: float) -> float:
 class WeightsFetcher(threading.Thread):
     """Downloads announced weights in the background; ``take()`` hands over the newest, if any."""
 
-    def __init__(self, session, run: str, stop: threading.Event, rates) -> None:
+    def __init__(self, session, run: str, stop: threading.Event, rates, *, signature: str | None = None,
+                 bad_input: wire.BadInputCounter | None = None) -> None:
         super().__init__(daemon=True, name="weights")
         self.session, self.run_name, self.stop, self.rates = session, run, stop, rates
+        self.signature = signature  # this actor's network: announcements of another are not for it
+        self.bad_input = bad_input or wire.BadInputCounter("weights", logger=log)
         self.announced = -1
         self.have = -1
         self._ready: wire.Weights | None = None
@@ -57,8 +64,10 @@ class WeightsFetcher(threading.Thread):
     def on_version(self, _key: str, payload: bytes) -> None:
         try:
             message = wire.decode(payload, wire.WeightsVersion)
-        except wire.WireError:
-            self.rates.add("bad_weights_version")
+            if self.signature is not None and message.signature != self.signature:
+                raise wire.WireError("weights_version.signature", "does not match this actor's network")
+        except wire.WireError as err:
+            self.bad_input.reject(err)
             return
         if message.version > self.announced:
             self.announced = message.version
@@ -94,11 +103,14 @@ class WeightsFetcher(threading.Thread):
 
 
 class ActorNode:
-    def __init__(self, service: Service, index: int, n_actors: int) -> None:
+    def __init__(self, service: Service, index: int, n_actors: int, *, rerun: str = "off",
+                 rerun_every: int = viz.DEFAULT_EVERY) -> None:
         self.service = service
         self.index = index
         config = self.config = service.config
-        self.lakes = LakeBatch(config.lakes, **dataclasses.asdict(config.env))
+        self.recorder = viz.open_recording(rerun, service.run_dir, "actor", index)
+        self.lakes = viz.record_episodes(LakeBatch(config.lakes, **dataclasses.asdict(config.env)), self.recorder,
+                                         actor=index, every=rerun_every)
         obs_shape = (4, *self.lakes.geometry.shape)
         self.network = build_network(config.network, obs_shape)
         epsilon = 0.0 if config.network.noisy else ape_x_epsilon(index, n_actors, config.distributed.ape_x_epsilon)
@@ -109,8 +121,12 @@ class ActorNode:
         self.publishers = [transport.declare_data_publisher(session, transport.keys.insert(run, k))
                            for k in range(config.replay.shards)]
         self.episode_pub = transport.declare_data_publisher(session, transport.keys.episodes(run, index))
-        self.fetcher = WeightsFetcher(session, run, service.stop, service.rates)
+        self.flow: dict[int, tuple[bool, float]] = {}
+        self.flow_subs = [transport.subscribe(session, transport.keys.flow(run, k), self.on_flow)
+                          for k in range(config.replay.shards)]
         self.signature = wire.weights_signature(config.network.kind, state_to_arrays(self.network))
+        self.fetcher = WeightsFetcher(session, run, service.stop, service.rates, signature=self.signature,
+                                      bad_input=service.bad_input)
         self._wait_for_first_weights()
         self.fetcher.start()
         self.pending: list[tuple[TransitionBatch, np.ndarray]] = []
@@ -153,6 +169,35 @@ class ActorNode:
         for record in finished:
             self.report_episode(record)
 
+    def on_flow(self, _key: str, payload: bytes) -> None:
+        try:
+            message = wire.decode(payload, wire.Status)
+            accepting = bool(message.values.get("accepting", 1.0))
+        except wire.WireError as err:
+            self.service.bad_input.reject(err)
+            return
+        self.flow[message.id] = (accepting, time.monotonic())
+
+    def _accepting(self, shard: int) -> bool:
+        accepting, when = self.flow.get(shard, (True, 0.0))
+        return accepting or time.monotonic() - when > FLOW_STALE_S
+
+    def _pick_shard(self) -> int | None:
+        """The next shard (round robin) that accepts; waits while none does. None when stopping."""
+        n = len(self.publishers)
+        started = time.monotonic()
+        while True:
+            for offset in range(n):
+                shard = (self.next_shard + offset) % n
+                if self._accepting(shard):
+                    self.next_shard = (shard + 1) % n
+                    if time.monotonic() - started > 0.001:
+                        self.service.rates.add("flow_wait_s", time.monotonic() - started)
+                    return shard
+            if self.service.stop.is_set():
+                return None
+            time.sleep(0.002)
+
     def flush(self) -> None:
         if not self.pending:
             return
@@ -162,13 +207,31 @@ class ActorNode:
         size = self.config.distributed.message_size
         for start in range(0, len(batch), size):
             part = slice(start, start + size)
-            shard = self.next_shard
+            shard = self._pick_shard()
+            if shard is None:
+                self.service.rates.add("unsent", len(priorities[part]))  # stopping while every shard is full
+                continue
             message = wire.Transitions(self.index, self.seq[shard], self.actor.weights_version, priorities[part],
                                        batch.take(np.arange(len(batch))[part]))
+            if not self._wait_for_shard(self.publishers[shard]):
+                self.service.rates.add("unsent", len(message.priorities))  # stopping, and no shard to take it
+                continue
             self.publishers[shard].put(wire.encode(message))  # BLOCK: waits when the shard is busy
-            self.next_shard = (shard + 1) % len(self.publishers)
             self.seq[shard] += 1
             self.service.rates.add("sent", len(message.priorities))
+
+    def _wait_for_shard(self, publisher) -> bool:
+        """Wait while no shard subscribes to ``publisher``'s key (not up yet, or the link to it is down and
+        zenoh is reconnecting): a put then goes nowhere. Returns False if told to stop first."""
+        if transport.is_matched(publisher):
+            return True
+        started = time.monotonic()
+        while not transport.is_matched(publisher):
+            if self.service.stop.is_set():
+                return False
+            time.sleep(0.02)
+        self.service.rates.add("unmatched_wait_s", time.monotonic() - started)
+        return True
 
     def report_episode(self, record: EpisodeRecord) -> None:
         values = {k: float(v) for k, v in dataclasses.asdict(record).items()}
@@ -183,11 +246,12 @@ class ActorNode:
 
     def close(self) -> None:
         self.flush()
-        for entity in (*self.publishers, self.episode_pub, self.fetcher.subscriber):
+        for entity in (*self.publishers, self.episode_pub, self.fetcher.subscriber, *self.flow_subs):
             try:
                 entity.undeclare()
             except Exception:  # noqa: BLE001
                 pass
+        self.recorder.close()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -195,13 +259,14 @@ def main(argv: list[str] | None = None) -> int:
     add_service_arguments(parser)
     parser.add_argument("--id", type=int, required=True)
     parser.add_argument("--actors", type=int, default=1, help="how many actors the run has (for epsilons)")
+    viz.add_rerun_arguments(parser)
     args = parser.parse_args(argv)
     from threadpoolctl import threadpool_limits
 
     threadpool_limits(limits=1)
     torch.set_num_threads(1)
     service = Service("actor", args.id, args)
-    node = ActorNode(service, args.id, args.actors)
+    node = ActorNode(service, args.id, args.actors, rerun=args.rerun, rerun_every=args.rerun_every)
     started = time.monotonic()
     try:
         service.loop(node.step)

@@ -84,7 +84,26 @@ def _rows(network: str, device: str, threads: int, values: dict[str, tuple[float
 
 
 def run(networks: Sequence[str] = ("paper", "compact"), threads: Sequence[int] = (1, 2), device: str = "cpu",
-        quick: bool = False) -> list[dict]:
+        quick: bool = False) -> dict[str, list[dict]]:
+    """The measurements as two tables: one row per (network, device, threads), and the replay store's."""
+    rows = measure(networks, threads, device, quick)
+    wide: dict[tuple, dict] = {}
+    for row in rows:
+        if "network" not in row:
+            continue
+        key = (row["network"], row["device"], row["threads"])
+        wide.setdefault(key, {"network": key[0], "device": key[1], "threads": key[2]})[row["metric"]] = row["value"]
+    table = list(wide.values())
+    for row in table:
+        if "forward_ms" in row:
+            row["fleet_step_forward_ms (4 obs)"] = row.pop("forward_ms")
+    replay_rows = [{"measure": r["name"], "value": r["value"], "unit": r.get("unit", "")}
+                   for r in rows if "network" not in r]
+    return {"networks (58x38 lake, batch-64 double-DQN updates)": table, "replay store": replay_rows}
+
+
+def measure(networks: Sequence[str] = ("paper", "compact"), threads: Sequence[int] = (1, 2), device: str = "cpu",
+            quick: bool = False) -> list[dict]:
     """Measure every network on ``device`` for each CPU thread count, then on CUDA when available."""
     seconds = 0.5 if quick else 2.0
     devices = [device] + (["cuda"] if device == "cpu" and torch.cuda.is_available() else [])

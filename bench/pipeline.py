@@ -86,13 +86,13 @@ def insert_throughput(seconds: float) -> list[dict[str, Any]]:
 
         server = ShardServer(config, 0, shape, queue_messages=16, rates=Rates())
 
-        def on_raw(_key: str, payload: bytes) -> None:
+        def on_raw(_key: str, payload: bytes, done=done, received=received) -> None:
             if payload == b"END":
                 done.set()
             else:
                 received[0] += 1
 
-        def on_real(key_: str, payload: bytes) -> None:
+        def on_real(key_: str, payload: bytes, done=done, server=server) -> None:
             if payload == b"END":
                 done.set()
             else:
@@ -223,7 +223,8 @@ def wire_and_weights() -> list[dict[str, Any]]:
     batch = random_batch(64, rng)
     rows = []
     for codec in ("f16", "u8"):
-        size = len(wire.encode(wire.Transitions(0, 0, 0, np.ones(64, dtype=np.float32), batch), uncertainty_codec=codec))
+        message = wire.Transitions(0, 0, 0, np.ones(64, dtype=np.float32), batch)
+        size = len(wire.encode(message, uncertainty_codec=codec))
         rows.append({"what": f"bytes per transition on the wire ({codec} uncertainty)", "value": size / 64})
     port = transport.free_port()
     server = transport.open_session(listen=[transport.endpoint(port)])

@@ -317,7 +317,9 @@ class DistributedConfig:
     prefetch: int = 4  # sampled batches the learner keeps ready
     status_period_s: float = 2.0  # every process reports its rates this often
     checkpoint_every: int = 2000  # learner updates between checkpoints
-    shard_snapshot_s: float = 60.0  # seconds between replay-shard snapshots (0 = only on shutdown)
+    # seconds between replay-shard snapshots (0 = only on shutdown); a full 5e5-transition shard writes ~1.7 GB,
+    # which took ~30 s on this 2-core machine under load, so the default trades a 5-minute loss bound for that
+    shard_snapshot_s: float = 300.0
     port: int = 0  # the learner's (seed) port on 127.0.0.1; 0 = pick a free one at launch
     ape_x_epsilon: float = 0.4  # epsilon mode: actor i of N explores with 0.4 ** (1 + 7 i / (N - 1))
 

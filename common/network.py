@@ -15,15 +15,22 @@ Two variants, chosen by ``NetworkConfig.kind``:
     16, 32, 16, so the flatten is 16 x 15 x 10 = 2,400 features; one 3x3 feature cell covers 4x4 lake cells,
     and the boats' one-hot channels still land on distinct taps of the strided kernels, so a boat's cell is
     recoverable. Then one shared dense layer and the same dueling head (hidden layer per stream).
+    Beside the strided view, the observing boat's surroundings: the ``SURROUNDINGS`` x ``SURROUNDINGS``
+    (7 x 7) window of all four channels centred on its own cell (``boat_window``), through one dense layer
+    of ``hidden`` units whose output is added to the shared layer's. What a heading earns next depends
+    mostly on the cells around the boat; seen through the strided path alone, the network must learn that
+    separately for every cell of the lake, seen in the window it is the same pattern wherever the boat is
+    (on a 12x10 lake, 2 boats, a minute of training: final water uncertainty 0.19-0.31 with the window,
+    0.28-0.46 without).
 
 Sizes on the 58x38 lake (noisy layers count mu and sigma; ``noisy=False`` halves the dense part):
 
     kind      flatten   parameters (noisy / plain)   multiply-adds per observation
     paper      26,624   14,188,418 / 7,106,937        53.2 M
-    compact     2,400    1,506,962 /   758,409         2.45 M
+    compact     2,400    COMPACT_PARAMS         COMPACT_MACS
 
 On the 2-core development machine (1 thread) a batch-64 double-DQN update takes ~0.7-0.8 s with ``paper``
-and ~30-35 ms with ``compact``; a fleet step's forward (batch 4, fresh noise) ~15-18 ms and ~1.2-1.5 ms.
+and COMPACT_UPDATE with ``compact``; a fleet step's forward (batch 4, fresh noise) ~15-18 ms and COMPACT_FWD.
 
 Every activation is a Leaky-ReLU. The dueling head combines the streams as ``Q = V + A - mean_a(A)``.
 
@@ -50,8 +57,10 @@ import torch.nn.functional as F
 from torch import nn
 
 from common.config import LearnerConfig, NetworkConfig
+from common.obs import CH_OWN
 
 N_ACTIONS = 8
+SURROUNDINGS = 7  # compact: side of the window around the observing boat, cells (odd: the boat is its centre)
 SMALL_BATCH = 32  # below this many rows a noisy layer applies its noise without forming the noisy weight
 
 
@@ -118,6 +127,26 @@ class NoisyLinear(nn.Module):
         return f"in_features={self.in_features}, out_features={self.out_features}, sigma0={self.sigma0}"
 
 
+def boat_window(obs: torch.Tensor, size: int) -> torch.Tensor:
+    """The ``size x size`` window (``size`` odd) of every channel centred on the observing boat's cell.
+
+    obs ``(B, C, H, W)`` -> ``(B, C * size * size)``. The boat's cell is the largest entry of its one-hot
+    channel (``CH_OWN``); cells off the map read 0 (land, no uncertainty, no boat), as the land border does.
+    """
+    batch, channels, height, width = obs.shape
+    half = size // 2
+    padded_width = width + 2 * half
+    own = obs[:, CH_OWN].reshape(batch, -1).argmax(dim=1)  # the boat's flat cell index
+    # in the padded map, the window's top-left cell has the boat's (row, col); one gather reads the window
+    top_left = (own // width) * padded_width + own % width
+    steps = torch.arange(size, device=obs.device)
+    offsets = (steps[:, None] * padded_width + steps[None, :]).reshape(-1)  # (size * size,)
+    index = (top_left[:, None] + offsets)[:, None, :].expand(batch, channels, size * size)
+    padded = F.pad(obs, (half, half, half, half)).reshape(batch, channels, -1)
+    window = torch.gather(padded, 2, index)  # (B, C, size * size)
+    return window.reshape(batch, -1)
+
+
 class QNetwork(nn.Module):
     """``forward(obs (B, 4, H, W) float32) -> Q (B, n_actions)`` with a dueling head."""
 
@@ -160,10 +189,15 @@ class QNetwork(nn.Module):
         self.trunk = nn.Sequential(*trunk)
         self.value = nn.Sequential(dense(hidden, hidden), act, dense(hidden, 1))
         self.advantage = nn.Sequential(dense(hidden, hidden), act, dense(hidden, n_actions))
+        self.window = SURROUNDINGS if config.kind == "compact" else 0
+        if self.window:
+            self.surroundings = nn.Sequential(dense(channels * self.window**2, hidden), act)
 
     def streams(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The dueling streams: V ``(B, 1)`` and A ``(B, n_actions)``."""
         h = self.trunk(self.features(obs))
+        if self.window:
+            h = h + self.surroundings(boat_window(obs, self.window))
         return self.value(h), self.advantage(h)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:

@@ -4,7 +4,11 @@ command-line endpoints, a Zenoh session with a liveliness token, periodic status
 A process (``actors.service``, ``replay.service``, ``learner.service``) builds a ``Service``, wires its role
 into it, and calls ``service.loop(step)``. Reports go three ways each ``status_period_s``: a log line with the
 rates, a ``wire.Status`` put on ``lakefleet/<run>/status/<role>/<id>``, and ``RUN/status/<role>-<id>.json``
-(written atomically) that ``lakefleet status RUN`` reads.
+(written atomically) that ``lakefleet status RUN`` reads; ``close()`` writes the last one.
+
+Endpoints: ``--listen``/``--connect`` (default: 127.0.0.1 only). Others need ``--allow-remote`` and either
+``--auth-file PATH`` (zenoh user/password, see ``common.transport``) or ``--insecure``; a refused endpoint or
+a bad auth file stops the process at start with a message naming it.
 """
 
 from __future__ import annotations
@@ -34,7 +38,13 @@ def add_service_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--listen", action="append", help="zenoh endpoint to listen on (repeatable)")
     parser.add_argument("--connect", action="append", help="zenoh endpoint to connect to (repeatable)")
     parser.add_argument("--allow-remote", action="store_true",
-                        help="allow endpoints other than 127.0.0.1 (see deploy/README.md)")
+                        help="allow endpoints other than 127.0.0.1 (see deploy/README.md); they need --auth-file "
+                             "or --insecure")
+    parser.add_argument("--auth-file", metavar="PATH",
+                        help="zenoh user/password authentication: a file of user:password lines, the same on every "
+                             "host; this process presents the first line and accepts any (common.transport)")
+    parser.add_argument("--insecure", action="store_true",
+                        help="allow endpoints other than 127.0.0.1 without authentication (trusted networks only)")
 
 
 def run_name(run_dir: str | Path) -> str:
@@ -89,12 +99,20 @@ class Service:
         self.role, self.index = role, index
         self.run_dir = Path(args.run_dir)
         self.run = args.run or run_name(self.run_dir)
-        self.config = read_config(args)
+        try:
+            self.config = read_config(args)
+        except ValueError as err:  # a bad setting: name it, no traceback
+            raise SystemExit(f"lakefleet {role}: error: {err}") from None
         self.stop = threading.Event()
         signal.signal(signal.SIGTERM, lambda *_: self.stop.set())
         signal.signal(signal.SIGINT, lambda *_: self.stop.set())
         listen = args.listen if args.listen else (default_listen or [transport.endpoint(0)])
-        self.session = transport.open_session(listen, args.connect or [], allow_remote=args.allow_remote)
+        try:
+            self.session = transport.open_session(
+                listen, args.connect or [], allow_remote=args.allow_remote,
+                auth_file=getattr(args, "auth_file", None), insecure=getattr(args, "insecure", False))
+        except ValueError as err:  # a refused endpoint or a bad auth file: say why, no traceback
+            raise SystemExit(f"lakefleet {role}: error: {err}") from None
         self.token = transport.declare_alive(self.session, self.run, role, index)
         self.rates = Rates()
         self.previous = self._previous_report()
@@ -145,6 +163,12 @@ class Service:
             self.report()  # the caller cleans up its role, then calls close()
 
     def close(self) -> None:
+        """Report once more (after the role's own cleanup: an actor's last flush, a shard's last drain, so
+        the final counters balance), then leave."""
+        try:
+            self.report()
+        except Exception as err:  # noqa: BLE001 - e.g. a role that closed what its status reads: keep the last one
+            log.info("no final report (%s: %s); the loop's last report stands", type(err).__name__, err)
         try:
             self.token.undeclare()
         except Exception:  # noqa: BLE001

@@ -6,6 +6,7 @@ integers >= 0). Payloads are ``common.wire`` messages.
     lakefleet/<run>/replay/<shard>/insert      put        actor -> shard       wire.Transitions
     lakefleet/<run>/replay/<shard>/sample      queryable  learner <-> shard    SampleRequest -> SampleReply
     lakefleet/<run>/replay/<shard>/priorities  put        learner -> shard     wire.PriorityUpdate
+    lakefleet/<run>/replay/<shard>/flow        put        shard -> actors      wire.Status {accepting, queue}
     lakefleet/<run>/weights                    put        learner -> actors    wire.Weights
     lakefleet/<run>/weights/latest             queryable  learner's last       wire.Weights (for late joiners)
     lakefleet/<run>/weights/version            put        learner -> actors    wire.WeightsVersion
@@ -25,20 +26,43 @@ endpoints from it and connects to them directly; the endpoints exchanged are the
 listens on (``endpoint(0)`` lets the OS pick a port). A connect endpoint that is not up yet is retried in
 the background, so start order does not matter.
 
+Security. By default every endpoint is on 127.0.0.1, which nothing outside the machine can reach. Any other
+endpoint (listen or connect, ``0.0.0.0``, a LAN address, ``127.0.0.2``, a non-TCP locator) is an explicit
+choice, ``allow_remote=True`` (``--allow-remote``), and then also needs Zenoh's user/password
+authentication, ``auth_file=PATH`` (``--auth-file PATH``), or the explicit ``insecure=True``
+(``--insecure``) to go without; otherwise ``session_config`` refuses with a message saying so. The auth
+file is zenoh's ``transport/auth/usrpwd`` dictionary: one ``user:password`` per line (no comments, no
+empty user or password). Every process of a run uses the same file: it authenticates as the file's FIRST
+entry and accepts a peer that presents any entry, so a host can be given its own line and revoked by
+deleting it. The password travels to zenoh inside the process (never on a command line); on the wire the
+opener proves it with an HMAC of a fresh nonce. A peer with a wrong or missing password is refused while
+the link opens (no data, no declarations reach it; zenoh keeps retrying in the background). User/password
+authenticates links, it does not encrypt them: across an untrusted network add TLS or a VPN. Keep the
+file private (``chmod 600``); a file others can read is used but logged as a warning.
+
 Fork: zenoh runs its own threads, which a forked child does not get. Open sessions after the process has
 started (in ``main()``), never before a fork; a child of ``fork`` cannot open one once its parent had
 (``open_session`` raises). Start worker processes with ``subprocess`` or the ``spawn`` context.
 
 Data goes out with ``CongestionControl.BLOCK`` and reliable reliability: zenoh's default, ``DROP``, silently
 throws away messages when a queue is full, which large puts hit first. Queries (``query_one``) ask for BLOCK
-too, and the replies follow the query's QoS.
+too, and the replies follow the query's QoS. A BLOCK put that waits longer than zenoh's ``wait_before_close``
+closes the link, and what was queued on it is lost. Zenoh's default, 5 s, is shorter than a shard may
+take no inserts (a snapshot of a big store, a stalled learner holding a rate-limited shard): with it, a
+flood against a shard stalled for 7 s closed the senders' links and lost most of what they had sent. So it is
+``BLOCK_WAIT_BEFORE_CLOSE_S`` here. The price: zenoh 1.10 does not wake a put blocked on a link that died
+(lease expiry after a network cut longer than 10 s) before that time is up: after a 12 s cut between two
+hosts the actor's blocked put returned 51 s after the link was back. Peers learnt by gossip are not
+re-dialled after their link closed (measured: never, in 10 s); endpoints in ``connect`` are retried for
+ever, so on other hosts list the shards there too (deploy/README.md).
 
 Bytes: ``ZBytes`` does not expose the buffer protocol, so getting Python bytes costs one copy;
 ``payload_bytes`` uses ``ZBytes.to_bytes``, a memcpy (``bytes(zbytes)`` took 15 us for 35 KB, ``to_bytes``
-1 us). Pass Python ``bytes`` to ``put`` (one copy into zenoh). Zenoh's shared-memory transport stays on (its
-default): between processes of one machine it carried 35 KB puts about 4x faster than TCP alone, and zenoh
-falls back to TCP where shared memory is unavailable. Copying the payload out at once (as ``subscribe``
-does) returns the shared buffer to the sender's pool.
+1 us). Pass Python ``bytes`` to ``put`` (one copy into zenoh). Zenoh's shared-memory transport is OFF
+(``SHARED_MEMORY``), although between processes of one machine it carried 35 KB puts about 4x faster than
+TCP alone on an idle machine: on a loaded one (2 cores, load 9-13) its watchdog overran ("Watchdog
+Confirmator: timer overrun") and messages went missing without any error at the API (79 of 530k 17 KB puts
+in one run; 1673 missing and 26 spurious deliveries in a flood test), while TCP alone delivered every one.
 """
 
 from __future__ import annotations
@@ -50,6 +74,7 @@ import re
 import socket
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import zenoh
 
@@ -58,6 +83,8 @@ from common import wire
 DEFAULT_PORT = 7461  # not zenohd's 7447, so a router on the same machine does not collide
 LOOPBACK = "127.0.0.1"
 QUERY_TIMEOUT_S = 5.0
+BLOCK_WAIT_BEFORE_CLOSE_S = 60.0
+SHARED_MEMORY = False  # see the module docstring (Bytes): under CPU starvation it lost messages
 
 log = logging.getLogger(__name__)
 
@@ -113,6 +140,10 @@ class keys:  # noqa: N801 (a namespace, read as keys.insert(run, shard))
     @staticmethod
     def priorities(run: str, shard: int) -> str:
         return f"{keys.run(run)}/replay/{_index('shard', shard)}/priorities"
+
+    @staticmethod
+    def flow(run: str, shard: int) -> str:
+        return f"{keys.run(run)}/replay/{_index('shard', shard)}/flow"
 
     @staticmethod
     def weights(run: str) -> str:
@@ -177,6 +208,11 @@ def free_port() -> int:
         return int(probe.getsockname()[1])
 
 
+def _is_loopback(e: str) -> bool:
+    match = _ENDPOINT_RE.fullmatch(e)
+    return match is not None and match["host"] == LOOPBACK
+
+
 def _check_endpoints(what: str, endpoints: list[str], allow_remote: bool) -> list[str]:
     if isinstance(endpoints, str) or not all(isinstance(e, str) for e in endpoints):
         raise ValueError(f"{what}: expected a list of endpoint strings, got {endpoints!r}")
@@ -189,32 +225,87 @@ def _check_endpoints(what: str, endpoints: list[str], allow_remote: bool) -> lis
     return list(endpoints)
 
 
+def read_auth_file(path: str | os.PathLike) -> tuple[str, str]:
+    """Check an auth file (``user:password`` lines, zenoh's usrpwd dictionary) and return its first entry,
+    the credentials this process presents. ``ValueError`` names the file and line; it never shows a
+    password."""
+    try:
+        text = Path(path).read_text()
+    except (OSError, UnicodeDecodeError) as err:
+        raise ValueError(f"auth file {path}: cannot read it ({type(err).__name__}: {err})") from None
+    entries = []
+    for number, line in enumerate(text.splitlines(), start=1):
+        line = line.strip()
+        if not line:
+            continue
+        user, colon, password = line.partition(":")
+        if not colon or not user.strip() or not password.strip():
+            raise ValueError(f"auth file {path}, line {number}: expected user:password with neither empty")
+        entries.append((user.strip(), password.strip()))
+    if not entries:
+        raise ValueError(f"auth file {path}: no user:password line")
+    if os.stat(path).st_mode & 0o077:
+        log.warning("auth file %s can be read by other users: chmod 600 it", path)
+    return entries[0]
+
+
 def session_config(
-    listen: list[str] | None = None, connect: list[str] | None = None, *, allow_remote: bool = False
+    listen: list[str] | None = None,
+    connect: list[str] | None = None,
+    *,
+    allow_remote: bool = False,
+    auth_file: str | os.PathLike | None = None,
+    insecure: bool = False,
 ) -> zenoh.Config:
-    """The zenoh configuration ``open_session`` uses (see the module docstring for the choices)."""
+    """The zenoh configuration ``open_session`` uses (see the module docstring for the choices).
+
+    ``auth_file`` turns on user/password authentication (on any endpoint); an endpoint off 127.0.0.1 needs
+    it, or ``insecure=True``."""
+    listen = _check_endpoints("listen", [endpoint(DEFAULT_PORT)] if listen is None else listen, allow_remote)
+    connect = _check_endpoints("connect", connect or [], allow_remote)
+    remote = [(what, e) for what, some in (("listen", listen), ("connect", connect)) for e in some
+              if not _is_loopback(e)]
+    if remote and auth_file is None and not insecure:
+        what, e = remote[0]
+        raise ValueError(f"{what}: {e!r} is not on {LOOPBACK}, and endpoints other than {LOOPBACK} need Zenoh "
+                         "authentication: give an auth file of user:password lines (--auth-file PATH, "
+                         "auth_file=) or run without it on a trusted network with --insecure (insecure=True)")
+    if remote and auth_file is None:
+        log.warning("%s %s: no authentication (--insecure): anyone who can reach it can join the run", *remote[0])
     config = zenoh.Config()
     settings = {
         "mode": "peer",
-        "listen/endpoints": _check_endpoints("listen", [endpoint(DEFAULT_PORT)] if listen is None else listen,
-                                             allow_remote),
-        "connect/endpoints": _check_endpoints("connect", connect or [], allow_remote),
+        "listen/endpoints": listen,
+        "connect/endpoints": connect,
         "scouting/multicast/enabled": False,
         "scouting/gossip/enabled": True,
         "scouting/gossip/multihop": False,
         # zenoh refuses bigger messages itself, before they reach wire.decode
         "transport/link/rx/max_message_size": wire.MAX_MESSAGE_BYTES + 4096,
+        "transport/shared_memory/enabled": SHARED_MEMORY,
+        # a BLOCK put waiting longer than this closes the link (zenoh's default: 5 s), see the docstring
+        "transport/link/tx/queue/congestion_control/block/wait_before_close": int(BLOCK_WAIT_BEFORE_CLOSE_S * 1e6),
     }
+    if auth_file is not None:
+        user, password = read_auth_file(auth_file)
+        settings.update({"transport/auth/usrpwd/user": user, "transport/auth/usrpwd/password": password,
+                         "transport/auth/usrpwd/dictionary_file": str(Path(auth_file).resolve())})
     for key, value in settings.items():
         config.insert_json5(key, json.dumps(value))
     return config
 
 
 def open_session(
-    listen: list[str] | None = None, connect: list[str] | None = None, *, allow_remote: bool = False
+    listen: list[str] | None = None,
+    connect: list[str] | None = None,
+    *,
+    allow_remote: bool = False,
+    auth_file: str | os.PathLike | None = None,
+    insecure: bool = False,
 ) -> zenoh.Session:
     """Open a peer session listening on ``listen`` (default ``[endpoint(DEFAULT_PORT)]``) and connecting to
     ``connect`` (retried in the background until they are up). Close it with ``session.close()``.
+    ``allow_remote``, ``auth_file`` and ``insecure``: see the module docstring (Security).
 
     Call it in the process that uses it, after start-up; raises ``RuntimeError`` in a forked child whose
     parent had opened a session (zenoh's threads do not survive a fork).
@@ -223,7 +314,8 @@ def open_session(
     if _forked_after_open:
         raise RuntimeError("open_session: this process was forked after a zenoh session was opened; "
                            "start it with subprocess or the 'spawn' context instead")
-    session = zenoh.open(session_config(listen, connect, allow_remote=allow_remote))
+    session = zenoh.open(session_config(listen, connect, allow_remote=allow_remote, auth_file=auth_file,
+                                        insecure=insecure))
     _opened_in_pid = os.getpid()
     return session
 

@@ -40,6 +40,7 @@ BENCHMARKS = {
     "agent": "bench.agent",
     "replay": "bench.replay",
     "pipeline": "bench.pipeline",
+    "viz": "bench.viz",
 }
 
 
@@ -84,7 +85,9 @@ def _train(args: argparse.Namespace) -> int:
     configure_threads(args.threads)
     out = args.out or _default_run_dir("local")
     print(f"training in one process: network {config.network.kind}, {config.episodes} episodes, run directory {out}")
-    result = LocalTrainer(config, out).run(max_seconds=args.max_seconds)
+    trainer = LocalTrainer(config, out, rerun=args.rerun, rerun_every=args.rerun_every)
+    print(trainer.recorder.describe())
+    result = trainer.run(max_seconds=args.max_seconds)
     print(f"done: {result['episodes']} episodes, {result['updates']} updates, {result['env_steps']} fleet steps "
           f"in {result['seconds']:.0f} s; checkpoint {result['checkpoint']}")
     return 0
@@ -94,6 +97,12 @@ def _default_run_dir(kind: str) -> str:
     import time
 
     return f"runs/{kind}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def _view(args: argparse.Namespace) -> int:
+    from common.viz import view
+
+    return view(args.run, web=args.web, dry_run=args.print)
 
 
 def _up(args: argparse.Namespace) -> int:
@@ -118,6 +127,8 @@ def _evaluate(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from common.viz import add_rerun_arguments
+
     parser = argparse.ArgumentParser(prog="lakefleet", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -147,6 +158,7 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--threads", type=int, help="torch threads (default 1)")
     train.add_argument("--max-seconds", type=float, help="stop (cleanly, with a checkpoint) after this long")
     train.add_argument("--out", help="run directory (default runs/local-TIMESTAMP)")
+    add_rerun_arguments(train)
     train.set_defaults(func=_train)
 
     up = sub.add_parser("up", help="run a local training stack (learner, replay shards, actors) under supervisord")
@@ -159,11 +171,18 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--out", help="run directory (default runs/up-TIMESTAMP)")
     up.add_argument("--duration", type=float, help="stop cleanly after this many seconds")
     up.add_argument("--resume", metavar="RUN", help="continue a stopped run from its directory")
+    add_rerun_arguments(up)
     up.set_defaults(func=_up)
 
     status = sub.add_parser("status", help="each process's state and latest rates of a run")
     status.add_argument("run", metavar="RUN", help="the run directory")
     status.set_defaults(func=_status)
+
+    view = sub.add_parser("view", help="open a run's Rerun recording (every process's file) in the viewer")
+    view.add_argument("run", metavar="RUN", help="the run directory (or an evaluation's --out)")
+    view.add_argument("--web", action="store_true", help="serve the web viewer on http://127.0.0.1:9090 instead")
+    view.add_argument("--print", action="store_true", help="only print the command that opens it")
+    view.set_defaults(func=_view)
 
     for role in ROLE_MAINS:
         sub.add_parser(role, help=f"run one {role} process (see `lakefleet {role} --help`)", add_help=False)

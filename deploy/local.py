@@ -5,7 +5,9 @@ The same components as the distributed system (``actors.actor.FleetActor``, ``re
 The actor acts with the learner's online network itself (no weight copies in one process).
 
 Run directory: ``config.toml`` (resolved; ``--config`` reads it back), ``metrics.csv`` (one row per episode),
-``checkpoints/ckpt-*.pt``, ``curves.png`` (reward and final uncertainty against episodes).
+``checkpoints/ckpt-*.pt``, ``curves.png`` (reward and final uncertainty against episodes), ``rerun/local-0.rrd``
+(``rerun`` other than ``off``, see ``common.viz``: one episode in every ``rerun_every`` of lake 0, the loss,
+mean Q and mean |TD| every ``RERUN_EVERY`` updates, every finished episode).
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import numpy as np
 import torch
 
 from actors.actor import EpisodeRecord, FleetActor
+from common import viz
 from common.config import TrainConfig, dump_toml
 from common.env import LakeBatch
 from common.network import epsilon_at
@@ -28,17 +31,24 @@ from learner.metrics import MetricsWriter, beta_at, plot_curves
 from learner.update import DQNLearner
 from replay.store import PrioritizedStore
 
+RERUN_EVERY = 10  # updates between two logged losses
+
 
 class LocalTrainer:
     """Everything of a run in one process; ``run()`` trains until ``config.episodes`` (or ``max_seconds``)."""
 
-    def __init__(self, config: TrainConfig, out_dir: str | Path) -> None:
+    def __init__(self, config: TrainConfig, out_dir: str | Path, *, rerun: str = "off",
+                 rerun_every: int = viz.DEFAULT_EVERY) -> None:
         self.config = config
         self.out = Path(out_dir)
         self.out.mkdir(parents=True, exist_ok=True)
         (self.out / "config.toml").write_text(dump_toml(config))
         settings = dataclasses.asdict(config.env)
-        self.lakes = LakeBatch(config.lakes, **settings)
+        self.recorder = viz.open_recording(rerun, self.out, "local", 0)
+        self.recorder.send_layout(viz.layout(actors=[0]))
+        self.training = viz.TrainingLogger(self.recorder)
+        self.lakes = viz.record_episodes(LakeBatch(config.lakes, **settings), self.recorder, actor=0,
+                                         every=rerun_every)
         geometry = self.lakes.geometry
         self.geometry = geometry
         obs_shape = (4, *geometry.shape)
@@ -67,6 +77,9 @@ class LocalTrainer:
         result = self.learner.update_from_batch(self.geometry, sample.transitions, sample.weights)
         self.store.update_priorities(sample.ids, result.abs_td + self.config.replay.eps)
         self.last_loss, self.last_q = result.loss, result.mean_q
+        if self.training and self.learner.updates % RERUN_EVERY == 0:
+            self.training.log(self.learner.updates, time.perf_counter() - self.start,
+                              {"loss": result.loss, "mean_q": result.mean_q, "mean_abs_td": result.mean_abs_td})
 
     def checkpoint(self) -> Path:
         path = checkpoint_path(self.out / "checkpoints", self.learner.updates)
@@ -97,6 +110,10 @@ class LocalTrainer:
                 for record in finished:
                     self.episodes += 1
                     self.recent.append(record)
+                    self.training.episode(self.learner.updates, record, wall_s=time.perf_counter() - self.start)
+                    self.training.log(self.learner.updates, time.perf_counter() - self.start,
+                                      {"weights_version": self.learner.updates,
+                                       "replay_fill/0": self.store.size / config.replay.capacity})
                     metrics.write({**dataclasses.asdict(record), "episode": self.episodes,
                                    "env_steps": self.actor.env_steps, "updates": self.learner.updates,
                                    "wall_seconds": round(time.perf_counter() - self.start, 3),
@@ -111,6 +128,7 @@ class LocalTrainer:
             metrics.close()
             progress.close()
             final = self.checkpoint()
+            self.recorder.close()
         plot_curves(self.out / "metrics.csv", self.out / "curves.png")
         return {"episodes": self.episodes, "updates": self.learner.updates, "env_steps": self.actor.env_steps,
                 "checkpoint": str(final), "seconds": time.perf_counter() - self.start}

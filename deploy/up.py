@@ -7,6 +7,11 @@ SIGTERM to every process group and waits for them; ``up`` returns when superviso
 left behind. While running, one progress line every few seconds shows the rates from the processes' own
 reports (``RUN/status/*.json``) and the recent episodes from ``RUN/metrics.csv``.
 
+Rerun (``--rerun``, ``common.viz.plan_stack``): by default every learner and actor writes
+``RUN/rerun/<role>-<index>.rrd`` (``lakefleet view RUN``); with ``serve`` a supervisord program ``rerun`` runs
+one gRPC server (127.0.0.1, port 9876 or a free one, printed) that every process streams to and viewers join
+at any time; with ``spawn`` the launcher starts a viewer and every process streams to it.
+
 The learner listens on ``tcp/127.0.0.1:<port>``; shards and actors connect to it and find each other by
 gossip (see ``common.transport``). Actors on other hosts join with ``lakefleet actor --connect`` (see
 ``deploy/README.md``).
@@ -27,7 +32,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from common import transport
+from common import transport, viz
 from common.config import TrainConfig, dump_toml, load_config, parse_overrides
 
 
@@ -71,8 +76,11 @@ def _socket_path(run_dir: Path) -> Path:
     return Path(tempfile.mkdtemp(prefix="lakefleet-")) / "supervisor.sock"
 
 
-def supervisord_conf(config: TrainConfig, run_dir: Path, python: str = sys.executable) -> str:
-    """The supervisord configuration of a run (every path absolute)."""
+def supervisord_conf(config: TrainConfig, run_dir: Path, python: str = sys.executable,
+                     rerun: viz.StackPlan | None = None, rerun_every: int = viz.DEFAULT_EVERY) -> str:
+    """The supervisord configuration of a run (every path absolute); ``rerun``: how the processes log to
+    Rerun (default: each saves its own file)."""
+    rerun = rerun or viz.plan_stack("save", python)
     run_dir = run_dir.resolve()
     logs = run_dir / "logs"
     seed = transport.endpoint(config.distributed.port)
@@ -95,12 +103,16 @@ def supervisord_conf(config: TrainConfig, run_dir: Path, python: str = sys.execu
                 f"redirect_stderr=true\nstdout_logfile={logs / (name + '.log')}\nstdout_logfile_maxbytes=20MB\n"
                 f"stdout_logfile_backups=2\nenvironment={env}\n")
 
-    sections.append(program("learner", f"{base} learner {common} --listen {seed}", 10))
+    if rerun.server_command:
+        sections.append(program("rerun", rerun.server_command, 5))
+    rerun_flag = f"--rerun {rerun.child_mode}"
+    sections.append(program("learner", f"{base} learner {common} --listen {seed} {rerun_flag}", 10))
     for k in range(config.replay.shards):
         sections.append(program(f"replay-{k}", f"{base} replay {common} --shard {k} --connect {seed}", 20))
     n = config.distributed.actors
     for i in range(n):
-        sections.append(program(f"actor-{i}", f"{base} actor {common} --id {i} --actors {n} --connect {seed}", 30))
+        sections.append(program(f"actor-{i}", f"{base} actor {common} --id {i} --actors {n} --connect {seed} "
+                                              f"{rerun_flag} --rerun-every {rerun_every}", 30))
     return "\n".join(sections)
 
 
@@ -143,6 +155,7 @@ def progress_line(run_dir: Path) -> str:
 
 
 def up(args: Any) -> int:
+    rerun = viz.plan_stack(getattr(args, "rerun", "save"))  # refuses a bad --rerun before anything is written
     if getattr(args, "resume", None):
         run_dir = Path(args.resume)
         if not (run_dir / "config.toml").exists():
@@ -156,13 +169,17 @@ def up(args: Any) -> int:
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "logs").mkdir(exist_ok=True)
     (run_dir / "config.toml").write_text(dump_toml(config))
+    if rerun.spawn_port:
+        viz.spawn_viewer(rerun.spawn_port)
     conf = run_dir / "supervisord.conf"
-    conf.write_text(supervisord_conf(config, run_dir))
+    conf.write_text(supervisord_conf(config, run_dir, rerun=rerun,
+                                     rerun_every=getattr(args, "rerun_every", viz.DEFAULT_EVERY)))
     print(f"lakefleet up: run directory {run_dir}")
     print(f"  network {config.network.kind} on {config.learner.device} "
           f"({'CUDA present' if config.learner.device.startswith('cuda') else 'no CUDA: the compact network'}), "
           f"{config.distributed.actors} actors x {config.lakes} lakes, {config.replay.shards} replay shards, "
           f"map {config.env.map}, {config.env.n_agents} boats, model {config.env.model}")
+    print(f"  {rerun.describe()}")
     supervisord = shutil.which("supervisord", path=str(Path(sys.executable).parent)) or shutil.which("supervisord")
     command = [supervisord, "-n", "-c", str(conf)] if supervisord else [sys.executable, "-m",
                                                                        "supervisor.supervisord", "-n", "-c", str(conf)]

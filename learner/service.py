@@ -11,6 +11,9 @@
 - Episodes reported by actors land in ``RUN/metrics.csv`` (the columns of ``train --local``); the
   learner's own rates go to ``RUN/learner.csv``. Checkpoints every ``distributed.checkpoint_every`` updates
   and on shutdown (``RUN/checkpoints``); on start the latest checkpoint is restored.
+- Rerun (``--rerun``, ``common.viz``): loss, mean Q, mean |TD| every ``RERUN_EVERY`` updates, updates/s,
+  weights version and each shard's replay fill every status period under ``learner/``, the reported episodes
+  under ``training/episodes/`` (``RUN/rerun/learner-0.rrd``); it also sends the viewer's default layout.
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from common import transport, wire
+from common import transport, viz, wire
 from common.env import LakeBatch
 from common.service import Service, add_service_arguments
 from learner.checkpoint import checkpoint_path, latest_checkpoint, load_checkpoint, prune_checkpoints, save_checkpoint
@@ -36,6 +39,7 @@ from learner.sampling import ShardedBatch, combine, plan_counts
 from learner.update import DQNLearner
 
 log = logging.getLogger("lakefleet.learner")
+RERUN_EVERY = 10  # updates between two logged losses (a log call costs ~0.1 ms; an update ~10 ms on a CPU)
 
 
 class Prefetcher(threading.Thread):
@@ -111,9 +115,12 @@ class Prefetcher(threading.Thread):
 class LearnerNode:
     """The learner's role, wired to a ``Service``."""
 
-    def __init__(self, service: Service) -> None:
+    def __init__(self, service: Service, *, rerun: str = "off") -> None:
         self.service = service
         config = self.config = service.config
+        self.recorder = viz.open_recording(rerun, service.run_dir, "learner", 0)
+        self.recorder.send_layout(viz.layout(actors=range(config.distributed.actors)))
+        self.training = viz.TrainingLogger(self.recorder)
         geometry = LakeBatch(1, **dataclasses.asdict(config.env)).geometry
         self.geometry = geometry
         self.shape = wire.BatchShape.of(geometry, config.env.n_agents)
@@ -146,7 +153,7 @@ class LearnerNode:
         self.weights_version = -1
         self.publish_weights()
         self.weights_queryable = transport.declare_responder(session, transport.keys.weights_latest(run),
-                                                             lambda _payload: self.latest_weights)
+                                                             self.on_weights_query)
         self.episode_sub = transport.subscribe(session, transport.keys.episodes_all(run), self.on_episode)
         self.episode_lock = threading.Lock()
         self.last = None
@@ -177,6 +184,14 @@ class LearnerNode:
         self.service.rates.add("weights_publish_s", time.perf_counter() - started)
         self.service.rates.add("weights_bytes", len(self.latest_weights))
 
+    def on_weights_query(self, payload: bytes) -> bytes:
+        """The answer of ``weights/latest``; the query carries no payload, anything else is counted as bad."""
+        if payload:
+            error = wire.WireError("weights_query", f"expected no payload, got {len(payload)} bytes")
+            self.service.bad_input.reject(error)
+            raise transport.Refusal(str(error))
+        return self.latest_weights
+
     def on_episode(self, key: str, payload: bytes) -> None:
         try:
             message = wire.decode(payload, wire.Status)
@@ -190,6 +205,7 @@ class LearnerNode:
                        wall_seconds=round(time.monotonic() - self.started, 3),
                        loss=getattr(self.last, "loss", float("nan")), mean_q=getattr(self.last, "mean_q", float("nan")))
             self.metrics.write(row)
+            self.training.episode(row["updates"], message.values, wall_s=row["wall_seconds"])
         self.service.rates.add("episodes")
 
     def step(self) -> None:
@@ -206,6 +222,9 @@ class LearnerNode:
             if mine.any():
                 pub.put(wire.encode(wire.PriorityUpdate(batch.ids[mine], priorities[mine])))
         updates = self.updates
+        if self.training and updates % RERUN_EVERY == 0:
+            self.training.log(updates, time.monotonic() - self.started,
+                              {"loss": result.loss, "mean_q": result.mean_q, "mean_abs_td": result.mean_abs_td})
         if updates % self.config.distributed.weights_every == 0:
             self.publish_weights()
         if updates % self.config.distributed.checkpoint_every == 0:
@@ -230,6 +249,10 @@ class LearnerNode:
         updates_rate = (self.updates - self._last_row[1]) / dt
         samples_rate = (totals.get("samples", 0) - self._last_row[2]) / dt
         self._last_row = (now, self.updates, totals.get("samples", 0))
+        capacity = self.config.replay.capacity / self.config.replay.shards
+        self.training.log(self.updates, now - self.started,
+                          {"updates_per_s": updates_rate, "weights_version": self.weights_version,
+                           **{f"replay_fill/{k}": size / capacity for k, size in self.prefetcher.sizes.items()}})
         self.learner_rows.writerow([round(now - self.started, 3), self.updates, round(updates_rate, 3),
                                     round(samples_rate, 1), self.weights_version, values.get("loss", ""),
                                     values.get("mean_q", ""), values.get("mean_abs_td", ""), values["replay_size"],
@@ -247,6 +270,7 @@ class LearnerNode:
                 pass
         self.metrics.close()
         self.learner_csv.close()
+        self.recorder.close()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -254,6 +278,7 @@ def main(argv: list[str] | None = None) -> int:
     add_service_arguments(parser)
     parser.add_argument("--device", help="torch device (overrides learner.device)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    viz.add_rerun_arguments(parser, every=False)
     args = parser.parse_args(argv)
     if args.device:
         args.set = [*args.set, f'learner.device="{args.device}"']
@@ -262,7 +287,7 @@ def main(argv: list[str] | None = None) -> int:
     threadpool_limits(limits=1)
     torch.set_num_threads(args.threads)
     service = Service("learner", 0, args)
-    node = LearnerNode(service)
+    node = LearnerNode(service, rerun=args.rerun)
     try:
         service.loop(node.step)
     finally:

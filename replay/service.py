@@ -6,9 +6,15 @@
     lakefleet/<run>/replay/<k>/priorities  the learner puts ``PriorityUpdate``; ids of overwritten slots drop
 
 Rate control (Reverb's sample-to-insert ratio, ``RateLimiter``): with ``replay.samples_per_insert > 0`` the
-shard holds inserts while the learner lags (the insert queue fills, zenoh's BLOCK publishers then block the
-actors: backpressure, nothing dropped) and refuses samples while the actors lag (the learner waits rather
-than overfit). Below ``min_fill`` (this shard's share) it inserts freely and refuses samples.
+shard holds inserts while the learner lags and refuses samples while the actors lag (the learner waits
+rather than overfit). Below ``min_fill`` (this shard's share) it inserts freely and refuses samples.
+
+Flow control: the insert callback never blocks zenoh's receive threads (the learner's sample queries need
+them: blocking there deadlocked a rate-limited shard fed by two actors). Instead the shard publishes
+``replay/<k>/flow`` (``accepting`` = its inbox is below ``queue_messages``) every 20 ms and on every change;
+actors send only to shards that accept and wait when none does (backpressure, nothing dropped). The inbox
+is bounded by that signal plus what is in flight; a peer ignoring it meets a hard bound 8x higher, where the
+callback blocks as a last resort.
 
 Every message is decoded and validated first (``common.wire``); a bad one is dropped, counted and logged at
 a limited rate, and the shard keeps serving. The store is snapshotted to ``RUN/replay/shard-<k>.npz`` every
@@ -84,7 +90,10 @@ class ShardServer:
         buffer = max(4.0 * config.learner.batch_size, 8.0 * spi * config.distributed.message_size)
         self.limiter = RateLimiter(spi, per_shard_fill, buffer)
         self.lock = threading.Lock()
-        self.inbox: queue.Queue[wire.Transitions] = queue.Queue(maxsize=queue_messages)
+        self.high_water = queue_messages
+        self.inbox: queue.Queue[wire.Transitions] = queue.Queue(maxsize=8 * queue_messages)
+        self.flow_publisher = None  # set by the process: where ``publish_flow`` puts the signal
+        self._flow_sent = (None, 0.0)
         self.rates = rates
         self.bad_input = bad_input or wire.BadInputCounter(f"replay-{shard}", logger=log)
         self.rng = np.random.default_rng(seed + 7919 * shard)
@@ -103,7 +112,7 @@ class ShardServer:
         except wire.WireError as err:
             self.bad_input.reject(err)
             return
-        self.inbox.put(message)  # blocks when full: backpressure onto the actors' BLOCK publishers
+        self.inbox.put(message)  # only blocks past the hard bound (a sender ignoring the flow signal)
 
     def on_priorities(self, _key: str, payload: bytes) -> None:
         try:
@@ -121,9 +130,12 @@ class ShardServer:
     def on_sample(self, payload: bytes) -> bytes:
         try:
             request = wire.decode(payload, wire.SampleRequest)
+            if request.batch_size > self.config.learner.batch_size:  # the most the learner asks one shard for
+                raise wire.WireError("sample_request.batch_size",
+                                     f"must be <= learner.batch_size={self.config.learner.batch_size}")
         except wire.WireError as err:
-            self.bad_input.reject(err)
-            raise
+            self.bad_input.reject(err)  # counted, logged at a limited rate: the error reply adds no log line
+            raise transport.Refusal(str(err)) from None
         with self.lock:
             if not self.limiter.can_sample(request.batch_size, self.store.size):
                 self._count("refused_samples")
@@ -145,7 +157,9 @@ class ShardServer:
             try:
                 message = self.inbox.get(timeout=max(0.0, deadline - time.monotonic()))
             except queue.Empty:
+                self.publish_flow()
                 return inserted
+            self.publish_flow()
             n = len(message.batch)
             waited = time.monotonic()
             while True:
@@ -159,16 +173,35 @@ class ShardServer:
                         self.store.insert(message.batch, message.priorities.astype(np.float64))
                         self.limiter.inserts += n
                     break
-                time.sleep(0.002)  # the learner lags: hold this message (and, through the queue, the actors)
+                self.publish_flow()
+                time.sleep(0.002)  # the learner lags: hold this message (and, through the flow signal, the actors)
             self._count("blocked_s", time.monotonic() - waited)
             self._count("inserts", n)
             previous = self.last_seq.get(message.actor_id)
             if previous is not None and message.seq != previous + 1:
                 self._count("seq_gaps")
+                if message.seq > previous + 1:  # messages sent but never received (a link that died with them)
+                    self._count("missing_messages", message.seq - previous - 1)
             self.last_seq[message.actor_id] = message.seq
             inserted += n
             if time.monotonic() >= deadline:
                 return inserted
+
+    @property
+    def accepting(self) -> bool:
+        return self.inbox.qsize() < self.high_water
+
+    def publish_flow(self, force: bool = False) -> None:
+        """Tell the actors whether to send here (every 20 ms, and at once when it changes)."""
+        if self.flow_publisher is None:
+            return
+        accepting = self.accepting
+        now = time.monotonic()
+        last, when = self._flow_sent
+        if force or accepting != last or now - when >= 0.02:
+            values = {"accepting": float(accepting), "queue": float(self.inbox.qsize())}
+            self.flow_publisher.put(wire.encode(wire.Status("replay", self.shard, values)))
+            self._flow_sent = (accepting, now)
 
     def status(self) -> dict[str, float]:
         with self.lock:
@@ -235,10 +268,12 @@ def main(argv: list[str] | None = None) -> int:
     server.restore(path)
     service.extra_status = server.status
     run, k, session = service.run, args.shard, service.session
+    server.flow_publisher = transport.declare_data_publisher(session, transport.keys.flow(run, k))
     subscribers = [
         transport.subscribe(session, transport.keys.insert(run, k), server.on_insert),
         transport.subscribe(session, transport.keys.priorities(run, k), server.on_priorities),
         transport.declare_responder(session, transport.keys.sample(run, k), server.on_sample),
+        server.flow_publisher,
     ]
     period = config.distributed.shard_snapshot_s
     next_snapshot = [time.monotonic() + period]

@@ -287,3 +287,31 @@ def test_stack_end_to_end_through_the_launcher(tmp_path):
     time.sleep(1.0)
     assert _processes_of(run_dir) == []
     assert "network compact" in proc.stdout and "env steps/s" in proc.stdout
+
+
+@pytest.mark.slow
+def test_rate_limited_stack_with_two_actors_keeps_learning(tmp_path):
+    """samples_per_insert > 0 with two actors: the shards hold inserts, the actors wait on the flow signal,
+    and the learner keeps sampling (the insert callback never blocks the threads its queries need)."""
+    grid = np.zeros((10, 9), dtype=np.uint8)
+    grid[1:-1, 1:-1] = 1
+    np.save(tmp_path / "lake.npy", grid)
+    run_dir = tmp_path / "run"
+    settings = [f'env.map="{tmp_path / "lake.npy"}"', "env.n_agents=2", "env.distance_budget=20", "lakes=2",
+                "replay.min_fill=200", "replay.samples_per_insert=4.0", "distributed.status_period_s=1.0"]
+    command = [sys.executable, "-m", "deploy.cli", "up", "--out", str(run_dir), "--duration", "45",
+               "--network", "compact", "--actors", "2", "--shards", "2", "--rerun", "off"]
+    for s in settings:
+        command += ["--set", s]
+    proc = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=150)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    rows = list(csv.DictReader((run_dir / "learner.csv").open()))
+    times = np.array([float(r["wall_seconds"]) for r in rows])
+    updates = np.array([float(r["updates"]) for r in rows])
+    late = updates[times > times.max() - 12]
+    assert len(late) >= 3 and late[-1] > late[0], "the learner stalled"
+    status = {p.stem: json.loads(p.read_text())["values"] for p in (run_dir / "status").glob("*.json")}
+    inserts = sum(status[f"replay-{k}"]["inserts"] for k in range(2))
+    samples = sum(status[f"replay-{k}"]["samples"] for k in range(2))
+    assert samples / max(inserts - 200, 1) == pytest.approx(4.0, rel=0.5)  # the ratio held
+    assert sum(status[f"actor-{i}"].get("flow_wait_s", 0) for i in range(2)) > 0  # the actors were held back

@@ -1,0 +1,286 @@
+"""Flooding: many senders against the replay shards. Memory stays bounded and nothing is dropped silently.
+
+A training run (``lakefleet up``: learner, two shards, one real actor) is flooded by four extra senders that
+put valid transitions as fast as zenoh lets them (and now and then a bad message). Halfway one shard is
+stopped outright (SIGSTOP) for a few seconds, longer than zenoh's default 5 s BLOCK ``wait_before_close``,
+then resumed. The test samples the resident memory of every process meanwhile. A shard's insert queue is
+bounded, so the backpressure must reach the senders (their puts block) instead of piling up in anyone's
+memory, and in the end the counters must balance exactly: transitions sent = transitions inserted, bad
+messages sent = rejects counted, no message missing from any sender's sequence.
+
+A rate-limited shard (``replay.samples_per_insert > 0``: a slow learner holds the actors) does not survive
+this: once two senders are blocked on one shard, its zenoh receive threads are all held inside the insert
+callback, the learner's sample queries are never served, the rate limiter never frees the queue: a deadlock
+(``test_rate_limited_shard_keeps_serving_many_senders``, expected to fail until the insert path has its own
+flow control).
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import psutil
+import pytest
+
+from common import transport
+from tests.test_fuzz import REPO, Stack, processes_of, tiny_lake, tiny_settings, wait_until
+
+N_FLOODERS = 4
+SHARDS = 2
+MESSAGE = 64  # transitions per flood message, as an actor's
+QUEUE_MESSAGES = 8 * 16  # replay.service: the hard bound of a shard's inbox (these raw senders ignore its flow signal)
+STALL_S = 6.0  # a shard is stopped this long: more than zenoh's default 5 s BLOCK wait_before_close
+
+FLOODER = r"""
+import json, signal, sys, time
+import numpy as np
+sys.path.insert(0, {repo!r})
+from common import transport, wire
+from tests.test_fuzz import transitions
+
+stop = []
+signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
+session = transport.open_session(listen=[transport.endpoint(0)], connect=[transport.endpoint({port})])
+publishers = [transport.declare_data_publisher(session, transport.keys.insert({run!r}, k)) for k in range({shards})]
+for publisher in publishers:
+    assert transport.wait_matched(publisher, 60)
+rng = np.random.default_rng({index})
+batches = [transitions({message}, rng) for _ in range(8)]
+priorities = np.ones({message}, dtype=np.float32)
+sent, bad, seq, puts, blocked = 0, [0] * {shards}, [0] * {shards}, 0, 0.0
+longest, started = 0.0, time.monotonic()
+first_second = None
+while not stop:
+    shard = puts % {shards}
+    if puts % 97 == 0:  # now and then a bad message: it must be counted, not stored
+        publishers[shard].put(b"\x93not a message")
+        bad[shard] += 1
+    payload = wire.encode(wire.Transitions({actor_id}, seq[shard], 0, priorities, batches[puts % 8]))
+    began = time.monotonic()
+    publishers[shard].put(payload)
+    took = time.monotonic() - began
+    longest, blocked = max(longest, took), blocked + (took if took > 0.01 else 0.0)
+    seq[shard] += 1
+    sent += {message}
+    puts += 1
+    if first_second is None and time.monotonic() - started >= 1.0:
+        first_second = sent
+with open({out!r}, "w") as f:
+    json.dump({{"sent": sent, "bad": bad, "puts": puts, "longest_put_s": longest, "blocked_s": blocked,
+               "first_second": first_second, "seconds": time.monotonic() - started}}, f)
+session.close()
+"""
+
+
+class MemorySampler(threading.Thread):
+    """Resident memory of every process of the run (and the flooders) every ``period`` s: ``pid -> [(t, MB)]``."""
+
+    def __init__(self, run_dir: Path, extra: list[int], period: float = 0.5) -> None:
+        super().__init__(daemon=True)
+        self.run_dir, self.extra, self.period = run_dir, extra, period
+        self.samples: dict[int, list[tuple[float, float]]] = {}
+        self.names: dict[int, str] = {}
+        self.done = threading.Event()
+
+    def run(self) -> None:
+        while not self.done.is_set():
+            now = time.monotonic()
+            procs = processes_of(self.run_dir) + [psutil.Process(pid) for pid in self.extra
+                                                  if psutil.pid_exists(pid)]
+            for proc in procs:
+                try:
+                    rss = proc.memory_info().rss / 2**20
+                    if proc.pid not in self.names:
+                        self.names[proc.pid] = _role(proc.cmdline())
+                except (psutil.NoSuchProcess, psutil.AccessDenied):
+                    continue
+                self.samples.setdefault(proc.pid, []).append((now, rss))
+            self.done.wait(self.period)
+
+
+def _role(cmdline: list[str]) -> str:
+    text = " ".join(cmdline)
+    for role in ("learner", "replay", "actor"):
+        if f"deploy.cli {role}" in text:
+            index = text.split("--shard " if role == "replay" else "--id ")[-1].split()[0] if role != "learner" else "0"
+            return f"{role}-{index}"
+    if "supervisord" in text:
+        return "supervisord"
+    if "transport.keys.insert" in text:
+        return "flooder"
+    return "lakefleet-up" if "deploy.cli up" in text else "other"
+
+
+def _start_flooders(tmp_path: Path, port: int, run: str, count: int,
+                    shards: int = SHARDS) -> tuple[list[subprocess.Popen], list[Path]]:
+    outs = [tmp_path / f"flooder-{i}.json" for i in range(count)]
+    procs = [subprocess.Popen([sys.executable, "-c", FLOODER.format(
+        repo=str(REPO), port=port, run=run, shards=shards, index=i, actor_id=100 + i, message=MESSAGE,
+        out=str(out))], cwd=REPO) for i, out in enumerate(outs)]
+    return procs, outs
+
+
+@pytest.mark.slow
+def test_flood_with_a_stalled_shard_blocks_the_senders_and_loses_nothing(tmp_path):
+    lake = tiny_lake(tmp_path)
+    settings = tiny_settings(lake, **{"distributed.message_size": MESSAGE})
+    flooders: list[subprocess.Popen] = []
+    with Stack(tmp_path / "run", settings, actors=1, shards=SHARDS) as stack:
+        wait_until(lambda: stack.value("learner-0", "updates") > 0 and stack.value("actor-0", "sent") > 0, 120,
+                   "the stack to train")
+        flooders, outs = _start_flooders(tmp_path, stack.port, stack.run_dir.name, N_FLOODERS)
+        sampler = MemorySampler(stack.run_dir, [p.pid for p in flooders])
+        sampler.start()
+        try:
+            wait_until(lambda: all(stack.value(f"replay-{k}", "inserts") > 20_000 for k in range(SHARDS)), 60,
+                       "the flood to reach the shards")
+            flood_start = time.monotonic()  # memory is compared from here on, after start-up
+            time.sleep(1.0)
+            shard = psutil.Process(int(stack.status()["replay-0"]["pid"]))
+            shard.suspend()  # a stalled shard: it takes nothing, its queue and socket buffers fill
+            try:
+                time.sleep(1.0)
+                stalled_at = stack.value("replay-1", "inserts")
+                time.sleep(STALL_S - 1.0)
+                stored_in_stall = stack.value("replay-1", "inserts") - stalled_at  # the senders wait on shard 0
+            finally:
+                shard.resume()
+            time.sleep(3.0)
+            queues = max(stack.value(f"replay-{k}", "queue") for k in range(SHARDS))
+            for proc in flooders:
+                proc.send_signal(signal.SIGTERM)
+            for proc in flooders:
+                assert proc.wait(timeout=60) == 0
+            assert all(p.is_running() for p in processes_of(stack.run_dir))
+            code = stack.stop()
+        finally:
+            sampler.done.set()
+            for proc in flooders:
+                if proc.poll() is None:
+                    proc.kill()
+    final = stack.values()
+    floods = [json.loads(out.read_text()) for out in outs]
+    assert code == 0 and stack.problems() == []
+
+    growth = {}  # process -> (RSS when the flood had started, peak after, growth), MB
+    for pid, samples in sampler.samples.items():
+        after = [mb for t, mb in samples if t >= flood_start]
+        if len(after) >= 4:
+            growth[f"{sampler.names[pid]}:{pid}"] = (after[0], max(after), max(after) - after[0])
+    sent = final["actor-0"]["sent"] + sum(f["sent"] for f in floods)
+    inserted = sum(final[f"replay-{k}"]["inserts"] for k in range(SHARDS))
+    rejected = sum(final[f"replay-{k}"]["rejected"] for k in range(SHARDS))
+    missing = sum(final[f"replay-{k}"].get("missing_messages", 0) for k in range(SHARDS))
+    bad_sent = sum(sum(f["bad"]) for f in floods)
+    print(f"\nflood: sent {sent:.0f} transitions ({sum(f['first_second'] or 0 for f in floods):.0f} by the "
+          f"flooders in their first second), inserted {inserted:.0f}, bad sent {bad_sent}, rejected {rejected:.0f}, "
+          f"missing messages {missing:.0f}; stored by the other shard in the {STALL_S:.0f} s stall "
+          f"{stored_in_stall:.0f}; "
+          f"queue after {queues:.0f}; longest put {max(f['longest_put_s'] for f in floods):.1f} s, "
+          f"blocked {[round(f['blocked_s'], 1) for f in floods]} s")
+    for name, (first, peak, grew) in sorted(growth.items()):
+        print(f"  {name:>22}: RSS {first:7.1f} MB -> peak {peak:7.1f} MB (+{grew:.1f})")
+    print("  final:", {name: {k: v for k, v in values.items() if not k.endswith("_per_s")}
+                       for name, values in final.items()})
+
+    # backpressure: the shards' queues stayed bounded and the flooders blocked in their puts instead
+    assert queues <= QUEUE_MESSAGES
+    assert all(f["longest_put_s"] > STALL_S / 2 for f in floods)
+    # memory: no process grew by more than a bounded amount while the flood went on
+    assert growth and all(grew < 64 for _, _, grew in growth.values()), growth
+    # nothing dropped silently: every transition sent was inserted, every bad message counted
+    assert missing == 0
+    assert inserted == sent, (inserted, sent)
+    assert rejected == bad_sent
+
+
+# ----------------------------------------------------------------------------------------------------------
+# A rate-limited shard under many senders
+
+RATE_LIMITED_SENDERS = 3  # one alone keeps going (50k inserts in 6 s measured); two already deadlock
+
+SHARD_HOST = r"""
+import json, sys, threading, time
+sys.path.insert(0, {repo!r})
+from common import transport, wire
+from common.config import TrainConfig, load_config
+from common.service import Rates
+from replay.service import ShardServer
+from tests.test_fuzz import SHAPE
+
+config = load_config(TrainConfig, overrides={{"replay.shards": 1, "replay.capacity": 20000, "replay.min_fill": 256,
+                                              "replay.samples_per_insert": 8.0, "learner.batch_size": 64}})
+rates = Rates()
+server = ShardServer(config, 0, SHAPE, rates=rates)
+session = transport.open_session(listen=[transport.endpoint({port})])
+entities = [transport.subscribe(session, transport.keys.insert({run!r}, 0), server.on_insert),
+            transport.declare_responder(session, transport.keys.sample({run!r}, 0), server.on_sample)]
+
+def report():  # from its own thread: drain() does not return while the rate limiter holds a message
+    while True:
+        with open({out!r} + ".tmp", "w") as f:
+            json.dump(dict(rates.totals), f)
+        import os
+        os.replace({out!r} + ".tmp", {out!r})
+        time.sleep(0.2)
+
+threading.Thread(target=report, daemon=True).start()
+while True:
+    server.drain(timeout=0.05)
+"""
+
+SAMPLER = r"""
+import sys, time
+sys.path.insert(0, {repo!r})
+from common import transport, wire
+session = transport.open_session(listen=[transport.endpoint(0)], connect=[transport.endpoint({port})])
+request = 0
+while True:  # the learner's side: sample as fast as the shard allows
+    request += 1
+    try:
+        transport.query_one(session, transport.keys.sample({run!r}, 0),
+                            wire.encode(wire.SampleRequest(request, 64, 0.5)), timeout=2.0)
+    except (transport.QueryError, TimeoutError):
+        time.sleep(0.01)
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="raw senders that ignore the shards' flow signal (replay/<k>/flow), as these "
+                   "do, fill a rate-limited shard's inbox to its hard bound; there on_insert blocks zenoh's receive "
+                   "threads, which the sample queries need. Real actors wait on the flow signal: see "
+                   "tests/test_distributed.py::test_rate_limited_stack_with_two_actors_keeps_learning")
+def test_rate_limited_shard_keeps_serving_many_senders(tmp_path):
+    port, run, out = transport.free_port(), "flood", tmp_path / "shard.json"
+    host = subprocess.Popen([sys.executable, "-c", SHARD_HOST.format(repo=str(REPO), port=port, run=run,
+                                                                      out=str(out))], cwd=REPO)
+    procs = [host]
+    try:
+        wait_until(out.exists, 60, "the shard to start")
+        procs.append(subprocess.Popen([sys.executable, "-c", SAMPLER.format(repo=str(REPO), port=port, run=run)],
+                                      cwd=REPO))
+        flooders, _ = _start_flooders(tmp_path, port, run, RATE_LIMITED_SENDERS, shards=1)
+        procs += flooders
+
+        def totals() -> dict[str, float]:
+            return json.loads(out.read_text())
+
+        wait_until(lambda: totals().get("samples", 0) > 0, 60, "the first samples")
+        time.sleep(3.0)
+        before = totals()
+        time.sleep(4.0)
+        after = totals()
+        inserts, samples = (after.get(k, 0) - before.get(k, 0) for k in ("inserts", "samples"))
+        print(f"\nrate-limited shard, {RATE_LIMITED_SENDERS} senders: in 4 s {inserts:.0f} inserts, "
+              f"{samples:.0f} samples")
+        assert inserts > 0 and samples > 0
+    finally:
+        for proc in procs:
+            proc.kill()
+            proc.wait(timeout=10)

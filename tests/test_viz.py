@@ -1,0 +1,279 @@
+"""Rerun logging (``common.viz``), headless: what a file holds when read back with Rerun's own reader, the
+episode sampling of an actor's lakes, the file layout of a run, the ``--rerun`` modes and ``off``."""
+
+from __future__ import annotations
+
+import argparse
+import warnings
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pytest
+
+from common import viz
+from common.env import LakeBatch, LakeEnv
+
+
+def read_recording(path: Path) -> dict[str, dict]:
+    """Per entity: temporal ``rows``, ``timelines``, whether it has ``static`` data, and the values of the
+    ``step`` / ``episode`` / ``update`` timelines in row order."""
+    from rerun.chunk import RrdReader
+
+    out: dict[str, dict] = defaultdict(lambda: {"rows": 0, "timelines": set(), "static": False, "step": [],
+                                                "episode": [], "update": []})
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # a file without a footer is read by a whole-file scan
+        chunks = list(RrdReader(path).stream())
+    for chunk in chunks:
+        entry = out[chunk.entity_path.lstrip("/")]
+        if chunk.is_static:
+            entry["static"] = True
+            continue
+        entry["rows"] += chunk.num_rows
+        entry["timelines"] |= set(chunk.timeline_names)
+        batch = chunk.to_record_batch()
+        for name in ("step", "episode", "update"):
+            if name in batch.schema.names:
+                entry[name] += batch.column(name).cast(pa.int64()).to_pylist()
+    for entry in out.values():
+        order = np.argsort(entry["step"], kind="stable") if entry["step"] else None
+        if order is not None:
+            entry["episode"] = [entry["episode"][k] for k in order] if entry["episode"] else []
+            entry["step"] = sorted(entry["step"])
+    return dict(out)
+
+
+def last_row(path: Path, entity: str, column: str):
+    """The value of ``column`` in the row of ``entity`` with the largest ``step``."""
+    from rerun.chunk import RrdReader
+
+    best = (-1, None)
+    for chunk in RrdReader(path).stream():
+        if chunk.entity_path.lstrip("/") == entity and not chunk.is_static:
+            batch = chunk.to_record_batch()
+            steps = batch.column("step").to_pylist()
+            k = int(np.argmax(steps))
+            if steps[k] > best[0]:
+                best = (steps[k], batch.column(column).to_pylist()[k])
+    return best[1]
+
+
+def safe_actions(env: LakeEnv, rng: np.random.Generator) -> np.ndarray:
+    return np.array([rng.choice(np.flatnonzero(s)) if s.any() else 0 for s in env.safe_headings()])
+
+
+def test_a_saved_episode_and_learner_updates_read_back_with_their_paths_timelines_and_frames(tmp_path):
+    run = tmp_path / "run-a"
+    recorder = viz.open_recording("save", run, "actor", 0)
+    env = LakeEnv()
+    env.reset(seed=3)
+    episode = viz.EpisodeLogger(recorder, "actors/0/episode", flush_every=4)  # several flushes in 10 steps
+    episode.begin(env.geometry.nav, env.ground_truth, episode_index=0)
+    episode.step(0, env.uncertainty, env.positions)
+    positions = [env.positions]
+    rng = np.random.default_rng(0)
+    for t in range(1, 11):
+        _, _, _, _, info = env.step(safe_actions(env, rng))
+        episode.step(t, env.uncertainty, env.positions, info["rewards"])
+        positions.append(env.positions)
+    episode.end({"return": 1.5, "collisions": 0})
+    training = viz.TrainingLogger(recorder)
+    for update in range(1, 6):
+        training.log(update, 0.5 * update, {"loss": 1.0 / update, "mean_q": 0.1, "replay_fill/0": 0.2,
+                                            "mean_abs_td": float("nan")})
+    training.episode(5, {"reward": 2.0, "final_uncertainty": 0.3, "collisions": 1, "length": 101}, wall_s=2.5)
+    recorder.close()
+
+    assert recorder.path == run / "rerun" / "actor-0.rrd"
+    entities = read_recording(recorder.path)
+    prefix = "actors/0/episode"
+    for name in ("nav", "ground_truth", "uncertainty", "boats", "paths", "mean_uncertainty", "reward/0",
+                 "reward/3", "summary"):
+        assert f"{prefix}/{name}" in entities, name
+    assert entities[f"{prefix}/nav"]["static"] and entities[f"{prefix}/nav"]["rows"] == 0
+    for name in ("uncertainty", "boats", "paths", "mean_uncertainty"):
+        assert entities[f"{prefix}/{name}"]["rows"] == 11  # step 0 (after reset) and 10 steps
+        assert entities[f"{prefix}/{name}"]["step"] == list(range(11))
+        assert {"step", "episode", "log_time"} <= entities[f"{prefix}/{name}"]["timelines"]
+    assert entities[f"{prefix}/reward/0"]["step"] == list(range(1, 11))  # no reward at step 0
+    assert entities[f"{prefix}/ground_truth"]["rows"] == 1
+    assert entities["learner/loss"]["update"] == [1, 2, 3, 4, 5]
+    assert {"update", "elapsed", "log_time"} <= entities["learner/loss"]["timelines"]
+    assert entities["learner/replay_fill/0"]["rows"] == 5
+    assert "learner/mean_abs_td" not in entities  # NaN values are skipped
+    for name in ("reward", "final_uncertainty", "collisions", "length"):
+        assert entities[f"training/episodes/{name}"]["update"] == [5]
+    assert "step" not in entities["learner/loss"]["timelines"]  # an episode's timelines never leak
+    paths = np.array(last_row(recorder.path, f"{prefix}/paths", "LineStrips2D:strips"))  # (A, 11, 2)
+    assert np.allclose(paths, viz.image_points(np.array(positions)).transpose(1, 0, 2))  # each boat's whole path
+    boats = np.array(last_row(recorder.path, f"{prefix}/boats", "Points2D:positions"))
+    assert np.allclose(boats, viz.image_points(positions[-1]))
+
+
+def test_the_recording_is_the_run_s_and_the_uncertainty_frames_are_the_map(tmp_path):
+    from rerun.chunk import RrdReader
+
+    recorder = viz.open_recording("save", tmp_path / "run-b", "actor", 0)
+    nav = np.ones((3, 4), dtype=np.uint8)
+    nav[0, 0] = 0
+    logger = viz.EpisodeLogger(recorder, "actors/0/episode")
+    logger.begin(nav)
+    uncertainty = np.linspace(0, 1, 12).reshape(3, 4) * nav
+    logger.step(0, uncertainty, np.array([[1.7, 2.2]]))
+    logger.end()
+    recorder.close()
+    (store,) = RrdReader(recorder.path).recordings()
+    assert (store.application_id, store.recording_id) == ("lakefleet", "run-b")
+    images, points = None, None
+    for chunk in RrdReader(recorder.path).stream():
+        batch = chunk.to_record_batch()
+        if chunk.entity_path == "/actors/0/episode/uncertainty" and not chunk.is_static:
+            images = np.array(batch.column("Image:buffer").to_pylist()[0], dtype=np.uint8)
+        if chunk.entity_path == "/actors/0/episode/boats" and not chunk.is_static:
+            points = np.array(batch.column("Points2D:positions").to_pylist()[0])
+    assert np.array_equal(images.reshape(3, 4, 3), viz.uncertainty_rgb(uncertainty, nav.astype(bool)))
+    assert np.array_equal(images.reshape(3, 4, 3)[0, 0], viz.LAND_UNDER_MAP_RGB)
+    assert np.allclose(points, [[2.5, 1.5]])  # (row 1.7, col 2.2): cell (1, 2) -> x = col + 0.5, y = row + 0.5
+
+
+def test_an_actor_logs_lake_0_one_episode_in_every_e_back_to_back_on_the_step_timeline(tmp_path):
+    recorder = viz.open_recording("save", tmp_path / "run-c", "actor", 2)
+    lakes = viz.record_episodes(LakeBatch(2, distance_budget=4.0), recorder, actor=2, every=2)
+    assert isinstance(lakes, viz.RecordedLakes)
+    lakes.reset(seed=0)
+    assert lakes.n_lakes == 2 and lakes.geometry.n_water > 0  # the batch's own attributes pass through
+    rng = np.random.default_rng(1)
+    lengths, steps_in_current = [], 0
+    for _ in range(40):
+        _, _, _, _, info = lakes.step(rng.integers(0, 8, size=(2, lakes.n_agents)))
+        steps_in_current += 1
+        if len(info["final_lakes"]) and info["final_lakes"][0] == 0:
+            lengths.append(int(info["episode_length"][0]))
+            steps_in_current = 0
+    recorder.close()
+    assert len(lengths) >= 4
+    sampled = [k for k in range(len(lengths) + 1) if k % 2 == 0]
+    frames = sum(lengths[k] + 1 if k < len(lengths) else steps_in_current + 1 for k in sampled)
+    entities = read_recording(recorder.path)
+    unc = entities["actors/2/episode/uncertainty"]
+    assert unc["rows"] == frames
+    assert unc["step"] == list(range(frames))  # sampled episodes follow each other without gaps
+    assert set(unc["episode"]) == set(sampled)
+    assert entities["actors/2/episode/summary"]["rows"] == len([k for k in sampled if k < len(lengths)])
+
+
+def test_every_process_writes_its_own_file_of_the_one_recording_and_a_restart_keeps_the_old_one(tmp_path):
+    from rerun.chunk import RrdReader
+
+    run = tmp_path / "up-1"
+    recorders = [viz.open_recording("save", run, role, 0) for role in ("learner", "actor", "actor")]
+    for recorder in recorders:
+        recorder.log("x", __import__("rerun").Scalars(1.0), update=1)
+        recorder.close()
+    assert [r.path.name for r in recorders] == ["learner-0.rrd", "actor-0.rrd", "actor-0.1.rrd"]
+    ids = {(s.application_id, s.recording_id) for r in recorders for s in RrdReader(r.path).recordings()}
+    assert ids == {("lakefleet", "up-1")}
+    assert viz.recording_files(run) == sorted(r.path for r in recorders)
+
+
+def test_off_logs_nothing_and_creates_no_file(tmp_path):
+    recorder = viz.open_recording("off", tmp_path / "run", "actor", 0)
+    assert not recorder
+    lakes = LakeBatch(1)
+    assert viz.record_episodes(lakes, recorder) is lakes
+    logger = viz.EpisodeLogger(recorder)
+    logger.begin(np.ones((2, 2)))
+    logger.step(0, np.ones((2, 2)), np.zeros((1, 2)), np.zeros(1))
+    logger.end({"return": 1.0})
+    viz.TrainingLogger(recorder).log(1, 0.0, {"loss": 1.0})
+    viz.log_summary_text(recorder, "# table")
+    recorder.close()
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("mode", ["bogus", "connect=http://127.0.0.1:9876", "save=1", "serve=port", "serve=0",
+                                  "connect"])
+def test_a_bad_mode_is_a_value_error_naming_the_option(mode, tmp_path):
+    with pytest.raises(ValueError, match="--rerun"):
+        viz.open_recording(mode, tmp_path, "actor", 0)
+    with pytest.raises(argparse.ArgumentTypeError):
+        viz.mode_argument(mode)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_spawn_without_a_display_is_refused_before_anything_starts(tmp_path, monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    monkeypatch.setattr(viz.sys, "platform", "linux")
+    for call in (lambda: viz.open_recording("spawn", tmp_path, "actor", 0), lambda: viz.plan_stack("spawn")):
+        with pytest.raises(ValueError, match="--rerun: spawn needs a display"):
+            call()
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_modes_parse_and_the_stack_gets_one_server_that_every_process_joins(monkeypatch):
+    monkeypatch.setenv("DISPLAY", ":0")
+    assert str(viz.parse_mode("SAVE")) == "save"
+    assert viz.parse_mode("connect=rerun+http://10.0.0.2:9000/proxy").url == "rerun+http://10.0.0.2:9000/proxy"
+    plan = viz.plan_stack("serve=9911", python="/py")
+    assert plan.child_mode == "connect=rerun+http://127.0.0.1:9911/proxy"
+    assert plan.server_command.endswith(" --serve-grpc --bind 127.0.0.1 --port 9911 --server-memory-limit 1GiB")
+    assert plan.server_command.split()[0] in (viz.server_executable("/py"), "/py")
+    spawn = viz.plan_stack("spawn=9912")
+    assert (spawn.child_mode, spawn.server_command, spawn.spawn_port) == (plan.child_mode.replace("9911", "9912"),
+                                                                         None, 9912)
+    assert viz.plan_stack("save") == viz.StackPlan("save")
+    assert viz.plan_stack("off").describe() == "rerun: off"
+
+
+def test_an_evaluation_mission_and_the_summary_table_are_logged_under_evaluation(tmp_path):
+    from rerun.chunk import RrdReader
+
+    env = LakeEnv()
+    env.reset(seed=1)
+    maps, positions, rewards = [env.uncertainty], [env.positions], []
+    rng = np.random.default_rng(2)
+    for _ in range(5):
+        _, _, _, _, info = env.step(safe_actions(env, rng))
+        maps.append(env.uncertainty)
+        positions.append(env.positions)
+        rewards.append(info["rewards"])
+    recorder = viz.open_recording("save", tmp_path / "eval", "evaluate", 0)
+    viz.log_mission(recorder, "rh5", 3, env.geometry.nav, np.array(maps), np.array(positions),
+                    np.array(rewards), env.ground_truth, {"aer": 1.0})
+    viz.log_summary_text(recorder, "| policy | AER |\n|---|---|\n| rh5 | 1.0 |")
+    recorder.send_layout(viz.layout(missions=[("rh5", 3)], training=False))
+    recorder.close()
+    entities = read_recording(recorder.path)
+    prefix = "evaluation/rh5/3"
+    assert entities[f"{prefix}/uncertainty"]["step"] == list(range(6))
+    assert set(entities[f"{prefix}/uncertainty"]["episode"]) == {3}
+    assert entities[f"{prefix}/reward/0"]["rows"] == 5
+    assert entities[f"{prefix}/summary"]["rows"] == 1
+    assert entities["evaluation/summary"]["static"]
+    assert len(RrdReader(recorder.path).blueprints()) == 1
+
+
+def test_view_opens_every_file_of_the_run_and_refuses_a_run_without_one(tmp_path, capsys):
+    run = tmp_path / "run"
+    with pytest.raises(ValueError, match="no Rerun recording"):
+        viz.view_command(run)
+    for role in ("learner", "actor"):
+        viz.open_recording("save", run, role, 0).close()
+    command = viz.view_command(run)
+    assert command[-2:] == [str(run / "rerun" / "actor-0.rrd"), str(run / "rerun" / "learner-0.rrd")]
+    assert viz.view(run, dry_run=True) == 0
+    assert "2 file(s) of recording 'run'" in capsys.readouterr().out
+    assert "--serve-web" in viz.view_command(run, web=True)
+
+
+def test_path_rows_pad_each_row_with_its_last_point_and_thin_long_paths():
+    path = np.arange(2 * 5 * 2, dtype=float).reshape(5, 2, 2)  # 5 steps, 2 boats
+    rows = viz._path_rows(path, [2, 4])  # (rows * boats, 4, 2)
+    assert rows.shape == (4, 4, 2)
+    assert np.array_equal(rows[0], [path[0, 0], path[1, 0], path[1, 0], path[1, 0]])  # row 0, boat 0: padded
+    assert np.array_equal(rows[3], path[:4, 1])  # row 1, boat 1
+    long = viz._path_rows(np.zeros((1000, 1, 2)), [1000], limit=100)
+    assert long.shape == (1, 100, 2)
