@@ -93,8 +93,14 @@ class LocalTrainer:
         metrics = MetricsWriter(self.out / "metrics.csv")
         owed = 0.0
         progress = _Progress(config.episodes, enabled=show_progress)
+        stop = {"asked": False}
+
+        def ask_to_stop(*_: Any) -> None:  # SIGTERM / SIGINT: finish the step, checkpoint, plot, return
+            stop["asked"] = True
+
+        previous = _install_stop_handlers(ask_to_stop)
         try:
-            while self.episodes < config.episodes:
+            while self.episodes < config.episodes and not stop["asked"]:
                 if max_seconds is not None and time.perf_counter() - self.start > max_seconds:
                     break
                 if not config.network.noisy:
@@ -125,6 +131,7 @@ class LocalTrainer:
                     if self.episodes >= config.episodes:
                         break
         finally:
+            _restore_handlers(previous)
             metrics.close()
             progress.close()
             final = self.checkpoint()
@@ -132,6 +139,24 @@ class LocalTrainer:
         plot_curves(self.out / "metrics.csv", self.out / "curves.png")
         return {"episodes": self.episodes, "updates": self.learner.updates, "env_steps": self.actor.env_steps,
                 "checkpoint": str(final), "seconds": time.perf_counter() - self.start}
+
+
+def _install_stop_handlers(handler) -> dict:
+    """SIGTERM and SIGINT call ``handler`` (main thread only; elsewhere nothing is installed). A background
+    shell job starts with SIGINT ignored, so SIGTERM is the way to stop one cleanly."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return {}
+    return {sig: signal.signal(sig, handler) for sig in (signal.SIGTERM, signal.SIGINT)}
+
+
+def _restore_handlers(previous: dict) -> None:
+    import signal
+
+    for sig, handler in previous.items():
+        signal.signal(sig, handler)
 
 
 class _Progress:
