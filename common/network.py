@@ -20,17 +20,20 @@ Two variants, chosen by ``NetworkConfig.kind``:
     of ``hidden`` units whose output is added to the shared layer's. What a heading earns next depends
     mostly on the cells around the boat; seen through the strided path alone, the network must learn that
     separately for every cell of the lake, seen in the window it is the same pattern wherever the boat is
-    (on a 12x10 lake, 2 boats, a minute of training: final water uncertainty 0.19-0.31 with the window,
-    0.28-0.46 without).
+    (12x10 lake, 2 boats, 700 episodes in about a minute, ``tests/test_learning.py``: greedy final water
+    uncertainty 0.19-0.40 over 7 seeds with the window, 0.28-0.46 over 5 seeds without; random safe search
+    0.665).
 
 Sizes on the 58x38 lake (noisy layers count mu and sigma; ``noisy=False`` halves the dense part):
 
     kind      flatten   parameters (noisy / plain)   multiply-adds per observation
     paper      26,624   14,188,418 / 7,106,937        53.2 M
-    compact     2,400    COMPACT_PARAMS         COMPACT_MACS
+    compact     2,400    1,607,826 /   808,841         2.50 M  (the boat window: 100,864 / 50,432; 50 k)
 
 On the 2-core development machine (1 thread) a batch-64 double-DQN update takes ~0.7-0.8 s with ``paper``
-and COMPACT_UPDATE with ``compact``; a fleet step's forward (batch 4, fresh noise) ~15-18 ms and COMPACT_FWD.
+and ~30-35 ms with ``compact``; a fleet step's forward (batch 4, fresh noise) ~15-18 ms and ~1.2-1.5 ms. The
+boat window costs ~7% of a compact update and ~0.3 ms of a forward (44 -> 47 ms and 1.1 -> 1.4 ms, measured
+side by side on a loaded machine).
 
 Every activation is a Leaky-ReLU. The dueling head combines the streams as ``Q = V + A - mean_a(A)``.
 

@@ -218,3 +218,15 @@ def test_network_runs_on_cuda() -> None:
     net.reset_noise()
     q = net(_obs(4, LAKE).cuda())
     assert q.device.type == "cuda" and q.shape == (4, 8)
+
+
+def test_boat_window_is_centred_on_the_own_cell_and_reads_land_off_the_map() -> None:
+    from common.network import boat_window
+
+    obs = torch.zeros(2, 4, 12, 10)
+    obs[:, 1] = torch.arange(120.0).reshape(12, 10)
+    obs[0, 2, 6, 5] = 1
+    obs[1, 2, 0, 0] = 1
+    w = boat_window(obs, 5).reshape(2, 4, 5, 5)
+    assert torch.equal(w[0, 1], obs[0, 1, 4:9, 3:8])
+    assert w[1, 1, :2].abs().sum() == 0 and w[1, 1, :, :2].abs().sum() == 0 and w[1, 2, 2, 2] == 1

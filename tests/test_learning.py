@@ -1,0 +1,118 @@
+"""Learning: the compact network, trained in process for about a minute, beats random safe search.
+
+The lake is a small open rectangle with a land border and an island (``SMALL_LAKE``), two boats, a short
+distance budget. The trained greedy policy (noise off) and a random safe search (a uniformly random heading
+among those that keep the boat on water) run from the same fixed starts and ground truths.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from common.config import TrainConfig, load_config, parse_overrides
+from common.env import LakeEnv
+from deploy.local import LocalTrainer, configure_threads
+
+SMALL_LAKE = (12, 10)  # rows, cols, land border included
+ISLAND = 2  # side of the square island in the middle, cells
+N_AGENTS = 2
+DISTANCE_BUDGET = 30.0
+EVAL_EPISODES = 20
+EVAL_SEED = 10_000  # evaluation episode k resets with seed EVAL_SEED + k (start cells and ground truth)
+
+# What the test trains with, measured on the 2-core development machine (one torch thread). The paper's lr
+# 1e-4, gamma 0.99 and target copy every 1000 updates learn too little in a minute (greedy 0.60 vs 0.665 for
+# random safe search); a higher lr, a shorter horizon (gamma 0.9: the reward of a heading comes almost at
+# once), a target copy every 250 updates and one update per 4 lake steps (data is cheap, updates are not)
+# reach 0.19-0.40 after 700 episodes over seeds 0-6 (seed 0: 0.32) and 0.33-0.41 after 300. 700 episodes
+# (~5,200 updates) take about a minute on an idle machine; on a loaded one MAX_TRAIN_SECONDS stops training
+# earlier (466-682 episodes seen) and the policy still clears the bar.
+TRAIN_SETTINGS = [
+    "network.kind='compact'",
+    f"env.n_agents={N_AGENTS}",
+    f"env.distance_budget={DISTANCE_BUDGET}",
+    "episodes=700",
+    "lakes=8",
+    "updates_per_step=0.25",
+    "learner.lr=1e-3",
+    "learner.gamma=0.9",
+    "learner.target_update=250",
+    "replay.min_fill=500",
+    "checkpoint_every=100000",
+    "seed=0",
+]
+MAX_TRAIN_SECONDS = 90.0
+
+Policy = Callable[[LakeEnv, np.ndarray], np.ndarray]
+
+
+def small_lake_map(path: Path) -> Path:
+    """Write the test lake as a ``.npy`` 0/1 grid (1 = water) and return its path."""
+    rows, cols = SMALL_LAKE
+    nav = np.zeros(SMALL_LAKE, dtype=np.uint8)
+    nav[1:-1, 1:-1] = 1
+    r, c = rows // 2 - ISLAND // 2, cols // 2 - ISLAND // 2
+    nav[r : r + ISLAND, c : c + ISLAND] = 0
+    np.save(path, nav)
+    return path
+
+
+def random_safe_search(seed: int) -> Policy:
+    """Every boat takes a uniformly random heading among those that keep it on water."""
+    rng = np.random.default_rng(seed)
+
+    def act(env: LakeEnv, obs: np.ndarray) -> np.ndarray:
+        safe = env.safe_headings()
+        return np.array([rng.choice(np.flatnonzero(s)) if s.any() else 0 for s in safe], dtype=np.int64)
+
+    return act
+
+
+def rollouts(env_settings: dict, policy: Policy) -> tuple[np.ndarray, np.ndarray]:
+    """Final water uncertainty and collisions ``(EVAL_EPISODES,)`` of ``policy`` from the fixed starts."""
+    uncertainty, collisions = np.zeros(EVAL_EPISODES), np.zeros(EVAL_EPISODES, dtype=np.int64)
+    for k in range(EVAL_EPISODES):
+        env = LakeEnv(**env_settings)
+        obs, info = env.reset(seed=EVAL_SEED + k)
+        done = False
+        while not done:
+            obs, _, terminated, truncated, info = env.step(policy(env, obs))
+            done = terminated or truncated
+        uncertainty[k], collisions[k] = info["water_uncertainty"], int(info["collisions"].sum())
+    return uncertainty, collisions
+
+
+@pytest.fixture
+def one_thread():
+    """Train as the trainer does on a shared machine (one torch thread); restore the count afterwards."""
+    before = torch.get_num_threads()
+    configure_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.mark.slow
+def test_compact_network_learns_to_beat_random_safe_search(tmp_path: Path, one_thread: None) -> None:
+    lake = small_lake_map(tmp_path / "small_lake.npy")
+    config = load_config(TrainConfig, None, parse_overrides([f"env.map='{lake}'", *TRAIN_SETTINGS]))
+    start = time.perf_counter()
+    trainer = LocalTrainer(config, tmp_path / "run")
+    result = trainer.run(max_seconds=MAX_TRAIN_SECONDS, show_progress=False)
+    trained = f"{result['episodes']} episodes, {result['updates']} updates in {time.perf_counter() - start:.0f} s"
+
+    env_settings = {"map": str(lake), "n_agents": N_AGENTS, "distance_budget": DISTANCE_BUDGET}
+    drl, drl_collisions = rollouts(env_settings, lambda env, obs: trainer.actor.greedy_actions(obs))
+    rss, _ = rollouts(env_settings, random_safe_search(seed=0))
+
+    summary = (f"greedy DRL {drl.mean():.3f} vs random safe search {rss.mean():.3f} mean final water "
+               f"uncertainty; DRL collisions {drl_collisions.tolist()} ({trained})")
+    print(summary)  # shown with pytest -rP or -s
+    # the worst of seeds 0-6 reached 0.60 x random safe search; 0.75 leaves room for another CPU's arithmetic
+    assert drl.mean() <= 0.75 * rss.mean(), summary
+    assert drl_collisions.sum() <= EVAL_EPISODES // 2, summary  # rare: < 1% of the 62 moves of an episode
