@@ -1,0 +1,319 @@
+"""The policies compared in section 5.3 of the paper, plus a greedy yardstick, behind one interface.
+
+A policy is reset at the start of a mission and then asked for one heading per boat each step::
+
+    policy.reset(env, rng)              # after env.reset(options=scenario); rng: the mission's generator
+    headings = policy.act(env, obs)     # (n_agents,) int64; the harness then calls env.step(headings)
+
+``act`` may read the live env (``safe_headings()``, positions, ``clone()``, its state arrays) but never
+steps it; planners roll out on copies (``evaluation.rollouts``). ``policy.report()`` gives plain numbers
+about the work done (GA evaluations, fitness history).
+
+Specs (``make_policy``):
+
+``rss``     random safe search: each boat picks uniformly among the headings that keep it on water.
+``rw``      random wandering: keep the heading until the next move would hit land, then a random safe
+            heading other than the current one (and other than its reverse, when another is safe, so the
+            boat does not retrace its steps: the paper's "avoid going back in its footsteps").
+``ga``      offline GA: at reset, optimise the whole joint plan (boats x steps) on copies of the mission
+            (fitness = the episode's return, death penalty for colliding plans), then play it.
+``rhH``     receding horizon (e.g. ``rh5``, ``rh10``): each step, a GA optimises the next ``H`` joint headings
+            from a copy of the current state; the first is executed. The population is seeded with the
+            previous step's best plan shifted by one step, and random-wandering / random-safe plans.
+``greedy``  each boat in turn takes the safe heading whose sample would reduce the map's uncertainty most,
+            given the samples the boats before it have chosen this step (exact GP / legacy arithmetic).
+``drl:PATH`` the trained Q-network of a learner checkpoint, greedy with the noise off (mean weights).
+
+GA budgets: ``DEFAULT_OFFLINE_GA`` (population 100 x 120 generations) and ``DEFAULT_RECEDING_GA``
+(population 32 x 16 generations per step); measured costs are in ``evaluation/README.md``.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from common.config import EnvSettings
+from common.env import LakeEnv
+from common.fleet import MODEL_GP
+from common.gp import gp_commit, gp_conditional, legacy_commit, legacy_reduction, window
+from evaluation.genetic import GASettings, optimise
+from evaluation.rollouts import (
+    DEATH_PENALTY,
+    PlanEvaluator,
+    follow,
+    move,
+    pick_heading,
+    random_safe_plan,
+    random_safe_plans,
+)
+
+DEFAULT_OFFLINE_GA = GASettings(population=100, generations=120, cxpb=0.7, mutpb=0.9, gene_mutation=0.5,
+                                swap_mutation=3.0, shuffle_length=4, tournament=3, elite=2)
+DEFAULT_RECEDING_GA = GASettings(population=32, generations=16, cxpb=0.7, mutpb=0.9, gene_mutation=0.5,
+                                 swap_mutation=1.0, shuffle_length=4, tournament=3, elite=2)
+BASELINES = ("rss", "rw", "ga", "rh5", "rh10", "greedy")
+
+
+class Policy(Protocol):
+    name: str
+
+    def reset(self, env: LakeEnv, rng: np.random.Generator) -> None: ...
+
+    def act(self, env: LakeEnv, observation: np.ndarray) -> np.ndarray: ...
+
+    def report(self) -> dict[str, Any]: ...
+
+
+class RandomSafeSearch:
+    """``rss``: a uniformly random safe heading per boat and step."""
+
+    name = "rss"
+
+    def reset(self, env: LakeEnv, rng: np.random.Generator) -> None:
+        self.rng = rng
+
+    def act(self, env: LakeEnv, observation: np.ndarray) -> np.ndarray:
+        return np.array([pick_heading(safe, -1, self.rng) for safe in env.safe_headings()], dtype=np.int64)
+
+    def report(self) -> dict[str, Any]:
+        return {}
+
+
+class RandomWandering:
+    """``rw``: straight lines, a new random safe heading when the current one would hit land."""
+
+    name = "rw"
+
+    def reset(self, env: LakeEnv, rng: np.random.Generator) -> None:
+        self.rng = rng
+        self.heading = np.full(env.settings.n_agents, -1, dtype=np.int64)
+
+    def act(self, env: LakeEnv, observation: np.ndarray) -> np.ndarray:
+        for i, safe in enumerate(env.safe_headings()):
+            self.heading[i] = pick_heading(safe, int(self.heading[i]), self.rng)
+        return self.heading.copy()
+
+    def report(self) -> dict[str, Any]:
+        return {}
+
+
+def seed_plans(env: LakeEnv, n_plans: int, horizon: int, rng: np.random.Generator) -> np.ndarray:
+    """Collision-free starting plans ``(n_plans, n_agents, horizon)`` from the env's positions: three in four
+    random wandering, the rest random safe search."""
+    wander = np.arange(n_plans) % 4 != 3
+    return random_safe_plans(env._lakes.nav, env.positions, n_plans, horizon, env.settings.step_length, rng,
+                             wander)
+
+
+class OfflineGA:
+    """``ga``: one GA over the whole mission's joint plan, run at reset; ``act`` plays the plan."""
+
+    name = "ga"
+
+    def __init__(self, settings: EnvSettings, ga: GASettings = DEFAULT_OFFLINE_GA) -> None:
+        self.ga = ga
+        self.evaluator = PlanEvaluator(settings, ga.population)
+
+    def reset(self, env: LakeEnv, rng: np.random.Generator) -> None:
+        horizon = env.settings.max_steps - env.steps
+        initial = seed_plans(env, self.ga.population, horizon, rng)
+        self.result = optimise(lambda plans: self.evaluator.fitness(env, plans), initial, self.ga, rng)
+        self.plan = self.result.plan
+        self.t = 0
+
+    def act(self, env: LakeEnv, observation: np.ndarray) -> np.ndarray:
+        headings = self.plan[:, min(self.t, self.plan.shape[1] - 1)].copy()
+        self.t += 1
+        return headings
+
+    def report(self) -> dict[str, Any]:
+        return {"fitness": self.result.fitness, "evaluations": self.result.evaluations,
+                "fleet_steps": self.evaluator.fleet_steps,
+                "history": [round(h, 6) for h in self.result.history]}
+
+
+class RecedingHorizon:
+    """``rhH``: a GA over the next ``horizon`` steps from a copy of the current state, every step."""
+
+    def __init__(self, settings: EnvSettings, horizon: int, ga: GASettings = DEFAULT_RECEDING_GA) -> None:
+        if horizon < 1:
+            raise ValueError(f"rh{horizon}: the horizon must be at least 1 step")
+        self.name = f"rh{horizon}"
+        self.horizon = horizon
+        self.ga = ga
+        self.evaluator = PlanEvaluator(settings, ga.population)
+
+    def reset(self, env: LakeEnv, rng: np.random.Generator) -> None:
+        self.rng = rng
+        self.previous: np.ndarray | None = None
+        self.evaluations = 0
+        self.deaths = 0  # steps where every plan of the final population collided
+
+    def act(self, env: LakeEnv, observation: np.ndarray) -> np.ndarray:
+        horizon = max(1, min(self.horizon, env.settings.max_steps - env.steps))
+        initial = seed_plans(env, self.ga.population, horizon, self.rng)
+        if self.previous is not None and self.previous.shape[1] > 1:
+            # the last step's best plan, shifted one step, with a wandering continuation at the end
+            keep = min(self.previous.shape[1] - 1, horizon)
+            prefix = self.previous[:, 1 : keep + 1]
+            nav, step = env._lakes.nav, env.settings.step_length
+            end = follow(nav, env.positions, prefix, step)
+            rest = random_safe_plan(nav, end, horizon - keep, step, self.rng, wander=True,
+                                    heading=prefix[:, -1])
+            initial[0] = np.concatenate([prefix, rest], axis=1)
+        result = optimise(lambda plans: self.evaluator.fitness(env, plans), initial, self.ga, self.rng)
+        self.evaluations += result.evaluations
+        self.previous = result.plan
+        headings = result.plan[:, 0].copy()
+        if result.fitness <= DEATH_PENALTY:
+            self.deaths += 1
+            for i, safe in enumerate(env.safe_headings()):
+                if not safe[headings[i]]:
+                    headings[i] = pick_heading(safe, -1, self.rng)
+        return headings
+
+    def report(self) -> dict[str, Any]:
+        return {"evaluations": self.evaluations, "fleet_steps": self.evaluator.fleet_steps,
+                "all_plans_collided_steps": self.deaths}
+
+
+class Greedy:
+    """``greedy``: boats choose in order; each takes the safe heading with the largest reduction of the map's
+    uncertainty sum, conditioned on the samples the boats before it chose this step. Ties go to the lowest
+    heading index; a boat with no safe heading takes heading 0 (and collides)."""
+
+    name = "greedy"
+
+    def reset(self, env: LakeEnv, rng: np.random.Generator) -> None:
+        lakes = env._lakes
+        n, M = lakes.geometry.n_water, lakes.max_samples
+        self.gp = lakes.model == MODEL_GP
+        self.L = np.zeros((M, M)) if self.gp else np.zeros((1, 1))
+        self.W = np.zeros((M, n)) if self.gp else np.zeros((1, 1))
+        self.spos = np.zeros((M, 2))
+        self.win_idx = np.zeros(n, dtype=np.int64)
+        self.win_k = np.zeros(n)
+        self.cov = np.zeros(n)
+        self.near = np.zeros(M, dtype=np.int64)
+        self.v = np.zeros(M)
+
+    def gain(self, env: LakeEnv, var: np.ndarray, m: int, x: np.ndarray, commit: bool = False) -> float:
+        """Reduction of ``var``'s sum by one sample at position ``x`` given ``m`` samples (``commit``: apply
+        it to ``var`` and the scratch factor)."""
+        lakes, s = env._lakes, env.settings
+        n_win = window(float(x[0]), float(x[1]), lakes.cell_index, lakes.radius, s.nu, s.lengthscale,
+                       self.win_idx, self.win_k)
+        if not self.gp:
+            if commit:
+                return legacy_commit(var, self.win_idx, self.win_k, n_win)
+            return legacy_reduction(var, self.win_idx, self.win_k, n_win)
+        n_near, post = gp_conditional(self.L, self.W, self.spos, m, float(x[0]), float(x[1]), s.nu,
+                                      s.lengthscale, s.noise, lakes.radius, self.win_idx, self.win_k, n_win,
+                                      self.cov, self.near, self.v)
+        if commit:
+            return gp_commit(var, self.L, self.W, self.spos, m, float(x[0]), float(x[1]), n_win, n_near, post,
+                             self.win_idx, self.cov, self.near, self.v)
+        idx = self.win_idx[:n_win]
+        return float(np.minimum(var[idx], self.cov[:n_win] ** 2 / post).sum())
+
+    def act(self, env: LakeEnv, observation: np.ndarray) -> np.ndarray:
+        lakes = env._lakes
+        var = lakes.var[0].copy()
+        m = int(lakes.gp_m[0])
+        if self.gp:
+            self.L[:m, :m] = lakes.gp_L[0, :m, :m]
+            self.W[:m] = lakes.gp_W[0, :m]
+            self.spos[:m] = lakes.gp_pos[0, :m]
+        positions, step = env.positions, env.settings.step_length
+        headings = np.zeros(len(positions), dtype=np.int64)
+        for i, safe in enumerate(env.safe_headings()):
+            best, best_gain, target = 0, -np.inf, positions[i]
+            for h in np.flatnonzero(safe):
+                x = move(positions[i], h, step)
+                g = self.gain(env, var, m, x)
+                if g > best_gain:
+                    best, best_gain, target = int(h), g, x
+            headings[i] = best
+            self.gain(env, var, m, target, commit=True)
+            m += 1
+        return headings
+
+    def report(self) -> dict[str, Any]:
+        return {}
+
+
+class NetworkPolicy:
+    """``drl:PATH``: argmax of the checkpoint's online Q-network for each boat's observation, noise off."""
+
+    name = "drl"
+
+    def __init__(self, path: str | Path, settings: EnvSettings) -> None:
+        try:
+            import torch
+
+            from common.config import NetworkConfig
+            from common.network import build_network
+            from learner.checkpoint import load_checkpoint
+        except ImportError as err:
+            raise ValueError(f"drl:{path}: the network code is not available ({err})") from None
+        if not Path(path).is_file():
+            raise ValueError(f"drl:{path}: no such checkpoint file")
+        self.torch = torch
+        state = load_checkpoint(path)["learner"]
+        obs_shape = tuple(int(x) for x in state["obs_shape"])
+        self.network = build_network(NetworkConfig(**state["network_config"]), obs_shape)
+        self.network.load_state_dict(state["online"])
+        self.network.set_noise(False)
+        self.network.eval()
+        self.obs_shape = obs_shape
+        self.path = str(path)
+
+    def reset(self, env: LakeEnv, rng: np.random.Generator) -> None:
+        want = tuple(env.observation_space.shape[1:])
+        if want != self.obs_shape:
+            raise ValueError(f"drl:{self.path}: the network takes observations {self.obs_shape}, "
+                             f"the lake gives {want}")
+
+    def act(self, env: LakeEnv, observation: np.ndarray) -> np.ndarray:
+        with self.torch.no_grad():
+            q = self.network(self.torch.as_tensor(observation, dtype=self.torch.float32))
+        return q.argmax(dim=1).numpy().astype(np.int64)
+
+    def report(self) -> dict[str, Any]:
+        return {"checkpoint": self.path}
+
+
+def policy_label(spec: str) -> str:
+    """The name a spec is reported under (``drl:runs/x.pt`` -> ``drl``)."""
+    return "drl" if spec.startswith("drl:") else spec
+
+
+def check_spec(spec: str) -> None:
+    """Refuse an unknown policy spec (without building anything)."""
+    if spec in ("rss", "rw", "ga", "greedy") or re.fullmatch(r"rh[1-9]\d*", spec):
+        return
+    if spec.startswith("drl:") and len(spec) > 4:
+        return
+    raise ValueError(f"policies: unknown policy {spec!r} "
+                     "(known: rss, rw, ga, rhH e.g. rh5, greedy, drl:PATH)")
+
+
+def make_policy(spec: str, settings: EnvSettings, offline_ga: GASettings = DEFAULT_OFFLINE_GA,
+                receding_ga: GASettings = DEFAULT_RECEDING_GA) -> Policy:
+    """Build the policy named by ``spec`` for missions with ``settings``."""
+    check_spec(spec)
+    if spec == "rss":
+        return RandomSafeSearch()
+    if spec == "rw":
+        return RandomWandering()
+    if spec == "ga":
+        return OfflineGA(settings, offline_ga)
+    if spec == "greedy":
+        return Greedy()
+    if spec.startswith("rh"):
+        return RecedingHorizon(settings, int(spec[2:]), receding_ga)
+    return NetworkPolicy(spec[4:], settings)

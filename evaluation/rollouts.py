@@ -1,0 +1,208 @@
+"""Rollouts for the planners: many joint plans evaluated in parallel from one environment state.
+
+A joint plan is ``(n_agents, H)`` int64 headings (boat ``i`` takes ``plan[i, t]`` at step ``t``). Its fitness
+is the return over its ``H`` steps (the sum of the env's scalar reward, the mean over boats), or
+``DEATH_PENALTY`` when any boat's move hits land (the paper's death penalty for colliding plans). A colliding
+plan stops being stepped at its first collision, which saves the rest of its rollout.
+
+``copy_lake_state`` copies the state of a ``LakeEnv`` (its only lake) into lakes of a ``LakeBatch``, so that
+a population of plans starts from the live episode's state without deep-copying the env per plan. It reaches
+into the environment's ``_Lakes`` arrays (leading lake axis): positions, moves, collisions, the uncertainty
+map, the GP factor rows ``gp_L, gp_W, gp_pos`` (only the ``gp_m`` rows in use: rows beyond are overwritten
+by ``gp_commit`` before they are read), step counts, done flags and the ground truth.
+
+Kinematics without an env (``safe_mask``, ``move``) repeat the env's rules (``common/env.py``): a move adds
+``step_length * HEADINGS[a]`` rounded to ``POSITION_DECIMALS``; its target cell (the floor) must be water.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from common.config import EnvSettings
+from common.env import HEADINGS, LakeBatch, LakeEnv
+from common.fleet import MODEL_GP, POSITION_DECIMALS
+
+DEATH_PENALTY = -1000.0  # fitness of a plan in which any boat hits land
+# Rollouts drop kernel values below this (the env's default is 1e-9): at nu 1.5, l 0.75 the GP's locality
+# radius shrinks from 10.4 to 7.2 cells and a rollout runs ~2.9x faster, while a 101-step return moves by
+# less than 1e-8 (measured on the default scenarios); plans are ranked as the exact env would rank them.
+ROLLOUT_KERNEL_CUTOFF = 9.9e-7
+N_HEADINGS = len(HEADINGS)
+REVERSE = (np.arange(N_HEADINGS) + N_HEADINGS // 2) % N_HEADINGS  # heading index -> opposite heading
+
+
+def move(positions: np.ndarray, headings: np.ndarray, step_length: float) -> np.ndarray:
+    """Targets ``(..., 2)`` of moving ``positions (..., 2)`` one step along ``headings (...)``; no land
+    check."""
+    return np.round(positions + step_length * HEADINGS[headings], POSITION_DECIMALS)
+
+
+def safe_mask(nav: np.ndarray, positions: np.ndarray, step_length: float) -> np.ndarray:
+    """``(n, 8)`` bool: which headings keep a boat at each of ``positions (n, 2)`` on water."""
+    target = np.round(positions[:, None, :] + step_length * HEADINGS[None, :, :], POSITION_DECIMALS)
+    cells = np.floor(target).astype(np.int64)
+    height, width = nav.shape
+    inside = (cells[..., 0] >= 0) & (cells[..., 0] < height) & (cells[..., 1] >= 0) & (cells[..., 1] < width)
+    safe = np.zeros(inside.shape, dtype=bool)
+    safe[inside] = nav[cells[inside][:, 0], cells[inside][:, 1]] == 1
+    return safe
+
+
+def random_safe_plans(nav: np.ndarray, start: np.ndarray, n_plans: int, horizon: int, step_length: float,
+                      rng: np.random.Generator, wander: np.ndarray | bool,
+                      heading: np.ndarray | None = None) -> np.ndarray:
+    """Collision-free joint plans ``(n_plans, n_agents, horizon)`` from positions ``start (n_agents, 2)``.
+
+    Plan ``k`` wanders when ``wander[k]`` (a bool for all): keep the heading (initially ``heading``, default
+    none) while it is safe, then a random safe heading other than the current one and its reverse when there
+    is such a heading (random wandering); otherwise a uniformly random safe heading each step (random safe
+    search). A boat with no safe heading takes heading 0 (and collides).
+    """
+    n_agents = start.shape[0]
+    wander = np.broadcast_to(np.asarray(wander, dtype=bool), (n_plans,))[:, None].repeat(n_agents, axis=1)
+    pos = np.repeat(np.asarray(start, dtype=np.float64)[None], n_plans, axis=0).reshape(-1, 2)
+    flat_wander = wander.reshape(-1)
+    current = np.full(n_plans * n_agents, -1, dtype=np.int64)
+    if heading is not None:
+        current[:] = np.tile(np.asarray(heading, dtype=np.int64), n_plans)
+    rows = np.arange(n_plans * n_agents)
+    plans = np.zeros((n_plans * n_agents, horizon), dtype=np.int64)
+    for t in range(horizon):
+        safe = safe_mask(nav, pos, step_length)
+        current = _pick_headings(safe, np.where(flat_wander, current, -1), rng)
+        plans[:, t] = current
+        ok = safe[rows, current]
+        pos[ok] = move(pos[ok], current[ok], step_length)
+    return plans.reshape(n_plans, n_agents, horizon)
+
+
+def random_safe_plan(nav: np.ndarray, start: np.ndarray, horizon: int, step_length: float,
+                     rng: np.random.Generator, wander: bool, heading: np.ndarray | None = None) -> np.ndarray:
+    """One plan ``(n_agents, horizon)`` of ``random_safe_plans``."""
+    return random_safe_plans(nav, start, 1, horizon, step_length, rng, wander, heading)[0]
+
+
+def _pick_headings(safe: np.ndarray, current: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """``pick_heading`` for many boats at once: ``safe (n, 8)``, ``current (n,)`` (-1: none)."""
+    n = len(current)
+    has = current >= 0
+    keep = has & safe[np.arange(n), np.maximum(current, 0)]
+    allowed = safe.copy()
+    turn = has & ~keep
+    fresh = allowed.copy()
+    fresh[turn, current[turn]] = False
+    fresh[turn, REVERSE[current[turn]]] = False
+    use_fresh = turn & fresh.any(axis=1)
+    allowed[use_fresh] = fresh[use_fresh]
+    scores = rng.random((n, N_HEADINGS)) * allowed  # uniform among the allowed headings
+    choice = np.where(allowed.any(axis=1), scores.argmax(axis=1), 0)
+    return np.where(keep, current, choice)
+
+
+def follow(nav: np.ndarray, start: np.ndarray, plan: np.ndarray, step_length: float) -> np.ndarray:
+    """Positions ``(n_agents, 2)`` after playing ``plan (n_agents, T)`` from ``start`` (a blocked move
+    stays put)."""
+    pos = np.array(start, dtype=np.float64)
+    index = np.arange(len(pos))
+    for t in range(plan.shape[1]):
+        ok = safe_mask(nav, pos, step_length)[index, plan[:, t]]
+        pos[ok] = move(pos[ok], plan[ok, t], step_length)
+    return pos
+
+
+def pick_heading(safe: np.ndarray, current: int, rng: np.random.Generator) -> int:
+    """Random wandering's rule for one boat (``current = -1``: none yet, pick any safe heading)."""
+    if current >= 0 and safe[current]:
+        return current
+    choices = np.flatnonzero(safe)
+    if current >= 0:
+        fresh = [h for h in choices if h != current and h != REVERSE[current]]
+        if fresh:
+            choices = np.asarray(fresh)
+    if len(choices) == 0:
+        return 0
+    return int(choices[rng.integers(len(choices))])
+
+
+def copy_lake_state(env: LakeEnv, batch: LakeBatch, lakes: np.ndarray | None = None) -> None:
+    """Copy ``env``'s state into ``lakes`` of ``batch`` (default: every lake). Settings must agree (the RMSE
+    regression is not copied: rollout batches are built with ``track_rmse=False``)."""
+    src, dst = env._lakes, batch._lakes
+    if src.nav.shape != dst.nav.shape or src.n_agents != dst.n_agents or src.model != dst.model or (
+            src.max_samples != dst.max_samples):
+        raise ValueError("copy_lake_state: the env and the batch have different maps, fleets or models")
+    index = slice(None) if lakes is None else np.asarray(lakes, dtype=np.int64)
+    for name in ("pos", "moves", "collisions", "collided", "var", "steps", "done", "truth"):
+        getattr(dst, name)[index] = getattr(src, name)[0]
+    m = int(src.gp_m[0])
+    dst.gp_m[index] = m
+    if src.model == MODEL_GP and m:
+        if lakes is None:
+            dst.gp_L[:, :m, :m] = src.gp_L[0, :m, :m]
+            dst.gp_W[:, :m] = src.gp_W[0, :m]
+            dst.gp_pos[:, :m] = src.gp_pos[0, :m]
+        else:
+            for b in index:  # per lake: a fancy-indexed block copy would build a temporary of all of them
+                dst.gp_L[b, :m, :m] = src.gp_L[0, :m, :m]
+                dst.gp_W[b, :m] = src.gp_W[0, :m]
+                dst.gp_pos[b, :m] = src.gp_pos[0, :m]
+
+
+def rollout_settings(settings: EnvSettings, kernel_cutoff: float | None = ROLLOUT_KERNEL_CUTOFF) -> dict:
+    """The settings of a rollout batch: the mission's, without the RMSE regression, and with the GP's
+    locality cutoff raised to ``kernel_cutoff`` (``None``: the mission's own, exact rollouts)."""
+    values = {**dataclasses.asdict(settings), "track_rmse": False}
+    if kernel_cutoff is not None:
+        values["kernel_cutoff"] = max(settings.kernel_cutoff, kernel_cutoff)
+    return values
+
+
+class PlanEvaluator:
+    """Evaluates up to ``capacity`` joint plans at once from the state of a live env (which it never steps).
+
+    ``fitness(env, plans (P, n_agents, H))`` -> ``(P,)`` float64; ``rollouts`` and ``fleet_steps`` count the
+    work. ``kernel_cutoff``: see ``rollout_settings`` (``None`` for rollouts bit-identical to the env's).
+    """
+
+    def __init__(self, settings: EnvSettings, capacity: int,
+                 kernel_cutoff: float | None = ROLLOUT_KERNEL_CUTOFF) -> None:
+        self.settings = settings
+        self.capacity = int(capacity)
+        self.batch = LakeBatch(self.capacity, **rollout_settings(settings, kernel_cutoff))
+        self.rollouts = 0
+        self.fleet_steps = 0
+
+    def fitness(self, env: LakeEnv, plans: np.ndarray) -> np.ndarray:
+        plans = np.asarray(plans, dtype=np.int64)
+        n_plans, n_agents, horizon = plans.shape
+        left = self.settings.max_steps - env.steps
+        if horizon > left:  # the GP factor has room for the episode's samples only
+            raise ValueError(f"plans: {horizon} steps, but the episode has {left} left")
+        out = np.empty(n_plans)
+        for lo in range(0, n_plans, self.capacity):
+            out[lo : lo + self.capacity] = self._fitness_chunk(env, plans[lo : lo + self.capacity])
+        return out
+
+    def _fitness_chunk(self, env: LakeEnv, plans: np.ndarray) -> np.ndarray:
+        n_plans, n_agents, horizon = plans.shape
+        lakes = self.batch._lakes
+        index = np.arange(n_plans, dtype=np.int64)
+        copy_lake_state(env, self.batch, None if n_plans == self.capacity else index)
+        returns = np.zeros(n_plans)
+        alive = np.ones(n_plans, dtype=bool)
+        actions = np.zeros((self.capacity, n_agents), dtype=np.int64)
+        for t in range(horizon):
+            active = index[alive]
+            if len(active) == 0:
+                break
+            actions[active] = plans[active, :, t]
+            rewards = lakes.step(actions, active)
+            self.fleet_steps += len(active)
+            returns[active] += rewards[active].mean(axis=1)
+            hit = lakes.collided[active].any(axis=1)
+            alive[active[hit]] = False
+        self.rollouts += n_plans
+        return np.where(alive, returns, DEATH_PENALTY)

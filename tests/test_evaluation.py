@@ -1,0 +1,406 @@
+"""Evaluation: scenario files, the baseline policies, the planners' rollouts on copies, the harness."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from common.env import LakeEnv
+from evaluation import harness
+from evaluation.genetic import GASettings, optimise
+from evaluation.policies import (
+    Greedy,
+    OfflineGA,
+    RandomSafeSearch,
+    RandomWandering,
+    RecedingHorizon,
+    make_policy,
+)
+from evaluation.rollouts import (
+    DEATH_PENALTY,
+    PlanEvaluator,
+    copy_lake_state,
+    follow,
+    random_safe_plan,
+    random_safe_plans,
+    safe_mask,
+)
+from evaluation.scenarios import DEFAULT_SCENARIOS, default_scenarios, load_scenarios, parse_scenarios
+
+TINY_GA = GASettings(population=12, generations=6, elite=1)
+
+
+def lake_with_island(height: int = 14, width: int = 12) -> np.ndarray:
+    grid = np.zeros((height, width), dtype=np.uint8)
+    grid[1:-1, 1:-1] = 1
+    grid[5:8, 4:7] = 0  # an island, so that straight lines hit land inside the lake too
+    return grid
+
+
+@pytest.fixture
+def small_file(tmp_path):
+    """A scenario file on a 14x12 lake with an island, 3 boats, 25-step missions."""
+    map_path = tmp_path / "island.npy"
+    np.save(map_path, lake_with_island())
+    raw = {"map": str(map_path), "model": "gp", "n_agents": 3, "env": {"distance_budget": 24.0},
+           "scenarios": [{"start": [[2, 2], [11, 9], [3, 9]], "ground_truth_seed": 3},
+                         {"start": [[10, 2], [2, 5], [9, 8]], "ground_truth_seed": 11}]}
+    path = tmp_path / "small.json"
+    path.write_text(json.dumps(raw))
+    return path
+
+
+def mission_env(scenario_file, index: int = 0, model: str | None = None, **extra) -> LakeEnv:
+    settings = dataclasses.replace(scenario_file.settings(model=model), **extra)
+    env = LakeEnv(**dataclasses.asdict(settings))
+    env.reset(options=scenario_file.scenarios[index].reset_options())
+    return env
+
+
+def play(env: LakeEnv, policy, seed: int = 0) -> tuple[float, dict]:
+    policy.reset(env, np.random.default_rng(seed))
+    obs, total = None, 0.0
+    while True:
+        obs, reward, terminated, truncated, info = env.step(policy.act(env, obs))
+        total += reward
+        if terminated or truncated:
+            return total, info
+
+
+def env_state(env: LakeEnv) -> dict[str, np.ndarray]:
+    lakes = env._lakes
+    names = ("pos", "moves", "collisions", "var", "gp_L", "gp_W", "gp_pos", "gp_m", "steps", "done")
+    return {name: getattr(lakes, name).copy() for name in names}
+
+
+# ----------------------------------------------------------------------------------------------------------
+# scenario files
+
+
+def test_default_scenarios_ship_ten_valid_missions():
+    scenarios = load_scenarios()
+    assert DEFAULT_SCENARIOS.is_file() and len(scenarios.scenarios) == 10
+    assert scenarios.map == "ypacarai_58x38" and scenarios.n_agents == 4
+    assert json.loads(DEFAULT_SCENARIOS.read_text())["scenarios"] == default_scenarios()["scenarios"]
+    assert len({s.ground_truth_seed for s in scenarios.scenarios}) == 10
+
+
+@pytest.mark.parametrize("change, message", [
+    (lambda raw: raw["scenarios"][1].__setitem__("start", [[0, 0], [11, 9], [3, 9]]),
+     r"scenarios\[1\]\.start\[0\]: cell \[0, 0\] is on land"),
+    (lambda raw: raw["scenarios"][1].__setitem__("start", [[2, 2], [11, 9]]),
+     r"scenarios\[1\]\.start: expected 3"),
+    (lambda raw: raw["scenarios"][0].__setitem__("start", [[2, 2], [2, 2], [3, 9]]),
+     r"scenarios\[0\]\.start\[1\]: .* taken"),
+    (lambda raw: raw["scenarios"][1].__setitem__("start", [[2, 2], [11, 9], [3, 99]]),
+     r"scenarios\[1\]\.start\[2\]: .* off the"),
+    (lambda raw: raw["scenarios"][1].pop("ground_truth_seed"), r"scenarios\[1\]\.ground_truth_seed: missing"),
+    (lambda raw: raw["scenarios"][0].__setitem__("ground_truth_seed", -4),
+     r"scenarios\[0\]\.ground_truth_seed: must be an integer >= 0"),
+    (lambda raw: raw["scenarios"][1].__setitem__("colour", "red"), r"scenarios\[1\]\.colour: unknown field"),
+    (lambda raw: raw["env"].__setitem__("lengthscale", -1), r"env\.lengthscale"),
+    (lambda raw: raw["env"].__setitem__("wind", 3), r"env\.wind: unknown"),
+    (lambda raw: raw.__setitem__("model", "exact"), r"model: must be one of"),
+    (lambda raw: raw.__setitem__("scenarios", []), r"scenarios: expected a non-empty list"),
+])
+def test_bad_scenario_files_are_refused_naming_index_and_field(small_file, change, message):
+    raw = json.loads(small_file.read_text())
+    change(raw)
+    with pytest.raises(ValueError, match=message):
+        parse_scenarios(raw)
+
+
+def test_unreadable_scenario_file_is_refused(tmp_path):
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    with pytest.raises(ValueError, match="not valid JSON"):
+        load_scenarios(bad)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# baselines
+
+
+@pytest.mark.parametrize("policy_class", [RandomSafeSearch, RandomWandering])
+def test_random_baselines_never_collide_when_a_safe_heading_exists(small_file, policy_class):
+    scenarios = load_scenarios(small_file)
+    for index in range(2):
+        env = mission_env(scenarios, index, model="legacy", distance_budget=100.0)
+        policy = policy_class()
+        policy.reset(env, np.random.default_rng(index))
+        while not env.done:
+            safe = env.safe_headings()
+            headings = policy.act(env, None)
+            assert all(safe[i, h] for i, h in enumerate(headings) if safe[i].any())
+            *_, info = env.step(headings)
+        assert info["collisions"].sum() == 0
+
+
+def test_random_wandering_goes_straight_until_land(small_file):
+    env = mission_env(load_scenarios(small_file), model="legacy")
+    policy = RandomWandering()
+    policy.reset(env, np.random.default_rng(0))
+    previous = None
+    while not env.done:
+        safe = env.safe_headings()
+        headings = policy.act(env, None)
+        if previous is not None:
+            for i in range(len(headings)):
+                if safe[i, previous[i]]:
+                    assert headings[i] == previous[i]
+                else:
+                    assert headings[i] != previous[i]
+        previous = headings
+        env.step(headings)
+
+
+def test_random_plans_are_safe_and_wander_straight(small_file):
+    env = mission_env(load_scenarios(small_file))
+    nav, start = env._lakes.nav, env.positions
+    wander = np.array([True, False, True, True])
+    plans = random_safe_plans(nav, start, 4, 25, 1.0, np.random.default_rng(3), wander)
+    assert plans.shape == (4, 3, 25)
+    for plan, wanders in zip(plans, wander, strict=True):
+        pos = start.copy()
+        for t in range(plan.shape[1]):
+            safe = safe_mask(nav, pos, 1.0)
+            assert safe[np.arange(3), plan[:, t]].all()
+            if wanders and t:
+                straight = safe[np.arange(3), plan[:, t - 1]]
+                assert np.array_equal(plan[straight, t], plan[straight, t - 1])
+            pos = follow(nav, pos, plan[:, t : t + 1], 1.0)
+    fitness = PlanEvaluator(env.settings, capacity=4).fitness(env, plans)
+    assert (fitness > DEATH_PENALTY).all()
+    with pytest.raises(ValueError, match="25 left"):
+        PlanEvaluator(env.settings, capacity=4).fitness(env, np.zeros((1, 3, 26), dtype=np.int64))
+
+
+def test_kinematic_safe_mask_matches_the_env(small_file):
+    env = mission_env(load_scenarios(small_file))
+    rng = np.random.default_rng(1)
+    for _ in range(15):
+        assert np.array_equal(safe_mask(env._lakes.nav, env.positions, 1.0), env.safe_headings())
+        env.step(rng.integers(0, 8, size=3))
+
+
+# ----------------------------------------------------------------------------------------------------------
+# rollouts on copies
+
+
+def test_copied_batch_lakes_step_like_clones_mid_episode(small_file):
+    scenarios = load_scenarios(small_file)
+    env = mission_env(scenarios)
+    rng = np.random.default_rng(2)
+    for _ in range(6):
+        env.step(rng.integers(0, 8, size=3))
+    plans = np.stack([random_safe_plan(env._lakes.nav, env.positions, 12, 1.0, rng, wander=k % 2 == 0)
+                      for k in range(4)])
+    plans[3, 0, :] = 6  # boat 0 heads west for 12 steps on a 12-wide map: a colliding plan
+    evaluator = PlanEvaluator(env.settings, capacity=4, kernel_cutoff=None)  # exact: bit-identical rollouts
+    fitness = evaluator.fitness(env, plans)
+    fast = PlanEvaluator(env.settings, capacity=4).fitness(env, plans)  # the planners' default cutoff
+    np.testing.assert_allclose(fast, fitness, atol=1e-8)
+    for k, plan in enumerate(plans):
+        clone, total, collided = env.clone(), 0.0, False
+        for t in range(plan.shape[1]):
+            _, reward, _, _, info = clone.step(plan[:, t])
+            total += reward
+            collided = bool(info["collisions"].sum() > env._lakes.collisions.sum())
+            if collided:
+                break
+        if collided:
+            assert fitness[k] == DEATH_PENALTY
+        else:
+            assert fitness[k] == pytest.approx(total, abs=1e-12)
+            np.testing.assert_array_equal(evaluator.batch._lakes.var[k], clone._lakes.var[0])
+    assert fitness[3] == DEATH_PENALTY
+    # a second, partial copy: every lake starts from the env again
+    again = evaluator.fitness(env, plans[:2])
+    np.testing.assert_array_equal(again, fitness[:2])
+
+
+def test_copy_lake_state_refuses_a_different_fleet(small_file):
+    scenarios = load_scenarios(small_file)
+    env = mission_env(scenarios)
+    other = PlanEvaluator(dataclasses.replace(env.settings, n_agents=2), capacity=2)
+    with pytest.raises(ValueError, match="different"):
+        copy_lake_state(env, other.batch)
+
+
+def test_ga_improves_fitness_and_beats_random_safe_search(small_file):
+    scenarios = load_scenarios(small_file)
+    ga_returns, rss_returns = [], []
+    for index in range(2):
+        env = mission_env(scenarios, index)
+        policy = OfflineGA(env.settings, GASettings(population=16, generations=12, elite=1))
+        ga_return, info = play(env, policy, seed=index)
+        history = policy.result.history
+        assert all(b >= a for a, b in zip(history, history[1:], strict=False))  # elitism: never worse
+        assert history[-1] > history[0]
+        assert ga_return == pytest.approx(policy.result.fitness, abs=1e-7)  # the plan plays as evaluated
+        assert info["collisions"].sum() == 0
+        ga_returns.append(ga_return)
+        rss_returns.append(play(mission_env(scenarios, index), RandomSafeSearch(), seed=index)[0])
+    assert np.mean(ga_returns) > np.mean(rss_returns)
+
+
+def test_ga_is_reproducible_from_its_generator():
+    def evaluate(plans):
+        return (plans == 2).sum(axis=(1, 2)).astype(float)  # count of "east" headings
+
+    initial = np.zeros((6, 2, 10), dtype=np.int64)
+    first = optimise(evaluate, initial, TINY_GA, np.random.default_rng(5))
+    second = optimise(evaluate, initial, TINY_GA, np.random.default_rng(5))
+    assert first.history == second.history and np.array_equal(first.plan, second.plan)
+    assert first.history[-1] > first.history[0]
+
+
+def test_receding_horizon_plans_on_copies_only(small_file):
+    env = mission_env(load_scenarios(small_file))
+    twin = env.clone()
+    policy = RecedingHorizon(env.settings, horizon=4, ga=TINY_GA)
+    policy.reset(env, np.random.default_rng(0))
+    for _ in range(5):
+        before = env_state(env)
+        headings = policy.act(env, None)
+        after = env_state(env)
+        for name in before:
+            np.testing.assert_array_equal(before[name], after[name], err_msg=name)
+        assert env.safe_headings()[np.arange(3), headings].all()
+        _, r1, *_ = env.step(headings)
+        _, r2, *_ = twin.step(headings)  # the live episode is the one an untouched twin would have had
+        assert r1 == r2
+    np.testing.assert_array_equal(env._lakes.var, twin._lakes.var)
+    assert policy.evaluations > 0
+
+
+def test_greedy_takes_the_argmax_heading(small_file):
+    settings = dataclasses.replace(load_scenarios(small_file).settings(), n_agents=2, distance_weight=0.0)
+    env = LakeEnv(**dataclasses.asdict(settings))
+    # two boats side by side after a few moves, so that boat 1's best heading depends on boat 0's choice
+    env.reset(options={"start": [[2, 2], [2, 3]], "ground_truth_seed": 0})
+    for headings in ([3, 3], [2, 4], [4, 2]):
+        env.step(np.array(headings))
+    policy = Greedy()
+    policy.reset(env, np.random.default_rng(0))
+    chosen = policy.act(env, None)
+    safe = env.safe_headings()
+
+    def alone(h0: int) -> float:  # boat 0's own reduction: its reward times the normaliser (no crowding term)
+        *_, info = env.clone().step(np.array([h0, np.flatnonzero(safe[1])[0]]))
+        return info["rewards"][0] * env.normaliser
+
+    def fleet(h1: int) -> float:  # the fleet's reduction with boat 0's choice fixed
+        clone = env.clone()
+        clone.step(np.array([chosen[0], h1]))
+        return env.uncertainty.sum() - clone.uncertainty.sum()
+
+    gains0 = {h: alone(h) for h in np.flatnonzero(safe[0])}
+    gains1 = {h: fleet(h) for h in np.flatnonzero(safe[1])}
+    assert chosen[0] == max(gains0, key=gains0.get)
+    assert chosen[1] == max(gains1, key=gains1.get)
+    assert len(set(np.round(list(gains1.values()), 9))) > 1  # a real choice, not a tie
+
+
+def test_make_policy_refuses_unknown_specs(small_file):
+    settings = load_scenarios(small_file).settings()
+    with pytest.raises(ValueError, match="unknown policy"):
+        make_policy("astar", settings)
+    with pytest.raises(ValueError, match="drl:"):
+        make_policy("drl:/nonexistent/checkpoint.pt", settings)
+
+
+def test_drl_policy_acts_greedily_from_a_checkpoint(small_file, tmp_path):
+    pytest.importorskip("torch")
+    checkpoint = pytest.importorskip("learner.checkpoint")
+    update = pytest.importorskip("learner.update")
+    from common.config import LearnerConfig, NetworkConfig
+
+    env = mission_env(load_scenarios(small_file))
+    obs_shape = tuple(env.observation_space.shape[1:])
+    learner = update.DQNLearner(NetworkConfig(kind="compact", hidden=16), LearnerConfig(), obs_shape, seed=0)
+    path = checkpoint.save_checkpoint(tmp_path / "checkpoint_000000001.pt", learner)
+    policy = make_policy(f"drl:{path}", env.settings)
+    policy.reset(env, np.random.default_rng(0))
+    obs = env._lakes.observations(env._index)[0]
+    np.testing.assert_array_equal(policy.act(env, obs), learner.act(obs, greedy=True))
+
+
+# ----------------------------------------------------------------------------------------------------------
+# the harness
+
+
+def evaluate(small_file, out, policies="rss,rw,greedy,ga,rh3", workers=1, model=None):
+    parser = argparse.ArgumentParser()
+    harness.add_arguments(parser)
+    argv = ["--policies", policies, "--scenarios", str(small_file), "--out", str(out),
+            "--workers", str(workers), "--ga-population", "8", "--ga-generations", "3",
+            "--rh-population", "6", "--rh-generations", "2", "--quiet"]
+    if model:
+        argv += ["--model", model]
+    assert harness.run(parser.parse_args(argv)) == 0
+
+
+def read_csv(path):
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+def test_harness_writes_steps_summary_and_figures_that_agree(small_file, tmp_path):
+    out = tmp_path / "run"
+    evaluate(small_file, out, model="legacy")
+    steps = read_csv(out / "steps.csv")
+    assert list(steps[0]) == list(harness.STEP_COLUMNS)
+    summary = {row["policy"]: row for row in read_csv(out / "summary.csv")}
+    required = ["policy", "aer_mean", "aer_std", "uncertainty_mean", "uncertainty_std", "distance_mean",
+                "distance_std", "rmse_mean", "rmse_std", "collisions_mean", "seconds_mean"]
+    assert list(next(iter(summary.values())))[:11] == required
+    assert list(summary) == ["rss", "rw", "greedy", "ga", "rh3"]
+    for policy, row in summary.items():
+        runs = {}
+        for step in steps:
+            if step["Algorithm"] == policy:
+                runs.setdefault(step["Run"], []).append(step)
+        assert sorted(runs) == ["0", "1"]
+        finals = [rows[-1] for rows in runs.values()]
+        assert all(int(r["Step"]) == 25 for r in finals) and all(len(rows) == 26 for rows in runs.values())
+        for column, metric in (("Mean Reward", "aer"), ("Uncertainty", "uncertainty"), ("RMSE", "rmse"),
+                               ("Collisions", "collisions")):
+            values = [float(r[column]) for r in finals]
+            assert float(row[f"{metric}_mean"]) == pytest.approx(np.mean(values), abs=1e-12)
+            assert float(row[f"{metric}_std"]) == pytest.approx(np.std(values, ddof=1), abs=1e-12)
+        distances = [np.mean([float(r["Distance"]) for r in rows[1:]]) for rows in runs.values()]
+        assert float(row["distance_mean"]) == pytest.approx(np.mean(distances), abs=1e-12)
+        assert float(row["seconds_mean"]) > 0
+    assert "| greedy |" in (out / "summary.md").read_text()
+    for figure in ("paths.png", "curves.png"):
+        assert (out / figure).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    missions = json.loads((out / "missions.json").read_text())
+    assert len(missions) == 10 and {m["policy"] for m in missions} == set(summary)
+
+
+def test_harness_is_deterministic_across_runs_and_workers(small_file, tmp_path):
+    evaluate(small_file, tmp_path / "a", policies="rss,rw,ga,rh2")
+    evaluate(small_file, tmp_path / "b", policies="rss,rw,ga,rh2", workers=2)
+    for name in ("steps.csv", "paths.csv"):
+        assert (tmp_path / "a" / name).read_text() == (tmp_path / "b" / name).read_text()
+    a = read_csv(tmp_path / "a" / "summary.csv")
+    b = read_csv(tmp_path / "b" / "summary.csv")
+    for row_a, row_b in zip(a, b, strict=True):
+        for key in ("aer_mean", "uncertainty_mean", "rmse_mean", "distance_mean"):
+            assert row_a[key] == row_b[key]
+
+
+def test_mission_seed_depends_on_policy_and_scenario():
+    assert harness.mission_seed("rss", 0) == harness.mission_seed("rss", 0)
+    assert len({harness.mission_seed(p, k) for p in ("rss", "rw") for k in range(5)}) == 10
+
+
+def test_harness_main_reports_bad_input(tmp_path, capsys):
+    assert harness.main(["--policies", "rss,astar", "--out", str(tmp_path / "x")]) == 2
+    assert "unknown policy 'astar'" in capsys.readouterr().err
