@@ -253,6 +253,8 @@ class LearnerNode:
         self.training.log(self.updates, now - self.started,
                           {"updates_per_s": updates_rate, "weights_version": self.weights_version,
                            **{f"replay_fill/{k}": size / capacity for k, size in self.prefetcher.sizes.items()}})
+        if self.learner_csv.closed:  # the final report, after close()
+            return values
         self.learner_rows.writerow([round(now - self.started, 3), self.updates, round(updates_rate, 3),
                                     round(samples_rate, 1), self.weights_version, values.get("loss", ""),
                                     values.get("mean_q", ""), values.get("mean_abs_td", ""), values["replay_size"],

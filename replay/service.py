@@ -200,7 +200,10 @@ class ShardServer:
         last, when = self._flow_sent
         if force or accepting != last or now - when >= 0.02:
             values = {"accepting": float(accepting), "queue": float(self.inbox.qsize())}
-            self.flow_publisher.put(wire.encode(wire.Status("replay", self.shard, values)))
+            try:
+                self.flow_publisher.put(wire.encode(wire.Status("replay", self.shard, values)))
+            except Exception as err:  # noqa: BLE001 - a lost signal must not stop the shard (actors time out)
+                log.warning("flow signal not sent: %s", err)
             self._flow_sent = (accepting, now)
 
     def status(self) -> dict[str, float]:
@@ -273,7 +276,6 @@ def main(argv: list[str] | None = None) -> int:
         transport.subscribe(session, transport.keys.insert(run, k), server.on_insert),
         transport.subscribe(session, transport.keys.priorities(run, k), server.on_priorities),
         transport.declare_responder(session, transport.keys.sample(run, k), server.on_sample),
-        server.flow_publisher,
     ]
     period = config.distributed.shard_snapshot_s
     next_snapshot = [time.monotonic() + period]
@@ -289,6 +291,8 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         for entity in subscribers:
             entity.undeclare()
+        flow, server.flow_publisher = server.flow_publisher, None  # no more flow signals while draining
+        flow.undeclare()
         while server.drain(timeout=0.01, stop=service.stop):
             pass
         server.snapshot(path)

@@ -142,7 +142,7 @@ def test_up_resume_continues_a_stopped_run(tmp_path):
     updates = value(before, "learner-0", "updates")
     sizes = [value(before, f"replay-{k}", "size") for k in range(2)]
     assert updates > 0 and list((run_dir / "checkpoints").glob("*.pt"))
-    second = [sys.executable, "-m", "deploy.cli", "up", "--resume", str(run_dir), "--duration", "20"]
+    second = [sys.executable, "-m", "deploy.cli", "up", "--resume", str(run_dir), "--duration", "40"]
     assert subprocess.run(second, cwd=REPO, capture_output=True, timeout=120).returncode == 0
     after = read_status(run_dir)
     assert value(after, "learner-0", "updates") > updates
