@@ -155,6 +155,9 @@ class LearnerNode:
         self.weights_queryable = transport.declare_responder(session, transport.keys.weights_latest(run),
                                                              self.on_weights_query)
         self.episode_sub = transport.subscribe(session, transport.keys.episodes_all(run), self.on_episode)
+        # the shards' own reports keep every shard's mass known, also one the sampler marked empty earlier
+        self.shard_status_sub = transport.subscribe(session, f"{transport.keys.run(run)}/status/replay/*",
+                                                    self.on_shard_status)
         self.episode_lock = threading.Lock()
         self.last = None
         self.prefetcher = Prefetcher(session, run, config.replay.shards, config.learner.batch_size,
@@ -191,6 +194,20 @@ class LearnerNode:
             self.service.bad_input.reject(error)
             raise transport.Refusal(str(error))
         return self.latest_weights
+
+    def on_shard_status(self, _key: str, payload: bytes) -> None:
+        try:
+            message = wire.decode(payload, wire.Status)
+        except wire.WireError as err:
+            self.service.bad_input.reject(err)
+            return
+        k, values = message.id, message.values
+        prefetcher = getattr(self, "prefetcher", None)  # reports may come in before it exists
+        if prefetcher is None or not 0 <= k < self.config.replay.shards:
+            return
+        if values.get("size", 0) > 0 and values.get("total_priority", 0) > 0:
+            prefetcher.masses[k] = float(values["total_priority"])
+            prefetcher.sizes[k] = int(values["size"])
 
     def on_episode(self, key: str, payload: bytes) -> None:
         try:
@@ -265,7 +282,8 @@ class LearnerNode:
     def close(self) -> None:
         self.prefetcher.join(timeout=2.0)
         self.checkpoint()
-        for entity in (self.weights_queryable, self.episode_sub, *self.priority_pubs, self.version_pub):
+        for entity in (self.weights_queryable, self.episode_sub, self.shard_status_sub, *self.priority_pubs,
+                       self.version_pub):
             try:
                 entity.undeclare()
             except Exception:  # noqa: BLE001

@@ -311,7 +311,8 @@ def test_rate_limited_stack_with_two_actors_keeps_learning(tmp_path):
     late = updates[times > times.max() - 12]
     assert len(late) >= 3 and late[-1] > late[0], "the learner stalled"
     status = {p.stem: json.loads(p.read_text())["values"] for p in (run_dir / "status").glob("*.json")}
-    inserts = sum(status[f"replay-{k}"]["inserts"] for k in range(2))
-    samples = sum(status[f"replay-{k}"]["samples"] for k in range(2))
+    inserts = sum(status[f"replay-{k}"].get("inserts", 0) for k in range(2))
+    samples = sum(status[f"replay-{k}"].get("samples", 0) for k in range(2))
+    assert all(status[f"replay-{k}"].get("samples", 0) > 0 for k in range(2))  # both shards are sampled
     assert samples / max(inserts - 200, 1) == pytest.approx(4.0, rel=0.5)  # the ratio held
     assert sum(status[f"actor-{i}"].get("flow_wait_s", 0) for i in range(2)) > 0  # the actors were held back
