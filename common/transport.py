@@ -434,9 +434,10 @@ def query_one(
     for reply in replies:
         if reply.ok is not None:
             return payload_bytes(reply.ok.payload)
-        if reply.replier_id is None:  # zenoh's own "Timeout" error: no queryable sent it
-            break
         problem = payload_bytes(reply.err.payload if reply.err else None).decode(errors="replace")
+        # zenoh's own "Timeout" error: usually without a replier id, but under load seen with one
+        if reply.replier_id is None or problem.strip() == "Timeout":
+            break
         raise QueryError(f"{key}: {problem}")
     elapsed = time.monotonic() - started
     raise TimeoutError(f"{key}: no reply after {elapsed:.2f} s (timeout {timeout} s)")
