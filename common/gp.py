@@ -86,10 +86,8 @@ def single_sample_reduction(nu: float, lengthscale: float, noise: float, cutoff:
     ``sum over integer offsets o of k(|o|)^2 / (1 + noise)``."""
     r = int(math.ceil(kernel_radius(nu, lengthscale, cutoff))) + 1
     o = np.arange(-r, r + 1, dtype=float)
-    d = np.sqrt(o[:, None] ** 2 + o[None, :] ** 2)
     k = matern_matrix(np.zeros((1, 2)), np.stack(np.meshgrid(o, o, indexing="ij"), -1).reshape(-1, 2), nu,
                       lengthscale)
-    del d
     return float((k**2).sum() / (1.0 + noise))
 
 

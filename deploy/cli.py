@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from collections.abc import Callable
 
 
 def _demo(args: argparse.Namespace) -> int:
@@ -196,13 +195,7 @@ def build_parser() -> argparse.ArgumentParser:
         harness.add_arguments(evaluate)
         evaluate.set_defaults(func=_evaluate)
 
-    for register in _EXTRA_COMMANDS:
-        register(sub)
     return parser
-
-
-# Later parts of the system add their subcommands here (train, up, status, actor, replay, learner, view).
-_EXTRA_COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = []
 
 
 def main(argv: list[str] | None = None) -> int:
