@@ -14,6 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass, fields
 
 import numpy as np
+from numba import njit
 
 UNCERTAINTY_DTYPE = np.float16
 CELL_DTYPE = np.int16
@@ -78,10 +79,7 @@ class TransitionBatch:
             if not np.all(np.isfinite(getattr(self, name))):
                 raise ValueError(f"{name}: contains NaN or infinite values")
         for name in ("uncertainty", "next_uncertainty"):
-            # float16 arithmetic is slow in numpy; on the bit patterns, "finite and in [0, 1]" is
-            # "sign bit clear (or -0.0) and magnitude bits <= those of 1.0" (NaN and inf are above).
-            bits = getattr(self, name).view(np.uint16)
-            if bits.size and (bits.max() > 0x8000 or (bits & 0x7FFF).max() > 0x3C00):
+            if not unit_f16(getattr(self, name)):
                 raise ValueError(f"{name}: values must be finite and lie in [0, 1]")
         if n and self.action.max() >= N_HEADINGS:
             raise ValueError(f"action: heading index must be < {N_HEADINGS}, got {int(self.action.max())}")
@@ -93,8 +91,7 @@ class TransitionBatch:
             raise ValueError("discount: values must lie in [0, 1]")
         if shape is not None and n:
             for name in ("cells", "next_cells"):
-                cells = getattr(self, name)
-                if cells.min() < 0 or np.any(cells[..., 0] >= shape[0]) or np.any(cells[..., 1] >= shape[1]):
+                if not cells_on_grid(getattr(self, name), shape):
                     raise ValueError(f"{name}: cells must lie on the {shape[0]}x{shape[1]} grid")
 
     def take(self, index: np.ndarray) -> TransitionBatch:
@@ -107,3 +104,48 @@ class TransitionBatch:
     @property
     def nbytes(self) -> int:
         return sum(getattr(self, name).nbytes for name in self.field_names())
+
+
+# The two element-wise checks of ``validate`` as one-pass kernels (every shard runs them on every message:
+# numpy's several passes and temporaries cost ~80 µs a 64-transition batch). Each has its numpy twin below,
+# which the tests hold it to.
+
+
+def unit_f16(values: np.ndarray) -> bool:
+    """Whether every float16 of ``values`` is finite and in [0, 1] (-0.0 counts as 0)."""
+    return bool(_unit_f16_bits(np.ascontiguousarray(values).view(np.uint16).reshape(-1)))
+
+
+def unit_f16_reference(values: np.ndarray) -> bool:
+    # On the bit patterns, "finite and in [0, 1]" is "sign bit clear (or -0.0) and magnitude bits <= those
+    # of 1.0" (NaN and inf are above); float16 arithmetic is slow in numpy.
+    bits = values.view(np.uint16)
+    return not (bits.size and (bits.max() > 0x8000 or (bits & 0x7FFF).max() > 0x3C00))
+
+
+def cells_on_grid(cells: np.ndarray, shape: tuple[int, int]) -> bool:
+    """Whether every ``(row, col)`` of the ``(..., 2)`` int16 ``cells`` lies on the ``shape`` grid."""
+    return bool(_cells_in(np.ascontiguousarray(cells).reshape(-1, 2), int(shape[0]), int(shape[1])))
+
+
+def cells_on_grid_reference(cells: np.ndarray, shape: tuple[int, int]) -> bool:
+    return not (cells.size and (cells.min() < 0 or np.any(cells[..., 0] >= shape[0])
+                                or np.any(cells[..., 1] >= shape[1])))
+
+
+@njit(cache=True, nogil=True)
+def _unit_f16_bits(bits):  # pragma: no cover - compiled
+    # branch-free (a select and a max per element), so LLVM vectorises it; -0.0 (0x8000) counts as 0
+    peak = np.uint16(0)
+    for k in range(bits.shape[0]):
+        b = bits[k]
+        peak = max(peak, b if b != 0x8000 else np.uint16(0))
+    return peak <= 0x3C00
+
+
+@njit(cache=True, nogil=True)
+def _cells_in(cells, rows, cols):  # pragma: no cover - compiled
+    for k in range(cells.shape[0]):
+        if cells[k, 0] < 0 or cells[k, 0] >= rows or cells[k, 1] < 0 or cells[k, 1] >= cols:
+            return False
+    return True

@@ -165,12 +165,12 @@ class ShardServer:
             while True:
                 with self.lock:
                     if self.limiter.can_insert(n):
-                        self.store.insert(message.batch, message.priorities.astype(np.float64))
+                        self.store.insert(message.batch, message.priorities.astype(np.float64), validated=True)
                         self.limiter.inserts += n
                         break
                 if stop is not None and stop.is_set():  # shutting down: keep it (the snapshot has it)
                     with self.lock:
-                        self.store.insert(message.batch, message.priorities.astype(np.float64))
+                        self.store.insert(message.batch, message.priorities.astype(np.float64), validated=True)
                         self.limiter.inserts += n
                     break
                 self.publish_flow()

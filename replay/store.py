@@ -174,8 +174,12 @@ class PrioritizedStore:
     # ------------------------------------------------------------------------------------------------------
     # Writing.
 
-    def insert(self, batch: TransitionBatch, priorities: np.ndarray | None = None) -> np.ndarray:
+    def insert(self, batch: TransitionBatch, priorities: np.ndarray | None = None, *,
+               validated: bool = False) -> np.ndarray:
         """Append ``N`` transitions FIFO; returns their ``(N,)`` int64 item ids.
+
+        validated: the caller has just run ``batch.validate`` with this store's ``n_water``, ``n_agents``
+        and ``grid_shape`` (a shard, on what ``wire.decode`` returned), so it is not run twice.
 
         priorities: ``(N,)`` positive finite ``|TD| + eps`` (the store raises them to ``alpha``); None gives
         every new transition the current max priority. When ``N > capacity`` only the last ``capacity`` are
@@ -183,7 +187,8 @@ class PrioritizedStore:
         """
         if not isinstance(batch, TransitionBatch):
             raise ValueError(f"batch: expected a TransitionBatch, got {type(batch).__name__}")
-        batch.validate(self.n_water, self.n_agents, self.grid_shape)
+        if not validated:
+            batch.validate(self.n_water, self.n_agents, self.grid_shape)
         n = len(batch)
         if priorities is None:
             scaled = np.full(n, self.max_priority, dtype=np.float64)

@@ -3,8 +3,9 @@
 The three trees share one layout: ``leaves`` (the smallest power of two >= capacity) leaves at positions
 ``leaves .. 2*leaves - 1`` of a flat array, node ``i`` has children ``2i`` and ``2i + 1``, the root is node 1.
 A leaf holds a slot's scaled priority ``p**alpha`` (an empty slot: 0 in the sum tree, +inf in the min tree,
-0 in the max tree). Updates and prefix-sum searches loop over the ``log2(leaves)`` levels of the tree, each
-step vectorised over the batch.
+0 in the max tree). Updates walk each written leaf's path to the root and prefix-sum searches walk from the
+root down, in numba kernels (a batch of 64 costs microseconds, where a numpy loop over the levels costs
+~100 µs); ``set_reference`` and ``find_reference`` are the vectorised numpy twins the tests hold them to.
 
 Inner nodes are always recomputed from their two children, never adjusted by a difference, so the sum tree
 does not drift however many updates it sees.
@@ -13,6 +14,7 @@ does not drift however many updates it sees.
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 # A batch touching more than this fraction of the leaves rebuilds the trees level by level instead.
 _REBUILD_FRACTION = 1 / 16
@@ -65,6 +67,18 @@ class PriorityTree:
 
         ``values`` of 0 empty a slot (it then counts for neither the min nor the max).
         """
+        slots = np.ascontiguousarray(slots, dtype=np.int64)
+        values = np.ascontiguousarray(values, dtype=np.float64)
+        if slots.size == 0:
+            return
+        if slots.size > self.leaves * _REBUILD_FRACTION:
+            self.set_reference(slots, values)
+            return
+        _set_paths(self._sum, self._min, self._max, self.leaves, slots, values)
+
+    def set_reference(self, slots: np.ndarray, values: np.ndarray) -> None:
+        """``set``, vectorised over the batch level by level in numpy (the twin the kernel is tested
+        against, and the path for batches that rebuild the trees)."""
         slots = np.asarray(slots, dtype=np.int64)
         values = np.asarray(values, dtype=np.float64)
         if slots.size == 0:
@@ -101,6 +115,11 @@ class PriorityTree:
             self._max[lo:hi] = np.maximum(self._max[hi: 2 * hi: 2], self._max[hi + 1: 2 * hi: 2])
 
     def find(self, mass: np.ndarray) -> np.ndarray:
+        """``find_reference``, in a numba kernel."""
+        mass = np.ascontiguousarray(mass, dtype=np.float64)
+        return _find(self._sum, self.depth, self.leaves, mass)
+
+    def find_reference(self, mass: np.ndarray) -> np.ndarray:
         """Slots whose cumulative-priority interval holds each of ``mass`` (``(B,)`` float64 in [0, total)).
 
         Slot ``i`` covers ``[sum of leaves before i, that + leaf i)``. A mass pushed onto an empty subtree by
@@ -116,3 +135,40 @@ class PriorityTree:
             mass -= np.where(go_right, left_mass, 0.0)
             nodes = 2 * nodes + go_right
         return nodes - self.leaves
+
+
+@njit(cache=True, nogil=True)
+def _set_paths(tree_sum, tree_min, tree_max, leaves, slots, values):  # pragma: no cover - compiled
+    for k in range(slots.shape[0]):
+        node = slots[k] + leaves
+        value = values[k]
+        tree_sum[node] = value
+        tree_min[node] = value if value > 0 else np.inf
+        tree_max[node] = value
+    for k in range(slots.shape[0]):
+        node = (slots[k] + leaves) >> 1
+        while node >= 1:
+            left = 2 * node
+            tree_sum[node] = tree_sum[left] + tree_sum[left + 1]
+            tree_min[node] = min(tree_min[left], tree_min[left + 1])
+            tree_max[node] = max(tree_max[left], tree_max[left + 1])
+            node >>= 1
+
+
+@njit(cache=True, nogil=True)
+def _find(tree_sum, depth, leaves, mass):  # pragma: no cover - compiled
+    out = np.empty(mass.shape[0], dtype=np.int64)
+    for k in range(mass.shape[0]):
+        m = mass[k]
+        node = 1
+        for _ in range(depth):
+            left_mass = tree_sum[2 * node]
+            right_mass = tree_sum[2 * node + 1]
+            go_right = (m >= left_mass and right_mass > 0) or left_mass <= 0
+            if go_right:
+                m -= left_mass
+                node = 2 * node + 1
+            else:
+                node = 2 * node
+        out[k] = node - leaves
+    return out

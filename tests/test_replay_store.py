@@ -236,6 +236,28 @@ def test_sumtree_totals_match_numpy_after_many_updates():
     assert tree.total == pytest.approx(reference[:500].sum(), rel=1e-12)
 
 
+@pytest.mark.parametrize("capacity", [1, 2, 37, 1000, 4096])
+def test_sumtree_kernels_match_their_numpy_twins(capacity):
+    """The numba ``set``/``find`` against the level-by-level numpy ``set_reference``/``find_reference``: the
+    same trees bit for bit, the same slots, on random batches that also empty slots (value 0)."""
+    rng = np.random.default_rng(capacity)
+    fast, slow = PriorityTree(capacity), PriorityTree(capacity)
+    for _ in range(200):
+        size = int(rng.integers(1, max(2, capacity // 20) + 1))
+        slots = rng.choice(capacity, size=min(size, capacity), replace=False)
+        values = rng.exponential(size=slots.size) * 10.0 ** rng.integers(-3, 4)
+        values[rng.random(slots.size) < 0.1] = 0.0
+        fast.set(slots, values)
+        slow.set_reference(slots, values)
+        for a, b in ((fast._sum, slow._sum), (fast._min, slow._min), (fast._max, slow._max)):
+            np.testing.assert_array_equal(a, b)
+        if fast.total > 0:
+            mass = np.concatenate([rng.random(64) * fast.total, [0.0, np.nextafter(fast.total, 0)]])
+            found = fast.find(mass)
+            np.testing.assert_array_equal(found, slow.find_reference(mass))
+            assert np.all(fast.values(found) > 0)
+
+
 def test_store_totals_match_numpy_after_many_updates():
     store, _, priorities, ids = filled_store(300, capacity=300)
     rng = np.random.default_rng(6)

@@ -433,3 +433,26 @@ def test_transitions_encode_decode_throughput():
         print(f"\n{codec}: {len(payload)} bytes ({len(payload) / 64:.0f} per transition); "
               f"encode {64 / encode_s:,.0f} transitions/s, decode {64 / decode_s:,.0f} transitions/s")
         assert 64 / encode_s > 5_000 and 64 / decode_s > 5_000  # loose: a shared CPU core
+
+
+def test_batch_check_kernels_match_their_numpy_twins():
+    """``unit_f16`` and ``cells_on_grid`` (one-pass numba) against the numpy checks, on random bit patterns
+    that cover every float16 class (negative, -0.0, NaN, inf, above 1) and on cells just off the grid."""
+    from common.transition import cells_on_grid, cells_on_grid_reference, unit_f16, unit_f16_reference
+
+    rng = np.random.default_rng(11)
+    special = np.array([0x0000, 0x8000, 0x3C00, 0x3C01, 0x7C00, 0x7E00, 0xFC00, 0x8001, 0xBC00], np.uint16)
+    every = np.arange(2**16, dtype=np.uint16)
+    for bad in every[::97]:
+        assert unit_f16(np.array([bad]).view(np.float16)) == unit_f16_reference(np.array([bad]).view(np.float16))
+    for _ in range(300):
+        values = rng.random((int(rng.integers(0, 5)), 17)).astype(np.float16)
+        if values.size and rng.random() < 0.6:
+            values.reshape(-1).view(np.uint16)[rng.integers(values.size)] = rng.choice(special)
+        assert unit_f16(values) == unit_f16_reference(values)
+        shape = (int(rng.integers(1, 60)), int(rng.integers(1, 40)))
+        cells = np.stack([rng.integers(0, shape[0], (3, 4)), rng.integers(0, shape[1], (3, 4))], -1)
+        cells = cells.astype(np.int16)
+        if rng.random() < 0.6:
+            cells[rng.integers(3), rng.integers(4), rng.integers(2)] = rng.choice([-1, shape[0], shape[1], -32768])
+        assert cells_on_grid(cells, shape) == cells_on_grid_reference(cells, shape)
