@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 
 def _demo(args: argparse.Namespace) -> int:
@@ -110,6 +111,34 @@ def _up(args: argparse.Namespace) -> int:
     return up(args)
 
 
+def _compare(args: argparse.Namespace) -> int:
+    from learner.metrics import METRIC_COLUMNS, plot_comparison, windowed
+
+    if args.key not in METRIC_COLUMNS:
+        print(f"--key: must be one of {', '.join(METRIC_COLUMNS)}, got {args.key!r}", file=sys.stderr)
+        return 2
+    if not args.window > 0:
+        print(f"--window: must be > 0 seconds, got {args.window}", file=sys.stderr)
+        return 2
+    runs: dict[str, Path] = {}
+    for item in args.runs:
+        label, _, path = item.partition("=") if "=" in item else (Path(item).name, "", item)
+        csv_path = Path(path) / "metrics.csv"
+        if not csv_path.is_file():
+            print(f"{item}: no metrics.csv in {path}", file=sys.stderr)
+            return 2
+        runs[label or Path(path).name] = csv_path
+    plot_comparison(runs, Path(args.out), args.key, args.window)
+    tables = {label: windowed(path, args.key, args.window) for label, path in runs.items()}
+    width = max(len(label) for label in runs)
+    print(f"mean {args.key} per {args.window:g} s of wall-clock time (episodes in brackets)")
+    for label, rows in tables.items():
+        cells = "  ".join(f"{r['mean']:.4f} ({r['episodes']})" for r in rows)
+        print(f"{label:<{width}}  {cells}")
+    print(f"wrote {args.out}")
+    return 0
+
+
 def _status(args: argparse.Namespace) -> int:
     from deploy.up import status
 
@@ -176,6 +205,14 @@ def build_parser() -> argparse.ArgumentParser:
     status = sub.add_parser("status", help="each process's state and latest rates of a run")
     status.add_argument("run", metavar="RUN", help="the run directory")
     status.set_defaults(func=_status)
+
+    compare = sub.add_parser("compare", help="runs' final uncertainty against wall-clock time: a PNG and a table")
+    compare.add_argument("runs", nargs="+", metavar="LABEL=RUN",
+                         help="run directories (their metrics.csv), each optionally labelled")
+    compare.add_argument("--out", required=True, help="the PNG to write")
+    compare.add_argument("--window", type=float, default=300.0, help="seconds per averaging window (300)")
+    compare.add_argument("--key", default="final_uncertainty", help="the metrics.csv column (final_uncertainty)")
+    compare.set_defaults(func=_compare)
 
     view = sub.add_parser("view", help="open a run's Rerun recording (every process's file) in the viewer")
     view.add_argument("run", metavar="RUN", help="the run directory (or an evaluation's --out)")

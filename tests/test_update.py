@@ -297,3 +297,35 @@ def test_update_runs_on_cuda_and_loads_into_cpu() -> None:
     assert result.abs_td.shape == (40,)
     cpu = DQNLearner.from_state(gpu.state_dict(), device="cpu")
     assert cpu.updates == 1
+
+
+def test_compare_windows_and_plots_runs_against_wall_clock(tmp_path, capsys) -> None:
+    """``lakefleet compare``: per-window means equal a direct mean over the episodes that ended in each
+    window; the PNG is written; a run without metrics.csv is a clear error."""
+    from deploy.cli import main
+    from learner.metrics import METRIC_COLUMNS, MetricsWriter, windowed
+
+    rng = np.random.default_rng(3)
+    walls = {}
+    for name in ("a", "b"):
+        (tmp_path / name).mkdir()
+        writer = MetricsWriter(tmp_path / name / "metrics.csv")
+        walls[name] = np.sort(rng.uniform(0, 1000, 200))
+        for k, t in enumerate(walls[name]):
+            writer.write({c: 0 for c in METRIC_COLUMNS} | {"episode": k + 1, "wall_seconds": t,
+                                                            "final_uncertainty": 0.3 - t / 1e4})
+        writer.close()
+    rows = windowed(tmp_path / "a" / "metrics.csv", window_s=300.0)
+    t = walls["a"]
+    for row in rows:
+        inside = (t >= row["start_s"]) & (t < row["end_s"])
+        assert row["episodes"] == inside.sum()
+        assert row["mean"] == pytest.approx(np.mean(0.3 - t[inside] / 1e4))
+    assert sum(r["episodes"] for r in rows) == 200
+    png = tmp_path / "cmp.png"
+    assert main(["compare", f"one={tmp_path / 'a'}", str(tmp_path / "b"), "--out", str(png)]) == 0
+    assert png.stat().st_size > 1000
+    out = capsys.readouterr().out
+    assert "one" in out and "b " in out
+    assert main(["compare", str(tmp_path / "missing"), "--out", str(png)]) == 2
+    assert "no metrics.csv" in capsys.readouterr().err
