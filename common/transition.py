@@ -47,7 +47,7 @@ class TransitionBatch:
 
     @classmethod
     def field_names(cls) -> tuple[str, ...]:
-        return tuple(f.name for f in fields(cls))
+        return _FIELD_NAMES
 
     def __len__(self) -> int:
         return int(self.action.shape[0])
@@ -104,6 +104,9 @@ class TransitionBatch:
     @property
     def nbytes(self) -> int:
         return sum(getattr(self, name).nbytes for name in self.field_names())
+
+
+_FIELD_NAMES = tuple(f.name for f in fields(TransitionBatch))
 
 
 # The two element-wise checks of ``validate`` as one-pass kernels (every shard runs them on every message:

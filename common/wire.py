@@ -215,6 +215,9 @@ def _encode_array(array: np.ndarray, crc: _Buffers) -> dict[str, Any]:
     return {"dtype": little.str, "shape": list(array.shape), "data": raw}
 
 
+_ITEMSIZE = {np.dtype(t).str: np.dtype(t).itemsize for t in ("<f2", "<f4", "<f8", "<i8", "<i2", "|u1")}
+
+
 def _decode_array(
     name: str, value: Any, dtypes: tuple[str, ...], ndim: int | None, crc: _Buffers
 ) -> np.ndarray:
@@ -229,17 +232,21 @@ def _decode_array(
     dtype, shape, data = value["dtype"], value["shape"], value["data"]
     if type(dtype) is not str or dtype not in dtypes:
         raise WireError(name, f"dtype must be one of {list(dtypes)}, got {_short(dtype)}")
-    if type(shape) is not list or not all(type(d) is int and d >= 0 for d in shape):
+    if type(shape) is not list or len(shape) > MAX_NDIM or (ndim is not None and len(shape) != ndim):
+        if type(shape) is list and all(type(d) is int and d >= 0 for d in shape):
+            raise WireError(name, f"expected {ndim if ndim is not None else f'<= {MAX_NDIM}'} dimensions, "
+                            f"got shape {shape}")
         raise WireError(name, f"shape must be a list of integers >= 0, got {_short(shape)}")
-    if (ndim is not None and len(shape) != ndim) or len(shape) > MAX_NDIM:
-        raise WireError(name, f"expected {ndim if ndim is not None else f'<= {MAX_NDIM}'} dimensions, "
-                        f"got shape {shape}")
-    count = math.prod(shape)  # Python ints: a huge declared shape cannot overflow
+    count = 1
+    for d in shape:  # Python ints: a huge declared shape cannot overflow
+        if type(d) is not int or d < 0:
+            raise WireError(name, f"shape must be a list of integers >= 0, got {_short(shape)}")
+        count *= d
     if count > MAX_ARRAY_ELEMENTS:
         raise WireError(name, f"{count} elements exceed the limit of {MAX_ARRAY_ELEMENTS}")
     if type(data) is not bytes:
         raise WireError(name, f"data must be bytes, got {type(data).__name__}")
-    itemsize = np.dtype(dtype).itemsize
+    itemsize = _ITEMSIZE.get(dtype) or np.dtype(dtype).itemsize
     if len(data) != count * itemsize:
         raise WireError(name, f"shape {shape} of {dtype} needs {count * itemsize} bytes, got {len(data)}")
     crc.append(data)
@@ -278,8 +285,11 @@ class BatchShape:
 _BATCH_NDIM = {"uncertainty": 2, "cells": 3, "next_uncertainty": 2, "next_cells": 3}
 
 
+_BATCH_DTYPES = {name: np.dtype(t).newbyteorder("<").str for name, t in TransitionBatch.DTYPES.items()}
+
+
 def _batch_dtype(name: str) -> str:
-    return np.dtype(TransitionBatch.DTYPES[name]).newbyteorder("<").str
+    return _BATCH_DTYPES[name]
 
 
 def _encode_batch(name: str, batch: TransitionBatch, codec: str, crc: _Buffers) -> dict[str, Any]:
@@ -547,8 +557,12 @@ MESSAGE_TYPES: dict[str, type] = {
 M = TypeVar("M", Transitions, SampleRequest, SampleReply, PriorityUpdate, Weights, WeightsVersion, Status)
 
 
-def _fields(cls: type) -> list[tuple[str, Spec]]:
-    return [(f.name, f.metadata["wire"]) for f in dataclasses.fields(cls)]
+_FIELDS = {cls: tuple((f.name, f.metadata["wire"]) for f in dataclasses.fields(cls)) for cls in MESSAGE_TYPES.values()}
+
+
+def _fields(cls: type) -> tuple[tuple[str, Spec], ...]:
+    found = _FIELDS.get(cls)
+    return found if found is not None else tuple((f.name, f.metadata["wire"]) for f in dataclasses.fields(cls))
 
 
 # ----------------------------------------------------------------------------------------------------------
