@@ -47,7 +47,7 @@ import msgpack
 import numpy as np
 
 from common.obs import LakeGeometry
-from common.transition import TransitionBatch
+from common.transition import TransitionBatch, unit_f16
 
 FORMAT_VERSION = 1
 
@@ -232,16 +232,12 @@ def _decode_array(
     dtype, shape, data = value["dtype"], value["shape"], value["data"]
     if type(dtype) is not str or dtype not in dtypes:
         raise WireError(name, f"dtype must be one of {list(dtypes)}, got {_short(dtype)}")
-    if type(shape) is not list or len(shape) > MAX_NDIM or (ndim is not None and len(shape) != ndim):
-        if type(shape) is list and all(type(d) is int and d >= 0 for d in shape):
-            raise WireError(name, f"expected {ndim if ndim is not None else f'<= {MAX_NDIM}'} dimensions, "
-                            f"got shape {shape}")
+    if type(shape) is not list or not all(type(d) is int and d >= 0 for d in shape):
         raise WireError(name, f"shape must be a list of integers >= 0, got {_short(shape)}")
-    count = 1
-    for d in shape:  # Python ints: a huge declared shape cannot overflow
-        if type(d) is not int or d < 0:
-            raise WireError(name, f"shape must be a list of integers >= 0, got {_short(shape)}")
-        count *= d
+    if (ndim is not None and len(shape) != ndim) or len(shape) > MAX_NDIM:
+        raise WireError(name, f"expected {ndim if ndim is not None else f'<= {MAX_NDIM}'} dimensions, "
+                        f"got shape {shape}")
+    count = math.prod(shape)  # Python ints: a huge declared shape cannot overflow
     if count > MAX_ARRAY_ELEMENTS:
         raise WireError(name, f"{count} elements exceed the limit of {MAX_ARRAY_ELEMENTS}")
     if type(data) is not bytes:
@@ -323,12 +319,10 @@ def _quantize(fields: dict[str, np.ndarray], name: str) -> tuple[float, dict[str
     ``fields`` (so that ``uncertainty`` and ``next_uncertainty`` compare exactly)."""
     bits = {}
     for f, values in fields.items():
-        raw = values.view(np.uint16)
-        magnitude = raw & np.uint16(0x7FFF)
         # quantising would hide bad values from the receiver's checks: refuse them here
-        if raw.size and (raw.max() > 0x8000 or magnitude.max() > _F16_ONE_BITS):
+        if not unit_f16(values):
             raise WireError(f"{name}.{f}", "the u8 codec needs finite values in [0, 1]")
-        bits[f] = magnitude
+        bits[f] = values.view(np.uint16) & np.uint16(0x7FFF)
     peak_bits = max((int(b.max()) for b in bits.values() if b.size), default=0)
     scale = float(_F16_VALUES[peak_bits]) / U8_LEVELS if peak_bits else 1.0 / U8_LEVELS
     table = np.minimum(np.rint(_F16_VALUES / scale), U8_LEVELS).astype(np.uint8)
@@ -561,8 +555,7 @@ _FIELDS = {cls: tuple((f.name, f.metadata["wire"]) for f in dataclasses.fields(c
 
 
 def _fields(cls: type) -> tuple[tuple[str, Spec], ...]:
-    found = _FIELDS.get(cls)
-    return found if found is not None else tuple((f.name, f.metadata["wire"]) for f in dataclasses.fields(cls))
+    return _FIELDS[cls]
 
 
 # ----------------------------------------------------------------------------------------------------------

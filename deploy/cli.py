@@ -112,7 +112,7 @@ def _up(args: argparse.Namespace) -> int:
 
 
 def _compare(args: argparse.Namespace) -> int:
-    from learner.metrics import METRIC_COLUMNS, plot_comparison, windowed
+    from learner.metrics import METRIC_COLUMNS, plot_comparison, read_series, windowed
 
     if args.key not in METRIC_COLUMNS:
         print(f"--key: must be one of {', '.join(METRIC_COLUMNS)}, got {args.key!r}", file=sys.stderr)
@@ -120,20 +120,19 @@ def _compare(args: argparse.Namespace) -> int:
     if not args.window > 0:
         print(f"--window: must be > 0 seconds, got {args.window}", file=sys.stderr)
         return 2
-    runs: dict[str, Path] = {}
+    series = {}
     for item in args.runs:
         label, _, path = item.partition("=") if "=" in item else (Path(item).name, "", item)
         csv_path = Path(path) / "metrics.csv"
         if not csv_path.is_file():
             print(f"{item}: no metrics.csv in {path}", file=sys.stderr)
             return 2
-        runs[label or Path(path).name] = csv_path
-    plot_comparison(runs, Path(args.out), args.key, args.window)
-    tables = {label: windowed(path, args.key, args.window) for label, path in runs.items()}
-    width = max(len(label) for label in runs)
+        series[label or Path(path).name] = read_series(csv_path, args.key)
+    plot_comparison(series, Path(args.out), args.key, args.window)
+    width = max(len(label) for label in series)
     print(f"mean {args.key} per {args.window:g} s of wall-clock time (episodes in brackets)")
-    for label, rows in tables.items():
-        cells = "  ".join(f"{r['mean']:.4f} ({r['episodes']})" for r in rows)
+    for label, (t, y) in series.items():
+        cells = "  ".join(f"{r['mean']:.4f} ({r['episodes']})" for r in windowed(t, y, args.window))
         print(f"{label:<{width}}  {cells}")
     print(f"wrote {args.out}")
     return 0

@@ -67,12 +67,15 @@ def plot_curves(metrics_csv: Path, png: Path, x: str = "episode") -> None:
     plt.close(fig)
 
 
-def windowed(metrics_csv: Path, key: str = "final_uncertainty", window_s: float = 300.0) -> list[dict[str, float]]:
-    """Mean of ``key`` over the episodes that ended in each ``window_s`` of wall-clock time (from the run's
-    start): ``[{"start_s", "end_s", "episodes", "mean"}]``, empty windows left out."""
+def read_series(metrics_csv: Path, key: str = "final_uncertainty") -> tuple[np.ndarray, np.ndarray]:
+    """``(wall_seconds, key)`` of every episode in a run's metrics.csv."""
     rows = list(csv.DictReader(metrics_csv.open()))
-    t = np.array([float(r["wall_seconds"]) for r in rows])
-    y = np.array([float(r[key]) for r in rows])
+    return (np.array([float(r["wall_seconds"]) for r in rows]), np.array([float(r[key]) for r in rows]))
+
+
+def windowed(t: np.ndarray, y: np.ndarray, window_s: float = 300.0) -> list[dict[str, float]]:
+    """Mean of ``y`` over the episodes that ended (at ``t`` seconds from the run's start) in each ``window_s``
+    of wall-clock time: ``[{"start_s", "end_s", "episodes", "mean"}]``, empty windows left out."""
     out = []
     for k in range(int(t.max() // window_s) + 1 if t.size else 0):
         inside = (t >= k * window_s) & (t < (k + 1) * window_s)
@@ -82,25 +85,22 @@ def windowed(metrics_csv: Path, key: str = "final_uncertainty", window_s: float 
     return out
 
 
-def plot_comparison(runs: dict[str, Path], png: Path, key: str = "final_uncertainty",
+def plot_comparison(series: dict[str, tuple[np.ndarray, np.ndarray]], png: Path, key: str = "final_uncertainty",
                     window_s: float = 300.0) -> None:
     """``key`` of the runs' episodes against wall-clock time, one colour per run: every episode (faint) and
-    the mean over each ``window_s`` (bold, at the window's middle). ``runs``: label -> metrics.csv."""
+    the mean over each ``window_s`` (bold, at the window's middle). ``series``: label -> ``read_series``."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(9, 5))
-    for k, (label, path) in enumerate(runs.items()):
-        rows = list(csv.DictReader(path.open()))
-        t = np.array([float(r["wall_seconds"]) for r in rows]) / 60.0
-        y = np.array([float(r[key]) for r in rows])
+    for k, (label, (t, y)) in enumerate(series.items()):
         colour = f"C{k}"
-        ax.plot(t, y, ".", ms=1.5, alpha=0.15, color=colour)
-        means = windowed(path, key, window_s)
+        ax.plot(t / 60.0, y, ".", ms=1.5, alpha=0.15, color=colour)
+        means = windowed(t, y, window_s)
         ax.plot([(w["start_s"] + w["end_s"]) / 120.0 for w in means], [w["mean"] for w in means], "-o",
-                lw=2, color=colour, label=f"{label} ({len(rows):,} episodes)")
+                lw=2, color=colour, label=f"{label} ({len(t):,} episodes)")
     ax.set_xlabel("wall-clock time (minutes)")
     ax.set_ylabel(key.replace("_", " ") + f" (bold: mean per {window_s / 60:g} min)")
     ax.grid(alpha=0.3)

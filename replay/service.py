@@ -164,15 +164,11 @@ class ShardServer:
             waited = time.monotonic()
             while True:
                 with self.lock:
-                    if self.limiter.can_insert(n):
+                    # shutting down, it goes in regardless: the final snapshot keeps it
+                    if self.limiter.can_insert(n) or (stop is not None and stop.is_set()):
                         self.store.insert(message.batch, message.priorities.astype(np.float64), validated=True)
                         self.limiter.inserts += n
                         break
-                if stop is not None and stop.is_set():  # shutting down: keep it (the snapshot has it)
-                    with self.lock:
-                        self.store.insert(message.batch, message.priorities.astype(np.float64), validated=True)
-                        self.limiter.inserts += n
-                    break
                 self.publish_flow()
                 time.sleep(0.002)  # the learner lags: hold this message (and, through the flow signal, the actors)
             self._count("blocked_s", time.monotonic() - waited)

@@ -11,8 +11,9 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
+
+from tests.test_fuzz import tiny_lake
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -71,9 +72,7 @@ def value(status: dict, name: str, key: str) -> float:
 
 @pytest.mark.slow
 def test_kill_each_role_and_training_goes_on(tmp_path):
-    grid = np.zeros((10, 9), dtype=np.uint8)
-    grid[1:-1, 1:-1] = 1
-    np.save(tmp_path / "lake.npy", grid)
+    tiny_lake(tmp_path, (10, 9))
     run_dir = tmp_path / "run"
     settings = [f'env.map="{tmp_path / "lake.npy"}"', "env.n_agents=2", "env.distance_budget=20", "lakes=2",
                 "replay.min_fill=200", "replay.capacity=200000", "distributed.weights_every=10",
@@ -127,9 +126,7 @@ def test_kill_each_role_and_training_goes_on(tmp_path):
 
 @pytest.mark.slow
 def test_up_resume_continues_a_stopped_run(tmp_path):
-    grid = np.zeros((9, 9), dtype=np.uint8)
-    grid[1:-1, 1:-1] = 1
-    np.save(tmp_path / "lake.npy", grid)
+    tiny_lake(tmp_path, (9, 9))
     run_dir = tmp_path / "run"
     settings = [f'env.map="{tmp_path / "lake.npy"}"', "env.n_agents=2", "env.distance_budget=15", "lakes=2",
                 "replay.min_fill=100", "distributed.weights_every=10", "distributed.status_period_s=0.5"]

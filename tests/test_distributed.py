@@ -11,7 +11,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import psutil
 import pytest
 from scipy import stats
 
@@ -22,6 +21,7 @@ from learner.sampling import combine, plan_counts
 from learner.service import Prefetcher
 from replay.service import RateLimiter, ShardServer
 from replay.store import PrioritizedStore, importance_weights
+from tests.test_fuzz import processes_of, tiny_lake
 
 REPO = Path(__file__).resolve().parents[1]
 N_WATER, N_AGENTS, GRID = 30, 2, (8, 7)
@@ -249,22 +249,9 @@ def test_shard_snapshot_round_trip_and_corrupt_snapshot_is_skipped(tmp_path):
 # the whole stack through the launcher
 
 
-def _processes_of(run_dir: Path) -> list[psutil.Process]:
-    found = []
-    for proc in psutil.process_iter(["cmdline"]):
-        try:
-            if any(str(run_dir) in part for part in proc.info["cmdline"] or []):
-                found.append(proc)
-        except (psutil.NoSuchProcess, psutil.AccessDenied):
-            continue
-    return found
-
-
 @pytest.mark.slow
 def test_stack_end_to_end_through_the_launcher(tmp_path):
-    grid = np.zeros((10, 9), dtype=np.uint8)
-    grid[1:-1, 1:-1] = 1
-    np.save(tmp_path / "lake.npy", grid)
+    tiny_lake(tmp_path, (10, 9))
     run_dir = tmp_path / "run"
     settings = [f'env.map="{tmp_path / "lake.npy"}"', "env.n_agents=2", "env.distance_budget=20",
                 "replay.min_fill=200", "replay.capacity=20000", "distributed.weights_every=20",
@@ -285,7 +272,7 @@ def test_stack_end_to_end_through_the_launcher(tmp_path):
     assert max(float(r["weights_version"]) for r in rows) > 0
     assert list((run_dir / "checkpoints").glob("*.pt"))
     time.sleep(1.0)
-    assert _processes_of(run_dir) == []
+    assert processes_of(run_dir) == []
     assert "network compact" in proc.stdout and "env steps/s" in proc.stdout
 
 
@@ -293,9 +280,7 @@ def test_stack_end_to_end_through_the_launcher(tmp_path):
 def test_rate_limited_stack_with_two_actors_keeps_learning(tmp_path):
     """samples_per_insert > 0 with two actors: the shards hold inserts, the actors wait on the flow signal,
     and the learner keeps sampling (the insert callback never blocks the threads its queries need)."""
-    grid = np.zeros((10, 9), dtype=np.uint8)
-    grid[1:-1, 1:-1] = 1
-    np.save(tmp_path / "lake.npy", grid)
+    tiny_lake(tmp_path, (10, 9))
     run_dir = tmp_path / "run"
     settings = [f'env.map="{tmp_path / "lake.npy"}"', "env.n_agents=2", "env.distance_budget=20", "lakes=2",
                 "replay.min_fill=200", "replay.samples_per_insert=4.0", "distributed.status_period_s=1.0"]

@@ -43,8 +43,9 @@ N_AGENTS = 2
 SHAPE = wire.BatchShape(56, N_AGENTS, TINY_GRID)
 
 
-def tiny_lake(directory: Path) -> Path:
-    grid = np.zeros(TINY_GRID, dtype=np.uint8)
+def tiny_lake(directory: Path, shape: tuple[int, int] = TINY_GRID) -> Path:
+    """``directory/lake.npy``: water inside a one-cell shore."""
+    grid = np.zeros(shape, dtype=np.uint8)
     grid[1:-1, 1:-1] = 1
     path = directory / "lake.npy"
     np.save(path, grid)

@@ -8,7 +8,7 @@ from scipy import stats
 
 from common.transition import TransitionBatch
 from replay.store import PrioritizedStore, importance_weights, storage_bytes, td_priorities
-from replay.sumtree import PriorityTree
+from replay.sumtree import PriorityTree, _set_paths
 
 N_WATER, N_AGENTS, GRID = 13, 3, (6, 5)
 P_THRESHOLD = 1e-3  # chi-square p-value below which sampling frequencies are declared wrong
@@ -247,7 +247,8 @@ def test_sumtree_kernels_match_their_numpy_twins(capacity):
         slots = rng.choice(capacity, size=min(size, capacity), replace=False)
         values = rng.exponential(size=slots.size) * 10.0 ** rng.integers(-3, 4)
         values[rng.random(slots.size) < 0.1] = 0.0
-        fast.set(slots, values)
+        # the kernel itself: ``set`` hands batches over 1/16 of the leaves to the numpy path
+        _set_paths(fast._sum, fast._min, fast._max, fast.leaves, slots.astype(np.int64), values)
         slow.set_reference(slots, values)
         for a, b in ((fast._sum, slow._sum), (fast._min, slow._min), (fast._max, slow._max)):
             np.testing.assert_array_equal(a, b)

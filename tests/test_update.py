@@ -303,7 +303,7 @@ def test_compare_windows_and_plots_runs_against_wall_clock(tmp_path, capsys) -> 
     """``lakefleet compare``: per-window means equal a direct mean over the episodes that ended in each
     window; the PNG is written; a run without metrics.csv is a clear error."""
     from deploy.cli import main
-    from learner.metrics import METRIC_COLUMNS, MetricsWriter, windowed
+    from learner.metrics import METRIC_COLUMNS, MetricsWriter, read_series, windowed
 
     rng = np.random.default_rng(3)
     walls = {}
@@ -315,7 +315,7 @@ def test_compare_windows_and_plots_runs_against_wall_clock(tmp_path, capsys) -> 
             writer.write({c: 0 for c in METRIC_COLUMNS} | {"episode": k + 1, "wall_seconds": t,
                                                             "final_uncertainty": 0.3 - t / 1e4})
         writer.close()
-    rows = windowed(tmp_path / "a" / "metrics.csv", window_s=300.0)
+    rows = windowed(*read_series(tmp_path / "a" / "metrics.csv"), window_s=300.0)
     t = walls["a"]
     for row in rows:
         inside = (t >= row["start_s"]) & (t < row["end_s"])
