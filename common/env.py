@@ -30,7 +30,8 @@ Rules (units: cells; a cell ``(r, c)`` is the point with integer coordinates ``(
 ``LakeBatch`` steps ``B`` lakes at once with the same compiled code (lake ``b`` seeded with ``seed + b``
 behaves exactly like ``LakeEnv`` seeded with ``seed + b``) and resets finished lakes automatically: the
 returned observation of such a lake is the first one of its new episode, while the last observation of the
-finished episode is in ``info["final_observation"]`` (stacked for the lakes in ``info["final_lakes"]``);
+finished episode is in ``info["final_observation"]`` (stacked for the lakes in ``info["final_lakes"]``, with
+``final_safe_headings``, ``final_uncertainty_water`` and ``final_cells`` of that state);
 ``info``'s metrics (uncertainty, positions, collisions, ...) describe the step just taken, before reset.
 """
 
@@ -165,6 +166,7 @@ class _Lakes:
         self._v = np.zeros((A, self.max_samples))
         self._alone = np.zeros(A)
         self._rewards = np.zeros((B, A))
+        self._saved_var = np.zeros(n)
 
     # -- checks ------------------------------------------------------------------------------------------
     def check_start(self, start: Any) -> np.ndarray:
@@ -257,6 +259,20 @@ class _Lakes:
             for b in lakes:
                 self._add_regression_samples(int(b))
         return self._rewards
+
+    def greedy(self, b: int) -> np.ndarray:
+        """The greedy rule's headings ``(n_agents,)`` int64 for lake ``b`` (``fleet.greedy_headings``)."""
+        s = self.settings
+        out = np.zeros(self.n_agents, dtype=np.int64)
+        fleet.greedy_headings(int(b), self.model, HEADINGS, s.step_length, self.nav, self.pos, self.var,
+                              self.gp_L, self.gp_W, self.gp_pos, self.gp_m, self.cell_index, s.nu, s.lengthscale,
+                              s.noise, self.radius, self._win_idx[0], self._win_k[0], self._cov[0],
+                              self._near[0], self._v[0], self._saved_var, out)
+        return out
+
+    def safe_headings(self) -> np.ndarray:
+        """``(B, n_agents, 8)`` bool: which headings keep each boat on water (``fleet.safe_headings``)."""
+        return fleet.safe_headings(self.nav, self.pos, self.settings.step_length)
 
     def terminated(self) -> np.ndarray:
         return self.collisions.sum(axis=1) > self.settings.max_collisions
@@ -398,14 +414,12 @@ class LakeEnv(gym.Env):
 
     def safe_headings(self) -> np.ndarray:
         """``(n_agents, 8)`` bool: which headings keep each boat on water this step."""
-        lakes = self._lakes
-        target = lakes.pos[0][:, None, :] + self.settings.step_length * HEADINGS[None, :, :]
-        cells = np.floor(np.round(target, fleet.POSITION_DECIMALS)).astype(np.int64)
-        inside = (cells[..., 0] >= 0) & (cells[..., 0] < lakes.height) & (cells[..., 1] >= 0) & (
-            cells[..., 1] < lakes.width)
-        safe = np.zeros(inside.shape, dtype=bool)
-        safe[inside] = lakes.nav[cells[inside][:, 0], cells[inside][:, 1]] == 1
-        return safe
+        return self._lakes.safe_headings()[0]
+
+    def greedy_headings(self) -> np.ndarray:
+        """``(n_agents,)`` int64: the greedy rule's headings now (see ``common.fleet.greedy_headings``); the
+        lake is left as it was."""
+        return self._lakes.greedy(0)
 
     def clone(self) -> LakeEnv:
         """An independent copy (state, generator and all): stepping it leaves this one untouched."""
@@ -474,6 +488,7 @@ class LakeBatch:
             info["final_observation"] = self._lakes.observations(done)
             info["final_uncertainty_water"] = self._lakes.var[done].copy()
             info["final_cells"] = self._lakes.cells()[done]
+            info["final_safe_headings"] = self._lakes.safe_headings()[done]
             info["episode_return"] = self.episode_returns[done].copy()
             info["episode_length"] = self._lakes.steps[done].copy()
             for b in done:
@@ -487,6 +502,14 @@ class LakeBatch:
         info["rewards"] = rewards
         info["step"] = self._lakes.steps.copy()
         return info
+
+    def safe_headings(self) -> np.ndarray:
+        """``(B, n_agents, 8)`` bool: which headings keep each boat on water now."""
+        return self._lakes.safe_headings()
+
+    def greedy_headings(self) -> np.ndarray:
+        """``(B, n_agents)`` int64: the greedy rule's headings in every lake (``LakeEnv.greedy_headings``)."""
+        return np.stack([self._lakes.greedy(b) for b in range(self.n_lakes)])
 
     def compact(self) -> tuple[np.ndarray, np.ndarray]:
         """The current compact observation: uncertainty on water ``(B, n_water)`` float64, cells ``(B, A, 2)``."""

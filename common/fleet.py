@@ -35,6 +35,33 @@ MODEL_LEGACY = 1
 POSITION_DECIMALS = 12  # positions are rounded so that e.g. a move there and back lands exactly home
 
 
+def safe_headings(nav: np.ndarray, positions: np.ndarray, step_length: float) -> np.ndarray:
+    """The movement rule's test, vectorised: ``(..., 8)`` bool, which headings keep a boat at each of
+    ``positions (..., 2)`` on water (the target cell is on the grid and navigable). ``fleet_step`` applies
+    the same rule (same rounding) when it moves the boats."""
+    positions = np.asarray(positions, dtype=np.float64)
+    target = np.round(positions[..., None, :] + step_length * HEADINGS, POSITION_DECIMALS)
+    cells = np.floor(target).astype(np.int64)
+    height, width = nav.shape
+    inside = (cells[..., 0] >= 0) & (cells[..., 0] < height) & (cells[..., 1] >= 0) & (cells[..., 1] < width)
+    safe = np.zeros(inside.shape, dtype=bool)
+    safe[inside] = nav[cells[inside][:, 0], cells[inside][:, 1]] == 1
+    return safe
+
+
+HEADING_BITS = (1 << np.arange(len(HEADINGS))).astype(np.uint8)  # heading h <-> bit h of a uint8
+
+
+def pack_headings(mask: np.ndarray) -> np.ndarray:
+    """``(..., 8)`` bool -> ``(...)`` uint8 with bit ``h`` set when heading ``h`` is in the mask."""
+    return (np.asarray(mask, dtype=bool) * HEADING_BITS).sum(axis=-1, dtype=np.uint8)
+
+
+def unpack_headings(bits: np.ndarray) -> np.ndarray:
+    """``(...)`` uint8 -> ``(..., 8)`` bool; the inverse of ``pack_headings``."""
+    return (np.asarray(bits, dtype=np.uint8)[..., None] & HEADING_BITS) != 0
+
+
 @njit(cache=True)
 def cell_of(p0: float, p1: float) -> tuple[int, int]:
     return int(math.floor(p0)), int(math.floor(p1))
@@ -139,6 +166,63 @@ def fleet_step(lakes: np.ndarray, actions: np.ndarray, model: int, coupled: bool
                 # the public code adds the three terms
                 hit = 1.0 if collided[lake, i] else 0.0
                 rewards[lake, i] = term + collision_reward * hit - distance_weight * crowd
+
+
+@njit(cache=True)
+def greedy_headings(lake: int, model: int, headings: np.ndarray, step_length: float, nav: np.ndarray,
+                    pos: np.ndarray, var: np.ndarray, gp_L: np.ndarray, gp_W: np.ndarray, gp_pos: np.ndarray,
+                    gp_m: np.ndarray, cell_index: np.ndarray, nu: float, lengthscale: float, noise: float,
+                    radius: float, win_idx: np.ndarray, win_k: np.ndarray, cov: np.ndarray, near: np.ndarray,
+                    v: np.ndarray, saved_var: np.ndarray, out: np.ndarray) -> None:
+    """The greedy rule for ``lake``: boats choose in order, each the safe heading whose sample would reduce
+    the map's uncertainty sum most, given the samples already taken and those the boats before it chose this
+    step. Ties go to the lowest heading index; a boat with no safe heading gets heading 0 (it will collide and
+    sample where it is). Writes ``out (n_agents,)``.
+
+    The chosen samples are added tentatively (GP rows ``gp_m..gp_m + i``, which the next real samples
+    overwrite: ``gp_commit`` clears a row before writing it) and the map is put back from ``saved_var``, so
+    the lake's state is unchanged afterwards. Scratch: ``win_idx, win_k, cov, saved_var (n_water,)``,
+    ``near, v (max_samples,)``."""
+    height, width = nav.shape
+    n_agents = pos.shape[1]
+    lv = var[lake]
+    n_water = lv.shape[0]
+    for w in range(n_water):
+        saved_var[w] = lv[w]
+    m0 = gp_m[lake]
+    for i in range(n_agents):
+        best = 0
+        best_gain = -np.inf
+        x0 = pos[lake, i, 0]
+        x1 = pos[lake, i, 1]
+        for h in range(headings.shape[0]):
+            t0 = round(pos[lake, i, 0] + step_length * headings[h, 0], POSITION_DECIMALS)
+            t1 = round(pos[lake, i, 1] + step_length * headings[h, 1], POSITION_DECIMALS)
+            r, c = cell_of(t0, t1)
+            if r < 0 or c < 0 or r >= height or c >= width or nav[r, c] == 0:
+                continue
+            n_win = window(t0, t1, cell_index, radius, nu, lengthscale, win_idx, win_k)
+            if model == MODEL_GP:
+                _, s = gp_conditional(gp_L[lake], gp_W[lake], gp_pos[lake], m0 + i, t0, t1, nu, lengthscale,
+                                      noise, radius, win_idx, win_k, n_win, cov, near, v)
+                gain = 0.0
+                for w in range(n_win):
+                    gain += min(lv[win_idx[w]], cov[w] * cov[w] / s)
+            else:
+                gain = legacy_reduction(lv, win_idx, win_k, n_win)
+            if gain > best_gain:
+                best, best_gain, x0, x1 = h, gain, t0, t1
+        out[i] = best
+        n_win = window(x0, x1, cell_index, radius, nu, lengthscale, win_idx, win_k)
+        if model == MODEL_GP:
+            n_near, s = gp_conditional(gp_L[lake], gp_W[lake], gp_pos[lake], m0 + i, x0, x1, nu, lengthscale,
+                                       noise, radius, win_idx, win_k, n_win, cov, near, v)
+            gp_commit(lv, gp_L[lake], gp_W[lake], gp_pos[lake], m0 + i, x0, x1, n_win, n_near, s, win_idx, cov,
+                      near, v)
+        else:
+            legacy_commit(lv, win_idx, win_k, n_win)
+    for w in range(n_water):
+        lv[w] = saved_var[w]
 
 
 @njit(cache=True)

@@ -22,7 +22,10 @@ Specs (``make_policy``):
             previous step's best plan shifted by one step, and random-wandering / random-safe plans.
 ``greedy``  each boat in turn takes the safe heading whose sample would reduce the map's uncertainty most,
             given the samples the boats before it have chosen this step (exact GP / legacy arithmetic).
-``drl:PATH`` the trained Q-network of a learner checkpoint, greedy with the noise off (mean weights).
+``drl:PATH`` the trained Q-network of a learner checkpoint or policy file, greedy with the noise off (mean
+            weights), over the safe headings when it was trained so (``network.mask_unsafe``).
+            ``drl:pretrained`` and ``drl:pretrained-legacy`` are the policies shipped with the package
+            (``learner/pretrained``: trained on the gp and the legacy model).
 
 GA budgets: ``DEFAULT_OFFLINE_GA`` (population 100 x 120 generations) and ``DEFAULT_RECEDING_GA``
 (population 32 x 16 generations per step); measured costs are in ``evaluation/README.md``.
@@ -38,14 +41,11 @@ import numpy as np
 
 from common.config import EnvSettings
 from common.env import LakeEnv
-from common.fleet import MODEL_GP
-from common.gp import gp_commit, gp_conditional, legacy_commit, legacy_reduction, window
 from evaluation.genetic import GASettings, optimise
 from evaluation.rollouts import (
     DEATH_PENALTY,
     PlanEvaluator,
     follow,
-    move,
     pick_heading,
     random_safe_plan,
     random_safe_plans,
@@ -184,63 +184,16 @@ class RecedingHorizon:
 class Greedy:
     """``greedy``: boats choose in order; each takes the safe heading with the largest reduction of the map's
     uncertainty sum, conditioned on the samples the boats before it chose this step. Ties go to the lowest
-    heading index; a boat with no safe heading takes heading 0 (and collides)."""
+    heading index; a boat with no safe heading takes heading 0 (and collides). The rule itself lives with the
+    lake (``LakeEnv.greedy_headings``, compiled): the actors' teacher lakes use the same one."""
 
     name = "greedy"
 
     def reset(self, env: LakeEnv, rng: np.random.Generator) -> None:
-        lakes = env._lakes
-        n, M = lakes.geometry.n_water, lakes.max_samples
-        self.gp = lakes.model == MODEL_GP
-        self.L = np.zeros((M, M)) if self.gp else np.zeros((1, 1))
-        self.W = np.zeros((M, n)) if self.gp else np.zeros((1, 1))
-        self.spos = np.zeros((M, 2))
-        self.win_idx = np.zeros(n, dtype=np.int64)
-        self.win_k = np.zeros(n)
-        self.cov = np.zeros(n)
-        self.near = np.zeros(M, dtype=np.int64)
-        self.v = np.zeros(M)
-
-    def gain(self, env: LakeEnv, var: np.ndarray, m: int, x: np.ndarray, commit: bool = False) -> float:
-        """Reduction of ``var``'s sum by one sample at position ``x`` given ``m`` samples (``commit``: apply
-        it to ``var`` and the scratch factor)."""
-        lakes, s = env._lakes, env.settings
-        n_win = window(float(x[0]), float(x[1]), lakes.cell_index, lakes.radius, s.nu, s.lengthscale,
-                       self.win_idx, self.win_k)
-        if not self.gp:
-            if commit:
-                return legacy_commit(var, self.win_idx, self.win_k, n_win)
-            return legacy_reduction(var, self.win_idx, self.win_k, n_win)
-        n_near, post = gp_conditional(self.L, self.W, self.spos, m, float(x[0]), float(x[1]), s.nu,
-                                      s.lengthscale, s.noise, lakes.radius, self.win_idx, self.win_k, n_win,
-                                      self.cov, self.near, self.v)
-        if commit:
-            return gp_commit(var, self.L, self.W, self.spos, m, float(x[0]), float(x[1]), n_win, n_near, post,
-                             self.win_idx, self.cov, self.near, self.v)
-        idx = self.win_idx[:n_win]
-        return float(np.minimum(var[idx], self.cov[:n_win] ** 2 / post).sum())
+        pass
 
     def act(self, env: LakeEnv, observation: np.ndarray) -> np.ndarray:
-        lakes = env._lakes
-        var = lakes.var[0].copy()
-        m = int(lakes.gp_m[0])
-        if self.gp:
-            self.L[:m, :m] = lakes.gp_L[0, :m, :m]
-            self.W[:m] = lakes.gp_W[0, :m]
-            self.spos[:m] = lakes.gp_pos[0, :m]
-        positions, step = env.positions, env.settings.step_length
-        headings = np.zeros(len(positions), dtype=np.int64)
-        for i, safe in enumerate(env.safe_headings()):
-            best, best_gain, target = 0, -np.inf, positions[i]
-            for h in np.flatnonzero(safe):
-                x = move(positions[i], h, step)
-                g = self.gain(env, var, m, x)
-                if g > best_gain:
-                    best, best_gain, target = int(h), g, x
-            headings[i] = best
-            self.gain(env, var, m, target, commit=True)
-            m += 1
-        return headings
+        return env.greedy_headings()
 
     def report(self) -> dict[str, Any]:
         return {}
@@ -257,16 +210,22 @@ class NetworkPolicy:
 
             from common.config import NetworkConfig
             from common.network import build_network
-            from learner.checkpoint import load_checkpoint
+            from learner.checkpoint import load_policy
         except ImportError as err:
             raise ValueError(f"drl:{path}: the network code is not available ({err})") from None
         if not Path(path).is_file():
             raise ValueError(f"drl:{path}: no such checkpoint file")
         self.torch = torch
-        state = load_checkpoint(path)["learner"]
-        obs_shape = tuple(int(x) for x in state["obs_shape"])
-        self.network = build_network(NetworkConfig(**state["network_config"]), obs_shape)
-        self.network.load_state_dict(state["online"])
+        try:
+            policy = load_policy(path)
+        except ValueError as err:
+            raise ValueError(f"drl:{err}") from None
+        obs_shape = tuple(int(x) for x in policy["obs_shape"])
+        # a network saved before masks existed was trained to avoid land by itself: act as it learned
+        config = NetworkConfig(**{"mask_unsafe": False, **policy["network_config"]})
+        self.mask_unsafe = config.mask_unsafe
+        self.network = build_network(config, obs_shape)
+        self.network.load_state_dict(policy["weights"])
         self.network.set_noise(False)
         self.network.eval()
         self.obs_shape = obs_shape
@@ -280,8 +239,11 @@ class NetworkPolicy:
 
     def act(self, env: LakeEnv, observation: np.ndarray) -> np.ndarray:
         with self.torch.no_grad():
-            q = self.network(self.torch.as_tensor(observation, dtype=self.torch.float32))
-        return q.argmax(dim=1).numpy().astype(np.int64)
+            q = self.network(self.torch.as_tensor(observation, dtype=self.torch.float32)).numpy()
+        if self.mask_unsafe:  # as it was trained: only headings that keep the boat on water
+            safe = env.safe_headings()
+            q = np.where(safe | ~safe.any(axis=1, keepdims=True), q, -np.inf)
+        return q.argmax(axis=1).astype(np.int64)
 
     def report(self) -> dict[str, Any]:
         return {"checkpoint": self.path}
@@ -299,7 +261,15 @@ def check_spec(spec: str) -> None:
     if spec.startswith("drl:") and len(spec) > 4:
         return
     raise ValueError(f"policies: unknown policy {spec!r} "
-                     "(known: rss, rw, ga, rhH e.g. rh5, greedy, drl:PATH)")
+                     "(known: rss, rw, ga, rhH e.g. rh5, greedy, drl:PATH, drl:pretrained, drl:pretrained-legacy)")
+
+
+def resolve_policy_path(name: str) -> Path:
+    """The file behind ``drl:NAME``: a shipped policy (``pretrained``: the gp model's, ``pretrained-legacy``:
+    the legacy model's; ``learner/pretrained``) or a path."""
+    from learner.pretrained import PRETRAINED, pretrained_path
+
+    return pretrained_path(name) if name in PRETRAINED else Path(name)
 
 
 def make_policy(spec: str, settings: EnvSettings, offline_ga: GASettings = DEFAULT_OFFLINE_GA,
@@ -316,4 +286,4 @@ def make_policy(spec: str, settings: EnvSettings, offline_ga: GASettings = DEFAU
         return Greedy()
     if spec.startswith("rh"):
         return RecedingHorizon(settings, int(spec[2:]), receding_ga)
-    return NetworkPolicy(spec[4:], settings)
+    return NetworkPolicy(resolve_policy_path(spec[4:]), settings)

@@ -23,7 +23,7 @@ import numpy as np
 
 from common.config import EnvSettings
 from common.env import HEADINGS, LakeBatch, LakeEnv
-from common.fleet import MODEL_GP, POSITION_DECIMALS
+from common.fleet import MODEL_GP, POSITION_DECIMALS, safe_headings
 
 DEATH_PENALTY = -1000.0  # fitness of a plan in which any boat hits land
 # Rollouts drop kernel values below this (the env's default is 1e-9): at nu 1.5, l 0.75 the GP's locality
@@ -41,14 +41,9 @@ def move(positions: np.ndarray, headings: np.ndarray, step_length: float) -> np.
 
 
 def safe_mask(nav: np.ndarray, positions: np.ndarray, step_length: float) -> np.ndarray:
-    """``(n, 8)`` bool: which headings keep a boat at each of ``positions (n, 2)`` on water."""
-    target = np.round(positions[:, None, :] + step_length * HEADINGS[None, :, :], POSITION_DECIMALS)
-    cells = np.floor(target).astype(np.int64)
-    height, width = nav.shape
-    inside = (cells[..., 0] >= 0) & (cells[..., 0] < height) & (cells[..., 1] >= 0) & (cells[..., 1] < width)
-    safe = np.zeros(inside.shape, dtype=bool)
-    safe[inside] = nav[cells[inside][:, 0], cells[inside][:, 1]] == 1
-    return safe
+    """``(n, 8)`` bool: which headings keep a boat at each of ``positions (n, 2)`` on water (the env's rule,
+    ``common.fleet.safe_headings``)."""
+    return safe_headings(nav, positions, step_length)
 
 
 def random_safe_plans(nav: np.ndarray, start: np.ndarray, n_plans: int, horizon: int, step_length: float,

@@ -416,3 +416,103 @@ def test_bad_settings_name_the_field(field, value):
         LakeEnv(**{field: value})
     with pytest.raises(ValueError, match="unknown environment setting"):
         LakeEnv(lenghtscale=1.0)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# the movement rule's test and the greedy rule
+
+
+def test_safe_headings_are_exactly_the_moves_that_do_not_collide(tmp_path):
+    grid = open_water(9, 8)
+    grid[4, 3:5] = 0  # an island, so boats meet land on every side
+    np.save(tmp_path / "island.npy", grid)
+    rng = np.random.default_rng(3)
+    env = LakeEnv(map=str(tmp_path / "island.npy"), n_agents=3)
+    for episode in range(3):
+        env.reset(seed=episode)
+        for _ in range(15):
+            safe = env.safe_headings()
+            for heading in range(8):  # oracle: step a copy with that heading for every boat and see who collides
+                twin = env.clone()
+                *_, info = twin.step(np.full(3, heading))
+                collided = info["collisions"] > env._lakes.collisions[0]
+                np.testing.assert_array_equal(safe[:, heading], ~collided)
+            env.step(np.array([rng.choice(np.flatnonzero(s)) if s.any() else 0 for s in safe]))
+    batch = LakeBatch(3, map=str(tmp_path / "island.npy"), n_agents=3)
+    batch.reset(seed=5)
+    twin = LakeEnv(map=str(tmp_path / "island.npy"), n_agents=3)
+    twin.reset(seed=6)
+    np.testing.assert_array_equal(batch.safe_headings()[1], twin.safe_headings())
+
+
+def test_heading_masks_pack_into_one_byte_and_back():
+    from common.fleet import pack_headings, unpack_headings
+
+    masks = np.random.default_rng(0).random((50, 3, 8)) < 0.5
+    bits = pack_headings(masks)
+    assert bits.dtype == np.uint8 and bits.shape == (50, 3)
+    np.testing.assert_array_equal(unpack_headings(bits), masks)
+    assert pack_headings(np.eye(8, dtype=bool)).tolist() == [1, 2, 4, 8, 16, 32, 64, 128]
+
+
+def check_greedy_by_brute_force(env: LakeEnv, history: list[np.ndarray], chosen: np.ndarray) -> None:
+    """The greedy rule by brute force: for each boat in order, every safe heading's reduction of the map's sum
+    from a direct dense solve (gp) or the dense legacy map, given every sample so far (``history``) and the
+    targets of the boats before it. ``chosen[i]`` must be safe and within 1e-9 of the best (exact ties are
+    broken by rounding), or 0 when no heading is safe; the next boats are conditioned on it."""
+    s, cells = env.settings, env.geometry.water_cells
+    samples = list(history)
+
+    def total(points: list[np.ndarray]) -> float:
+        if s.model == "gp":
+            return float(posterior_variance_dense(cells, np.array(points), s.nu, s.lengthscale, s.noise).sum())
+        return float(legacy_map_dense(cells, np.array(points), s.nu, s.lengthscale).sum())
+
+    for i, safe in enumerate(env.safe_headings()):
+        if not safe.any():
+            assert chosen[i] == 0
+            samples.append(env.positions[i])
+            continue
+        before = total(samples)
+        gains = {int(h): before - total(samples + [np.round(env.positions[i] + s.step_length * HEADINGS[h], 12)])
+                 for h in np.flatnonzero(safe)}
+        assert int(chosen[i]) in gains, f"boat {i}: heading {chosen[i]} is not safe"
+        assert gains[int(chosen[i])] >= max(gains.values()) - 1e-9, f"boat {i}: {chosen[i]} of {gains}"
+        samples.append(np.round(env.positions[i] + s.step_length * HEADINGS[chosen[i]], 12))
+
+
+@pytest.mark.parametrize("model", ["gp", "legacy"])
+def test_greedy_rule_matches_a_brute_force_search_and_leaves_the_lake_unchanged(tmp_path, model):
+    grid = open_water(11, 10)
+    grid[5, 4:6] = 0
+    np.save(tmp_path / "lake.npy", grid)
+    rng = np.random.default_rng(11)
+    env = LakeEnv(map=str(tmp_path / "lake.npy"), n_agents=3, model=model)
+    compared, refused = 0, False
+    for episode in range(2):
+        env.reset(seed=episode)
+        history = [p.copy() for p in env.positions]  # every sample: each boat after reset and each step
+        for _ in range(12):
+            before = (env._lakes.var.copy(), env._lakes.gp_m.copy(), env._lakes.pos.copy())
+            fast = env.greedy_headings()
+            np.testing.assert_array_equal(env._lakes.var, before[0])  # nothing of the lake moved
+            np.testing.assert_array_equal(env._lakes.gp_m, before[1])
+            np.testing.assert_array_equal(env._lakes.pos, before[2])
+            check_greedy_by_brute_force(env, history, fast)
+            compared += 1
+            other = [h for h in np.flatnonzero(env.safe_headings()[0]) if h != fast[0]]
+            if other and not refused:  # positive control: the check does fail a choice that is not the best
+                wrong = fast.copy()
+                for h in other:
+                    wrong[0] = h
+                    try:
+                        check_greedy_by_brute_force(env, history, wrong)
+                    except AssertionError:
+                        refused = True
+                        break
+            # move on with random safe headings half the time, so the states are not only greedy's own
+            safe = env.safe_headings()
+            step = fast if rng.random() < 0.5 else np.array([rng.choice(np.flatnonzero(s)) for s in safe])
+            env.step(step)
+            history += [p.copy() for p in env.positions]
+    assert compared == 24 and refused
