@@ -2,7 +2,10 @@
 
 - One torch thread and one BLAS thread (threadpoolctl): actors are spread over the cores, one each.
 - Noisy layers sampled at every step; in epsilon mode actor ``i`` of ``N`` explores with
-  ``ape_x_epsilon ** (1 + 7 i / (N - 1))`` (Ape-X).
+  ``ape_x_epsilon ** (1 + 7 i / (N - 1))`` (Ape-X). Headings that would hit land are never picked
+  (``network.mask_unsafe``).
+- ``teacher_lakes`` > 0: the actor also steps that many lakes with the greedy planner; their transitions go
+  out flagged as demonstrations (same messages, same shards), their episodes are counted, not reported.
 - Transitions are grouped into messages of ``distributed.message_size`` and sent round-robin over the
   shards through BLOCK publishers: when a shard is full of work the put blocks (backpressure), nothing is
   dropped; while no shard subscribes to the key (not up yet, or its link is down) the actor waits too, since
@@ -116,7 +119,14 @@ class ActorNode:
         epsilon = 0.0 if config.network.noisy else ape_x_epsilon(index, n_actors, config.distributed.ape_x_epsilon)
         seed = config.seed * 1000 + 17 * index + 1
         self.actor = FleetActor(self.lakes, self.network, gamma=config.learner.gamma, n_step=config.learner.n_step,
-                                priority_eps=config.replay.eps, epsilon=epsilon, seed=seed)
+                                priority_eps=config.replay.eps, epsilon=epsilon, seed=seed,
+                                mask_unsafe=config.network.mask_unsafe)
+        self.teacher = None  # the greedy planner on lakes of its own: demonstrations (``teacher_lakes``)
+        if config.teacher_lakes:
+            self.teacher = FleetActor(LakeBatch(config.teacher_lakes, **dataclasses.asdict(config.env)),
+                                      self.network, gamma=config.learner.gamma, n_step=config.learner.n_step,
+                                      priority_eps=config.replay.eps, seed=seed + 7_777_777,
+                                      mask_unsafe=config.network.mask_unsafe, teacher=True)
         run, session = service.run, service.session
         self.publishers = [transport.declare_data_publisher(session, transport.keys.insert(run, k))
                            for k in range(config.replay.shards)]
@@ -161,13 +171,21 @@ class ActorNode:
         batch, priorities, finished = self.actor.step()
         self.steps += 1
         self.service.rates.add("env_steps", self.lakes.n_lakes)
+        self._queue(batch, priorities)
+        if self.teacher is not None:
+            demos, demo_priorities, demo_episodes = self.teacher.step()  # not the policy's episodes: not reported
+            self.service.rates.add("demo_steps", self.teacher.lakes.n_lakes)
+            self.service.rates.add("demo_episodes", len(demo_episodes))
+            self._queue(demos, demo_priorities)
+        if self.pending_count >= self.config.distributed.message_size:
+            self.flush()
+        for record in finished:
+            self.report_episode(record)
+
+    def _queue(self, batch: TransitionBatch | None, priorities: np.ndarray | None) -> None:
         if batch is not None:
             self.pending.append((batch, priorities))
             self.pending_count += len(batch)
-            if self.pending_count >= self.config.distributed.message_size:
-                self.flush()
-        for record in finished:
-            self.report_episode(record)
 
     def on_flow(self, _key: str, payload: bytes) -> None:
         try:

@@ -62,7 +62,8 @@ def random_batch(n: int, rng: np.random.Generator, n_water: int = 827, n_agents:
                            agent=rng.integers(0, n_agents, n).astype(np.int16),
                            action=rng.integers(0, 8, n).astype(np.uint8), reward=rng.normal(size=n).astype(np.float32),
                            next_uncertainty=rng.random((n, n_water)).astype(np.float16), next_cells=cells,
-                           discount=np.full(n, 0.99, dtype=np.float32))
+                           discount=np.full(n, 0.99, dtype=np.float32), safe=np.full(n, 0xFF, np.uint8),
+                           next_safe=np.full(n, 0xFF, np.uint8), demo=np.zeros(n, np.uint8))
 
 
 def _config(**overrides: Any) -> TrainConfig:

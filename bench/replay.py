@@ -26,6 +26,9 @@ def _random_transitions(n: int, n_water: int, n_agents: int, rng: np.random.Gene
         next_uncertainty=rng.random((n, n_water), dtype=np.float32).astype(np.float16),
         next_cells=cells,
         discount=np.full(n, 0.99, dtype=np.float32),
+        safe=np.full(n, 0xFF, dtype=np.uint8),
+        next_safe=np.full(n, 0xFF, dtype=np.uint8),
+        demo=np.zeros(n, dtype=np.uint8),
     )
 
 

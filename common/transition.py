@@ -6,6 +6,12 @@ folded in by the actor: ``reward`` is the discounted sum of the next n rewards a
 ``gamma**n`` when the episode goes on (or was truncated: the budget ran out, we bootstrap) and 0 when it
 terminated (too many collisions). The learner's target is ``reward + discount * Q_target(next_obs)``.
 
+The safe headings (those that keep the boat on water, ``common.fleet.safe_headings``) of the observing boat
+travel as uint8 bitmasks (bit ``h`` = heading ``h``, ``common.fleet.pack_headings``): ``safe`` at the first
+state (the large-margin loss compares the demonstrated heading with these only) and ``next_safe`` at the
+bootstrap state (the target's max runs over these only, as acting does). ``demo`` is 1 when the heading came
+from a teacher (the greedy planner) rather than the policy.
+
 ``TransitionBatch.validate`` is the single check every consumer (replay store, wire decoder) runs.
 """
 
@@ -33,6 +39,9 @@ class TransitionBatch:
     next_uncertainty: np.ndarray  # (N, n_water) float16
     next_cells: np.ndarray  # (N, n_agents, 2) int16
     discount: np.ndarray  # (N,) float32, gamma**n or 0 at termination
+    safe: np.ndarray  # (N,) uint8, safe headings at the first state (bitmask)
+    next_safe: np.ndarray  # (N,) uint8, safe headings at the bootstrap state (bitmask)
+    demo: np.ndarray  # (N,) uint8, 1: the heading is a teacher's demonstration
 
     DTYPES = {
         "uncertainty": UNCERTAINTY_DTYPE,
@@ -43,6 +52,9 @@ class TransitionBatch:
         "next_uncertainty": UNCERTAINTY_DTYPE,
         "next_cells": CELL_DTYPE,
         "discount": np.float32,
+        "safe": np.uint8,
+        "next_safe": np.uint8,
+        "demo": np.uint8,
     }
 
     @classmethod
@@ -66,6 +78,9 @@ class TransitionBatch:
             "next_uncertainty": (n, n_water),
             "next_cells": (n, n_agents, 2),
             "discount": (n,),
+            "safe": (n,),
+            "next_safe": (n,),
+            "demo": (n,),
         }
         for name, want in expected.items():
             value = getattr(self, name)
@@ -89,6 +104,8 @@ class TransitionBatch:
             )
         if n and (self.discount.min() < 0 or self.discount.max() > 1):
             raise ValueError("discount: values must lie in [0, 1]")
+        if n and self.demo.max() > 1:
+            raise ValueError(f"demo: must be 0 or 1, got {int(self.demo.max())}")
         if shape is not None and n:
             for name in ("cells", "next_cells"):
                 if not cells_on_grid(getattr(self, name), shape):

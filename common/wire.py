@@ -49,7 +49,7 @@ import numpy as np
 from common.obs import LakeGeometry
 from common.transition import TransitionBatch, unit_f16
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: transitions carry safe-heading masks and a demonstration flag
 
 # Size limits, checked before anything is allocated. A 64-transition batch of the 58x38 lake is ~215 KB;
 # the limits leave room for the network weights and a few-thousand-transition sample.

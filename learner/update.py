@@ -1,12 +1,19 @@
-"""The DQN update: double-DQN target, importance-weighted loss, Adam, periodic hard target copy.
+"""The DQN update: double-DQN target over the safe headings, importance-weighted loss, a large-margin loss
+on demonstrations, Adam, periodic hard target copy.
 
 For a sampled batch of transitions ``(s, a, r, s', d)`` with ``d = gamma**n`` (0 when the episode
-terminated) and prioritized-replay importance weights ``w``:
+terminated), prioritized-replay importance weights ``w``, the safe headings ``S(s)``, ``S(s')`` and the
+demonstration flags ``e`` (1: the heading came from the greedy teacher):
 
-    a*  = argmax_a' Q_online(s', a')              (double DQN; the plain variant uses max_a' Q_target)
+    a*  = argmax_{a' in S(s')} Q_online(s', a')      (double DQN; the plain variant: max over S(s') of Q_target)
     y   = r + d * Q_target(s', a*)
     td  = Q_online(s, a) - y
-    L   = mean_i( w_i * td_i**2 )                 (Eq. 18 of the paper; Huber instead of the square as option)
+    J_E = max_{a' in S(s)} [Q_online(s, a') + margin * (a' != a)] - Q_online(s, a)   (DQfD, Hester et al. 2018)
+    L   = mean_i( w_i * td_i**2 ) + demo_weight * mean_i( w_i * e_i * J_E,i )
+
+``td**2`` is Eq. 18 of the paper (Huber instead as an option). The large-margin term makes the teacher's
+heading the best one by at least ``margin`` wherever the TD targets do not say otherwise; on the policy's own
+transitions (``e = 0``) it is absent. Without masks (``network.mask_unsafe = false``) ``S`` is every heading.
 
 Every update draws a fresh noise sample in both networks, takes one Adam step (optionally clipping the
 gradient norm), and every ``target_update`` updates copies the online weights into the target network.
@@ -29,6 +36,7 @@ import torch
 import torch.nn.functional as F
 
 from common.config import LearnerConfig, NetworkConfig
+from common.fleet import unpack_headings
 from common.network import (
     N_ACTIONS,
     build_network,
@@ -86,10 +94,13 @@ class DQNLearner:
     # The update.
 
     def update(self, obs: ArrayLike, actions: ArrayLike, rewards: ArrayLike, next_obs: ArrayLike,
-               discounts: ArrayLike, weights: ArrayLike) -> UpdateResult:
+               discounts: ArrayLike, weights: ArrayLike, *, next_safe: ArrayLike | None = None,
+               safe: ArrayLike | None = None, demo: ArrayLike | None = None) -> UpdateResult:
         """One gradient step on a batch.
 
-        obs, next_obs: ``(B, 4, H, W)`` float32; actions: ``(B,)`` int; rewards, discounts, weights: ``(B,)``.
+        obs, next_obs: ``(B, 4, H, W)`` float32; actions: ``(B,)`` int; rewards, discounts, weights: ``(B,)``;
+        next_safe, safe: ``(B, 8)`` bool safe headings at ``s'`` and ``s`` (None: every heading);
+        demo: ``(B,)`` bool, the transitions whose heading a teacher demonstrated (None: none).
         """
         obs, next_obs = self._floats(obs), self._floats(next_obs)
         rewards, discounts, weights = self._floats(rewards), self._floats(discounts), self._floats(weights)
@@ -97,13 +108,16 @@ class DQNLearner:
         self.online.reset_noise(self.generator)
         self.target.reset_noise(self.generator)
 
-        q = self.online(obs).gather(1, actions[:, None]).squeeze(1)  # Q(s, a)
+        q_all = self.online(obs)
+        q = q_all.gather(1, actions[:, None]).squeeze(1)  # Q(s, a)
         with torch.no_grad():
+            allowed = self._allowed(next_safe, next_obs.shape[0])
             if self.config.double_dqn:
-                next_actions = self.online(next_obs).argmax(dim=1, keepdim=True)
+                online_next = self.online(next_obs).masked_fill(~allowed, -torch.inf)
+                next_actions = online_next.argmax(dim=1, keepdim=True)
                 next_q = self.target(next_obs).gather(1, next_actions).squeeze(1)
             else:
-                next_q = self.target(next_obs).max(dim=1).values
+                next_q = self.target(next_obs).masked_fill(~allowed, -torch.inf).max(dim=1).values
             target_q = rewards + discounts * next_q  # y = r + gamma^n Q_target(s', a*)
         td = q - target_q
         if self.config.loss == "huber":
@@ -111,6 +125,13 @@ class DQNLearner:
         else:
             per_sample = td.pow(2)
         loss = (weights * per_sample).mean()
+        if demo is not None and self.config.demo_weight > 0:
+            demo_t = torch.as_tensor(demo, device=self.device).bool()
+            if bool(demo_t.any()):
+                margins = torch.full_like(q_all, self.config.margin).scatter(1, actions[:, None], 0.0)
+                best = (q_all + margins).masked_fill(~self._allowed(safe, obs.shape[0]), -torch.inf).max(1).values
+                large_margin = torch.where(demo_t, best - q, torch.zeros_like(q))
+                loss = loss + self.config.demo_weight * (weights * large_margin).mean()
 
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -134,12 +155,21 @@ class DQNLearner:
             grad_norm=float(grad_norm),
         )
 
+    def _allowed(self, safe: ArrayLike | None, n: int) -> torch.Tensor:
+        """``(n, n_actions)`` bool: the headings a max may run over (all, without masks or a safe one)."""
+        if safe is None or not self.network_config.mask_unsafe:
+            return torch.ones(n, self.n_actions, dtype=torch.bool, device=self.device)
+        allowed = torch.as_tensor(safe, device=self.device).bool()
+        return allowed | ~allowed.any(dim=1, keepdim=True)  # a boat with no safe heading: every heading
+
     def update_from_batch(self, geometry: LakeGeometry, batch: TransitionBatch,
                           weights: ArrayLike) -> UpdateResult:
-        """``update`` on compact transitions: the full observations are built here."""
+        """``update`` on compact transitions: the full observations and the masks are built here."""
         obs = build_observations(geometry, batch.uncertainty, batch.cells, batch.agent)
         next_obs = build_observations(geometry, batch.next_uncertainty, batch.next_cells, batch.agent)
-        return self.update(obs, batch.action, batch.reward, next_obs, batch.discount, weights)
+        return self.update(obs, batch.action, batch.reward, next_obs, batch.discount, weights,
+                           next_safe=unpack_headings(batch.next_safe), safe=unpack_headings(batch.safe),
+                           demo=batch.demo.astype(bool))
 
     # ------------------------------------------------------------------------------------------------------
     # Acting (the in-process trainer) and publishing weights.

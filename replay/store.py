@@ -25,7 +25,7 @@ import numpy as np
 from common.transition import TransitionBatch
 from replay.sumtree import PriorityTree
 
-STATE_VERSION = 1
+STATE_VERSION = 2  # 2: safe-heading masks and the demonstration flag
 _SCALARS = ("version", "capacity", "n_water", "n_agents", "alpha", "eps", "size", "cursor")
 
 
@@ -77,6 +77,9 @@ def _row_shapes(n_water: int, n_agents: int) -> dict[str, tuple[int, ...]]:
         "next_uncertainty": (n_water,),
         "next_cells": (n_agents, 2),
         "discount": (),
+        "safe": (),
+        "next_safe": (),
+        "demo": (),
     }
 
 

@@ -40,6 +40,9 @@ def transitions(n: int, rng: np.random.Generator, start: int = 0) -> TransitionB
         next_uncertainty=rng.random((n, N_WATER)).astype(np.float16),
         next_cells=cells.astype(np.int16),
         discount=np.full(n, 0.99, dtype=np.float32),
+        safe=np.full(n, 0xFF, dtype=np.uint8),
+        next_safe=np.full(n, 0xFF, dtype=np.uint8),
+        demo=np.zeros(n, dtype=np.uint8),
     )
 
 

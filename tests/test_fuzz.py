@@ -276,7 +276,8 @@ def transitions(n: int, rng: np.random.Generator) -> TransitionBatch:
         agent=rng.integers(0, N_AGENTS, n).astype(np.int16), action=rng.integers(0, 8, n).astype(np.uint8),
         reward=rng.normal(size=n).astype(np.float32),
         next_uncertainty=rng.random((n, SHAPE.n_water)).astype(np.float16), next_cells=cells,
-        discount=np.full(n, 0.99, dtype=np.float32))
+        discount=np.full(n, 0.99, dtype=np.float32), safe=rng.integers(0, 256, n).astype(np.uint8),
+        next_safe=rng.integers(0, 256, n).astype(np.uint8), demo=rng.integers(0, 2, n).astype(np.uint8))
 
 
 BATCH_LIMIT = 64  # learner.batch_size of the run: the largest sample a shard serves

@@ -30,6 +30,9 @@ def random_batch(n: int, rng: np.random.Generator, n_water: int = N_WATER,
         next_uncertainty=rng.random((n, n_water)).astype(np.float16),
         next_cells=random_cells(n, n_agents, rng),
         discount=rng.choice([0.0, 0.99], n).astype(np.float32),
+        safe=rng.integers(0, 256, n).astype(np.uint8),
+        next_safe=rng.integers(0, 256, n).astype(np.uint8),
+        demo=rng.integers(0, 2, n).astype(np.uint8),
     )
 
 

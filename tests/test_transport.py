@@ -229,6 +229,8 @@ def make_message(seq: int) -> wire.Transitions:
         reward=rng.standard_normal(n).astype(np.float32),
         next_uncertainty=rng.random((n, N_WATER)).astype(np.float16),
         next_cells=cells.astype(np.int16), discount=np.full(n, 0.97, np.float32),
+        safe=rng.integers(0, 256, n).astype(np.uint8), next_safe=rng.integers(0, 256, n).astype(np.uint8),
+        demo=rng.integers(0, 2, n).astype(np.uint8),
     )
     return wire.Transitions(actor_id=1, seq=seq, weights_version=seq // 10,
                             priorities=rng.random(n).astype(np.float32), batch=batch)

@@ -54,19 +54,22 @@ def _frozen_copies(learner: DQNLearner) -> tuple[QNetwork, QNetwork]:
 
 
 def _reference_td(online: QNetwork, target: QNetwork, batch: dict[str, np.ndarray],
-                  double: bool) -> np.ndarray:
-    """TD errors one transition at a time, in plain python."""
+                  double: bool, next_safe: np.ndarray | None = None) -> np.ndarray:
+    """TD errors one transition at a time, in plain python; the max over the headings of ``next_safe[i]``
+    (every heading when None or when none is safe)."""
     tds = []
     with torch.no_grad():
         for i in range(len(batch["actions"])):
             s = torch.from_numpy(batch["obs"][i : i + 1])
             s_next = torch.from_numpy(batch["next_obs"][i : i + 1])
             q_next_target = target(s_next)[0]
+            allowed = [h for h in range(8) if next_safe is None or not next_safe[i].any() or next_safe[i, h]]
             if double:
-                best = int(online(s_next)[0].argmax())
+                q_next_online = online(s_next)[0]
+                best = max(allowed, key=lambda h: float(q_next_online[h]))
                 bootstrap = float(q_next_target[best])
             else:
-                bootstrap = float(q_next_target.max())
+                bootstrap = max(float(q_next_target[h]) for h in allowed)
             y = float(batch["rewards"][i]) + float(batch["discounts"][i]) * bootstrap
             tds.append(float(online(s)[0, int(batch["actions"][i])]) - y)
     return np.array(tds)
@@ -86,6 +89,48 @@ def test_td_and_priorities_match_the_reference(double: bool) -> None:
     # the two targets really differ on these nets, so each test pins its own rule
     other = _reference_td(online, target, batch, not double)
     assert not np.allclose(td, other)
+
+
+@pytest.mark.parametrize("double", [True, False])
+def test_target_maximises_over_the_safe_headings_only(double: bool) -> None:
+    learner = _learner(double_dqn=double)
+    learner.update(**_batch(seed=5))
+    batch = _batch()
+    rng = np.random.default_rng(9)
+    next_safe = rng.random((40, 8)) < 0.4
+    next_safe[:3] = False  # a boat with no safe heading: the max runs over every heading
+    online, target = _frozen_copies(learner)
+    td = _reference_td(online, target, batch, double, next_safe)
+    result = learner.update(**batch, next_safe=next_safe)
+    np.testing.assert_allclose(result.abs_td, np.abs(td), rtol=1e-4, atol=1e-5)
+    assert not np.allclose(td, _reference_td(online, target, batch, double))  # the masks mattered
+
+
+def test_large_margin_loss_on_demonstrations_matches_dqfd() -> None:
+    learner = _learner(demo_weight=0.7, margin=0.8)
+    learner.update(**_batch(seed=5))
+    batch = _batch()
+    rng = np.random.default_rng(4)
+    safe = rng.random((40, 8)) < 0.6
+    safe[np.arange(40), batch["actions"]] = True  # a demonstrated heading is a safe one
+    demo = rng.random(40) < 0.5
+    online, target = _frozen_copies(learner)
+    td = _reference_td(online, target, batch, double=True)
+    with torch.no_grad():
+        q = online(torch.from_numpy(batch["obs"])).numpy()
+    margin_terms = []
+    for i in range(40):
+        a = int(batch["actions"][i])
+        best = max(q[i, h] + (0.0 if h == a else 0.8) for h in range(8) if safe[i, h])
+        margin_terms.append(best - q[i, a] if demo[i] else 0.0)
+    expected = np.mean(batch["weights"] * td**2) + 0.7 * np.mean(batch["weights"] * np.array(margin_terms))
+    assert np.array(margin_terms).max() > 0  # the term is not vacuous on these nets
+    result = learner.update(**batch, safe=safe, demo=demo)
+    assert result.loss == pytest.approx(expected, rel=1e-4)
+    plain = _learner(demo_weight=0.0)
+    plain.update(**_batch(seed=5))
+    assert plain.update(**batch, safe=safe, demo=demo).loss == pytest.approx(np.mean(batch["weights"] * td**2),
+                                                                             rel=1e-4)
 
 
 def test_weighted_mse_loss_is_mean_of_weight_times_square() -> None:
@@ -172,6 +217,9 @@ def _geometry_and_transitions(n: int = 8) -> tuple[LakeGeometry, TransitionBatch
         next_uncertainty=rng.random((n, geometry.n_water)).astype(np.float16),
         next_cells=next_cells,
         discount=np.full(n, 0.99, np.float32),
+        safe=np.full(n, 0xFF, np.uint8),
+        next_safe=np.full(n, 0xFF, np.uint8),
+        demo=np.zeros(n, np.uint8),
     )
     batch.validate(geometry.n_water, 4, geometry.shape)
     return geometry, batch

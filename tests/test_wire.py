@@ -31,6 +31,9 @@ def make_batch(n: int, seed: int = 0) -> TransitionBatch:
         next_uncertainty=rng.random((n, N_WATER)).astype(np.float16),
         next_cells=cells[::-1].astype(np.int16),
         discount=np.where(rng.random(n) < 0.1, 0.0, 0.99**3).astype(np.float32),
+        safe=rng.integers(0, 256, n).astype(np.uint8),
+        next_safe=rng.integers(0, 256, n).astype(np.uint8),
+        demo=rng.integers(0, 2, n).astype(np.uint8),
     )
 
 
