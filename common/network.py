@@ -65,6 +65,8 @@ from common.obs import CH_OWN
 N_ACTIONS = 8
 SURROUNDINGS = 7  # compact: side of the window around the observing boat, cells (odd: the boat is its centre)
 SMALL_BATCH = 32  # below this many rows a noisy layer applies its noise without forming the noisy weight
+EGO_WINDOW = 9  # ego: side of the full-resolution window around the observing boat, cells (odd)
+EGO_BLOCK = 5  # ego: the coarse view averages BLOCK x BLOCK cells, one such block every BLOCK cells (odd)
 
 
 def scaled_noise(x: torch.Tensor) -> torch.Tensor:
@@ -150,6 +152,35 @@ def boat_window(obs: torch.Tensor, size: int) -> torch.Tensor:
     return window.reshape(batch, -1)
 
 
+def ego_coarse_view(obs: torch.Tensor, block: int) -> torch.Tensor:
+    """The whole lake as seen from the observing boat, coarsely: ``block x block`` means of every channel,
+    centred on the cells ``own + block * (i, j)``, for every ``(i, j)`` that can reach the map from anywhere.
+
+    obs ``(B, C, H, W)`` -> ``(B, C, 2 R + 1, 2 Q + 1)`` with ``R = ceil((H - 1) / block)``,
+    ``Q = ceil((W - 1) / block)``; the parts of a block off the map count as 0. The boat is always the centre
+    block, so a pattern (unvisited water to the north-east, a boat two blocks south) reads the same wherever
+    the boat is. Computed from an integral image: four gathers per block, whatever its size.
+    """
+    batch, channels, height, width = obs.shape
+    half = block // 2
+    rows_half, cols_half = -(-(height - 1) // block), -(-(width - 1) // block)
+    # integral[r, c] = sum of obs[:r, :c]; a block's sum is four corners of it (indices clamped to the map)
+    integral = F.pad(obs.cumsum(2).cumsum(3), (1, 0, 1, 0)).reshape(batch, channels, -1)
+    own = obs[:, CH_OWN].reshape(batch, -1).argmax(dim=1)
+    own_r, own_c = own // width, own % width
+    centres_r = own_r[:, None] + torch.arange(-rows_half, rows_half + 1, device=obs.device) * block
+    centres_c = own_c[:, None] + torch.arange(-cols_half, cols_half + 1, device=obs.device) * block
+    top, bottom = (centres_r - half).clamp(0, height), (centres_r + half + 1).clamp(0, height)  # (B, 2R + 1)
+    left, right = (centres_c - half).clamp(0, width), (centres_c + half + 1).clamp(0, width)  # (B, 2Q + 1)
+
+    def corner(r: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        index = (r[:, :, None] * (width + 1) + c[:, None, :]).reshape(batch, 1, -1)
+        return torch.gather(integral, 2, index.expand(batch, channels, -1))
+
+    sums = corner(bottom, right) - corner(top, right) - corner(bottom, left) + corner(top, left)
+    return (sums / (block * block)).reshape(batch, channels, 2 * rows_half + 1, 2 * cols_half + 1)
+
+
 class QNetwork(nn.Module):
     """``forward(obs (B, 4, H, W) float32) -> Q (B, n_actions)`` with a dueling head."""
 
@@ -177,10 +208,18 @@ class QNetwork(nn.Module):
                 nn.Flatten(),
             )
             n_trunk = 1
+        elif config.kind == "ego":
+            self.features = None
+            n_trunk = 0
         else:
             raise ValueError(f"kind: unknown network {config.kind!r}")
-        with torch.no_grad():
-            self.flat_features = int(self.features(torch.zeros(1, *self.obs_shape)).shape[1])
+        if self.features is not None:
+            with torch.no_grad():
+                self.flat_features = int(self.features(torch.zeros(1, *self.obs_shape)).shape[1])
+        else:
+            probe = torch.zeros(1, *self.obs_shape)
+            probe[0, CH_OWN, 0, 0] = 1.0
+            self.flat_features = int(ego_coarse_view(probe, EGO_BLOCK).numel())
 
         def dense(n_in: int, n_out: int) -> nn.Module:
             return NoisyLinear(n_in, n_out, config.sigma0) if config.noisy else nn.Linear(n_in, n_out)
@@ -192,12 +231,20 @@ class QNetwork(nn.Module):
         self.trunk = nn.Sequential(*trunk)
         self.value = nn.Sequential(dense(hidden, hidden), act, dense(hidden, 1))
         self.advantage = nn.Sequential(dense(hidden, hidden), act, dense(hidden, n_actions))
-        self.window = SURROUNDINGS if config.kind == "compact" else 0
+        self.window = {"compact": SURROUNDINGS, "ego": EGO_WINDOW}.get(config.kind, 0)
         if self.window:
             self.surroundings = nn.Sequential(dense(channels * self.window**2, hidden), act)
+        if config.kind == "ego":
+            self.coarse = nn.Sequential(dense(self.flat_features, hidden), act)
+            self.trunk = nn.Sequential(dense(2 * hidden, hidden), act)
 
     def streams(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The dueling streams: V ``(B, 1)`` and A ``(B, n_actions)``."""
+        if self.features is None:  # ego
+            near = self.surroundings(boat_window(obs, self.window))
+            far = self.coarse(ego_coarse_view(obs, EGO_BLOCK).reshape(obs.shape[0], -1))
+            h = self.trunk(torch.cat([near, far], dim=1))
+            return self.value(h), self.advantage(h)
         h = self.trunk(self.features(obs))
         if self.window:
             h = h + self.surroundings(boat_window(obs, self.window))

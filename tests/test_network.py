@@ -31,7 +31,7 @@ def _obs(batch: int, shape: tuple[int, int, int], seed: int = 0) -> torch.Tensor
     return torch.rand(batch, *shape, generator=torch.Generator().manual_seed(seed))
 
 
-@pytest.mark.parametrize("kind", ["paper", "compact"])
+@pytest.mark.parametrize("kind", ["paper", "compact", "ego"])
 @pytest.mark.parametrize("shape", [LAKE, SMALL])
 def test_q_has_one_value_per_heading(kind: str, shape: tuple[int, int, int]) -> None:
     net = build_network(NetworkConfig(kind=kind), shape)
@@ -45,7 +45,7 @@ def test_flatten_sizes_match_the_documented_architecture() -> None:
     assert build_network(NetworkConfig(kind="compact"), LAKE).flat_features == 16 * 15 * 10
 
 
-@pytest.mark.parametrize("kind", ["paper", "compact"])
+@pytest.mark.parametrize("kind", ["paper", "compact", "ego"])
 def test_dueling_q_averages_to_value_and_centres_advantage(kind: str) -> None:
     net = build_network(NetworkConfig(kind=kind), SMALL)
     net.reset_noise()
@@ -230,3 +230,65 @@ def test_boat_window_is_centred_on_the_own_cell_and_reads_land_off_the_map() -> 
     w = boat_window(obs, 5).reshape(2, 4, 5, 5)
     assert torch.equal(w[0, 1], obs[0, 1, 4:9, 3:8])
     assert w[1, 1, :2].abs().sum() == 0 and w[1, 1, :, :2].abs().sum() == 0 and w[1, 2, 2, 2] == 1
+
+
+def ego_view_reference(obs: torch.Tensor, block: int) -> torch.Tensor:
+    """The coarse egocentric view by loops: the mean of each block x block square (off-map cells 0)."""
+    batch, channels, height, width = obs.shape
+    rows_half, cols_half = -(-(height - 1) // block), -(-(width - 1) // block)
+    out = torch.zeros(batch, channels, 2 * rows_half + 1, 2 * cols_half + 1)
+    for b in range(batch):
+        own = int(obs[b, 2].reshape(-1).argmax())
+        r0, c0 = own // width, own % width
+        for i in range(-rows_half, rows_half + 1):
+            for j in range(-cols_half, cols_half + 1):
+                total = torch.zeros(channels)
+                for dr in range(-(block // 2), block // 2 + 1):
+                    for dc in range(-(block // 2), block // 2 + 1):
+                        r, c = r0 + i * block + dr, c0 + j * block + dc
+                        if 0 <= r < height and 0 <= c < width:
+                            total += obs[b, :, r, c]
+                out[b, :, i + rows_half, j + cols_half] = total / block**2
+    return out
+
+
+@pytest.mark.parametrize("block", [3, 5])
+def test_ego_coarse_view_matches_block_means_around_the_boat(block: int) -> None:
+    from common.network import ego_coarse_view
+
+    obs = _obs(4, (4, 13, 9), seed=block)
+    obs[:, 2] = 0
+    for b, (r, c) in enumerate([(0, 0), (6, 4), (12, 8), (3, 7)]):
+        obs[b, 2, r, c] = 1
+    torch.testing.assert_close(ego_coarse_view(obs, block), ego_view_reference(obs, block))
+
+
+def test_ego_network_sees_the_same_scene_the_same_wherever_it_is() -> None:
+    """Translate a scene (land, uncertainty, the boat and another boat) across an all-land map: Q is the same;
+    change one cell near the boat: Q changes (so the first check is not vacuous)."""
+    net = build_network(NetworkConfig(kind="ego"), (4, 40, 30))
+    net.set_noise(False)
+    scene = _obs(1, (4, 9, 8), seed=4)[0]
+    scene[2] = 0
+    scene[2, 4, 3] = 1
+    scene[3] = 0
+    scene[3, 1, 6] = 1
+
+    def placed(r: int, c: int, poke: bool = False) -> torch.Tensor:
+        obs = torch.zeros(1, 4, 40, 30)
+        obs[0, :, r : r + 9, c : c + 8] = scene
+        if poke:
+            obs[0, 1, r + 4, c + 4] += 0.5
+        return obs
+
+    with torch.no_grad():
+        q = net(placed(12, 10))
+        torch.testing.assert_close(net(placed(27, 3)), q)
+        assert not torch.allclose(net(placed(12, 10, poke=True)), q)
+
+
+def test_ego_network_is_the_documented_size() -> None:
+    net = build_network(NetworkConfig(kind="ego"), LAKE)
+    # window 4 x 9 x 9 and coarse view 4 x 25 x 17 (58 x 38 lake, blocks of 5), each to 256, then 512 -> 256
+    assert net.flat_features == 4 * 25 * 17
+    assert flops_per_forward(net, LAKE) == (4 * 81 + 4 * 25 * 17 + 512) * 256 + 2 * 256 * 256 + 256 * 9
