@@ -187,7 +187,10 @@ def _parse_scenario(raw: Any, index: int, nav: np.ndarray, n_agents: int, source
 
 
 def load_scenarios(path: str | Path | None = None) -> ScenarioFile:
-    """Read and check a scenario file (default: the ten shipped missions)."""
+    """Read and check a scenario file (default: the ten shipped missions). A name without a file of that name
+    is one of the shipped files: ``default``, ``validation`` (20 missions nothing was tuned on)."""
+    if path is not None and not Path(path).exists() and (DEFAULT_SCENARIOS.parent / f"{path}.json").is_file():
+        path = DEFAULT_SCENARIOS.parent / f"{path}.json"
     path = Path(path) if path is not None else DEFAULT_SCENARIOS
     try:
         raw = json.loads(path.read_text())
@@ -219,11 +222,15 @@ def default_scenarios(n: int = 10, seed: int = DEFAULT_SEED, map_name: str = Env
     return {"map": map_name, "model": "gp", "n_agents": n_agents, "env": {}, "scenarios": missions}
 
 
-def write_default_scenarios(path: str | Path = DEFAULT_SCENARIOS) -> Path:
-    """(Re)write the shipped default file from ``default_scenarios()``."""
+VALIDATION_SEED = 2027  # the generator seed of common/scenarios/validation.json (20 missions)
+
+
+def write_default_scenarios(path: str | Path = DEFAULT_SCENARIOS, n: int = 10, seed: int = DEFAULT_SEED) -> Path:
+    """(Re)write a shipped file from ``default_scenarios(n, seed)``: the defaults, or
+    ``write_default_scenarios(<dir>/validation.json, 20, VALIDATION_SEED)``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    raw = default_scenarios()
+    raw = default_scenarios(n, seed)
     head = {key: raw[key] for key in ("map", "model", "n_agents", "env")}
     lines = [json.dumps(head)[:-1] + ', "scenarios": [']
     lines += [f"  {json.dumps(m)}," for m in raw["scenarios"]]

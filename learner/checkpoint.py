@@ -9,10 +9,18 @@ name, so a reader never sees half a checkpoint and a crash leaves the previous o
 
 Naming: ``checkpoint_path(dir, index)`` -> ``dir/checkpoint_000000123.pt``; ``latest_checkpoint`` and
 ``prune_checkpoints`` go by that index (an episode or update count, the caller's choice).
+
+A *policy file* (``save_policy`` / ``load_policy``) is what acting needs and nothing else: the online
+network's weights in float16, its config and observation shape, and plain ``extra`` values (the run's
+config, the update count, the minute of training). About 3 MB for the ``ego`` network, against ~25 MB for a
+checkpoint (two networks and Adam's moments in float32). Runs keep one every ``keep_every_minutes`` in
+``RUN/policies/minute-MMM.pt`` (the learning curve, ``lakefleet bench learning``); the shipped pretrained
+policies are such files. ``load_policy`` reads either kind.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import re
 import tempfile
@@ -24,6 +32,8 @@ import torch
 from learner.update import DQNLearner
 
 FORMAT_VERSION = 1
+POLICY_FORMAT = "lakefleet-policy"
+POLICY_FORMAT_VERSION = 1
 _NAME = re.compile(r"^checkpoint_(\d+)\.pt$")
 
 
@@ -48,10 +58,47 @@ def _check_plain(value: Any, where: str) -> None:
 
 def save_checkpoint(path: str | Path, learner: DQNLearner, extra: dict[str, Any] | None = None) -> Path:
     """Write the learner's state (and ``extra``, plain values only) to ``path`` atomically."""
-    path = Path(path)
     extra = dict(extra or {})
     _check_plain(extra, "extra")
-    contents = {"format_version": FORMAT_VERSION, "learner": learner.state_dict(), "extra": extra}
+    return _write_atomically(Path(path), {"format_version": FORMAT_VERSION, "learner": learner.state_dict(),
+                                          "extra": extra})
+
+
+def save_policy(path: str | Path, learner: DQNLearner, extra: dict[str, Any] | None = None) -> Path:
+    """Write the learner's online network as a policy file (float16 weights), atomically."""
+    extra = dict(extra or {})
+    _check_plain(extra, "extra")
+    weights = {name: t.detach().to("cpu", torch.float16).clone() for name, t in learner.online.state_dict().items()}
+    contents = {"format": POLICY_FORMAT, "format_version": POLICY_FORMAT_VERSION,
+                "network_config": dataclasses.asdict(learner.network_config), "obs_shape": list(learner.obs_shape),
+                "n_actions": learner.n_actions, "weights": weights, "extra": extra}
+    return _write_atomically(Path(path), contents)
+
+
+def load_policy(path: str | Path) -> dict[str, Any]:
+    """What acting needs from a policy file or a checkpoint: ``{"network_config": dict, "obs_shape": list,
+    "n_actions": int, "weights": {name: float32 tensor}, "extra": dict}``. Raises ``ValueError`` for a file
+    of neither kind or one that cannot be read (truncated, corrupt)."""
+    try:
+        contents = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # noqa: BLE001 - torch raises many kinds for a damaged file
+        raise ValueError(f"{path}: cannot read it as a policy or checkpoint ({type(err).__name__}: {err})") from None
+    if isinstance(contents, dict) and contents.get("format") == POLICY_FORMAT:
+        if contents.get("format_version") != POLICY_FORMAT_VERSION:
+            raise ValueError(f"{path}: policy file format {contents.get('format_version')!r}, this version "
+                             f"reads {POLICY_FORMAT_VERSION}")
+        weights = {name: t.float() for name, t in contents["weights"].items()}
+        return {"network_config": dict(contents["network_config"]), "obs_shape": list(contents["obs_shape"]),
+                "n_actions": int(contents["n_actions"]), "weights": weights, "extra": dict(contents["extra"])}
+    if isinstance(contents, dict) and contents.get("format_version") == FORMAT_VERSION and "learner" in contents:
+        state = contents["learner"]
+        return {"network_config": dict(state["network_config"]), "obs_shape": list(state["obs_shape"]),
+                "n_actions": int(state["n_actions"]), "weights": state["online"],
+                "extra": dict(contents.get("extra", {}))}
+    raise ValueError(f"{path}: neither a lakefleet policy file nor a checkpoint")
+
+
+def _write_atomically(path: Path, contents: dict[str, Any]) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
@@ -89,6 +136,36 @@ def load_checkpoint(path: str | Path, learner: DQNLearner | None = None) -> dict
         except ValueError as err:
             raise ValueError(f"{path}: {err}") from None
     return contents
+
+
+class PolicyKeeper:
+    """Writes ``directory/minute-MMM.pt`` (a policy file) each time another ``every_minutes`` of training
+    have passed; ``maybe_keep`` is cheap to call after every update."""
+
+    def __init__(self, directory: str | Path, every_minutes: float, started: float) -> None:
+        self.directory = Path(directory)
+        self.every_s = 60.0 * every_minutes
+        self.started = started  # time.monotonic() when training started
+        self.kept = 0
+
+    def maybe_keep(self, learner: DQNLearner, now: float, extra: dict[str, Any]) -> Path | None:
+        if self.every_s <= 0 or now - self.started < (self.kept + 1) * self.every_s:
+            return None
+        self.kept = int((now - self.started) // self.every_s)
+        minute = self.kept * self.every_s / 60.0
+        path = self.directory / f"minute-{minute:06.1f}.pt"
+        return save_policy(path, learner, {**extra, "minute": minute, "updates": learner.updates})
+
+
+def list_policies(directory: str | Path) -> list[tuple[float, Path]]:
+    """``(minute, path)`` of the kept policies in ``directory``, in order."""
+    found = []
+    for p in Path(directory).glob("minute-*.pt"):
+        try:
+            found.append((float(p.stem.split("-", 1)[1]), p))
+        except ValueError:
+            continue
+    return sorted(found)
 
 
 def list_checkpoints(directory: str | Path) -> list[Path]:

@@ -33,7 +33,14 @@ import torch
 from common import transport, viz, wire
 from common.env import LakeBatch
 from common.service import Service, add_service_arguments
-from learner.checkpoint import checkpoint_path, latest_checkpoint, load_checkpoint, prune_checkpoints, save_checkpoint
+from learner.checkpoint import (
+    PolicyKeeper,
+    checkpoint_path,
+    latest_checkpoint,
+    load_checkpoint,
+    prune_checkpoints,
+    save_checkpoint,
+)
 from learner.metrics import MetricsWriter, beta_at
 from learner.sampling import ShardedBatch, combine, plan_counts
 from learner.update import DQNLearner
@@ -128,6 +135,7 @@ class LearnerNode:
         self.ckpt_dir = service.run_dir / "checkpoints"
         self.episodes = 0
         self.started = time.monotonic()
+        self.keeper = PolicyKeeper(service.run_dir / "policies", config.keep_every_minutes, self.started)
         latest = latest_checkpoint(self.ckpt_dir)
         if latest is not None:
             extra = load_checkpoint(latest, self.learner)["extra"]
@@ -246,6 +254,8 @@ class LearnerNode:
             self.publish_weights()
         if updates % self.config.distributed.checkpoint_every == 0:
             self.checkpoint()
+        self.keeper.maybe_keep(self.learner, time.monotonic(), {"config": dataclasses.asdict(self.config),
+                                                                 "episodes": self.episodes})
 
     def checkpoint(self) -> Path:
         path = checkpoint_path(self.ckpt_dir, self.learner.updates)

@@ -315,20 +315,51 @@ def test_make_policy_refuses_unknown_specs(small_file):
         make_policy("drl:/nonexistent/checkpoint.pt", settings)
 
 
-def test_drl_policy_acts_greedily_from_a_checkpoint(small_file, tmp_path):
-    pytest.importorskip("torch")
-    checkpoint = pytest.importorskip("learner.checkpoint")
-    update = pytest.importorskip("learner.update")
+@pytest.mark.parametrize("kind", ["checkpoint", "policy"])
+def test_drl_policy_acts_greedily_over_the_safe_headings(small_file, tmp_path, kind):
+    import torch
+
     from common.config import LearnerConfig, NetworkConfig
+    from learner import checkpoint
+    from learner.update import DQNLearner
 
     env = mission_env(load_scenarios(small_file))
     obs_shape = tuple(env.observation_space.shape[1:])
-    learner = update.DQNLearner(NetworkConfig(kind="compact", hidden=16), LearnerConfig(), obs_shape, seed=0)
-    path = checkpoint.save_checkpoint(tmp_path / "checkpoint_000000001.pt", learner)
+    learner = DQNLearner(NetworkConfig(kind="ego", hidden=16), LearnerConfig(), obs_shape, seed=0)
+    save = checkpoint.save_checkpoint if kind == "checkpoint" else checkpoint.save_policy
+    path = save(tmp_path / "checkpoint_000000001.pt", learner)
     policy = make_policy(f"drl:{path}", env.settings)
     policy.reset(env, np.random.default_rng(0))
-    obs = env._lakes.observations(env._index)[0]
-    np.testing.assert_array_equal(policy.act(env, obs), learner.act(obs, greedy=True))
+    rng = np.random.default_rng(1)
+    unsafe_preferred = 0
+    for _ in range(25):
+        obs = env._lakes.observations(env._index)[0]
+        with torch.no_grad():
+            learner.online.set_noise(False)
+            q = learner.online(torch.from_numpy(obs)).numpy().astype(np.float16 if kind == "policy" else np.float32)
+        safe = env.safe_headings()
+        expected = np.array([max(np.flatnonzero(s), key=lambda h, row=row: row[h])
+                             for s, row in zip(safe, q, strict=True)])
+        chosen = policy.act(env, obs)
+        if kind == "checkpoint":  # the float16 policy file may break near-ties differently; both are safe
+            np.testing.assert_array_equal(chosen, expected)
+        assert safe[np.arange(len(chosen)), chosen].all()
+        unsafe_preferred += int((~safe[np.arange(len(chosen)), q.argmax(axis=1)]).sum())
+        env.step(np.array([rng.choice(np.flatnonzero(s)) for s in safe]))
+    assert unsafe_preferred > 0  # the mask mattered: the raw argmax would have driven onto land
+
+
+def test_drl_policy_refuses_a_damaged_file_with_one_line(small_file, tmp_path):
+    from common.config import LearnerConfig, NetworkConfig
+    from learner import checkpoint
+    from learner.update import DQNLearner
+
+    settings = load_scenarios(small_file).settings()
+    learner = DQNLearner(NetworkConfig(kind="ego", hidden=16), LearnerConfig(), (4, 14, 12), seed=0)
+    path = checkpoint.save_policy(tmp_path / "policy.pt", learner)
+    path.write_bytes(path.read_bytes()[: len(path.read_bytes()) // 2])
+    with pytest.raises(ValueError, match="cannot read it"):
+        make_policy(f"drl:{path}", settings)
 
 
 # ----------------------------------------------------------------------------------------------------------
