@@ -6,6 +6,11 @@ For each network kind and CPU thread count (and once on CUDA when there is a GPU
     macs_per_forward multiply-adds of one observation's forward pass (FLOPs ~= 2x)
     forward_ms       latency of one fleet step: fresh noise + Q of a batch of 4 observations of 58x38
     updates_per_s    learner updates per second: batch 64, double DQN, Adam (``DQNLearner.update``)
+    update_gflops    the update's arithmetic rate: ~5 forward passes' multiply-adds (forward and backward of
+                     Q(s), the two forwards of s') x 2 FLOPs x batch / update time
+    forward_gflops   the same for a fleet step's forward (4 observations)
+    of_peak          update_gflops over the practical peak of as many threads: a 2048 x 2048 float32
+                     matrix product on the same threads (``sgemm_gflops``)
 
 Rows are ``{"name", "value", "unit"}`` dicts like ``bench.replay``'s, with ``network``, ``device``,
 ``threads`` and ``metric`` added for tables. Each timing runs for about ``seconds`` (a paper-sized update on
@@ -77,13 +82,22 @@ def _measure(learner: DQNLearner, seconds: float) -> tuple[float, float]:
     return 1e3 * statistics.median(forward_s), len(update_s) / sum(update_s)
 
 
+def _sgemm_gflops(device: str, size: int = 2048) -> float:
+    """The practical float32 peak on ``device`` with the current threads: a large matrix product."""
+    a = torch.randn(size, size, device=device)
+    b = torch.randn(size, size, device=device)
+    sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
+    times = _timings(lambda: a @ b, 0.5, min_runs=3, max_runs=50, sync=sync, warmup=2)
+    return 2 * size**3 / statistics.median(times) / 1e9
+
+
 def _rows(network: str, device: str, threads: int, values: dict[str, tuple[float, str]]) -> list[dict]:
     return [{"name": f"agent {network} {device} x{threads} {metric}", "value": value, "unit": unit,
              "network": network, "device": device, "threads": threads, "metric": metric}
             for metric, (value, unit) in values.items()]
 
 
-def run(networks: Sequence[str] = ("paper", "compact"), threads: Sequence[int] = (1, 2), device: str = "cpu",
+def run(networks: Sequence[str] = ("paper", "compact", "ego"), threads: Sequence[int] = (1, 2), device: str = "cpu",
         quick: bool = False) -> dict[str, list[dict]]:
     """The measurements as two tables: one row per (network, device, threads), and the replay store's."""
     rows = measure(networks, threads, device, quick)
@@ -102,7 +116,7 @@ def run(networks: Sequence[str] = ("paper", "compact"), threads: Sequence[int] =
     return {"networks (58x38 lake, batch-64 double-DQN updates)": table, "replay store": replay_rows}
 
 
-def measure(networks: Sequence[str] = ("paper", "compact"), threads: Sequence[int] = (1, 2), device: str = "cpu",
+def measure(networks: Sequence[str] = ("paper", "compact", "ego"), threads: Sequence[int] = (1, 2), device: str = "cpu",
             quick: bool = False) -> list[dict]:
     """Measure every network on ``device`` for each CPU thread count, then on CUDA when available."""
     seconds = 0.5 if quick else 2.0
@@ -120,8 +134,13 @@ def measure(networks: Sequence[str] = ("paper", "compact"), threads: Sequence[in
                 for n_threads in threads if dev == "cpu" else [previous_threads]:
                     torch.set_num_threads(n_threads)
                     forward_ms, updates_per_s = _measure(learner, seconds)
-                    rows += _rows(network, dev, n_threads, {**size, "forward_ms": (forward_ms, "ms"),
-                                                            "updates_per_s": (updates_per_s, "1/s")})
+                    update_gflops = 5 * 2 * macs * BATCH * updates_per_s / 1e9
+                    peak = _sgemm_gflops(dev)
+                    rows += _rows(network, dev, n_threads, {
+                        **size, "forward_ms": (forward_ms, "ms"), "updates_per_s": (updates_per_s, "1/s"),
+                        "update_gflops": (update_gflops, "GFLOP/s"),
+                        "forward_gflops": (2 * macs * FLEET / (forward_ms / 1e3) / 1e9, "GFLOP/s"),
+                        "sgemm_gflops": (peak, "GFLOP/s"), "of_peak": (update_gflops / peak, "fraction")})
     finally:
         torch.set_num_threads(previous_threads)
     rows += _replay_rows(quick)

@@ -221,22 +221,27 @@ def _toml_scalar(value: Any) -> str:
 # ----------------------------------------------------------------------------------------------------------
 # The agent: network, replay, learner, and the in-process trainer that ties them to the lake.
 
-NETWORKS = ("paper", "compact")
+NETWORKS = ("paper", "compact", "ego")
 LOSSES = ("mse", "huber")
 
 
 @dataclasses.dataclass(frozen=True)
 class NetworkConfig:
-    """The Q-network. ``paper``: Fig. 9 of the paper; ``compact``: strided convolutions for CPU runs."""
+    """The Q-network (``common.network``): ``ego`` (the default: the lake as seen from the observing boat, near
+    and coarse), ``paper`` (Fig. 9 of the paper), ``compact`` (strided convolutions over the whole map)."""
 
-    kind: str = "paper"
+    kind: str = "ego"
     noisy: bool = True  # noisy dense layers (Fortunato et al.); False: plain layers + epsilon-greedy
     sigma0: float = 0.5  # factorised-noise initial scale
     hidden: int = 256  # width of the dense layers
     negative_slope: float = 0.01  # Leaky-ReLU
+    # The policy picks only headings that keep the boat on water (acting, evaluation and the target's max);
+    # False: every heading, collisions are learned from their penalty as in the paper.
+    mask_unsafe: bool = True
 
     def __post_init__(self) -> None:
         _check(self.kind in NETWORKS, "kind", self.kind, f"must be one of {NETWORKS}")
+        _check(isinstance(self.mask_unsafe, bool), "mask_unsafe", self.mask_unsafe, "must be true or false")
         _check(isinstance(self.noisy, bool), "noisy", self.noisy, "must be true or false")
         _check(_is_pos(self.sigma0), "sigma0", self.sigma0, "must be a number > 0")
         _check(_is_int(self.hidden) and self.hidden >= 1, "hidden", self.hidden, "must be an integer >= 1")
@@ -272,16 +277,19 @@ class ReplayConfig:
 
 @dataclasses.dataclass(frozen=True)
 class LearnerConfig:
-    """The DQN update (Table 2 of the paper as defaults)."""
+    """The DQN update. Defaults: what learned fastest on a 2-core CPU (README, "What learns"); the paper's
+    Table 2 values (lr 1e-4, gamma 0.99, 1-step, target copy every 1000) are in ``deploy/paper.toml``."""
 
-    lr: float = 1e-4
+    lr: float = 1e-3
     batch_size: int = 64
-    gamma: float = 0.99
-    n_step: int = 1
-    target_update: int = 1000  # hard copy of the online net into the target net every this many updates
+    gamma: float = 0.9
+    n_step: int = 3
+    target_update: int = 250  # hard copy of the online net into the target net every this many updates
     double_dqn: bool = True  # False: the public code's plain max target
     loss: str = "mse"  # or "huber"
     grad_clip: float = 0.0  # max gradient norm; 0 = no clipping
+    demo_weight: float = 1.0  # weight of the large-margin loss on demonstrations (DQfD's lambda_E; 0 = off)
+    margin: float = 0.8  # the large margin: how far the demonstrated heading must lead the others (DQfD's l)
     epsilon_start: float = 1.0  # epsilon-greedy (only when network.noisy is False) ...
     epsilon_end: float = 0.05
     epsilon_fraction: float = 0.33  # ... annealed over this fraction of training
@@ -298,6 +306,8 @@ class LearnerConfig:
         _check(isinstance(self.double_dqn, bool), "double_dqn", self.double_dqn, "must be true or false")
         _check(self.loss in LOSSES, "loss", self.loss, f"must be one of {LOSSES}")
         _check(_is_num(self.grad_clip) and self.grad_clip >= 0, "grad_clip", self.grad_clip, "must be >= 0")
+        _check(_is_num(self.demo_weight) and self.demo_weight >= 0, "demo_weight", self.demo_weight, "must be >= 0")
+        _check(_is_num(self.margin) and self.margin >= 0, "margin", self.margin, "must be >= 0")
         for name in ("epsilon_start", "epsilon_end", "epsilon_fraction"):
             value = getattr(self, name)
             _check(_is_num(value) and 0 <= value <= 1, name, value, "must be in [0, 1]")
@@ -349,14 +359,22 @@ class TrainConfig:
     distributed: DistributedConfig = dataclasses.field(default_factory=DistributedConfig)
     episodes: int = 50_000
     lakes: int = 4  # lakes each actor steps at once (one forward pass serves them all)
+    # lakes each actor (and the in-process trainer) also steps with the greedy planner as a teacher: their
+    # transitions are demonstrations (the learner's large-margin loss); 0 = no teacher
+    teacher_lakes: int = 0
     updates_per_step: float = 1.0  # learner updates per fleet step (in-process trainer)
     seed: int = 0
     checkpoint_every: int = 500  # episodes between checkpoints (in-process trainer)
     keep_checkpoints: int = 3
+    # also keep the policy (online network, float16, ~3 MB) at every multiple of this many minutes of
+    # training, never pruned: RUN/policies/minute-MMM.pt, a run's learning curve (0 = off)
+    keep_every_minutes: float = 5.0
 
     def __post_init__(self) -> None:
         _check(_is_int(self.episodes) and self.episodes >= 1, "episodes", self.episodes, "must be an integer >= 1")
         _check(_is_int(self.lakes) and self.lakes >= 1, "lakes", self.lakes, "must be an integer >= 1")
+        _check(_is_int(self.teacher_lakes) and self.teacher_lakes >= 0, "teacher_lakes", self.teacher_lakes,
+               "must be an integer >= 0")
         _check(_is_num(self.updates_per_step) and self.updates_per_step >= 0, "updates_per_step",
                self.updates_per_step, "must be a number >= 0")
         _check(_is_int(self.seed) and self.seed >= 0, "seed", self.seed, "must be an integer >= 0")
@@ -364,3 +382,5 @@ class TrainConfig:
                self.checkpoint_every, "must be an integer >= 1")
         _check(_is_int(self.keep_checkpoints) and self.keep_checkpoints >= 1, "keep_checkpoints",
                self.keep_checkpoints, "must be an integer >= 1")
+        _check(_is_num(self.keep_every_minutes) and self.keep_every_minutes >= 0, "keep_every_minutes",
+               self.keep_every_minutes, "must be a number >= 0")

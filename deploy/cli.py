@@ -9,6 +9,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from common.config import NETWORKS
+
 
 def _demo(args: argparse.Namespace) -> int:
     """A random safe fleet on the lake, printing each episode's metrics."""
@@ -41,6 +43,7 @@ BENCHMARKS = {
     "replay": "bench.replay",
     "pipeline": "bench.pipeline",
     "viz": "bench.viz",
+    "learning": "bench.learning",
 }
 
 
@@ -56,7 +59,7 @@ def _bench(args: argparse.Namespace) -> int:
     kwargs = {"quick": True} if args.quick else {}
     if args.device and args.name == "agent":
         kwargs["device"] = args.device
-    rows = module.run(**kwargs)
+    rows = module.run(args) if args.name == "learning" else module.run(**kwargs)
     tables = rows if isinstance(rows, dict) else {f"lakefleet bench {args.name}": rows}
     for title, table in tables.items():
         print_table(title, table)
@@ -172,6 +175,9 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--json", help="where to write the JSON (default runs/bench/NAME.json)")
     bench.add_argument("--quick", action="store_true", help="shorter timings")
     bench.add_argument("--device", help="torch device for the agent benchmark (default: cpu, and cuda if present)")
+    from bench.learning import add_arguments as add_learning_arguments
+
+    add_learning_arguments(bench)
     bench.set_defaults(func=_bench)
 
     train = sub.add_parser("train", help="train in one process (--local): env + agent + replay")
@@ -179,7 +185,7 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--config", help="TOML file of settings (a run's config.toml works)")
     train.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                        help="override a setting, e.g. --set env.lengthscale=1.0 --set learner.lr=3e-4")
-    train.add_argument("--network", choices=("paper", "compact"))
+    train.add_argument("--network", choices=NETWORKS)
     train.add_argument("--episodes", type=int)
     train.add_argument("--device", help="torch device: cpu (default) or cuda")
     train.add_argument("--threads", type=int, help="torch threads (default 1)")
@@ -193,7 +199,7 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--shards", type=int, help="replay shard processes (default 2)")
     up.add_argument("--config", help="TOML file of settings")
     up.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
-    up.add_argument("--network", choices=("paper", "compact"), help="default: paper with CUDA, compact on CPU")
+    up.add_argument("--network", choices=NETWORKS, help="default: ego (the learner on CUDA when present)")
     up.add_argument("--device", help="the learner's torch device (cuda or cpu)")
     up.add_argument("--out", help="run directory (default runs/up-TIMESTAMP)")
     up.add_argument("--duration", type=float, help="stop cleanly after this many seconds")

@@ -26,7 +26,7 @@ from common import viz
 from common.config import TrainConfig, dump_toml
 from common.env import LakeBatch
 from common.network import epsilon_at
-from learner.checkpoint import checkpoint_path, prune_checkpoints, save_checkpoint
+from learner.checkpoint import PolicyKeeper, checkpoint_path, prune_checkpoints, save_checkpoint
 from learner.metrics import MetricsWriter, beta_at, plot_curves
 from learner.update import DQNLearner
 from replay.store import PrioritizedStore
@@ -56,7 +56,15 @@ class LocalTrainer:
         self.actor = FleetActor(self.lakes, self.learner.online, gamma=config.learner.gamma,
                                 n_step=config.learner.n_step, priority_eps=config.replay.eps,
                                 epsilon=0.0 if config.network.noisy else config.learner.epsilon_start,
-                                seed=config.seed, device=config.learner.device)
+                                seed=config.seed, device=config.learner.device,
+                                mask_unsafe=config.network.mask_unsafe)
+        self.teacher = None  # the greedy planner on lakes of its own: demonstrations (``teacher_lakes``)
+        if config.teacher_lakes:
+            self.teacher = FleetActor(LakeBatch(config.teacher_lakes, **settings), self.learner.online,
+                                      gamma=config.learner.gamma, n_step=config.learner.n_step,
+                                      priority_eps=config.replay.eps, seed=config.seed + 7_777_777,
+                                      device=config.learner.device, mask_unsafe=config.network.mask_unsafe,
+                                      teacher=True)
         self.store = PrioritizedStore(config.replay.capacity, geometry.n_water, config.env.n_agents,
                                       alpha=config.replay.alpha, eps=config.replay.eps, grid_shape=geometry.shape,
                                       seed=config.seed)
@@ -66,6 +74,7 @@ class LocalTrainer:
         self.last_loss = float("nan")
         self.last_q = float("nan")
         self.start = time.perf_counter()
+        self.keeper = PolicyKeeper(self.out / "policies", config.keep_every_minutes, self.start)
 
     @property
     def progress(self) -> float:
@@ -108,11 +117,19 @@ class LocalTrainer:
                 batch, priorities, finished = self.actor.step()
                 if batch is not None:
                     self.store.insert(batch, priorities)
+                stepped = self.lakes.n_lakes
+                if self.teacher is not None:
+                    demos, demo_priorities, _ = self.teacher.step()  # the teacher's episodes are not the policy's
+                    if demos is not None:
+                        self.store.insert(demos, demo_priorities)
+                    stepped += self.teacher.lakes.n_lakes
                 if self.store.size >= config.replay.min_fill:
-                    owed += config.updates_per_step * self.lakes.n_lakes
+                    owed += config.updates_per_step * stepped
                     while owed >= 1.0:
                         self.train_step()
                         owed -= 1.0
+                    self.keeper.maybe_keep(self.learner, time.perf_counter(), {"config": dataclasses.asdict(config),
+                                                                               "episodes": self.episodes})
                 for record in finished:
                     self.episodes += 1
                     self.recent.append(record)

@@ -51,14 +51,13 @@ def resolve_config(args: Any) -> TrainConfig:
     if getattr(args, "device", None):
         overrides["learner.device"] = args.device
     network = getattr(args, "network", None)
-    if network is None and "network.kind" not in overrides:
-        import torch
-
-        network = "paper" if torch.cuda.is_available() else "compact"
-        if not getattr(args, "config", None):
-            overrides["learner.device"] = overrides.get("learner.device", "cuda" if network == "paper" else "cpu")
     if network:
         overrides["network.kind"] = network
+    if "learner.device" not in overrides and not getattr(args, "config", None):
+        import torch
+
+        # the same network and settings either way (see README, "Defaults"); only the learner's device moves
+        overrides["learner.device"] = "cuda" if torch.cuda.is_available() else "cpu"
     config = load_config(TrainConfig, getattr(args, "config", None), overrides)
     if config.distributed.actors == 0:
         config = dataclasses.replace(config, distributed=dataclasses.replace(
@@ -176,7 +175,7 @@ def up(args: Any) -> int:
                                      rerun_every=getattr(args, "rerun_every", viz.DEFAULT_EVERY)))
     print(f"lakefleet up: run directory {run_dir}")
     print(f"  network {config.network.kind} on {config.learner.device} "
-          f"({'CUDA present' if config.learner.device.startswith('cuda') else 'no CUDA: the compact network'}), "
+          f"({'CUDA present' if config.learner.device.startswith('cuda') else 'no CUDA'}), "
           f"{config.distributed.actors} actors x {config.lakes} lakes, {config.replay.shards} replay shards, "
           f"map {config.env.map}, {config.env.n_agents} boats, model {config.env.model}")
     print(f"  {rerun.describe()}")

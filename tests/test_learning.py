@@ -116,3 +116,45 @@ def test_compact_network_learns_to_beat_random_safe_search(tmp_path: Path, one_t
     # the worst of seeds 0-6 reached 0.60 x random safe search; 0.75 leaves room for another CPU's arithmetic
     assert drl.mean() <= 0.75 * rss.mean(), summary
     assert drl_collisions.sum() <= EVAL_EPISODES // 2, summary  # rare: < 1% of the 62 moves of an episode
+
+
+# The distributed stack, as `lakefleet up` starts it with its defaults (ego network, masks, n-step, teacher):
+# the same small lake, real processes (learner, one shard, one actor) for DISTRIBUTED_SECONDS, then its final
+# checkpoint against random safe search from the same starts. On the 2-core development machine it clears
+# the bar after about 40 s of training; the rest is margin for a loaded machine.
+DISTRIBUTED_SECONDS = 100
+
+
+@pytest.mark.slow
+def test_distributed_stack_learns_to_beat_random_safe_search(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    from learner.checkpoint import latest_checkpoint
+
+    lake = small_lake_map(tmp_path / "small_lake.npy")
+    run_dir = tmp_path / "run"
+    settings = [f"env.map='{lake}'", f"env.n_agents={N_AGENTS}", f"env.distance_budget={DISTANCE_BUDGET}",
+                "replay.min_fill=500", "distributed.status_period_s=1.0", "seed=0"]
+    command = [sys.executable, "-m", "deploy.cli", "up", "--out", str(run_dir), "--duration",
+               str(DISTRIBUTED_SECONDS), "--actors", "1", "--shards", "1", "--rerun", "off"]
+    for setting in settings:
+        command += ["--set", setting]
+    repo = Path(__file__).resolve().parents[1]
+    proc = subprocess.run(command, cwd=repo, capture_output=True, text=True, timeout=DISTRIBUTED_SECONDS + 120)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    final = latest_checkpoint(run_dir / "checkpoints")
+    assert final is not None, "the learner wrote no checkpoint"
+
+    from evaluation.policies import make_policy
+
+    env_settings = {"map": str(lake), "n_agents": N_AGENTS, "distance_budget": DISTANCE_BUDGET}
+    policy = make_policy(f"drl:{final}", LakeEnv(**env_settings).settings)
+    drl, drl_collisions = rollouts(env_settings, lambda env, obs: policy.act(env, obs))
+    rss, _ = rollouts(env_settings, random_safe_search(seed=0))
+    updates = torch.load(final, weights_only=True)["learner"]["updates"]
+    summary = (f"distributed greedy DRL {drl.mean():.3f} vs random safe search {rss.mean():.3f} mean final "
+               f"water uncertainty; DRL collisions {drl_collisions.tolist()} ({updates} updates)")
+    print(summary)
+    assert drl.mean() <= 0.75 * rss.mean(), summary
+    assert drl_collisions.sum() == 0, summary  # the policy only takes headings that keep it on water

@@ -1,0 +1,236 @@
+"""``lakefleet bench learning``: does the trained fleet beat the planners, and after how many minutes?
+
+    lakefleet bench learning [--minutes 60] [--every 5] [--local] [--set KEY=VALUE ...] [--config FILE]
+                             [--out DIR] [--scenarios FILE] [--baselines SUMMARY.csv] [--label NAME]
+
+1. Trains for ``--minutes`` of wall-clock time: the distributed stack exactly as ``lakefleet up`` starts it
+   (its defaults, plus ``--config``/``--set``), or the in-process trainer with ``--local``. The run keeps its
+   policy every ``--every`` minutes (``keep_every_minutes``: ``RUN/policies/minute-MMM.pt``).
+2. Afterwards — not during, the evaluation would take CPU from the training — every kept policy and the
+   final checkpoint play the scenario file (default: the 10 shipped missions) greedily, noise off, and
+   greedy and random safe search play the same missions.
+3. Writes ``DIR/curve.png`` (final uncertainty against minutes of training, every policy's spread as a band,
+   the baselines as horizontal lines), ``DIR/curve.csv`` and the JSON (``--json``), prints the table and the
+   minute at which the network first beats greedy.
+
+The offline GA and receding horizon lines cost about half an hour of CPU per scenario file; they come from
+a ``lakefleet evaluate`` run's ``summary.csv`` given with ``--baselines`` (evaluated on the same scenarios,
+in the same session), rather than being recomputed by every learning run.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+BASELINE_STYLE = {"greedy": ("tab:red", "--"), "rss": ("tab:gray", ":"), "rw": ("tab:brown", ":"),
+                  "ga": ("tab:green", "-."), "rh5": ("tab:purple", "--"), "rh10": ("tab:blue", "-.")}
+
+
+def add_arguments(parser) -> None:
+    """The options ``lakefleet bench learning`` takes (the others benchmarks ignore them)."""
+    group = parser.add_argument_group("learning (lakefleet bench learning)")
+    group.add_argument("--minutes", type=float, default=60.0, help="training budget, wall-clock minutes (60)")
+    group.add_argument("--every", type=float, default=5.0, help="minutes between evaluated policies (5)")
+    group.add_argument("--local", action="store_true", help="train in one process instead of `lakefleet up`")
+    group.add_argument("--threads", type=int, default=2, help="torch threads of the in-process trainer (2)")
+    group.add_argument("--config", help="TOML file of settings for the run")
+    group.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a setting")
+    group.add_argument("--out", help="output directory (default runs/bench/learning-TIME)")
+    group.add_argument("--scenarios", help="scenario file of the evaluation (default: the 10 shipped missions)")
+    group.add_argument("--baselines", help="a `lakefleet evaluate` summary.csv on the same scenarios: ga/rh lines")
+    group.add_argument("--label", default="drl", help="the network's name in the table and figure")
+    group.add_argument("--skip-training", action="store_true", help="evaluate the policies already in OUT/run")
+
+
+def run(args) -> dict[str, list[dict[str, Any]]]:
+    out = Path(args.out or f"runs/bench/learning-{time.strftime('%Y%m%d-%H%M%S')}")
+    run_dir = out / "run"
+    out.mkdir(parents=True, exist_ok=True)
+    scenarios = _scenarios(args)
+    if not args.skip_training:
+        train(args, run_dir)
+    policies = kept_policies(run_dir)
+    if not policies:
+        raise ValueError(f"{run_dir}: the run kept no policy (trained less than --every minutes?)")
+    model = scenarios.model
+    print(f"evaluating {len(policies)} policies and the baselines on {len(scenarios.scenarios)} missions ...",
+          flush=True)
+    rows = [dict(minute=minute, **evaluate_spec(f"drl:{path}", scenarios, model), policy=str(path))
+            for minute, path in policies]
+    baselines = {name: evaluate_spec(name, scenarios, model) for name in ("greedy", "rss")}
+    baselines.update(read_baselines(args.baselines) if args.baselines else {})
+    beats = first_minute_below(rows, baselines["greedy"]["uncertainty_mean"])
+    write_curve(out / "curve.png", rows, baselines, args.label, title=_title(run_dir, scenarios, args))
+    write_csv(out / "curve.csv", rows, baselines)
+    summary = {"minutes_to_beat_greedy": beats, "final_uncertainty": rows[-1]["uncertainty_mean"],
+               "greedy_uncertainty": baselines["greedy"]["uncertainty_mean"], "run": str(run_dir),
+               "figure": str(out / "curve.png")}
+    (out / "summary.json").write_text(json.dumps({"summary": summary, "rows": rows, "baselines": baselines},
+                                                 indent=1) + "\n")
+    if beats is None:
+        print(f"the network did not beat greedy ({baselines['greedy']['uncertainty_mean']:.4f}) within the run")
+    else:
+        print(f"the network first beats greedy ({baselines['greedy']['uncertainty_mean']:.4f}) at minute {beats:g}")
+    table = [{"minute": r["minute"], "updates": r.get("updates", ""), "U(t=T) mean": r["uncertainty_mean"],
+              "U(t=T) std": r["uncertainty_std"], "RMSE": r["rmse_mean"], "collisions": r["collisions_mean"],
+              "AER": r["aer_mean"]} for r in rows]
+    table += [{"minute": name, "U(t=T) mean": b["uncertainty_mean"], "U(t=T) std": b.get("uncertainty_std", ""),
+               "RMSE": b.get("rmse_mean", ""), "collisions": b.get("collisions_mean", ""),
+               "AER": b.get("aer_mean", "")} for name, b in baselines.items()]
+    return {f"lakefleet bench learning: {out}": table}
+
+
+def _scenarios(args):
+    from evaluation.scenarios import load_scenarios
+
+    scenarios = load_scenarios(args.scenarios)
+    model = _setting(args, "env.model")
+    if model is not None and model != scenarios.model:
+        scenarios = dataclasses.replace(scenarios, model=str(model))
+    return scenarios
+
+
+def _setting(args, key: str) -> Any:
+    from common.config import parse_overrides
+
+    return parse_overrides(args.set).get(key)
+
+
+def _title(run_dir: Path, scenarios, args) -> str:
+    mode = "in-process trainer" if args.local else "lakefleet up"
+    return f"{mode}, {scenarios.model} model, {len(scenarios.scenarios)} scenarios ({run_dir})"
+
+
+def train(args, run_dir: Path) -> None:
+    """Run the training command for ``args.minutes``, its output into ``run_dir/bench.log``."""
+    seconds = args.minutes * 60.0
+    settings = [f"keep_every_minutes={args.every}", *args.set]
+    common = [arg for s in settings for arg in ("--set", s)] + (["--config", args.config] if args.config else [])
+    if args.local:
+        command = [sys.executable, "-m", "deploy.cli", "train", "--local", "--max-seconds", str(seconds),
+                   "--episodes", str(10**9), "--threads", str(args.threads), "--out", str(run_dir),
+                   "--rerun", "off", *common]
+    else:
+        command = [sys.executable, "-m", "deploy.cli", "up", "--duration", str(seconds), "--out", str(run_dir),
+                   "--rerun", "off", *common]
+    run_dir.mkdir(parents=True, exist_ok=True)
+    print(f"training for {args.minutes:g} minutes: {' '.join(command[2:])}", flush=True)
+    started = time.monotonic()
+    with (run_dir / "bench.log").open("w") as log:
+        code = subprocess.call(command, stdout=log, stderr=subprocess.STDOUT, env={**os.environ,
+                                                                                    "PYTHONUNBUFFERED": "1"})
+    if code != 0:
+        raise ValueError(f"the training command failed with exit code {code}; see {run_dir / 'bench.log'}")
+    print(f"trained for {(time.monotonic() - started) / 60:.1f} minutes", flush=True)
+
+
+def kept_policies(run_dir: Path) -> list[tuple[float, Path]]:
+    """The run's kept policies and, last, its final checkpoint (at the minute its training ended)."""
+    from learner.checkpoint import latest_checkpoint, list_policies
+
+    policies = list_policies(run_dir / "policies")
+    final = latest_checkpoint(run_dir / "checkpoints")
+    if final is not None:
+        minute = _final_minute(run_dir)
+        if not policies or not minute <= policies[-1][0] + 0.1:  # (a nan minute is kept too)
+            policies.append((minute, final))
+    return policies
+
+
+def _final_minute(run_dir: Path) -> float:
+    """Minutes of training at the final checkpoint: the last wall_seconds of metrics.csv."""
+    try:
+        with (run_dir / "metrics.csv").open() as f:
+            rows = list(csv.DictReader(f))
+        return round(float(rows[-1]["wall_seconds"]) / 60.0, 1)
+    except (OSError, KeyError, IndexError, ValueError):
+        return float("nan")
+
+
+def evaluate_spec(spec: str, scenarios, model: str) -> dict[str, Any]:
+    """Mean and std of the final uncertainty, RMSE, AER and collisions of ``spec`` over the missions."""
+    from evaluation.harness import run_mission
+    from evaluation.policies import DEFAULT_OFFLINE_GA, DEFAULT_RECEDING_GA
+
+    settings = dataclasses.asdict(scenarios.settings(model=model))
+    results = [run_mission({"policy": spec, "index": k, "scenario": s.to_dict(), "settings": settings,
+                            "offline_ga": dataclasses.asdict(DEFAULT_OFFLINE_GA),
+                            "receding_ga": dataclasses.asdict(DEFAULT_RECEDING_GA)})
+               for k, s in enumerate(scenarios.scenarios)]
+    out: dict[str, Any] = {}
+    for metric in ("uncertainty", "rmse", "aer", "collisions", "seconds"):
+        values = np.array([float(r[metric]) for r in results])
+        out[f"{metric}_mean"] = float(values.mean())
+        out[f"{metric}_std"] = float(values.std(ddof=1)) if len(values) > 1 else 0.0
+    if spec.startswith("drl:"):
+        from learner.checkpoint import load_policy
+
+        out["updates"] = int(load_policy(spec[4:])["extra"].get("updates", -1))
+    return out
+
+
+def read_baselines(path: str | Path) -> dict[str, dict[str, float]]:
+    """The ga / rh rows (and any others) of a ``lakefleet evaluate`` summary.csv."""
+    rows = {}
+    with Path(path).open() as f:
+        for row in csv.DictReader(f):
+            if row["policy"] in ("greedy", "rss", "drl"):
+                continue  # measured here on the same missions
+            rows[row["policy"]] = {k: float(v) for k, v in row.items() if k != "policy" and v not in ("", "nan")}
+    return rows
+
+
+def first_minute_below(rows: list[dict[str, Any]], level: float) -> float | None:
+    for row in rows:
+        if row["uncertainty_mean"] < level:
+            return row["minute"]
+    return None
+
+
+def write_csv(path: Path, rows: list[dict[str, Any]], baselines: dict[str, dict[str, float]]) -> None:
+    with path.open("w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["policy", "minute", "updates", "uncertainty_mean", "uncertainty_std", "rmse_mean",
+                         "aer_mean", "collisions_mean"])
+        for r in rows:
+            writer.writerow(["drl", r["minute"], r.get("updates", ""), r["uncertainty_mean"], r["uncertainty_std"],
+                             r["rmse_mean"], r["aer_mean"], r["collisions_mean"]])
+        for name, b in baselines.items():
+            writer.writerow([name, "", "", b["uncertainty_mean"], b.get("uncertainty_std", ""),
+                             b.get("rmse_mean", ""), b.get("aer_mean", ""), b.get("collisions_mean", "")])
+
+
+def write_curve(path: Path, rows: list[dict[str, Any]], baselines: dict[str, dict[str, float]], label: str,
+                title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    minutes = np.array([r["minute"] for r in rows])
+    mean = np.array([r["uncertainty_mean"] for r in rows])
+    std = np.array([r["uncertainty_std"] for r in rows])
+    fig, ax = plt.subplots(figsize=(8, 4.8))
+    ax.plot(minutes, mean, "o-", color="black", label=f"{label} (greedy policy of the run)")
+    ax.fill_between(minutes, mean - std, mean + std, color="black", alpha=0.12)
+    for name, b in baselines.items():
+        colour, style = BASELINE_STYLE.get(name, ("tab:olive", "--"))
+        ax.axhline(b["uncertainty_mean"], color=colour, linestyle=style, label=f"{name} {b['uncertainty_mean']:.4f}")
+    ax.set_xlabel("minutes of training (wall-clock)")
+    ax.set_ylabel("final mean uncertainty U(t=T)")
+    ax.set_title(title, fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="upper right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
