@@ -221,7 +221,7 @@ def write_curve(path: Path, rows: list[dict[str, Any]], baselines: dict[str, dic
     mean = np.array([r["uncertainty_mean"] for r in rows])
     std = np.array([r["uncertainty_std"] for r in rows])
     fig, ax = plt.subplots(figsize=(8, 4.8))
-    ax.plot(minutes, mean, "o-", color="black", label=f"{label} (greedy policy of the run)")
+    ax.plot(minutes, mean, "o-", color="black", label=f"{label}: the run's policy, noise off")
     ax.fill_between(minutes, mean - std, mean + std, color="black", alpha=0.12)
     for name, b in baselines.items():
         colour, style = BASELINE_STYLE.get(name, ("tab:olive", "--"))

@@ -94,7 +94,7 @@ def load_policy(path: str | Path) -> dict[str, Any]:
         state = contents["learner"]
         return {"network_config": dict(state["network_config"]), "obs_shape": list(state["obs_shape"]),
                 "n_actions": int(state["n_actions"]), "weights": state["online"],
-                "extra": dict(contents.get("extra", {}))}
+                "extra": {"updates": int(state["updates"]), **contents.get("extra", {})}}
     raise ValueError(f"{path}: neither a lakefleet policy file nor a checkpoint")
 
 
