@@ -332,10 +332,12 @@ class DistributedConfig:
     shard_snapshot_s: float = 300.0
     port: int = 0  # the learner's (seed) port on 127.0.0.1; 0 = pick a free one at launch
     ape_x_epsilon: float = 0.4  # epsilon mode: actor i of N explores with 0.4 ** (1 + 7 i / (N - 1))
+    learner_threads: int = 1  # torch threads of the learner process
 
     def __post_init__(self) -> None:
         _check(_is_int(self.actors) and self.actors >= 0, "actors", self.actors, "must be an integer >= 0")
-        for name in ("message_size", "weights_every", "weights_check_every", "prefetch", "checkpoint_every"):
+        for name in ("message_size", "weights_every", "weights_check_every", "prefetch", "checkpoint_every",
+                     "learner_threads"):
             value = getattr(self, name)
             _check(_is_int(value) and value >= 1, name, value, "must be an integer >= 1")
         _check(self.weights_dtype in ("float16", "float32"), "weights_dtype", self.weights_dtype,

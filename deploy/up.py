@@ -105,7 +105,9 @@ def supervisord_conf(config: TrainConfig, run_dir: Path, python: str = sys.execu
     if rerun.server_command:
         sections.append(program("rerun", rerun.server_command, 5))
     rerun_flag = f"--rerun {rerun.child_mode}"
-    sections.append(program("learner", f"{base} learner {common} --listen {seed} {rerun_flag}", 10))
+    threads = config.distributed.learner_threads
+    sections.append(program("learner", f"{base} learner {common} --listen {seed} --threads {threads} {rerun_flag}",
+                            10))
     for k in range(config.replay.shards):
         sections.append(program(f"replay-{k}", f"{base} replay {common} --shard {k} --connect {seed}", 20))
     n = config.distributed.actors
