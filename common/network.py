@@ -1,6 +1,19 @@
-"""The Q-network: convolutions over the (4, H, W) observation, noisy dense layers and a dueling head.
+"""The Q-network: the (4, H, W) observation through noisy dense layers and a dueling head.
 
-Two variants, chosen by ``NetworkConfig.kind``:
+Three variants, chosen by ``NetworkConfig.kind``:
+
+``ego`` (the default)
+    The lake as seen from the observing boat, in two views centred on its cell (found as the largest entry
+    of its one-hot channel, as for ``compact``'s window): the ``EGO_WINDOW`` x ``EGO_WINDOW`` (9 x 9) window of
+    all four channels at full resolution (``boat_window``), and a coarse view of the whole lake: the means of
+    ``EGO_BLOCK`` x ``EGO_BLOCK`` (5 x 5) blocks of every channel, one block every 5 cells in each direction,
+    as far as the map can reach from anywhere (58x38 lake: 25 x 17 blocks; ``ego_coarse_view``, from an
+    integral image). Each view goes through its own noisy dense layer of ``hidden`` units, the two are
+    concatenated into one more (512 -> 256), then the dueling head. No convolution: both views are already
+    small, and being centred on the boat they read the same wherever it is (unvisited water two blocks to the
+    north-east is one input pattern anywhere on the lake), which the strided and valid convolutions of the
+    other two, over absolute positions, must learn cell by cell. On a 2-core CPU under the same settings for
+    12 minutes it reached 0.175 final uncertainty where ``compact`` stayed at 0.216.
 
 ``paper`` (Fig. 9 of the paper)
     Three 3x3 convolutions of 64, 32 and 16 filters, stride 1, no padding ("valid": every lake map has a
@@ -29,9 +42,12 @@ Sizes on the 58x38 lake (noisy layers count mu and sigma; ``noisy=False`` halves
     kind      flatten   parameters (noisy / plain)   multiply-adds per observation
     paper      26,624   14,188,418 / 7,106,937        53.2 M
     compact     2,400    1,607,826 /   808,841         2.50 M  (the boat window: 100,864 / 50,432; 50 k)
+    ego         1,700    1,567,762 /   783,881         0.78 M  (``flatten``: the coarse view, 4 x 25 x 17)
 
-On the 2-core development machine (1 thread) a batch-64 double-DQN update takes ~0.7-0.8 s with ``paper``
-and ~30-35 ms with ``compact``; a fleet step's forward (batch 4, fresh noise) ~15-18 ms and ~1.2-1.5 ms. The
+On the 2-core development machine (1 thread) a batch-64 double-DQN update takes ~0.7-0.8 s with ``paper``,
+~30-35 ms with ``compact`` and ~25-27 ms with ``ego`` (which is overhead-bound: ~12% of what one thread
+reaches on a large float32 matrix product, ``lakefleet bench agent``); a fleet step's forward (batch 4,
+fresh noise) ~15-18 ms and ~1.2-1.5 ms for the first two. The
 boat window costs ~7% of a compact update and ~0.3 ms of a forward (44 -> 47 ms and 1.1 -> 1.4 ms, measured
 side by side on a loaded machine).
 
