@@ -18,6 +18,7 @@ run: setup
 	$(VENV)/bin/lakefleet up $(ARGS)
 
 test: setup
+	$(VENV)/bin/ruff check .
 	$(PY) -m pytest -q $(ARGS)
 
 lint: setup

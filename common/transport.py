@@ -386,7 +386,7 @@ class QueryError(RuntimeError):
     """The queryable answered with an error reply."""
 
 
-class Refusal(RuntimeError):
+class Refusal(RuntimeError):  # noqa: N818 - a refusal is an answer, not an error of this process
     """Raised by a responder to answer "not now" (e.g. replay not ready): an error reply, no log line."""
 
 
@@ -406,7 +406,7 @@ def declare_responder(
             except Refusal as err:
                 query.reply_err(str(err)[:200])
                 return
-            except Exception as err:
+            except Exception as err:  # noqa: BLE001 - a responder's bug answers an error, the process serves on
                 log.warning("queryable %s: %s: %s", key, type(err).__name__, err)
                 query.reply_err(f"{type(err).__name__}: {err}"[:200])
                 return

@@ -197,7 +197,7 @@ def test_open_session_refuses_in_a_forked_child(pair):
             transport.open_session(listen=[transport.endpoint(0)])
         except RuntimeError:
             code = 0
-        except BaseException:
+        except BaseException:  # noqa: BLE001 - the child reports any other failure by its exit code
             code = 2
         os._exit(code)
     deadline = time.monotonic() + 10.0
