@@ -70,3 +70,43 @@ def stale_reason(name: str) -> str | None:
         if key not in policy["weights"] or tuple(policy["weights"][key].shape) != tuple(tensor.shape):
             return f"its weights do not fit today's {today.network.kind} network ({key})"
     return None
+
+
+def export(run_dir: str | Path, model: str, source: str | Path | None = None) -> Path:
+    """Make ``learner/pretrained/<model>.pt`` (and ``<model>.toml``) from a training run: its final checkpoint
+    (or ``source``, a checkpoint or kept policy of it) as a float16 policy file carrying the run's config."""
+    from common.config import TrainConfig, dump_toml, load_config
+    from learner.checkpoint import latest_checkpoint, load_checkpoint, save_policy
+    from learner.update import DQNLearner
+
+    run_dir = Path(run_dir)
+    config = load_config(TrainConfig, run_dir / "config.toml")
+    if config.env.model != model:
+        raise ValueError(f"{run_dir}: trained on the {config.env.model} model, not {model}")
+    source = Path(source) if source is not None else latest_checkpoint(run_dir / "checkpoints")
+    if source is None:
+        raise ValueError(f"{run_dir}: no checkpoint")
+    state = load_checkpoint(source)["learner"]
+    learner = DQNLearner.from_state(state, device="cpu")
+    out = HERE / f"{model}.pt"
+    save_policy(out, learner, {"config": dataclasses.asdict(config), "updates": learner.updates,
+                               "source": f"{run_dir.name}/{source.relative_to(run_dir)}"})
+    (HERE / f"{model}.toml").write_text(dump_toml(config))
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m learner.pretrained",
+                                     description="make a shipped policy from a training run")
+    parser.add_argument("run", help="the run directory (lakefleet up --out RUN)")
+    parser.add_argument("model", choices=sorted(set(PRETRAINED.values())))
+    parser.add_argument("--checkpoint", help="a checkpoint of the run (default: its final one)")
+    args = parser.parse_args(argv)
+    print(f"wrote {export(args.run, args.model, args.checkpoint)}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
