@@ -363,7 +363,7 @@ class TrainConfig:
     lakes: int = 4  # lakes each actor steps at once (one forward pass serves them all)
     # lakes each actor (and the in-process trainer) also steps with the greedy planner as a teacher: their
     # transitions are demonstrations (the learner's large-margin loss); 0 = no teacher
-    teacher_lakes: int = 0
+    teacher_lakes: int = 1
     updates_per_step: float = 1.0  # learner updates per fleet step (in-process trainer)
     seed: int = 0
     checkpoint_every: int = 500  # episodes between checkpoints (in-process trainer)
