@@ -93,13 +93,14 @@ def run_actor(actor: FleetActor, steps: int) -> tuple[TransitionBatch, np.ndarra
 def test_transitions_are_the_n_step_fold_of_what_the_lakes_did(tmp_path, n_step):
     """Collisions allowed (no masks) and a low collision limit, so episodes both terminate and truncate."""
     lakes = LoggedLakes(3, map=lake_map(tmp_path), n_agents=2, distance_budget=6.0, max_collisions=1)
+    torch.manual_seed(0)  # the network's initial weights, so the run is the same every time
     net = build_network(NetworkConfig(kind="ego", noisy=False, mask_unsafe=False), (4, 9, 8))
     actor = FleetActor(lakes, net, gamma=GAMMA, n_step=n_step, epsilon=0.5, seed=1, mask_unsafe=False)
     batch, _ = run_actor(actor, 40)
     expected = expected_transitions(lakes.log, 3, 2, n_step)
     terminated = sum(r["terminated"].sum() for r in lakes.log)
-    truncated = sum(r["truncated"].sum() for r in lakes.log)
-    assert terminated > 0 and truncated > 0  # both endings happened
+    truncated_only = sum((r["truncated"] & ~r["terminated"]).sum() for r in lakes.log)
+    assert terminated > 0 and truncated_only > 0  # both endings happened
     # every expected transition has come out but those of the last step (waiting for the next Q)
     count = sum(len(v) for v in expected.values())
     assert count - len(batch) <= 3 * 2 and len(batch) > 100
@@ -125,6 +126,7 @@ def test_transitions_are_the_n_step_fold_of_what_the_lakes_did(tmp_path, n_step)
 
 def test_masked_actor_only_takes_safe_headings_and_priorities_use_the_safe_max(tmp_path):
     lakes = LoggedLakes(4, map=lake_map(tmp_path), n_agents=3, distance_budget=8.0)
+    torch.manual_seed(1)
     net = build_network(NetworkConfig(kind="ego", noisy=False), (4, 9, 8))
     actor = FleetActor(lakes, net, gamma=GAMMA, n_step=1, priority_eps=1e-3, seed=2)
     batch, priorities = run_actor(actor, 30)
