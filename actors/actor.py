@@ -46,7 +46,7 @@ class FleetActor:
     """Acts on ``lakes`` with ``network``; ``step()`` returns the transitions completed so far."""
 
     def __init__(self, lakes: LakeBatch, network: QNetwork, *, gamma: float = 0.99, n_step: int = 1,
-                 priority_eps: float = 1e-6, epsilon: float = 0.0, seed: int = 0, device: str = "cpu",
+                 epsilon: float = 0.0, seed: int = 0, device: str = "cpu",
                  mask_unsafe: bool = True, teacher: bool = False) -> None:
         self.lakes = lakes
         self.network = network
@@ -54,7 +54,6 @@ class FleetActor:
         self.teacher = teacher
         self.gamma = gamma
         self.n_step = n_step
-        self.priority_eps = priority_eps
         self.epsilon = epsilon  # epsilon-greedy (plain network); 0 with noisy layers
         self.device = device
         self.rng = np.random.default_rng(seed)
@@ -100,7 +99,7 @@ class FleetActor:
         return q.argmax(axis=1)
 
     def step(self) -> tuple[TransitionBatch | None, np.ndarray | None, list[EpisodeRecord]]:
-        """One fleet step in every lake. Returns ``(transitions, priorities |TD| + eps, finished episodes)``."""
+        """One fleet step in every lake. Returns ``(transitions, initial priorities |TD|, finished episodes)``."""
         lakes = self.lakes
         n_lakes, n_agents = lakes.n_lakes, lakes.n_agents
         shape = self.obs.shape
@@ -148,7 +147,7 @@ class FleetActor:
         batch, td = self.adder.take()
         if batch is None:
             return None, None, finished
-        return batch, td + self.priority_eps, finished
+        return batch, td, finished
 
     def _explore(self, actions: np.ndarray, safe: np.ndarray) -> None:
         """Epsilon-greedy (plain network): replace headings by uniformly random (safe, when masking) ones."""

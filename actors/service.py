@@ -119,13 +119,13 @@ class ActorNode:
         epsilon = 0.0 if config.network.noisy else ape_x_epsilon(index, n_actors, config.distributed.ape_x_epsilon)
         seed = config.seed * 1000 + 17 * index + 1
         self.actor = FleetActor(self.lakes, self.network, gamma=config.learner.gamma, n_step=config.learner.n_step,
-                                priority_eps=config.replay.eps, epsilon=epsilon, seed=seed,
+                                epsilon=epsilon, seed=seed,
                                 mask_unsafe=config.network.mask_unsafe)
         self.teacher = None  # the greedy planner on lakes of its own: demonstrations (``teacher_lakes``)
         if config.teacher_lakes:
             self.teacher = FleetActor(LakeBatch(config.teacher_lakes, **dataclasses.asdict(config.env)),
                                       self.network, gamma=config.learner.gamma, n_step=config.learner.n_step,
-                                      priority_eps=config.replay.eps, seed=seed + 7_777_777,
+                                      seed=seed + 7_777_777,
                                       mask_unsafe=config.network.mask_unsafe, teacher=True)
         run, session = service.run, service.session
         self.publishers = [transport.declare_data_publisher(session, transport.keys.insert(run, k))

@@ -54,7 +54,7 @@ class LocalTrainer:
         obs_shape = (4, *geometry.shape)
         self.learner = DQNLearner(config.network, config.learner, obs_shape, seed=config.seed)
         self.actor = FleetActor(self.lakes, self.learner.online, gamma=config.learner.gamma,
-                                n_step=config.learner.n_step, priority_eps=config.replay.eps,
+                                n_step=config.learner.n_step,
                                 epsilon=0.0 if config.network.noisy else config.learner.epsilon_start,
                                 seed=config.seed, device=config.learner.device,
                                 mask_unsafe=config.network.mask_unsafe)
@@ -62,7 +62,7 @@ class LocalTrainer:
         if config.teacher_lakes:
             self.teacher = FleetActor(LakeBatch(config.teacher_lakes, **settings), self.learner.online,
                                       gamma=config.learner.gamma, n_step=config.learner.n_step,
-                                      priority_eps=config.replay.eps, seed=config.seed + 7_777_777,
+                                      seed=config.seed + 7_777_777,
                                       device=config.learner.device, mask_unsafe=config.network.mask_unsafe,
                                       teacher=True)
         self.store = PrioritizedStore(config.replay.capacity, geometry.n_water, config.env.n_agents,
@@ -84,7 +84,7 @@ class LocalTrainer:
         """One learner update from replay, priorities back."""
         sample = self.store.sample(self.config.learner.batch_size, beta_at(self.progress, self.config), self.rng)
         result = self.learner.update_from_batch(self.geometry, sample.transitions, sample.weights)
-        self.store.update_priorities(sample.ids, result.abs_td + self.config.replay.eps)
+        self.store.update_priorities(sample.ids, result.abs_td)
         self.last_loss, self.last_q = result.loss, result.mean_q
         if self.training and self.learner.updates % RERUN_EVERY == 0:
             self.training.log(self.learner.updates, time.perf_counter() - self.start,

@@ -3,7 +3,7 @@
 - A background prefetcher keeps ``distributed.prefetch`` batches ready (``learner.sampling``: shards are
   picked by their priority mass, weights normalised globally), so an update never waits on the network
   unless replay is not ready (below ``min_fill``) or rate limited (actors lag: the learner waits).
-- After each update the new priorities ``|TD| + eps`` go back to the shard owning each item.
+- After each update the new priorities ``|TD|`` go back to the shard owning each item (which adds eps).
 - Every ``distributed.weights_every`` updates the weights are published with version = update count
   (monotone): the encoded ``wire.Weights`` (float16 by default) becomes the answer of the queryable
   ``weights/latest`` and a small ``WeightsVersion`` announcement goes out; actors download only when they
@@ -241,11 +241,10 @@ class LearnerNode:
         result = self.learner.update_from_batch(self.geometry, batch.transitions, batch.weights)
         self.last = result
         self.service.rates.add("updates")
-        priorities = result.abs_td + self.config.replay.eps
-        for shard, pub in enumerate(self.priority_pubs):
+        for shard, pub in enumerate(self.priority_pubs):  # |TD|: the shards add their eps
             mine = batch.shards == shard
             if mine.any():
-                pub.put(wire.encode(wire.PriorityUpdate(batch.ids[mine], priorities[mine])))
+                pub.put(wire.encode(wire.PriorityUpdate(batch.ids[mine], result.abs_td[mine])))
         updates = self.updates
         if self.training and updates % RERUN_EVERY == 0:
             self.training.log(updates, time.monotonic() - self.started,

@@ -17,7 +17,7 @@ transitions (``e = 0``) it is absent. Without masks (``network.mask_unsafe = fal
 
 Every update draws a fresh noise sample in both networks, takes one Adam step (optionally clipping the
 gradient norm), and every ``target_update`` updates copies the online weights into the target network.
-The new priorities are ``|td|`` (the replay store adds its ``eps``).
+The new priorities are ``|td|`` (the replay store adds its ``eps``, the only place it is added).
 
 ``DQNLearner`` is saveable (Acme style): ``state_dict()`` returns everything a checkpoint holds (both
 networks, Adam, the update counter, RNG states, the configs as plain dicts) and ``load_state_dict()`` takes

@@ -107,8 +107,8 @@ class ShardServer:
     def on_insert(self, _key: str, payload: bytes) -> None:
         try:
             message = wire.decode(payload, wire.Transitions, shape=self.shape)
-            if len(message.priorities) and not np.all(message.priorities > 0):
-                raise wire.WireError("transitions.priorities", "must be > 0")
+            if len(message.priorities) and not np.all(message.priorities >= 0):
+                raise wire.WireError("transitions.priorities", "must be >= 0 (|TD|)")
         except wire.WireError as err:
             self.bad_input.reject(err)
             return
@@ -117,8 +117,8 @@ class ShardServer:
     def on_priorities(self, _key: str, payload: bytes) -> None:
         try:
             message = wire.decode(payload, wire.PriorityUpdate)
-            if len(message.priorities) and not np.all(message.priorities > 0):
-                raise wire.WireError("priority_update.priorities", "must be > 0")
+            if len(message.priorities) and not np.all(message.priorities >= 0):
+                raise wire.WireError("priority_update.priorities", "must be >= 0 (|TD|)")
             with self.lock:
                 applied = self.store.update_priorities(message.ids, message.priorities)
         except ValueError as err:  # WireError, or ids the store refuses

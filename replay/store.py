@@ -1,7 +1,8 @@
 """Proportional prioritized replay (Schaul et al. 2016): the store one replay shard holds.
 
 Transitions live in preallocated numpy columns with ``TransitionBatch``'s dtypes, written FIFO into
-``capacity`` slots. Slot ``i`` has priority ``p_i`` (``|TD| + eps``, given by the actor or the learner) and is
+``capacity`` slots. Slot ``i`` has priority ``p_i = |TD_i| + eps``: actors and the learner give ``|TD|`` and
+the store adds its ``eps`` (the one place it is added), so no transition has priority 0. It is
 sampled with probability ``P(i) = p_i**alpha / sum_j p_j**alpha``; the store keeps ``p_i**alpha`` in a
 sum / min / max tree (``replay.sumtree``). A batch is sampled stratified: the total mass is cut into
 ``batch_size`` equal segments and one uniform draw is taken in each. Importance weights are
@@ -62,7 +63,7 @@ def importance_weights(
 
 
 def td_priorities(td_errors: np.ndarray, eps: float) -> np.ndarray:
-    """Priorities ``|TD| + eps`` of ``(B,)`` TD errors: ``(B,)`` float64, as insert / update take them."""
+    """Priorities ``|TD| + eps`` of ``(B,)`` TD errors: ``(B,)`` float64, what the store keeps (before alpha)."""
     return np.abs(np.asarray(td_errors, dtype=np.float64)) + eps
 
 
@@ -184,7 +185,7 @@ class PrioritizedStore:
         validated: the caller has just run ``batch.validate`` with this store's ``n_water``, ``n_agents``
         and ``grid_shape`` (a shard, on what ``wire.decode`` returned), so it is not run twice.
 
-        priorities: ``(N,)`` positive finite ``|TD| + eps`` (the store raises them to ``alpha``); None gives
+        priorities: ``(N,)`` finite ``|TD| >= 0`` (the store adds ``eps`` and raises to ``alpha``); None gives
         every new transition the current max priority. When ``N > capacity`` only the last ``capacity`` are
         kept (the ids of the others are returned already stale).
         """
@@ -223,7 +224,7 @@ class PrioritizedStore:
         return ids
 
     def update_priorities(self, ids: np.ndarray, priorities: np.ndarray) -> int:
-        """Set new priorities (``(K,)`` positive finite ``|TD| + eps``) for ``(K,)`` item ids.
+        """Set new priorities (``(K,)`` finite ``|TD| >= 0``; the store adds ``eps``) for ``(K,)`` item ids.
 
         Stale ids (their slot was overwritten since) are dropped. When an id repeats, its last priority wins.
         Returns the number of entries applied (not stale). Raises ``ValueError`` for ids never issued.
@@ -240,7 +241,7 @@ class PrioritizedStore:
         return int(fresh.sum())
 
     def _scaled_priorities(self, priorities: Any, n: int) -> np.ndarray:
-        """``priorities**alpha`` after checking ``(n,)``, finite and > 0."""
+        """``(|TD| + eps)**alpha`` after checking ``(n,)``, finite and >= 0."""
         try:
             priorities = np.asarray(priorities, dtype=np.float64)
         except (TypeError, ValueError):
@@ -249,9 +250,9 @@ class PrioritizedStore:
             raise ValueError(f"priorities: expected shape ({n},), got {priorities.shape}")
         if not np.all(np.isfinite(priorities)):
             raise ValueError("priorities: contains NaN or infinite values")
-        if n and priorities.min() <= 0:
-            raise ValueError(f"priorities: must be > 0 (got min {priorities.min()!r})")
-        return np.power(priorities, self.alpha)
+        if n and priorities.min() < 0:
+            raise ValueError(f"priorities: must be >= 0 (|TD|), got min {priorities.min()!r}")
+        return np.power(priorities + self.eps, self.alpha)
 
     def _checked_ids(self, ids: Any) -> np.ndarray:
         """``(K,)`` int64 ids after checking each was issued by this store (stale is allowed)."""

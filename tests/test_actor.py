@@ -128,13 +128,13 @@ def test_masked_actor_only_takes_safe_headings_and_priorities_use_the_safe_max(t
     lakes = LoggedLakes(4, map=lake_map(tmp_path), n_agents=3, distance_budget=8.0)
     torch.manual_seed(1)
     net = build_network(NetworkConfig(kind="ego", noisy=False), (4, 9, 8))
-    actor = FleetActor(lakes, net, gamma=GAMMA, n_step=1, priority_eps=1e-3, seed=2)
+    actor = FleetActor(lakes, net, gamma=GAMMA, n_step=1, seed=2)
     batch, priorities = run_actor(actor, 30)
     for record in lakes.log:
         taken = np.take_along_axis(record["before"]["safe"], record["before"]["actions"][..., None], axis=2)[..., 0]
         assert taken.all(), "an unsafe heading was taken"
     assert sum(r["terminated"].sum() for r in lakes.log) == 0  # no collision, ever
-    # priorities: |r + d max_{safe'} Q(s') - Q(s, a)| + eps with the (deterministic) network, one by one
+    # priorities: |r + d max_{safe'} Q(s') - Q(s, a)| with the (deterministic) network, one by one
     from common.obs import build_observations
 
     geometry = lakes.geometry
@@ -145,7 +145,7 @@ def test_masked_actor_only_takes_safe_headings_and_priorities_use_the_safe_max(t
     for k in range(len(batch)):
         safe_next = [h for h in range(8) if batch.next_safe[k] >> h & 1]
         target = batch.reward[k] + batch.discount[k] * max(q_next[k, h] for h in safe_next)
-        assert priorities[k] == pytest.approx(abs(target - q[k, batch.action[k]]) + 1e-3, rel=1e-3, abs=1e-4)
+        assert priorities[k] == pytest.approx(abs(target - q[k, batch.action[k]]), rel=1e-3, abs=1e-4)
 
 
 def test_teacher_actor_takes_the_greedy_headings_and_flags_demonstrations(tmp_path):

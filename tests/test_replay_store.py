@@ -36,6 +36,14 @@ def random_batch(n: int, rng: np.random.Generator, n_water: int = N_WATER,
     )
 
 
+EPS = 1e-6  # the store's default eps, which it adds to every |TD| it is given
+
+
+def scaled(td_abs, alpha: float = 0.4) -> np.ndarray:
+    """What the store keeps for ``|TD|``: ``(|TD| + eps)**alpha``."""
+    return (np.asarray(td_abs, dtype=np.float64) + EPS) ** alpha
+
+
 def make_store(capacity: int = 64, **kwargs) -> PrioritizedStore:
     return PrioritizedStore(capacity, N_WATER, N_AGENTS, grid_shape=GRID, seed=0, **kwargs)
 
@@ -71,7 +79,7 @@ def assert_states_equal(a: dict, b: dict) -> None:
 
 def test_sampling_frequencies_match_priorities_to_the_alpha():
     store, _, priorities, ids = filled_store(40, capacity=64)  # 24 empty slots must never come up
-    expected = priorities**0.4 / np.sum(priorities**0.4)
+    expected = scaled(priorities) / np.sum(scaled(priorities))
     counts = sample_counts(store, ids, draws=64 * 800)
     assert counts.sum() == 64 * 800
     assert stats.chisquare(counts, expected * counts.sum()).pvalue > P_THRESHOLD
@@ -79,14 +87,14 @@ def test_sampling_frequencies_match_priorities_to_the_alpha():
 
 def test_sample_indices_is_the_stratified_inverse_cdf():
     store, _, priorities, ids = filled_store(200, capacity=256, seed=5)
-    scaled = priorities**0.4
+    mass = scaled(priorities)
     for seed in range(5):
         got_ids, got_p = store.sample_indices(64, np.random.default_rng(seed))
         # Reference: one uniform draw per equal segment of the total mass, looked up in the cumulative sum.
-        u = (np.arange(64) + np.random.default_rng(seed).random(64)) * (scaled.sum() / 64)
-        want = np.searchsorted(np.cumsum(scaled), u, side="right")
+        u = (np.arange(64) + np.random.default_rng(seed).random(64)) * (mass.sum() / 64)
+        want = np.searchsorted(np.cumsum(mass), u, side="right")
         assert np.array_equal(got_ids, ids[want])
-        np.testing.assert_allclose(got_p, scaled[want] / scaled.sum(), rtol=1e-12)
+        np.testing.assert_allclose(got_p, mass[want] / mass.sum(), rtol=1e-12)
 
 
 def test_equal_priorities_and_full_batch_samples_every_item_once():
@@ -100,7 +108,7 @@ def test_probabilities_match_priorities():
     store, _, priorities, ids = filled_store(50, capacity=50)
     sampled = store.sample(64, beta=0.6)
     position = np.searchsorted(ids, sampled.ids)
-    np.testing.assert_allclose(sampled.probabilities, priorities[position] ** 0.4 / np.sum(priorities**0.4),
+    np.testing.assert_allclose(sampled.probabilities, scaled(priorities[position]) / np.sum(scaled(priorities)),
                                rtol=1e-12)
 
 
@@ -117,8 +125,8 @@ def test_sample_fetches_the_stored_transitions():
 def test_weights_match_the_formula(beta):
     store, _, priorities, ids = filled_store(70, capacity=100)
     sampled = store.sample(64, beta=beta)
-    scaled = priorities**0.4
-    p_all = scaled / scaled.sum()
+    mass = scaled(priorities)
+    p_all = mass / mass.sum()
     p = p_all[np.searchsorted(ids, sampled.ids)]
     w = (len(ids) * p) ** -beta
     w_max = (len(ids) * p_all.min()) ** -beta
@@ -173,11 +181,11 @@ def test_updated_priorities_change_sampling_frequencies():
     assert store.update_priorities(ids[:10], new) == 10
     current = priorities.copy()
     current[:10] = new
-    np.testing.assert_allclose(store.priorities(ids), current**0.4, rtol=1e-12)
+    np.testing.assert_allclose(store.priorities(ids), scaled(current), rtol=1e-12)
     counts = sample_counts(store, ids, draws=64 * 500)
-    assert stats.chisquare(counts, current**0.4 / np.sum(current**0.4) * counts.sum()).pvalue > P_THRESHOLD
+    assert stats.chisquare(counts, scaled(current) / np.sum(scaled(current)) * counts.sum()).pvalue > P_THRESHOLD
     # A strong change the old distribution would fail the test for.
-    old_expected = priorities**0.4 / np.sum(priorities**0.4) * counts.sum()
+    old_expected = scaled(priorities) / np.sum(scaled(priorities)) * counts.sum()
     store.update_priorities(ids[:1], np.array([1e4]))
     counts = sample_counts(store, ids, draws=64 * 100)
     assert stats.chisquare(counts, old_expected / 5).pvalue < P_THRESHOLD
@@ -186,7 +194,7 @@ def test_updated_priorities_change_sampling_frequencies():
 def test_repeated_id_in_an_update_keeps_the_last_priority():
     store, _, _, ids = filled_store(8, capacity=8)
     store.update_priorities(np.array([ids[3], ids[3], ids[3]]), np.array([1.0, 2.0, 3.0]))
-    assert store.priorities(ids[3:4])[0] == pytest.approx(3.0**0.4)
+    assert store.priorities(ids[3:4])[0] == pytest.approx(scaled(3.0))
 
 
 def test_new_items_get_the_current_max_priority():
@@ -195,14 +203,14 @@ def test_new_items_get_the_current_max_priority():
     first = store.insert(random_batch(3, rng))
     np.testing.assert_array_equal(store.priorities(first), 1.0)  # empty store: priority 1
     given = store.insert(random_batch(4, rng), np.array([0.2, 7.0, 3.0, 0.5]))
-    assert store.max_priority == pytest.approx(7.0**0.4)
+    assert store.max_priority == pytest.approx(scaled(7.0))
     later = store.insert(random_batch(5, rng))
-    np.testing.assert_allclose(store.priorities(later), 7.0**0.4, rtol=1e-12)
+    np.testing.assert_allclose(store.priorities(later), scaled(7.0), rtol=1e-12)
     # The max is over what is stored now: lower the largest ones and new items follow.
     lowered = np.concatenate([given[1:2], later])
     store.update_priorities(lowered, np.full(len(lowered), 0.1))
-    assert store.max_priority == pytest.approx(3.0**0.4)
-    np.testing.assert_allclose(store.priorities(store.insert(random_batch(2, rng))), 3.0**0.4, rtol=1e-12)
+    assert store.max_priority == pytest.approx(scaled(3.0))
+    np.testing.assert_allclose(store.priorities(store.insert(random_batch(2, rng))), scaled(3.0), rtol=1e-12)
 
 
 def test_stale_ids_are_dropped_and_never_reach_the_newcomer():
@@ -211,7 +219,7 @@ def test_stale_ids_are_dropped_and_never_reach_the_newcomer():
     newer = store.insert(random_batch(3, rng), np.array([1.0, 2.0, 3.0]))
     assert np.array_equal(newer % 8, ids[:3] % 8)  # same slots, new generation
     assert store.update_priorities(ids, np.full(8, 100.0)) == 5
-    np.testing.assert_allclose(store.priorities(newer), np.array([1.0, 2.0, 3.0]) ** 0.4, rtol=1e-12)
+    np.testing.assert_allclose(store.priorities(newer), scaled(np.array([1.0, 2.0, 3.0])), rtol=1e-12)
     with pytest.raises(ValueError, match="stale"):
         store.get(ids[:1])
 
@@ -271,9 +279,9 @@ def test_store_totals_match_numpy_after_many_updates():
         new = rng.exponential(size=64) + 1e-6
         store.update_priorities(ids[pick], new)
         current[pick] = new
-    assert store.total_priority == pytest.approx(np.sum(current**0.4), rel=1e-12)
-    assert store.min_priority == pytest.approx(np.min(current**0.4), rel=1e-15)
-    assert store.max_priority == pytest.approx(np.max(current**0.4), rel=1e-15)
+    assert store.total_priority == pytest.approx(np.sum(scaled(current)), rel=1e-12)
+    assert store.min_priority == pytest.approx(np.min(scaled(current)), rel=1e-15)
+    assert store.max_priority == pytest.approx(np.max(scaled(current)), rel=1e-15)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -327,7 +335,7 @@ def test_bad_transitions_are_refused_and_the_store_is_unchanged():
     for field, batch in cases.items():
         with pytest.raises(ValueError, match=field):
             store.insert(batch, np.ones(4))
-    for bad in (np.array([1.0, 0.0, 1.0, 1.0]), np.array([1.0, -2.0, 1.0, 1.0]), np.array([np.nan] * 4),
+    for bad in (np.array([1.0, -1e-9, 1.0, 1.0]), np.array([1.0, -2.0, 1.0, 1.0]), np.array([np.nan] * 4),
                 np.array([np.inf] * 4), np.ones(3), np.ones((4, 1))):
         with pytest.raises(ValueError, match="priorities"):
             store.insert(random_batch(4, rng), bad)
@@ -339,7 +347,7 @@ def test_bad_transitions_are_refused_and_the_store_is_unchanged():
 def test_bad_priority_updates_are_refused_and_the_store_is_unchanged():
     store, _, _, ids = filled_store(20, capacity=32)
     before = store.state_dict()
-    for bad in (np.array([1.0, 0.0]), np.array([np.nan, 1.0]), np.ones(3)):
+    for bad in (np.array([1.0, -1.0]), np.array([np.nan, 1.0]), np.ones(3)):
         with pytest.raises(ValueError, match="priorities"):
             store.update_priorities(ids[:2], bad)
     with pytest.raises(ValueError, match="ids"):
@@ -421,6 +429,16 @@ def test_storage_cost_of_the_lake():
     assert storage_bytes(1_000_000, 827, 4) < 8 * 2**30
     store = PrioritizedStore(1000, 827, 4)
     assert store.nbytes == storage_bytes(1000, 827, 4)
+
+
+def test_the_store_adds_eps_once_to_the_td_it_is_given():
+    store = make_store(8, eps=0.01, alpha=0.5)
+    ids = store.insert(random_batch(3, np.random.default_rng(0)), np.array([0.0, 1.0, 4.0]))
+    np.testing.assert_allclose(store.priorities(ids), np.array([0.01, 1.01, 4.01]) ** 0.5, rtol=1e-12)
+    store.update_priorities(ids[:1], np.array([0.0]))  # a TD of exactly 0 keeps the item sampleable
+    assert store.priorities(ids[:1])[0] == pytest.approx(0.01**0.5)
+    with pytest.raises(ValueError, match="priorities: must be >= 0"):
+        store.update_priorities(ids[:1], np.array([-0.5]))
 
 
 def test_td_priorities_add_eps():

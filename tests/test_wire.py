@@ -222,7 +222,8 @@ def _u8(message: dict) -> None:
 
 
 TRANSITION_CASES = {
-    "wrong version": (_set(("v",), 2), r"^v: "),
+    "wrong version": (_set(("v",), wire.FORMAT_VERSION + 1), r"^v: "),
+    "previous version": (_set(("v",), wire.FORMAT_VERSION - 1), r"^v: expected format version"),
     "version as string": (_set(("v",), "1"), r"^v: "),
     "wrong kind": (_set(("kind",), "sample_request"), r"^kind: expected transitions"),
     "unknown kind": (_set(("kind",), "gossip"), r"^kind: unknown"),
