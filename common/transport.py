@@ -383,12 +383,27 @@ def subscribe(
 
 
 class QueryError(RuntimeError):
-    """The queryable answered with an error reply."""
+    """The queryable answered with an error reply; ``code`` is the responder's refusal code
+    (``wire.REFUSALS``) when it refused, else None (it failed)."""
+
+    def __init__(self, message: str, code: str | None = None) -> None:
+        super().__init__(message)
+        self.code = code
 
 
 class Refusal(RuntimeError):  # noqa: N818 - a refusal is an answer, not an error of this process
-    """Raised by a responder to answer "not now" (e.g. replay not ready): an error reply, no log line."""
+    """Raised by a responder to answer "not now" or "not this" with a typed ``code`` (``wire.REFUSALS``) and
+    a detail: an error reply ``refused <code>: <detail>``, no log line."""
 
+    def __init__(self, code: str, detail: str = "") -> None:
+        if code not in wire.REFUSALS:
+            raise ValueError(f"code: must be one of {wire.REFUSALS}, got {code!r}")
+        super().__init__(f"{code}: {detail}" if detail else code)
+        self.code = code
+        self.detail = detail
+
+
+_REFUSED = "refused "
 
 def declare_responder(
     session: zenoh.Session, key: str, respond: Callable[[bytes], bytes]
@@ -404,7 +419,7 @@ def declare_responder(
             try:
                 answer = respond(payload_bytes(query.payload))
             except Refusal as err:
-                query.reply_err(str(err)[:200])
+                query.reply_err(f"{_REFUSED}{err}"[:200])
                 return
             except Exception as err:  # noqa: BLE001 - a responder's bug answers an error, the process serves on
                 log.warning("queryable %s: %s: %s", key, type(err).__name__, err)
@@ -438,7 +453,11 @@ def query_one(
         # zenoh's own "Timeout" error: usually without a replier id, but under load seen with one
         if reply.replier_id is None or problem.strip() == "Timeout":
             break
-        raise QueryError(f"{key}: {problem}")
+        code = None
+        if problem.startswith(_REFUSED):
+            code = problem[len(_REFUSED):].split(":", 1)[0].strip()
+            code = code if code in wire.REFUSALS else None
+        raise QueryError(f"{key}: {problem}", code)
     elapsed = time.monotonic() - started
     raise TimeoutError(f"{key}: no reply after {elapsed:.2f} s (timeout {timeout} s)")
 

@@ -51,6 +51,12 @@ from common.transition import TransitionBatch, unit_f16
 
 FORMAT_VERSION = 2  # 2: transitions carry safe-heading masks and a demonstration flag
 
+# Why a responder refuses a query (``transport.Refusal(code)``; the querier's ``QueryError.code``).
+REFUSAL_NOT_READY = "not-ready"  # a replay table below its share of min_fill
+REFUSAL_RATE_LIMITED = "rate-limited"  # the rate limiter: the actors lag behind the learner
+REFUSAL_BAD_REQUEST = "bad-request"  # the query's payload was refused (and counted)
+REFUSALS = (REFUSAL_NOT_READY, REFUSAL_RATE_LIMITED, REFUSAL_BAD_REQUEST)
+
 # Size limits, checked before anything is allocated. A 64-transition batch of the 58x38 lake is ~215 KB;
 # the limits leave room for the network weights and a few-thousand-transition sample.
 MAX_MESSAGE_BYTES = 128 * 2**20

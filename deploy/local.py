@@ -1,6 +1,6 @@
 """The in-process trainer: lakes + actor + prioritized replay + learner in one process.
 
-The same components as the distributed system (``actors.actor.FleetActor``, ``replay.store.PrioritizedStore``,
+The same components as the distributed system (``actors.actor.FleetActor``, ``replay.table.ReplayTable``,
 ``learner.update.DQNLearner``), wired in one loop; it is the reference the distributed run is checked against.
 The actor acts with the learner's online network itself (no weight copies in one process).
 
@@ -22,14 +22,15 @@ import numpy as np
 import torch
 
 from actors.actor import EpisodeRecord, FleetActor
-from common import viz
+from common import viz, wire
 from common.config import TrainConfig, dump_toml
 from common.env import LakeBatch
 from common.network import epsilon_at
 from learner.checkpoint import PolicyKeeper, checkpoint_path, prune_checkpoints, save_checkpoint
 from learner.metrics import MetricsWriter, beta_at, plot_curves
+from learner.sampling import combine
 from learner.update import DQNLearner
-from replay.store import PrioritizedStore
+from replay.table import ReplayTable
 
 RERUN_EVERY = 10  # updates between two logged losses
 
@@ -65,9 +66,10 @@ class LocalTrainer:
                                       seed=config.seed + 7_777_777,
                                       device=config.learner.device, mask_unsafe=config.network.mask_unsafe,
                                       teacher=True)
-        self.store = PrioritizedStore(config.replay.capacity, geometry.n_water, config.env.n_agents,
-                                      alpha=config.replay.alpha, eps=config.replay.eps, grid_shape=geometry.shape,
-                                      seed=config.seed)
+        # the shards' replay table, holding all of the capacity (one table), sampled the way the learner samples
+        self.table = ReplayTable(config.replay, wire.BatchShape.of(geometry, config.env.n_agents), tables=1,
+                                 batch_size=config.learner.batch_size, seed=config.seed)
+        self.store = self.table.store
         self.rng = np.random.default_rng(config.seed + 1)
         self.episodes = 0
         self.recent: deque[EpisodeRecord] = deque(maxlen=50)
@@ -82,9 +84,10 @@ class LocalTrainer:
 
     def train_step(self) -> None:
         """One learner update from replay, priorities back."""
-        sample = self.store.sample(self.config.learner.batch_size, beta_at(self.progress, self.config), self.rng)
+        reply = self.table.sample(self.config.learner.batch_size, self.rng)
+        sample = combine([reply], beta_at(self.progress, self.config))
         result = self.learner.update_from_batch(self.geometry, sample.transitions, sample.weights)
-        self.store.update_priorities(sample.ids, result.abs_td)
+        self.table.update(sample.ids, result.abs_td)
         self.last_loss, self.last_q = result.loss, result.mean_q
         if self.training and self.learner.updates % RERUN_EVERY == 0:
             self.training.log(self.learner.updates, time.perf_counter() - self.start,
@@ -116,14 +119,14 @@ class LocalTrainer:
                     self.actor.epsilon = epsilon_at(self.progress, config.learner)
                 batch, priorities, finished = self.actor.step()
                 if batch is not None:
-                    self.store.insert(batch, priorities)
+                    self.table.insert(batch, priorities)
                 stepped = self.lakes.n_lakes
                 if self.teacher is not None:
                     demos, demo_priorities, _ = self.teacher.step()  # the teacher's episodes are not the policy's
                     if demos is not None:
-                        self.store.insert(demos, demo_priorities)
+                        self.table.insert(demos, demo_priorities)
                     stepped += self.teacher.lakes.n_lakes
-                if self.store.size >= config.replay.min_fill:
+                if self.table.ready:
                     owed += config.updates_per_step * stepped
                     while owed >= 1.0:
                         self.train_step()

@@ -85,7 +85,7 @@ class Prefetcher(threading.Thread):
                 raw = transport.query_one(self.session, key, request, self.timeout)
                 reply = wire.decode(raw, wire.SampleReply, shape=self.shape)
             except (TimeoutError, transport.QueryError, wire.WireError) as err:
-                if "not ready" in str(err):
+                if isinstance(err, transport.QueryError) and err.code == wire.REFUSAL_NOT_READY:
                     self.masses[shard] = 0.0 if sum(self.sizes.values()) else self.masses[shard]
                 self.rates.add("sample_retries")
                 log.debug("shard %d: %s", shard, err)
@@ -200,7 +200,7 @@ class LearnerNode:
         if payload:
             error = wire.WireError("weights_query", f"expected no payload, got {len(payload)} bytes")
             self.service.bad_input.reject(error)
-            raise transport.Refusal(str(error))
+            raise transport.Refusal(wire.REFUSAL_BAD_REQUEST, str(error))
         return self.latest_weights
 
     def on_shard_status(self, _key: str, payload: bytes) -> None:

@@ -2,12 +2,14 @@
 
     lakefleet/<run>/replay/<k>/insert      actors put ``wire.Transitions``        -> bounded queue -> store
     lakefleet/<run>/replay/<k>/sample      queryable: ``SampleRequest`` -> ``SampleReply`` (or an error reply
-                                           "rate limited" / "not ready": the learner waits and retries)
+                                           refused rate-limited / not-ready: the learner waits and retries)
     lakefleet/<run>/replay/<k>/priorities  the learner puts ``PriorityUpdate``; ids of overwritten slots drop
 
-Rate control (Reverb's sample-to-insert ratio, ``RateLimiter``): with ``replay.samples_per_insert > 0`` the
-shard holds inserts while the learner lags and refuses samples while the actors lag (the learner waits
-rather than overfit). Below ``min_fill`` (this shard's share) it inserts freely and refuses samples.
+The shard's replay policy is its ``replay.table.ReplayTable`` (capacity share, sampler, FIFO remover, rate
+limiter), declared by ``ReplayConfig``. Rate control (Reverb's sample-to-insert ratio): with
+``replay.samples_per_insert > 0`` the shard holds inserts while the learner lags and refuses samples while
+the actors lag (the learner waits rather than overfit). Below ``min_fill`` (this shard's share) it inserts
+freely and refuses samples.
 
 Flow control: the insert callback never blocks zenoh's receive threads (the learner's sample queries need
 them: blocking there deadlocked a rate-limited shard fed by two actors). Instead the shard publishes
@@ -30,7 +32,6 @@ import os
 import queue
 import threading
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -39,39 +40,14 @@ from common import transport, wire
 from common.config import TrainConfig
 from common.env import LakeBatch
 from common.service import Service, add_service_arguments
-from replay.store import PrioritizedStore
+from replay.table import ReplayTable, table_capacity
 
 log = logging.getLogger("lakefleet.replay")
 
 
-@dataclass
-class RateLimiter:
-    """Samples-per-insert ratio with a tolerance (``buffer``, in sampled transitions), after ``min_size``."""
-
-    samples_per_insert: float
-    min_size: int
-    buffer: float
-    inserts: int = 0
-    samples: int = 0
-
-    def _diff(self) -> float:
-        return max(0, self.inserts - self.min_size) * self.samples_per_insert - self.samples
-
-    def can_insert(self, n: int) -> bool:
-        if self.samples_per_insert <= 0 or self.inserts + n <= self.min_size:
-            return True
-        return self._diff() + n * self.samples_per_insert <= self.buffer
-
-    def can_sample(self, n: int, size: int) -> bool:
-        if size < max(self.min_size, 1):
-            return False
-        return self.samples_per_insert <= 0 or self._diff() - n >= -self.buffer
-
-
 def shard_capacity(config: TrainConfig, shard: int) -> int:
     """This shard's slice of ``replay.capacity`` (the remainder goes to the first shards)."""
-    k = config.replay.shards
-    return config.replay.capacity // k + (1 if shard < config.replay.capacity % k else 0)
+    return table_capacity(config.replay, shard, config.replay.shards)
 
 
 class ShardServer:
@@ -82,13 +58,9 @@ class ShardServer:
         self.config = config
         self.shard = shard
         self.shape = shape
-        self.store = PrioritizedStore(shard_capacity(config, shard), shape.n_water, shape.n_agents,
-                                      alpha=config.replay.alpha, eps=config.replay.eps, grid_shape=shape.grid_shape,
-                                      seed=seed)
-        spi = config.replay.samples_per_insert
-        per_shard_fill = -(-config.replay.min_fill // config.replay.shards)
-        buffer = max(4.0 * config.learner.batch_size, 8.0 * spi * config.distributed.message_size)
-        self.limiter = RateLimiter(spi, per_shard_fill, buffer)
+        self.table = ReplayTable(config.replay, shape, index=shard, batch_size=config.learner.batch_size,
+                                 message_size=config.distributed.message_size, seed=seed)
+        self.store, self.limiter = self.table.store, self.table.limiter
         self.lock = threading.Lock()
         self.high_water = queue_messages
         self.inbox: queue.Queue[wire.Transitions] = queue.Queue(maxsize=8 * queue_messages)
@@ -120,7 +92,7 @@ class ShardServer:
             if len(message.priorities) and not np.all(message.priorities >= 0):
                 raise wire.WireError("priority_update.priorities", "must be >= 0 (|TD|)")
             with self.lock:
-                applied = self.store.update_priorities(message.ids, message.priorities)
+                applied = self.table.update(message.ids, message.priorities)
         except ValueError as err:  # WireError, or ids the store refuses
             self.bad_input.reject(err)
             return
@@ -135,16 +107,13 @@ class ShardServer:
                                      f"must be <= learner.batch_size={self.config.learner.batch_size}")
         except wire.WireError as err:
             self.bad_input.reject(err)  # counted, logged at a limited rate: the error reply adds no log line
-            raise transport.Refusal(str(err)) from None
+            raise transport.Refusal(wire.REFUSAL_BAD_REQUEST, str(err)) from None
         with self.lock:
-            if not self.limiter.can_sample(request.batch_size, self.store.size):
+            refusal = self.table.refusal(request.batch_size)
+            if refusal is not None:
                 self._count("refused_samples")
-                raise transport.Refusal("not ready" if self.store.size < self.limiter.min_size else "rate limited")
-            ids, probabilities = self.store.sample_indices(request.batch_size, self.rng)
-            batch = self.store.get(ids)
-            reply = wire.SampleReply(request.request_id, self.shard, ids, probabilities, self.store.total_priority,
-                                     self.store.min_priority, self.store.size, batch)
-            self.limiter.samples += request.batch_size
+                raise transport.Refusal(refusal)
+            reply = self.table.sample(request.batch_size, self.rng, request.request_id)
         self._count("samples", request.batch_size)
         return wire.encode(reply)
 
@@ -165,9 +134,8 @@ class ShardServer:
             while True:
                 with self.lock:
                     # shutting down, it goes in regardless: the final snapshot keeps it
-                    if self.limiter.can_insert(n) or (stop is not None and stop.is_set()):
-                        self.store.insert(message.batch, message.priorities.astype(np.float64), validated=True)
-                        self.limiter.inserts += n
+                    if self.table.can_insert(n) or (stop is not None and stop.is_set()):
+                        self.table.insert(message.batch, message.priorities.astype(np.float64), validated=True)
                         break
                 self.publish_flow()
                 time.sleep(0.002)  # the learner lags: hold this message (and, through the flow signal, the actors)
@@ -211,9 +179,7 @@ class ShardServer:
     # -- snapshots -------------------------------------------------------------------------------------
     def snapshot(self, path: Path) -> None:
         with self.lock:
-            state = self.store.state_dict()
-            state["limiter_inserts"] = self.limiter.inserts
-            state["limiter_samples"] = self.limiter.samples
+            state = self.table.state_dict()
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.tmp")
         with tmp.open("wb") as f:
@@ -229,13 +195,11 @@ class ShardServer:
         try:
             with np.load(path, allow_pickle=False) as data:
                 state = {k: data[k] for k in data.files}
-            limiter = (int(state.pop("limiter_inserts", 0)), int(state.pop("limiter_samples", 0)))
             for key, value in list(state.items()):
                 if value.ndim == 0:
                     state[key] = value.item()
             with self.lock:
-                self.store.load_state_dict(state)
-                self.limiter.inserts, self.limiter.samples = limiter
+                self.table.load_state_dict(state)
         except Exception as err:  # noqa: BLE001 - any unreadable snapshot is skipped, not half-loaded
             log.error("snapshot %s not restored: %s: %s", path, type(err).__name__, err)
             return False

@@ -19,8 +19,9 @@ from common.config import TrainConfig, load_config
 from common.transition import TransitionBatch
 from learner.sampling import combine, plan_counts
 from learner.service import Prefetcher
-from replay.service import RateLimiter, ShardServer
+from replay.service import ShardServer
 from replay.store import PrioritizedStore, importance_weights
+from replay.table import RateLimiter
 from tests.test_fuzz import processes_of, tiny_lake
 
 REPO = Path(__file__).resolve().parents[1]

@@ -111,6 +111,27 @@ def test_blocking_puts_between_two_sessions_all_arrive_in_order(pair):
     subscriber.undeclare()
 
 
+def test_a_refusal_reaches_the_querier_with_its_code(pair):
+    listener, connector = pair
+
+    def respond(payload: bytes) -> bytes:
+        if payload == b"wait":
+            raise transport.Refusal(wire.REFUSAL_RATE_LIMITED, "the actors lag")
+        raise transport.Refusal(wire.REFUSAL_NOT_READY)
+
+    responder = transport.declare_responder(listener, keys.sample(RUN, 1), respond)
+    querier = connector.declare_querier(keys.sample(RUN, 1))
+    assert transport.wait_matched(querier)
+    for payload, code in ((b"wait", wire.REFUSAL_RATE_LIMITED), (b"x", wire.REFUSAL_NOT_READY)):
+        with pytest.raises(transport.QueryError) as refused:
+            transport.query_one(connector, keys.sample(RUN, 1), payload)
+        assert refused.value.code == code
+    assert "the actors lag" in str(refused.value) or code == wire.REFUSAL_NOT_READY
+    with pytest.raises(ValueError, match="code"):
+        transport.Refusal("maybe later")
+    responder.undeclare()
+
+
 def test_queryable_answers_a_get(pair):
     listener, connector = pair
 
@@ -126,8 +147,9 @@ def test_queryable_answers_a_get(pair):
     assert transport.wait_matched(querier)
     reply = transport.query_one(connector, keys.sample(RUN, 0), wire.encode(wire.SampleRequest(1, 5, 0.4)))
     assert wire.decode(reply, wire.PriorityUpdate).ids.tolist() == [0, 1, 2, 3, 4]
-    with pytest.raises(transport.QueryError, match="ValueError: too many"):
+    with pytest.raises(transport.QueryError, match="ValueError: too many") as failed:
         transport.query_one(connector, keys.sample(RUN, 0), wire.encode(wire.SampleRequest(2, 500, 0.4)))
+    assert failed.value.code is None  # a failure, not a refusal
     started = time.monotonic()
     with pytest.raises(TimeoutError):  # nobody answers this key
         transport.query_one(connector, keys.sample(RUN, 9), b"", timeout=0.5)
