@@ -116,29 +116,30 @@ class FleetActor:
         unc_now, cells_now = lakes.compact()
         bits_now = pack_headings(safe_now)
         q_taken = np.take_along_axis(q, actions[..., None], axis=2)[..., 0]
-        obs, rewards, terminated, truncated, info = lakes.step(actions)
+        obs, _, terminated, truncated, info = lakes.step(actions)
         self.env_steps += n_lakes
         unc_next, cells_next = lakes.compact()
         bits_next = pack_headings(lakes.safe_headings())
         finished: list[EpisodeRecord] = []
-        final_index = {int(b): k for k, b in enumerate(info["final_lakes"])}
+        ended = terminated | truncated
+        last = info.get("final_info", {})  # the finished episodes' last step (SAME_STEP autoreset)
+        rewards = np.where(ended[:, None], last["rewards"], info["rewards"]) if ended.any() else info["rewards"]
         for lake in range(n_lakes):
             start = FleetState(unc_now[lake].astype(np.float16), cells_now[lake].astype(np.int16), bits_now[lake])
             self.adder.add(lake, start, actions[lake], rewards[lake], q_taken[lake])
-            if lake in final_index:
-                k = final_index[lake]
-                final_safe = info["final_safe_headings"][k]
-                final = FleetState(info["final_uncertainty_water"][k].astype(np.float16),
-                                   info["final_cells"][k].astype(np.int16), pack_headings(final_safe))
+            if ended[lake]:
+                final_safe = last["safe_headings"][lake]
+                final = FleetState(last["uncertainty_water"][lake].astype(np.float16),
+                                   last["cells"][lake].astype(np.int16), pack_headings(final_safe))
                 q_final = None
                 if not terminated[lake]:  # truncated: bootstrap from the final state
-                    q_final = self._masked(self._q_values(info["final_observation"][k]), final_safe).max(axis=1)
+                    q_final = self._masked(self._q_values(info["final_obs"][lake]), final_safe).max(axis=1)
                 self.adder.end_episode(lake, final, bool(terminated[lake]), q_final)
                 finished.append(EpisodeRecord(
-                    lake=lake, reward=float(info["episode_return"][k]), length=int(info["episode_length"][k]),
-                    final_uncertainty=float(info["mean_uncertainty"][lake]),
-                    final_water_uncertainty=float(info["water_uncertainty"][lake]),
-                    collisions=int(info["collisions"][lake].sum()), distance=float(info["distance"][lake]),
+                    lake=lake, reward=float(last["episode_return"][lake]), length=int(last["episode_length"][lake]),
+                    final_uncertainty=float(last["mean_uncertainty"][lake]),
+                    final_water_uncertainty=float(last["water_uncertainty"][lake]),
+                    collisions=int(last["collisions"][lake].sum()), distance=float(last["distance"][lake]),
                     weights_version=self.weights_version))
             else:
                 self.adder.advance(lake, FleetState(unc_next[lake].astype(np.float16),

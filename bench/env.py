@@ -14,18 +14,11 @@ from typing import Any
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from common.env import HEADINGS, LakeBatch
+from common.env import LakeBatch
 
 
 def _safe_random_actions(batch: LakeBatch, rng: np.random.Generator) -> np.ndarray:
-    lakes = batch._lakes
-    target = lakes.pos[:, :, None, :] + batch.settings.step_length * HEADINGS[None, None]
-    cells = np.floor(np.round(target, 12)).astype(np.int64)
-    rows_ok = (cells[..., 0] >= 0) & (cells[..., 0] < lakes.height)
-    inside = rows_ok & (cells[..., 1] >= 0) & (cells[..., 1] < lakes.width)
-    rows = np.clip(cells[..., 0], 0, lakes.height - 1)
-    cols = np.clip(cells[..., 1], 0, lakes.width - 1)
-    safe = inside & (lakes.nav[rows, cols] == 1)
+    safe = batch.safe_headings()
     score = rng.random(safe.shape) + safe  # safe headings score >= 1, so argmax picks a random safe one
     return score.argmax(axis=-1)
 

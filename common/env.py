@@ -28,11 +28,10 @@ Rules (units: cells; a cell ``(r, c)`` is the point with integer coordinates ``(
   lake's generator (or from ``options["ground_truth_seed"]``). A sample reads it at the boat's cell.
 
 ``LakeBatch`` steps ``B`` lakes at once with the same compiled code (lake ``b`` seeded with ``seed + b``
-behaves exactly like ``LakeEnv`` seeded with ``seed + b``) and resets finished lakes automatically: the
-returned observation of such a lake is the first one of its new episode, while the last observation of the
-finished episode is in ``info["final_observation"]`` (stacked for the lakes in ``info["final_lakes"]``, with
-``final_safe_headings``, ``final_uncertainty_water`` and ``final_cells`` of that state);
-``info``'s metrics (uncertainty, positions, collisions, ...) describe the step just taken, before reset.
+behaves exactly like ``LakeEnv`` seeded with ``seed + b``): a Gymnasium vector environment that resets
+finished lakes in the same step (``SAME_STEP``), the finished episode's last observation and info in
+``info["final_obs"]`` / ``info["final_info"]`` (see the class). ``LakeState`` is the state both wrap: public,
+documented, with ``snapshot``/``restore`` for planners that roll copies forward.
 """
 
 from __future__ import annotations
@@ -44,6 +43,8 @@ import gymnasium as gym
 import numpy as np
 import scipy.linalg
 from gymnasium.utils import seeding
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
 
 from common import fleet
 from common.config import EnvSettings, env_settings
@@ -52,7 +53,7 @@ from common.gp import kernel_radius, legacy_normaliser, matern_matrix, single_sa
 from common.maps import load_map
 from common.obs import LakeGeometry
 
-__all__ = ["HEADINGS", "HEADING_NAMES", "LakeEnv", "LakeBatch", "ground_truth", "EnvSettings"]
+__all__ = ["HEADINGS", "HEADING_NAMES", "LakeEnv", "LakeBatch", "LakeState", "ground_truth", "EnvSettings"]
 
 SHEKEL_C = 0.1
 
@@ -113,8 +114,26 @@ class _Regression:
         return float(np.sqrt(np.mean((mean - self.truth) ** 2)))
 
 
-class _Lakes:
-    """The state of ``n_lakes`` lakes of one map and settings, stepped together."""
+class LakeState:
+    """The state of ``n_lakes`` lakes of one map and settings, stepped together; what ``LakeEnv`` (one lake)
+    and ``LakeBatch`` wrap, and what planners, the recorder and tests read. Arrays carry a leading lake axis
+    ``B``; ``A`` boats, ``n`` water cells, ``M`` = ``max_samples`` GP rows:
+
+    ``pos (B, A, 2)``          positions, continuous (row, col); ``cells()`` their floors
+    ``moves, collisions (B, A)``  moves made and collisions so far; ``collided (B, A)`` this step's
+    ``var (B, n)``             the uncertainty map on water cells (``uncertainty_map(b)`` on the grid)
+    ``steps (B,)``, ``done (B,)``  steps taken in the episode, whether it ended (``LakeEnv``)
+    ``truth (B, H, W)``        the episode's water-quality field
+    ``gp_L (B, M, M)``, ``gp_W (B, M, n)``, ``gp_pos (B, M, 2)``, ``gp_m (B,)``  the GP's factor rows and sample
+                               positions (``common.gp``); only the first ``gp_m`` rows are in use
+    ``nav``, ``geometry``, ``settings``, ``normaliser``, ``radius``  what does not change
+
+    ``snapshot(b)`` copies what lake ``b`` is (the arrays above, the rows in use) and ``restore(b, snap)``
+    puts it back into any lake of a state of the same map and settings (``copy_lake`` does both), so a
+    planner can roll a copy forward without touching the live lake.
+    """
+
+    PER_LAKE = ("pos", "moves", "collisions", "collided", "var", "steps", "done", "truth", "gp_m")
 
     def __init__(self, n_lakes: int, settings: EnvSettings) -> None:
         self.settings = s = settings
@@ -260,6 +279,34 @@ class _Lakes:
                 self._add_regression_samples(int(b))
         return self._rewards
 
+    def snapshot(self, b: int) -> dict[str, np.ndarray]:
+        """Copies of lake ``b``'s state: the per-lake arrays and the GP rows in use."""
+        snap = {name: np.copy(getattr(self, name)[b]) for name in self.PER_LAKE}
+        m = int(self.gp_m[b])
+        if self.model == MODEL_GP:
+            snap.update(gp_L=self.gp_L[b, :m, :m].copy(), gp_W=self.gp_W[b, :m].copy(),
+                        gp_pos=self.gp_pos[b, :m].copy())
+        return snap
+
+    def restore(self, b: int | np.ndarray, snap: dict[str, np.ndarray]) -> None:
+        """Make lake ``b`` (an index or an array of them) what ``snap`` (from ``snapshot``) was. The regression
+        of the RMSE metric is not part of it (rollouts run without ``track_rmse``)."""
+        lakes = np.atleast_1d(np.asarray(b, dtype=np.int64))
+        for name in self.PER_LAKE:
+            getattr(self, name)[lakes] = snap[name]
+        m = int(snap["gp_m"])
+        if self.model == MODEL_GP and m:
+            for lake in lakes:  # per lake: a fancy-indexed block copy would build a temporary of all of them
+                self.gp_L[lake, :m, :m] = snap["gp_L"]
+                self.gp_W[lake, :m] = snap["gp_W"]
+                self.gp_pos[lake, :m] = snap["gp_pos"]
+
+    def compatible(self, other: LakeState) -> bool:
+        """Whether lakes of ``other`` can be restored into this state (same map, fleet, model, GP rows)."""
+        return (self.nav.shape == other.nav.shape and bool(np.array_equal(self.nav, other.nav))
+                and self.n_agents == other.n_agents and self.model == other.model
+                and self.max_samples == other.max_samples)
+
     def greedy(self, b: int) -> np.ndarray:
         """The greedy rule's headings ``(n_agents,)`` int64 for lake ``b`` (``fleet.greedy_headings``)."""
         s = self.settings
@@ -329,37 +376,37 @@ class LakeEnv(gym.Env):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode: must be None or 'rgb_array', got {render_mode!r}")
         self.render_mode = render_mode
-        self._lakes = _Lakes(1, self.settings)
+        self.state = LakeState(1, self.settings)
         self._index = np.zeros(1, dtype=np.int64)
-        self.observation_space = _observation_space(self.settings, self._lakes.nav.shape)
+        self.observation_space = _observation_space(self.settings, self.state.nav.shape)
         self.action_space = gym.spaces.MultiDiscrete([len(HEADINGS)] * self.settings.n_agents)
         self._started = False
 
     # -- gymnasium API -----------------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        options = self._lakes.check_options(options)
+        options = self.state.check_options(options)
         if options.get("start") is not None:
-            self._lakes.check_start(options["start"])  # refuse before touching any state
+            self.state.check_start(options["start"])  # refuse before touching any state
         super().reset(seed=seed)
-        self._lakes.reset_lake(0, self.np_random, options)
+        self.state.reset_lake(0, self.np_random, options)
         self._started = True
-        return self._lakes.observations(self._index)[0], self._info(np.zeros(self.settings.n_agents))
+        return self.state.observations(self._index)[0], self._info(np.zeros(self.settings.n_agents))
 
     def step(self, actions: Any):
-        if not self._started or self._lakes.done[0]:
+        if not self._started or self.state.done[0]:
             raise RuntimeError("step() called before reset() or after the episode ended; call reset()")
-        a = self._lakes.check_actions(actions, (self.settings.n_agents,))
-        rewards = self._lakes.step(a[None, :], self._index)[0].copy()
-        terminated = bool(self._lakes.terminated()[0])
-        truncated = bool(self._lakes.truncated()[0])
-        self._lakes.done[0] = terminated or truncated
-        obs = self._lakes.observations(self._index)[0]
+        a = self.state.check_actions(actions, (self.settings.n_agents,))
+        rewards = self.state.step(a[None, :], self._index)[0].copy()
+        terminated = bool(self.state.terminated()[0])
+        truncated = bool(self.state.truncated()[0])
+        self.state.done[0] = terminated or truncated
+        obs = self.state.observations(self._index)[0]
         return obs, float(rewards.mean()), terminated, truncated, self._info(rewards)
 
     def render(self) -> np.ndarray | None:
         if self.render_mode != "rgb_array":
             return None
-        lakes = self._lakes
+        lakes = self.state
         image = np.zeros((lakes.height, lakes.width, 3), dtype=np.uint8)
         unc = lakes.uncertainty_map(0)
         image[..., 2] = (lakes.nav * (80 + 175 * unc)).astype(np.uint8)
@@ -370,153 +417,190 @@ class LakeEnv(gym.Env):
 
     # -- extras ------------------------------------------------------------------------------------------
     def _info(self, rewards: np.ndarray) -> dict[str, Any]:
-        info = {key: value[0] for key, value in self._lakes.metrics().items()}
+        info = {key: value[0] for key, value in self.state.metrics().items()}
         for key in ("mean_uncertainty", "water_uncertainty", "distance", "rmse"):
             if key in info:
                 info[key] = float(info[key])
         info["rewards"] = np.asarray(rewards, dtype=np.float64)
-        info["step"] = int(self._lakes.steps[0])
+        info["step"] = int(self.state.steps[0])
         return info
 
     @property
     def geometry(self) -> LakeGeometry:
-        return self._lakes.geometry
+        return self.state.geometry
 
     @property
     def ground_truth(self) -> np.ndarray:
         """The current episode's water-quality field ``(H, W)`` (0 on land)."""
-        return self._lakes.truth[0].copy()
+        return self.state.truth[0].copy()
 
     @property
     def uncertainty(self) -> np.ndarray:
         """The current uncertainty map ``(H, W)`` float64 (0 on land)."""
-        return self._lakes.uncertainty_map(0)
+        return self.state.uncertainty_map(0)
 
     @property
     def positions(self) -> np.ndarray:
-        return self._lakes.pos[0].copy()
+        return self.state.pos[0].copy()
 
     @property
     def cells(self) -> np.ndarray:
-        return self._lakes.cells()[0]
+        return self.state.cells()[0]
 
     @property
     def steps(self) -> int:
-        return int(self._lakes.steps[0])
+        return int(self.state.steps[0])
 
     @property
     def done(self) -> bool:
-        return bool(self._lakes.done[0])
+        return bool(self.state.done[0])
 
     @property
     def normaliser(self) -> float:
-        return self._lakes.normaliser
+        return self.state.normaliser
 
     def safe_headings(self) -> np.ndarray:
         """``(n_agents, 8)`` bool: which headings keep each boat on water this step."""
-        return self._lakes.safe_headings()[0]
+        return self.state.safe_headings()[0]
 
     def greedy_headings(self) -> np.ndarray:
         """``(n_agents,)`` int64: the greedy rule's headings now (see ``common.fleet.greedy_headings``); the
         lake is left as it was."""
-        return self._lakes.greedy(0)
+        return self.state.greedy(0)
 
     def clone(self) -> LakeEnv:
         """An independent copy (state, generator and all): stepping it leaves this one untouched."""
         return copy.deepcopy(self)
 
 
-class LakeBatch:
-    """``n_lakes`` lakes stepped together (what an actor uses). Shapes carry a leading lake axis ``B``."""
+class LakeBatch(VectorEnv):
+    """``n_lakes`` lakes stepped together with the same compiled code (what an actor uses): a Gymnasium vector
+    environment with autoreset mode ``SAME_STEP`` (``metadata["autoreset_mode"]``).
+
+    ``reset(seed=, options=)`` -> ``obs (B, A, 4, H, W), info``; lake ``b`` is seeded with ``seed + b`` (or
+    ``seed[b]``) and behaves exactly like ``LakeEnv().reset(seed=seed + b)``. ``step(actions (B, A))`` ->
+    ``obs, reward (B,), terminated (B,), truncated (B,), info``: ``reward`` is each lake's ``LakeEnv`` reward
+    (the mean over its boats), the boats' own rewards are ``info["rewards"] (B, A)``. A lake whose episode
+    ended is reset in the same step, as Gymnasium's ``SAME_STEP`` mode has it: its ``obs`` row and its top-level
+    ``info`` entries are the new episode's first, and the finished episode's last observation and info are
+    ``info["final_obs"]`` (an object array, ``None`` for the lakes that go on) and ``info["final_info"]`` (a
+    dict of arrays with a leading lake axis), with the masks ``info["_final_obs"]`` and
+    ``info["_final_info"]``. ``final_info`` holds the metrics of ``LakeEnv``'s info, the boats' ``rewards``
+    and, of the final state, ``uncertainty_water (n,)``, ``cells (A, 2)`` and ``safe_headings (A, 8)``, plus
+    ``episode_return`` and ``episode_length``.
+    """
+
+    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP}
 
     def __init__(self, n_lakes: int, **settings: Any) -> None:
         if not isinstance(n_lakes, int | np.integer) or isinstance(n_lakes, bool) or n_lakes < 1:
             raise ValueError(f"n_lakes: must be an integer >= 1, got {n_lakes!r}")
         self.settings = env_settings(**settings)
-        self.n_lakes = int(n_lakes)
-        self._lakes = _Lakes(self.n_lakes, self.settings)
+        self.num_envs = self.n_lakes = int(n_lakes)
+        self.state = LakeState(self.n_lakes, self.settings)
         self._all = np.arange(self.n_lakes, dtype=np.int64)
         self._rngs: list[np.random.Generator] = [seeding.np_random(None)[0] for _ in range(self.n_lakes)]
-        self.single_observation_space = _observation_space(self.settings, self._lakes.nav.shape)
+        self.single_observation_space = _observation_space(self.settings, self.state.nav.shape)
+        self.single_action_space = gym.spaces.MultiDiscrete([len(HEADINGS)] * self.settings.n_agents)
+        self.observation_space = batch_space(self.single_observation_space, self.n_lakes)
+        self.action_space = batch_space(self.single_action_space, self.n_lakes)
         self.episode_returns = np.zeros(self.n_lakes)
         self._started = False
 
     @property
     def geometry(self) -> LakeGeometry:
-        return self._lakes.geometry
+        return self.state.geometry
 
     @property
     def n_agents(self) -> int:
         return self.settings.n_agents
 
-    def reset(self, seed: int | list[int] | None = None,
+    def reset(self, *, seed: int | list[int] | None = None,
               options: dict[str, Any] | list[dict[str, Any] | None] | None = None):
         """Reset every lake; lake ``b`` is seeded with ``seed + b`` (or ``seed[b]``). ``options`` is one dict
         for all lakes or a list with one per lake. Returns ``(obs (B, A, 4, H, W), info)``."""
         per_lake = options if isinstance(options, list) else [options] * self.n_lakes
         if len(per_lake) != self.n_lakes:
             raise ValueError(f"options: expected {self.n_lakes} entries (one per lake), got {len(per_lake)}")
-        checked = [self._lakes.check_options(o) for o in per_lake]
+        checked = [self.state.check_options(o) for o in per_lake]
         for o in checked:
             if o.get("start") is not None:
-                self._lakes.check_start(o["start"])
+                self.state.check_start(o["start"])
         if seed is not None:
             seeds = list(seed) if isinstance(seed, list | tuple | np.ndarray) else [int(seed) + b for b in self._all]
             if len(seeds) != self.n_lakes:
                 raise ValueError(f"seed: expected {self.n_lakes} seeds, got {len(seeds)}")
             self._rngs = [seeding.np_random(int(s))[0] for s in seeds]
         for b in range(self.n_lakes):
-            self._lakes.reset_lake(b, self._rngs[b], checked[b])
+            self.state.reset_lake(b, self._rngs[b], checked[b])
         self.episode_returns[:] = 0.0
         self._started = True
-        return self._lakes.observations(self._all), self._info(np.zeros((self.n_lakes, self.n_agents)))
+        return self.state.observations(self._all), self._info(np.zeros((self.n_lakes, self.n_agents)))
 
     def step(self, actions: Any):
-        """Step every lake with ``actions (B, n_agents)``. Returns ``obs, rewards (B, n_agents), terminated (B,),
-        truncated (B,), info``; finished lakes are reset (see the module docstring)."""
+        """Step every lake with ``actions (B, n_agents)``; lakes whose episode ended are reset (see the class
+        docstring). Returns ``obs, reward (B,), terminated (B,), truncated (B,), info``."""
         if not self._started:
             raise RuntimeError("step() called before reset()")
-        a = self._lakes.check_actions(actions, (self.n_lakes, self.n_agents))
-        rewards = self._lakes.step(a, self._all).copy()
-        terminated = self._lakes.terminated()
-        truncated = self._lakes.truncated()
-        info = self._info(rewards)
-        self.episode_returns += rewards.mean(axis=1)
-        done = np.flatnonzero(terminated | truncated)
-        info["final_lakes"] = done
+        a = self.state.check_actions(actions, (self.n_lakes, self.n_agents))
+        rewards = self.state.step(a, self._all).copy()
+        reward = rewards.mean(axis=1)
+        terminated = self.state.terminated()
+        truncated = self.state.truncated()
+        self.episode_returns += reward
+        ended = terminated | truncated
+        done = np.flatnonzero(ended)
+        final_obs = final_info = None
         if len(done):
-            info["final_observation"] = self._lakes.observations(done)
-            info["final_uncertainty_water"] = self._lakes.var[done].copy()
-            info["final_cells"] = self._lakes.cells()[done]
-            info["final_safe_headings"] = self._lakes.safe_headings()[done]
-            info["episode_return"] = self.episode_returns[done].copy()
-            info["episode_length"] = self._lakes.steps[done].copy()
+            final_obs = np.full(self.n_lakes, None, dtype=object)
+            last = self.state.observations(done)
+            for k, b in enumerate(done):
+                final_obs[b] = last[k]
+            final_info = self._final_info(rewards, done, ended)
             for b in done:
-                self._lakes.reset_lake(int(b), self._rngs[b], {})
+                self.state.reset_lake(int(b), self._rngs[b], {})
             self.episode_returns[done] = 0.0
-        obs = self._lakes.observations(self._all)
-        return obs, rewards, terminated, truncated, info
+            rewards[done] = 0.0  # the top-level info of a reset lake is its new episode's
+        info = self._info(rewards)
+        if final_obs is not None:
+            info.update(final_obs=final_obs, _final_obs=ended.copy(), final_info=final_info,
+                        _final_info=ended.copy())
+        return self.state.observations(self._all), reward, terminated, truncated, info
 
     def _info(self, rewards: np.ndarray) -> dict[str, Any]:
-        info: dict[str, Any] = dict(self._lakes.metrics())
+        info: dict[str, Any] = dict(self.state.metrics())
         info["rewards"] = rewards
-        info["step"] = self._lakes.steps.copy()
+        info["step"] = self.state.steps.copy()
         return info
+
+    def _final_info(self, rewards: np.ndarray, done: np.ndarray, ended: np.ndarray) -> dict[str, Any]:
+        """The finished lakes' last info, as arrays over every lake (zeros elsewhere) with ``_key`` masks."""
+        values = {**self._info(rewards), "uncertainty_water": self.state.var, "cells": self.state.cells(),
+                  "safe_headings": self.state.safe_headings(), "episode_return": self.episode_returns,
+                  "episode_length": self.state.steps}
+        out: dict[str, Any] = {}
+        for key, value in values.items():
+            value = np.asarray(value)
+            kept = np.zeros_like(value)
+            kept[done] = value[done]
+            out[key] = kept
+            out[f"_{key}"] = ended.copy()
+        return out
 
     def safe_headings(self) -> np.ndarray:
         """``(B, n_agents, 8)`` bool: which headings keep each boat on water now."""
-        return self._lakes.safe_headings()
+        return self.state.safe_headings()
 
     def greedy_headings(self) -> np.ndarray:
         """``(B, n_agents)`` int64: the greedy rule's headings in every lake (``LakeEnv.greedy_headings``)."""
-        return np.stack([self._lakes.greedy(b) for b in range(self.n_lakes)])
+        return np.stack([self.state.greedy(b) for b in range(self.n_lakes)])
 
     def compact(self) -> tuple[np.ndarray, np.ndarray]:
         """The current compact observation: uncertainty on water ``(B, n_water)`` float64, cells ``(B, A, 2)``."""
-        return self._lakes.var.copy(), self._lakes.cells()
+        return self.state.var.copy(), self.state.cells()
 
     def observations(self) -> np.ndarray:
-        return self._lakes.observations(self._all)
+        return self.state.observations(self._all)
 
 
 if "lakefleet/Lake-v0" not in gym.registry:

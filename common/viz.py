@@ -577,9 +577,9 @@ class RecordedLakes:
     """A ``LakeBatch`` that logs one in every ``every`` episodes of its lake 0 while it steps: a drop-in for
     the batch a ``FleetActor`` steps (every attribute but ``reset``/``step`` is the batch's own).
 
-    It sees each step of lake 0 before the auto-reset (``info``'s metrics describe the step just taken), so the
-    last frame of an episode is its real end. It reads the state of lake 0 from ``batch._lakes`` (the map after
-    the step, the new episode's ground truth after a reset)."""
+    A finished episode's last frame is its real end, from the step's ``info["final_info"]`` (the batch resets
+    in the same step). It reads the state of lake 0 from ``batch.state`` (the map after the step, the new
+    episode's ground truth after a reset)."""
 
     def __init__(self, lakes: Any, recorder: Recorder, actor: int = 0, every: int = DEFAULT_EVERY) -> None:
         if every < 1:
@@ -601,34 +601,35 @@ class RecordedLakes:
 
     def step(self, actions: Any):
         out = self.lakes.step(actions)
-        self._observe(out[1], out[4])
+        self._observe(out[2][0] or out[3][0], out[4])
         return out
 
     def _begin(self) -> None:
         self._on = bool(self.logger) and self.episode % self.every == 0
         if not self._on:
             return
-        state = self.lakes._lakes
+        state = self.lakes.state
         self.logger.begin(state.nav, state.truth[0], self.episode)
         self.logger.step(0, state.uncertainty_map(0), state.pos[0])
 
-    def _observe(self, rewards: np.ndarray, info: dict[str, Any]) -> None:
-        final = info["final_lakes"]
-        finished = len(final) > 0 and int(final[0]) == 0  # sorted: lake 0 comes first when it finished
+    def _observe(self, finished: bool, info: dict[str, Any]) -> None:
+        """Lake 0's step: ``finished`` when its episode ended (then its last step is in ``final_info``)."""
         if self._on:
-            state = self.lakes._lakes
+            state = self.lakes.state
             if finished:
+                last = info["final_info"]
                 uncertainty = np.zeros(state.height * state.width)
-                uncertainty[state.geometry.water_flat] = info["final_uncertainty_water"][0]
+                uncertainty[state.geometry.water_flat] = last["uncertainty_water"][0]
                 uncertainty = uncertainty.reshape(state.height, state.width)
             else:
+                last = info
                 uncertainty = state.uncertainty_map(0)
-            self.logger.step(int(info["step"][0]), uncertainty, info["positions"][0], rewards[0])
+            self.logger.step(int(last["step"][0]), uncertainty, last["positions"][0], last["rewards"][0])
             if finished:
-                self.logger.end({"return": float(info["episode_return"][0]),
-                                 "length": float(info["episode_length"][0]),
-                                 "collisions": float(info["collisions"][0].sum()),
-                                 "final_uncertainty": float(info["mean_uncertainty"][0])})
+                self.logger.end({"return": float(last["episode_return"][0]),
+                                 "length": float(last["episode_length"][0]),
+                                 "collisions": float(last["collisions"][0].sum()),
+                                 "final_uncertainty": float(last["mean_uncertainty"][0])})
         if finished:
             self.episode += 1
             self._begin()

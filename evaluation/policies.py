@@ -105,7 +105,7 @@ def seed_plans(env: LakeEnv, n_plans: int, horizon: int, rng: np.random.Generato
     """Collision-free starting plans ``(n_plans, n_agents, horizon)`` from the env's positions: three in four
     random wandering, the rest random safe search."""
     wander = np.arange(n_plans) % 4 != 3
-    return random_safe_plans(env._lakes.nav, env.positions, n_plans, horizon, env.settings.step_length, rng,
+    return random_safe_plans(env.state.nav, env.positions, n_plans, horizon, env.settings.step_length, rng,
                              wander)
 
 
@@ -160,7 +160,7 @@ class RecedingHorizon:
             # the last step's best plan, shifted one step, with a wandering continuation at the end
             keep = min(self.previous.shape[1] - 1, horizon)
             prefix = self.previous[:, 1 : keep + 1]
-            nav, step = env._lakes.nav, env.settings.step_length
+            nav, step = env.state.nav, env.settings.step_length
             end = follow(nav, env.positions, prefix, step)
             rest = random_safe_plan(nav, end, horizon - keep, step, self.rng, wander=True,
                                     heading=prefix[:, -1])

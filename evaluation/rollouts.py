@@ -23,7 +23,7 @@ import numpy as np
 
 from common.config import EnvSettings
 from common.env import HEADINGS, LakeBatch, LakeEnv
-from common.fleet import MODEL_GP, POSITION_DECIMALS, safe_headings
+from common.fleet import POSITION_DECIMALS, safe_headings
 
 DEATH_PENALTY = -1000.0  # fitness of a plan in which any boat hits land
 # Rollouts drop kernel values below this (the env's default is 1e-9): at nu 1.5, l 0.75 the GP's locality
@@ -123,27 +123,12 @@ def pick_heading(safe: np.ndarray, current: int, rng: np.random.Generator) -> in
 
 
 def copy_lake_state(env: LakeEnv, batch: LakeBatch, lakes: np.ndarray | None = None) -> None:
-    """Copy ``env``'s state into ``lakes`` of ``batch`` (default: every lake). Settings must agree (the RMSE
-    regression is not copied: rollout batches are built with ``track_rmse=False``)."""
-    src, dst = env._lakes, batch._lakes
-    if src.nav.shape != dst.nav.shape or src.n_agents != dst.n_agents or src.model != dst.model or (
-            src.max_samples != dst.max_samples):
+    """Copy ``env``'s state into ``lakes`` of ``batch`` (default: every lake) through the lake state's
+    ``snapshot``/``restore``. Settings must agree (the RMSE regression is not copied: rollout batches are
+    built with ``track_rmse=False``)."""
+    if not batch.state.compatible(env.state):
         raise ValueError("copy_lake_state: the env and the batch have different maps, fleets or models")
-    index = slice(None) if lakes is None else np.asarray(lakes, dtype=np.int64)
-    for name in ("pos", "moves", "collisions", "collided", "var", "steps", "done", "truth"):
-        getattr(dst, name)[index] = getattr(src, name)[0]
-    m = int(src.gp_m[0])
-    dst.gp_m[index] = m
-    if src.model == MODEL_GP and m:
-        if lakes is None:
-            dst.gp_L[:, :m, :m] = src.gp_L[0, :m, :m]
-            dst.gp_W[:, :m] = src.gp_W[0, :m]
-            dst.gp_pos[:, :m] = src.gp_pos[0, :m]
-        else:
-            for b in index:  # per lake: a fancy-indexed block copy would build a temporary of all of them
-                dst.gp_L[b, :m, :m] = src.gp_L[0, :m, :m]
-                dst.gp_W[b, :m] = src.gp_W[0, :m]
-                dst.gp_pos[b, :m] = src.gp_pos[0, :m]
+    batch.state.restore(np.arange(batch.n_lakes) if lakes is None else lakes, env.state.snapshot(0))
 
 
 def rollout_settings(settings: EnvSettings, kernel_cutoff: float | None = ROLLOUT_KERNEL_CUTOFF) -> dict:
@@ -183,7 +168,7 @@ class PlanEvaluator:
 
     def _fitness_chunk(self, env: LakeEnv, plans: np.ndarray) -> np.ndarray:
         n_plans, n_agents, horizon = plans.shape
-        lakes = self.batch._lakes
+        lakes = self.batch.state
         index = np.arange(n_plans, dtype=np.int64)
         copy_lake_state(env, self.batch, None if n_plans == self.capacity else index)
         returns = np.zeros(n_plans)

@@ -27,18 +27,21 @@ class LoggedLakes(LakeBatch):
         self.log: list[dict] = []
 
     def step(self, actions):
-        before = {"unc": self._lakes.var.astype(np.float16), "cells": self._lakes.cells().astype(np.int16),
+        before = {"unc": self.state.var.astype(np.float16), "cells": self.state.cells().astype(np.int16),
                   "safe": self.safe_headings(), "actions": np.array(actions).copy()}
-        obs, rewards, terminated, truncated, info = super().step(actions)
-        after = {"unc": self._lakes.var.astype(np.float16), "cells": self._lakes.cells().astype(np.int16),
+        obs, reward, terminated, truncated, info = super().step(actions)
+        after = {"unc": self.state.var.astype(np.float16), "cells": self.state.cells().astype(np.int16),
                  "safe": self.safe_headings()}
-        for k, b in enumerate(info["final_lakes"]):  # a finished lake's next state is its final one
-            after["unc"][b] = info["final_uncertainty_water"][k]
-            after["cells"][b] = info["final_cells"][k]
-            after["safe"][b] = info["final_safe_headings"][k]
-        self.log.append({"before": before, "after": after, "rewards": rewards.copy(),
+        rewards = info["rewards"].copy()
+        for b in np.flatnonzero(terminated | truncated):  # a finished lake's next state is its final one
+            last = info["final_info"]
+            after["unc"][b] = last["uncertainty_water"][b]
+            after["cells"][b] = last["cells"][b]
+            after["safe"][b] = last["safe_headings"][b]
+            rewards[b] = last["rewards"][b]
+        self.log.append({"before": before, "after": after, "rewards": rewards,
                          "terminated": terminated.copy(), "truncated": truncated.copy()})
-        return obs, rewards, terminated, truncated, info
+        return obs, reward, terminated, truncated, info
 
 
 def lake_map(tmp_path: Path) -> str:

@@ -173,7 +173,7 @@ def test_gp_map_matches_direct_dense_solve(nu, lengthscale):
     assert env.settings.max_steps == len(samples) - 1  # collisions included, the whole budget ran
     reference = posterior_variance_dense(env.geometry.water_cells, np.concatenate(samples), nu, lengthscale,
                                          env.settings.noise)
-    np.testing.assert_allclose(env._lakes.var[0], reference, atol=1e-8, rtol=0)
+    np.testing.assert_allclose(env.state.var[0], reference, atol=1e-8, rtol=0)
     unc = env.uncertainty
     assert np.all(unc[env.geometry.nav == 0] == 0)
 
@@ -186,7 +186,7 @@ def test_gp_map_stays_right_when_a_boat_resamples_one_place_many_times(small_map
         env.step([0, 2 if t % 2 else 6])  # boat 0 hits the border every step
         samples.append(env.positions.copy())
     reference = posterior_variance_dense(env.geometry.water_cells, np.concatenate(samples), 1.5, 0.75, 1e-4)
-    np.testing.assert_allclose(env._lakes.var[0], reference, atol=1e-8, rtol=0)
+    np.testing.assert_allclose(env.state.var[0], reference, atol=1e-8, rtol=0)
 
 
 def test_legacy_map_matches_dense_reference():
@@ -194,7 +194,7 @@ def test_legacy_map_matches_dense_reference():
     env.reset(seed=5)
     samples, info = rollout(env, np.random.default_rng(1))
     reference = legacy_map_dense(env.geometry.water_cells, np.concatenate(samples), 1.5, 0.75)
-    np.testing.assert_allclose(env._lakes.var[0], reference, atol=1e-9, rtol=0)
+    np.testing.assert_allclose(env.state.var[0], reference, atol=1e-9, rtol=0)
     assert info["mean_uncertainty"] == pytest.approx(reference.sum() / (58 * 38))
 
 
@@ -249,7 +249,7 @@ def test_collided_boat_gets_collision_reward(small_map):
 def test_legacy_reward_adds_the_three_terms(small_map):
     env = LakeEnv(map=small_map, n_agents=2, model="legacy")
     env.reset(seed=0, options={"start": [[1, 3], [1, 5]]})
-    before = env._lakes.var[0].copy()
+    before = env.state.var[0].copy()
     _, _, _, _, info = env.step([0, 2])  # boat 0 collides (stays at (1, 3)), boat 1 east to (1, 6)
     cells = env.geometry.water_cells
     d = 3.0
@@ -263,9 +263,9 @@ def test_legacy_reward_adds_the_three_terms(small_map):
 def test_coupled_reward_shares_the_fleet_reduction(small_map):
     env = LakeEnv(map=small_map, n_agents=2, reward="coupled")
     env.reset(seed=0, options={"start": [[3, 3], [8, 8]]})
-    before = env._lakes.var[0].sum()
+    before = env.state.var[0].sum()
     _, _, _, _, info = env.step([4, 4])
-    total = (before - env._lakes.var[0].sum()) / env.normaliser
+    total = (before - env.state.var[0].sum()) / env.normaliser
     np.testing.assert_allclose(info["rewards"], [total / 2, total / 2], atol=1e-12)  # 5+ cells apart
 
 
@@ -281,7 +281,7 @@ def test_observation_channels(small_map):
     np.testing.assert_allclose(obs[0, 1], env.uncertainty.astype(np.float32))
     assert obs[1, 2, 2, 3] == 1 and obs[1, 2].sum() == 1
     assert obs[1, 3, 2, 2] == 1 and obs[1, 3, 5, 5] == 1 and obs[1, 3].sum() == 2
-    rebuilt = build_observations(env.geometry, env._lakes.var[0][None].repeat(3, 0), env.cells[None].repeat(3, 0),
+    rebuilt = build_observations(env.geometry, env.state.var[0][None].repeat(3, 0), env.cells[None].repeat(3, 0),
                                  np.arange(3))
     np.testing.assert_allclose(rebuilt, obs)
     assert set(info) >= {"mean_uncertainty", "water_uncertainty", "positions", "collisions", "distance", "rewards"}
@@ -364,19 +364,72 @@ def test_batch_matches_single_environments_lake_for_lake(model):
     finished = 0
     for _ in range(40):
         actions = rng.integers(0, 8, (n_lakes, 4))
-        obs_b, rewards, terminated, truncated, info = batch.step(actions)
+        obs_b, reward, terminated, truncated, info = batch.step(actions)
         for b, env in enumerate(singles):
-            obs, _, term, trunc, single_info = env.step(actions[b])
-            np.testing.assert_array_equal(rewards[b], single_info["rewards"])
+            obs, single_reward, term, trunc, single_info = env.step(actions[b])
+            assert reward[b] == single_reward
             assert (term, trunc) == (terminated[b], truncated[b])
-            assert info["mean_uncertainty"][b] == single_info["mean_uncertainty"]
-            if term or trunc:
-                k = list(info["final_lakes"]).index(b)
-                np.testing.assert_array_equal(info["final_observation"][k], obs)
-                obs, _ = env.reset()
+            if term or trunc:  # SAME_STEP: the last step is in final_obs / final_info, the top level is reset
+                assert info["_final_obs"][b] and info["_final_info"][b]
+                np.testing.assert_array_equal(info["final_obs"][b], obs)
+                np.testing.assert_array_equal(info["final_info"]["rewards"][b], single_info["rewards"])
+                assert info["final_info"]["mean_uncertainty"][b] == single_info["mean_uncertainty"]
+                np.testing.assert_array_equal(info["final_info"]["uncertainty_water"][b], env.state.var[0])
+                obs, reset_info = env.reset()
+                assert info["mean_uncertainty"][b] == reset_info["mean_uncertainty"]
                 finished += 1
+            else:
+                assert "final_obs" not in info or not info["_final_obs"][b]
+                np.testing.assert_array_equal(info["rewards"][b], single_info["rewards"])
+                assert info["mean_uncertainty"][b] == single_info["mean_uncertainty"]
             np.testing.assert_array_equal(obs_b[b], obs)
     assert finished >= 3
+
+
+def test_batch_is_a_gymnasium_vector_env_with_same_step_autoreset():
+    from gymnasium.vector import AutoresetMode, VectorEnv
+
+    batch = LakeBatch(2, distance_budget=3.0)
+    assert isinstance(batch, VectorEnv) and batch.num_envs == 2
+    assert batch.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP
+    obs, _ = batch.reset(seed=1)
+    assert batch.observation_space.contains(obs)
+    assert batch.observation_space.shape == (2, *batch.single_observation_space.shape)
+    actions = batch.action_space.sample()
+    assert actions.shape == (2, batch.n_agents)
+    for _ in range(4):  # 4 steps > the budget of 3: both lakes end together and restart
+        obs, reward, terminated, truncated, info = batch.step(np.zeros((2, batch.n_agents), dtype=np.int64))
+        assert reward.shape == (2,) and info["rewards"].shape == (2, batch.n_agents)
+        assert batch.observation_space.contains(obs)
+    assert truncated.all() and info["_final_obs"].all() and info["final_info"]["_episode_length"].all()
+    np.testing.assert_array_equal(info["final_info"]["episode_length"], [4, 4])
+    np.testing.assert_array_equal(info["step"], [0, 0])  # the new episodes' first info
+
+
+def test_a_lake_snapshot_restores_the_state_bit_for_bit(small_map):
+    """Snapshot a lake mid-episode, go on, restore: the state arrays are the snapshot's again and the same
+    headings give the same rewards; restored into another lake of a batch, that lake plays the same too."""
+    env = LakeEnv(map=small_map, n_agents=3)
+    env.reset(seed=4)
+    rng = np.random.default_rng(2)
+    for _ in range(5):
+        env.step(rng.integers(0, 8, 3))
+    snap = env.state.snapshot(0)
+    plan = rng.integers(0, 8, (6, 3))
+    first = [env.step(h)[4]["rewards"] for h in plan]
+    after = env.state.snapshot(0)
+    assert not np.array_equal(after["var"], snap["var"])  # positive control: the state moved on
+    env.state.restore(0, snap)
+    for name, value in snap.items():
+        np.testing.assert_array_equal(env.state.snapshot(0)[name], value, err_msg=name)
+    again = [env.step(h)[4]["rewards"] for h in plan]
+    np.testing.assert_array_equal(np.array(first), np.array(again))
+    batch = LakeBatch(3, map=small_map, n_agents=3)
+    batch.reset(seed=0)
+    assert batch.state.compatible(env.state)
+    batch.state.restore(np.array([1]), snap)
+    rewards = [batch.state.step(np.repeat(h[None], 3, axis=0), np.array([1]))[1].copy() for h in plan]
+    np.testing.assert_array_equal(np.array(rewards), np.array(first))
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -386,12 +439,12 @@ def test_batch_matches_single_environments_lake_for_lake(model):
 def test_bad_actions_are_refused_and_nothing_changes(small_map):
     env = LakeEnv(map=small_map, n_agents=2)
     env.reset(seed=0)
-    state = (env.positions.copy(), env._lakes.var.copy(), env.steps)
+    state = (env.positions.copy(), env.state.var.copy(), env.steps)
     for bad, field in (([0, 8], "actions"), ([0, -1], "actions"), ([0], "actions"), ([0.0, 1.0], "dtype"),
                        ([[0, 1]], "shape")):
         with pytest.raises(ValueError, match=field):
             env.step(bad)
-    assert np.array_equal(state[0], env.positions) and np.array_equal(state[1], env._lakes.var)
+    assert np.array_equal(state[0], env.positions) and np.array_equal(state[1], env.state.var)
     assert state[2] == env.steps
 
 
@@ -435,7 +488,7 @@ def test_safe_headings_are_exactly_the_moves_that_do_not_collide(tmp_path):
             for heading in range(8):  # oracle: step a copy with that heading for every boat and see who collides
                 twin = env.clone()
                 *_, info = twin.step(np.full(3, heading))
-                collided = info["collisions"] > env._lakes.collisions[0]
+                collided = info["collisions"] > env.state.collisions[0]
                 np.testing.assert_array_equal(safe[:, heading], ~collided)
             env.step(np.array([rng.choice(np.flatnonzero(s)) if s.any() else 0 for s in safe]))
     batch = LakeBatch(3, map=str(tmp_path / "island.npy"), n_agents=3)
@@ -493,11 +546,11 @@ def test_greedy_rule_matches_a_brute_force_search_and_leaves_the_lake_unchanged(
         env.reset(seed=episode)
         history = [p.copy() for p in env.positions]  # every sample: each boat after reset and each step
         for _ in range(12):
-            before = (env._lakes.var.copy(), env._lakes.gp_m.copy(), env._lakes.pos.copy())
+            before = (env.state.var.copy(), env.state.gp_m.copy(), env.state.pos.copy())
             fast = env.greedy_headings()
-            np.testing.assert_array_equal(env._lakes.var, before[0])  # nothing of the lake moved
-            np.testing.assert_array_equal(env._lakes.gp_m, before[1])
-            np.testing.assert_array_equal(env._lakes.pos, before[2])
+            np.testing.assert_array_equal(env.state.var, before[0])  # nothing of the lake moved
+            np.testing.assert_array_equal(env.state.gp_m, before[1])
+            np.testing.assert_array_equal(env.state.pos, before[2])
             check_greedy_by_brute_force(env, history, fast)
             compared += 1
             other = [h for h in np.flatnonzero(env.safe_headings()[0]) if h != fast[0]]

@@ -73,7 +73,7 @@ def play(env: LakeEnv, policy, seed: int = 0) -> tuple[float, dict]:
 
 
 def env_state(env: LakeEnv) -> dict[str, np.ndarray]:
-    lakes = env._lakes
+    lakes = env.state
     names = ("pos", "moves", "collisions", "var", "gp_L", "gp_W", "gp_pos", "gp_m", "steps", "done")
     return {name: getattr(lakes, name).copy() for name in names}
 
@@ -161,7 +161,7 @@ def test_random_wandering_goes_straight_until_land(small_file):
 
 def test_random_plans_are_safe_and_wander_straight(small_file):
     env = mission_env(load_scenarios(small_file))
-    nav, start = env._lakes.nav, env.positions
+    nav, start = env.state.nav, env.positions
     wander = np.array([True, False, True, True])
     plans = random_safe_plans(nav, start, 4, 25, 1.0, np.random.default_rng(3), wander)
     assert plans.shape == (4, 3, 25)
@@ -184,7 +184,7 @@ def test_kinematic_safe_mask_matches_the_env(small_file):
     env = mission_env(load_scenarios(small_file))
     rng = np.random.default_rng(1)
     for _ in range(15):
-        assert np.array_equal(safe_mask(env._lakes.nav, env.positions, 1.0), env.safe_headings())
+        assert np.array_equal(safe_mask(env.state.nav, env.positions, 1.0), env.safe_headings())
         env.step(rng.integers(0, 8, size=3))
 
 
@@ -198,7 +198,7 @@ def test_copied_batch_lakes_step_like_clones_mid_episode(small_file):
     rng = np.random.default_rng(2)
     for _ in range(6):
         env.step(rng.integers(0, 8, size=3))
-    plans = np.stack([random_safe_plan(env._lakes.nav, env.positions, 12, 1.0, rng, wander=k % 2 == 0)
+    plans = np.stack([random_safe_plan(env.state.nav, env.positions, 12, 1.0, rng, wander=k % 2 == 0)
                       for k in range(4)])
     plans[3, 0, :] = 6  # boat 0 heads west for 12 steps on a 12-wide map: a colliding plan
     evaluator = PlanEvaluator(env.settings, capacity=4, kernel_cutoff=None)  # exact: bit-identical rollouts
@@ -210,14 +210,14 @@ def test_copied_batch_lakes_step_like_clones_mid_episode(small_file):
         for t in range(plan.shape[1]):
             _, reward, _, _, info = clone.step(plan[:, t])
             total += reward
-            collided = bool(info["collisions"].sum() > env._lakes.collisions.sum())
+            collided = bool(info["collisions"].sum() > env.state.collisions.sum())
             if collided:
                 break
         if collided:
             assert fitness[k] == DEATH_PENALTY
         else:
             assert fitness[k] == pytest.approx(total, abs=1e-12)
-            np.testing.assert_array_equal(evaluator.batch._lakes.var[k], clone._lakes.var[0])
+            np.testing.assert_array_equal(evaluator.batch.state.var[k], clone.state.var[0])
     assert fitness[3] == DEATH_PENALTY
     # a second, partial copy: every lake starts from the env again
     again = evaluator.fitness(env, plans[:2])
@@ -275,7 +275,7 @@ def test_receding_horizon_plans_on_copies_only(small_file):
         _, r1, *_ = env.step(headings)
         _, r2, *_ = twin.step(headings)  # the live episode is the one an untouched twin would have had
         assert r1 == r2
-    np.testing.assert_array_equal(env._lakes.var, twin._lakes.var)
+    np.testing.assert_array_equal(env.state.var, twin.state.var)
     assert policy.evaluations > 0
 
 
@@ -333,7 +333,7 @@ def test_drl_policy_acts_greedily_over_the_safe_headings(small_file, tmp_path, k
     rng = np.random.default_rng(1)
     unsafe_preferred = 0
     for _ in range(25):
-        obs = env._lakes.observations(env._index)[0]
+        obs = env.state.observations(env._index)[0]
         with torch.no_grad():
             learner.online.set_noise(False)
             q = learner.online(torch.from_numpy(obs)).numpy().astype(np.float16 if kind == "policy" else np.float32)

@@ -147,10 +147,10 @@ def test_an_actor_logs_lake_0_one_episode_in_every_e_back_to_back_on_the_step_ti
     rng = np.random.default_rng(1)
     lengths, steps_in_current = [], 0
     for _ in range(40):
-        _, _, _, _, info = lakes.step(rng.integers(0, 8, size=(2, lakes.n_agents)))
+        _, _, terminated, truncated, info = lakes.step(rng.integers(0, 8, size=(2, lakes.n_agents)))
         steps_in_current += 1
-        if len(info["final_lakes"]) and info["final_lakes"][0] == 0:
-            lengths.append(int(info["episode_length"][0]))
+        if terminated[0] or truncated[0]:
+            lengths.append(int(info["final_info"]["episode_length"][0]))
             steps_in_current = 0
     recorder.close()
     assert len(lengths) >= 4
