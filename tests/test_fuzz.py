@@ -293,10 +293,10 @@ def fuzz_corpus(seed: int = 0) -> dict[str, list[bytes]]:
     batch = transitions(4, rng)
     valid = {
         "insert": (wire.Transitions, wire.encode(wire.Transitions(99, 0, 0, np.ones(4, np.float32), batch)),
-                   lambda m: len(m.priorities) == 0 or not np.all(m.priorities > 0)),
+                   lambda m: len(m.priorities) == 0),
         "insert_u8": (wire.Transitions, wire.encode(wire.Transitions(99, 0, 0, np.ones(4, np.float32), batch),
                                                     uncertainty_codec="u8", checksum=True),
-                      lambda m: len(m.priorities) == 0 or not np.all(m.priorities > 0)),
+                      lambda m: len(m.priorities) == 0),
         # ids never issued by a shard of this size: a decodable update is still refused by the store
         "priorities": (wire.PriorityUpdate, wire.encode(wire.PriorityUpdate(np.array([2**60, 2**61]),
                                                                             np.array([0.5, 1.0]))),
