@@ -107,7 +107,8 @@ def test_compact_network_learns_to_beat_random_safe_search(tmp_path: Path, one_t
     trained = f"{result['episodes']} episodes, {result['updates']} updates in {time.perf_counter() - start:.0f} s"
 
     env_settings = {"map": str(lake), "n_agents": N_AGENTS, "distance_budget": DISTANCE_BUDGET}
-    drl, drl_collisions = rollouts(env_settings, lambda env, obs: trainer.actor.greedy_actions(obs, env.safe_headings()))
+    drl, drl_collisions = rollouts(env_settings,
+                                   lambda env, obs: trainer.actor.greedy_actions(obs, env.safe_headings()))
     rss, _ = rollouts(env_settings, random_safe_search(seed=0))
 
     summary = (f"greedy DRL {drl.mean():.3f} vs random safe search {rss.mean():.3f} mean final water "
