@@ -2,7 +2,7 @@
 
 Acme's split: an actor *selects actions and observes*; what it observes goes to its adder
 (``actors.adder.NStepAdder``: n-step returns, bootstrapping, initial priorities ``|TD|`` from the actor's
-own Q estimates), which hands out compact transitions (``common.transition.TransitionBatch``).
+own Q estimates), which hands out compact transitions (``common.protocol.transition.TransitionBatch``).
 
 Headings: with ``mask_unsafe`` (``network.mask_unsafe``, the default) the policy picks only among the headings
 that keep the boat on water (``LakeBatch.safe_headings``), and the bootstrap max over ``Q(s', .)`` runs over
@@ -22,10 +22,10 @@ import numpy as np
 import torch
 
 from actors.adder import FleetState, NStepAdder
-from common.env import LakeBatch
-from common.fleet import pack_headings
+from common.lake.env import LakeBatch
+from common.lake.fleet import pack_headings
 from common.network import QNetwork, load_arrays, noise_off
-from common.transition import TransitionBatch
+from common.protocol.transition import TransitionBatch
 
 
 @dataclass(frozen=True)
@@ -45,9 +45,8 @@ class EpisodeRecord:
 class FleetActor:
     """Acts on ``lakes`` with ``network``; ``step()`` returns the transitions completed so far."""
 
-    def __init__(self, lakes: LakeBatch, network: QNetwork, *, gamma: float = 0.99, n_step: int = 1,
-                 epsilon: float = 0.0, seed: int = 0, device: str = "cpu",
-                 mask_unsafe: bool = True, teacher: bool = False) -> None:
+    def __init__(self, lakes: LakeBatch, network: QNetwork, *, gamma: float, n_step: int, mask_unsafe: bool,
+                 epsilon: float = 0.0, seed: int = 0, device: str = "cpu", teacher: bool = False) -> None:
         self.lakes = lakes
         self.network = network
         self.mask_unsafe = mask_unsafe
@@ -64,6 +63,14 @@ class FleetActor:
         n_lakes, n_agents = lakes.n_lakes, lakes.n_agents
         self.obs, _ = lakes.reset(seed=seed)
         self.adder = NStepAdder(n_lakes, n_agents, gamma=gamma, n_step=n_step, demo=teacher)
+
+    @classmethod
+    def from_config(cls, lakes: LakeBatch, network: QNetwork, config, *, epsilon: float = 0.0, seed: int = 0,
+                    teacher: bool = False) -> FleetActor:
+        """The actor a run's ``config`` (``TrainConfig``) describes: its discount, n-step and masking."""
+        return cls(lakes, network, gamma=config.learner.gamma, n_step=config.learner.n_step,
+                   mask_unsafe=config.network.mask_unsafe, epsilon=epsilon, seed=seed,
+                   device=config.learner.device, teacher=teacher)
 
     # -- weights ---------------------------------------------------------------------------------------
     def load_weights(self, arrays: dict[str, np.ndarray], version: int) -> None:

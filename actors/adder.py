@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.transition import TransitionBatch
+from common.protocol.transition import TransitionBatch
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,7 @@
   them. At start it fetches the current weights before acting (so a restarted actor acts with the current
   policy). The version it acts with goes into every message and status report.
 - Each finished episode is reported on ``lakefleet/<run>/episodes/<id>``.
-- Rerun (``--rerun``, ``common.viz``): one episode in every ``--rerun-every`` of lake 0 is logged under
+- Rerun (``--rerun``, ``common.runtime.recording``): one episode in every ``--rerun-every`` of lake 0 is logged under
   ``actors/<id>/episode`` (``RUN/rerun/actor-<id>.rrd``, and live when the run serves).
 """
 
@@ -32,11 +32,13 @@ import numpy as np
 import torch
 
 from actors.actor import EpisodeRecord, FleetActor
-from common import transport, viz, wire
-from common.env import LakeBatch
+from common.lake.env import LakeBatch
 from common.network import build_network, state_to_arrays
-from common.service import Service, add_service_arguments
-from common.transition import TransitionBatch
+from common.protocol import wire
+from common.protocol.transition import TransitionBatch
+from common.runtime import recording as viz
+from common.runtime import transport
+from common.runtime.service import Service, add_service_arguments
 
 log = logging.getLogger("lakefleet.actor")
 FLOW_STALE_S = 2.0
@@ -118,15 +120,11 @@ class ActorNode:
         self.network = build_network(config.network, obs_shape)
         epsilon = 0.0 if config.network.noisy else ape_x_epsilon(index, n_actors, config.distributed.ape_x_epsilon)
         seed = config.seed * 1000 + 17 * index + 1
-        self.actor = FleetActor(self.lakes, self.network, gamma=config.learner.gamma, n_step=config.learner.n_step,
-                                epsilon=epsilon, seed=seed,
-                                mask_unsafe=config.network.mask_unsafe)
+        self.actor = FleetActor.from_config(self.lakes, self.network, config, epsilon=epsilon, seed=seed)
         self.teacher = None  # the greedy planner on lakes of its own: demonstrations (``teacher_lakes``)
         if config.teacher_lakes:
-            self.teacher = FleetActor(LakeBatch(config.teacher_lakes, **dataclasses.asdict(config.env)),
-                                      self.network, gamma=config.learner.gamma, n_step=config.learner.n_step,
-                                      seed=seed + 7_777_777,
-                                      mask_unsafe=config.network.mask_unsafe, teacher=True)
+            self.teacher = FleetActor.from_config(LakeBatch(config.teacher_lakes, **dataclasses.asdict(config.env)),
+                                                  self.network, config, seed=seed + 7_777_777, teacher=True)
         run, session = service.run, service.session
         self.publishers = [transport.declare_data_publisher(session, transport.keys.insert(run, k))
                            for k in range(config.replay.shards)]

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from common.env import LakeBatch
+from common.lake.env import LakeBatch
 
 
 def _safe_random_actions(batch: LakeBatch, rng: np.random.Generator) -> np.ndarray:

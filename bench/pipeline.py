@@ -26,15 +26,17 @@ from typing import Any
 
 import numpy as np
 
-from common import transport, wire
 from common.config import TrainConfig, load_config
+from common.protocol import wire
+from common.runtime import transport
 
 REPO = Path(__file__).resolve().parents[1]
 
 _SENDER = r"""
 import sys, time, numpy as np
 sys.path.insert(0, {repo!r})
-from common import transport, wire
+from common.protocol import wire
+from common.runtime import transport
 from bench.pipeline import random_batch
 session = transport.open_session(listen=[transport.endpoint(0)], connect=[transport.endpoint({port})])
 pub = transport.declare_data_publisher(session, {key!r})
@@ -55,7 +57,7 @@ session.close()
 
 
 def random_batch(n: int, rng: np.random.Generator, n_water: int = 827, n_agents: int = 4):
-    from common.transition import TransitionBatch
+    from common.protocol.transition import TransitionBatch
 
     cells = np.stack([rng.integers(0, 58, (n, n_agents)), rng.integers(0, 38, (n, n_agents))], -1).astype(np.int16)
     return TransitionBatch(uncertainty=rng.random((n, n_water)).astype(np.float16), cells=cells,
@@ -83,7 +85,7 @@ def insert_throughput(seconds: float) -> list[dict[str, Any]]:
         key = transport.keys.insert("bench", 0)
         done = threading.Event()
         received = [0]
-        from common.service import Rates
+        from common.runtime.service import Rates
 
         server = ShardServer(config, 0, shape, queue_messages=16, rates=Rates())
 
@@ -123,14 +125,14 @@ def learner_feed(updates: int) -> list[dict[str, Any]]:
     """Compact learner on 58x38: batches from a local store vs from a shard process over Zenoh."""
     import torch
 
-    from common.env import LakeBatch
+    from common.lake.env import lake_geometry
     from learner.service import Prefetcher
     from learner.update import DQNLearner
     from replay.store import PrioritizedStore
 
     torch.set_num_threads(1)
     config = _config(**{"replay.shards": 1})
-    geometry = LakeBatch(1).geometry
+    geometry = lake_geometry()
     rng = np.random.default_rng(0)
     fill = [random_batch(512, rng) for _ in range(8)]
     learner = DQNLearner(config.network, config.learner, (4, *geometry.shape), seed=0)
@@ -160,7 +162,7 @@ def learner_feed(updates: int) -> list[dict[str, Any]]:
         assert transport.wait_matched(pub, 30)
         for k, b in enumerate(fill):
             pub.put(wire.encode(wire.Transitions(0, k, 0, np.ones(len(b), dtype=np.float32), b)))
-        from common.service import Rates
+        from common.runtime.service import Rates
 
         stop = threading.Event()
         prefetcher = Prefetcher(session, run_dir.name, 1, 64, lambda: 0.6, 4, stop, Rates())
@@ -188,12 +190,13 @@ import sys, time, torch
 sys.path.insert(0, {repo!r})
 from threadpoolctl import threadpool_limits
 threadpool_limits(1); torch.set_num_threads(1)
-from common.config import NetworkConfig
-from common.env import LakeBatch
+from common.config import NetworkConfig, TrainConfig
+from common.lake.env import LakeBatch
 from common.network import build_network
 from actors.actor import FleetActor
 lakes = LakeBatch(4)
-actor = FleetActor(lakes, build_network(NetworkConfig(kind="compact"), (4, 58, 38)), seed={seed})
+actor = FleetActor.from_config(lakes, build_network(NetworkConfig(kind="compact"), (4, 58, 38)), TrainConfig(),
+                               seed={seed})
 for _ in range(20): actor.step()
 start = time.perf_counter(); n = 0
 while time.perf_counter() - start < {seconds}:

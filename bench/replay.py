@@ -11,7 +11,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from common.transition import TransitionBatch
+from common.protocol.transition import TransitionBatch
 from replay.store import PrioritizedStore, storage_bytes, transition_bytes
 
 

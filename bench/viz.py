@@ -1,9 +1,9 @@
-"""What Rerun logging costs an actor: env-steps/s with logging off and on (``common.viz``).
+"""What Rerun logging costs an actor: env-steps/s with logging off and on (``common.runtime.recording``).
 
 An actor is a ``FleetActor`` with the compact network on 4 lakes of the default 58x38 lake, one torch and one
 BLAS thread, noisy layers (untrained: episodes end early on collisions, so more episodes begin than in a
 trained run). ``on`` is ``--rerun save`` into a temporary run directory: lake 0's episodes, one in every
-``every`` (default ``common.viz.DEFAULT_EVERY``), through ``record_episodes``. Both actors are built and seeded
+``every`` (default ``recording.DEFAULT_EVERY``), through ``record_episodes``. Both actors are built and seeded
 alike and step in alternating blocks of the same steps (who goes first alternating too, so that a busy machine
 slows both alike); the ratios are on / off per wall-clock second, per CPU second of the stepping thread and of
 the whole process. ``logging_share_of_thread_cpu`` is the stepping thread's CPU time inside the logging itself
@@ -24,10 +24,10 @@ import torch
 from threadpoolctl import threadpool_limits
 
 from actors.actor import FleetActor
-from common import viz
-from common.config import NetworkConfig
-from common.env import LakeBatch, LakeEnv
+from common.config import NetworkConfig, TrainConfig
+from common.lake.env import LakeBatch, LakeEnv
 from common.network import build_network
+from common.runtime import recording as viz
 
 N_LAKES = 4
 
@@ -35,7 +35,7 @@ N_LAKES = 4
 def _actor(lakes: Any) -> FleetActor:
     torch.manual_seed(0)
     network = build_network(NetworkConfig(kind="compact"), (4, 58, 38))
-    return FleetActor(lakes, network, seed=0)
+    return FleetActor.from_config(lakes, network, TrainConfig(), seed=0)
 
 
 def _block(actor: FleetActor, fleet_steps: int) -> np.ndarray:

@@ -76,9 +76,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from common.config import LearnerConfig, NetworkConfig
-from common.obs import CH_OWN
+from common.lake.fleet import N_HEADINGS as N_ACTIONS
+from common.lake.obs import CH_OWN
 
-N_ACTIONS = 8
 SURROUNDINGS = 7  # compact: side of the window around the observing boat, cells (odd: the boat is its centre)
 SMALL_BATCH = 32  # below this many rows a noisy layer applies its noise without forming the noisy weight
 EGO_WINDOW = 9  # ego: side of the full-resolution window around the observing boat, cells (odd)

@@ -13,21 +13,27 @@ from common.config import NETWORKS
 
 
 def _demo(args: argparse.Namespace) -> int:
-    """A random safe fleet on the lake, printing each episode's metrics."""
+    """A fleet driven by ``--policy`` (any ``lakefleet evaluate`` policy; default random safe search) on the
+    lake, printing each episode's metrics."""
+    import dataclasses
+
     import numpy as np
 
-    from common.env import LakeEnv
+    from common.config import env_settings
+    from common.lake.env import LakeEnv
+    from evaluation.policies import make_policy
 
-    env = LakeEnv(map=args.map, model=args.model, n_agents=args.agents, track_rmse=True)
+    settings = env_settings(map=args.map, model=args.model, n_agents=args.agents, track_rmse=True)
+    policy = make_policy(args.policy, settings)
+    env = LakeEnv(**dataclasses.asdict(settings))
     rng = np.random.default_rng(args.seed)
-    print(f"random safe search: {args.agents} boats on {args.map}, model {args.model}")
+    print(f"{args.policy}: {args.agents} boats on {args.map}, model {args.model}")
     for episode in range(args.episodes):
-        env.reset(seed=args.seed + episode)
+        obs, info = env.reset(seed=args.seed + episode)
+        policy.reset(env, rng)
         total = 0.0
         while True:
-            safe = env.safe_headings()
-            actions = np.array([rng.choice(np.flatnonzero(s)) if s.any() else 0 for s in safe])
-            _, reward, terminated, truncated, info = env.step(actions)
+            obs, reward, terminated, truncated, info = env.step(policy.act(env, obs))
             total += reward
             if terminated or truncated:
                 break
@@ -103,7 +109,7 @@ def _default_run_dir(kind: str) -> str:
 
 
 def _view(args: argparse.Namespace) -> int:
-    from common.viz import view
+    from deploy.viewer import view
 
     return view(args.run, web=args.web, dry_run=args.print)
 
@@ -157,12 +163,14 @@ def _evaluate(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from common.viz import add_rerun_arguments
+    from common.runtime.recording import add_rerun_arguments
 
     parser = argparse.ArgumentParser(prog="lakefleet", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
 
-    demo = sub.add_parser("demo", help="a random safe fleet on the lake, printing the metrics")
+    demo = sub.add_parser("demo", help="a fleet on the lake (random safe search, or --policy), printing the metrics")
+    demo.add_argument("--policy", default="rss",
+                      help="rss, rw, greedy, ga, rhH, drl:PATH, drl:pretrained, drl:pretrained-legacy (rss)")
     demo.add_argument("--map", default="ypacarai_58x38")
     demo.add_argument("--model", default="gp", choices=("gp", "legacy"))
     demo.add_argument("--agents", type=int, default=4)
@@ -228,14 +236,11 @@ def build_parser() -> argparse.ArgumentParser:
     for role in ROLE_MAINS:
         sub.add_parser(role, help=f"run one {role} process (see `lakefleet {role} --help`)", add_help=False)
 
-    try:
-        from evaluation import harness
-    except ImportError:  # the evaluation package is optional at import time
-        harness = None
-    if harness is not None and hasattr(harness, "add_arguments"):
-        evaluate = sub.add_parser("evaluate", help="run policies on scenarios; write the comparison table")
-        harness.add_arguments(evaluate)
-        evaluate.set_defaults(func=_evaluate)
+    from evaluation import harness  # part of the package: a broken import must fail loudly, not hide a command
+
+    evaluate = sub.add_parser("evaluate", help="run policies on scenarios; write the comparison table")
+    harness.add_arguments(evaluate)
+    evaluate.set_defaults(func=_evaluate)
 
     return parser
 

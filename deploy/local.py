@@ -6,8 +6,8 @@ The actor acts with the learner's online network itself (no weight copies in one
 
 Run directory: ``config.toml`` (resolved; ``--config`` reads it back), ``metrics.csv`` (one row per episode),
 ``checkpoints/ckpt-*.pt``, ``curves.png`` (reward and final uncertainty against episodes), ``rerun/local-0.rrd``
-(``rerun`` other than ``off``, see ``common.viz``: one episode in every ``rerun_every`` of lake 0, the loss,
-mean Q and mean |TD| every ``RERUN_EVERY`` updates, every finished episode).
+(``rerun`` other than ``off``, see ``common.runtime.recording``: one episode in every ``rerun_every`` of lake 0,
+the loss, mean Q and mean |TD| every ``RERUN_EVERY`` updates, every finished episode).
 """
 
 from __future__ import annotations
@@ -22,10 +22,11 @@ import numpy as np
 import torch
 
 from actors.actor import EpisodeRecord, FleetActor
-from common import viz, wire
 from common.config import TrainConfig, dump_toml
-from common.env import LakeBatch
+from common.lake.env import LakeBatch
 from common.network import epsilon_at
+from common.protocol import wire
+from common.runtime import recording as viz
 from learner.checkpoint import PolicyKeeper, checkpoint_path, prune_checkpoints, save_checkpoint
 from learner.metrics import MetricsWriter, beta_at, plot_curves
 from learner.sampling import combine
@@ -54,18 +55,12 @@ class LocalTrainer:
         self.geometry = geometry
         obs_shape = (4, *geometry.shape)
         self.learner = DQNLearner(config.network, config.learner, obs_shape, seed=config.seed)
-        self.actor = FleetActor(self.lakes, self.learner.online, gamma=config.learner.gamma,
-                                n_step=config.learner.n_step,
-                                epsilon=0.0 if config.network.noisy else config.learner.epsilon_start,
-                                seed=config.seed, device=config.learner.device,
-                                mask_unsafe=config.network.mask_unsafe)
+        self.actor = FleetActor.from_config(self.lakes, self.learner.online, config, seed=config.seed,
+                                            epsilon=0.0 if config.network.noisy else config.learner.epsilon_start)
         self.teacher = None  # the greedy planner on lakes of its own: demonstrations (``teacher_lakes``)
         if config.teacher_lakes:
-            self.teacher = FleetActor(LakeBatch(config.teacher_lakes, **settings), self.learner.online,
-                                      gamma=config.learner.gamma, n_step=config.learner.n_step,
-                                      seed=config.seed + 7_777_777,
-                                      device=config.learner.device, mask_unsafe=config.network.mask_unsafe,
-                                      teacher=True)
+            self.teacher = FleetActor.from_config(LakeBatch(config.teacher_lakes, **settings), self.learner.online,
+                                                  config, seed=config.seed + 7_777_777, teacher=True)
         # the shards' replay table, holding all of the capacity (one table), sampled the way the learner samples
         self.table = ReplayTable(config.replay, wire.BatchShape.of(geometry, config.env.n_agents), tables=1,
                                  batch_size=config.learner.batch_size, seed=config.seed)

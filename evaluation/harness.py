@@ -25,8 +25,8 @@ Written to ``--out``:
 ``missions.json`` every mission's metrics and its policy's report (GA evaluations, fitness history).
 ``config.json``   the resolved settings of the run.
 ``paths.png``, ``curves.png``  the paper's Figs. 15 and 16.
-``rerun/evaluate-0.rrd``  (``--rerun``, default save; see ``common.viz``) every mission as it finishes under
-                  ``evaluation/<policy>/<scenario>`` (maps, boats, paths, rewards) and the summary table:
+``rerun/evaluate-0.rrd``  (``--rerun``, default save; see ``common.runtime.recording``) every mission as it
+                  finishes under ``evaluation/<policy>/<scenario>`` (maps, boats, paths, rewards) and the summary table:
                   ``lakefleet view OUT``.
 """
 
@@ -47,7 +47,7 @@ from typing import Any
 
 import numpy as np
 
-from common import viz
+from common.runtime import recording as viz
 
 STEP_COLUMNS = ("Algorithm", "Run", "Step", "Mean Reward", "Uncertainty", "Distance", "Collisions", "RMSE")
 PATH_COLUMNS = ("Algorithm", "Run", "Step", "Boat", "Row", "Col")
@@ -73,7 +73,7 @@ def run_mission(task: dict[str, Any]) -> dict[str, Any]:
     """Run ``task["policy"]`` on one scenario. ``task``: policy spec, scenario index and dict, env settings
     dict, offline and receding GA settings dicts."""
     from common.config import env_settings
-    from common.env import LakeEnv
+    from common.lake.env import LakeEnv
     from evaluation.genetic import GASettings
     from evaluation.policies import make_policy, policy_label
 
@@ -342,7 +342,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from common.maps import load_map
+    from common.lake.maps import load_map
     from evaluation.policies import DEFAULT_OFFLINE_GA, DEFAULT_RECEDING_GA, check_spec, policy_label
     from evaluation.scenarios import load_scenarios
 

@@ -40,7 +40,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from common.config import EnvSettings
-from common.env import LakeEnv
+from common.lake.env import LakeEnv
 from evaluation.genetic import GASettings, optimise
 from evaluation.rollouts import (
     DEATH_PENALTY,

@@ -11,7 +11,7 @@ into the environment's ``_Lakes`` arrays (leading lake axis): positions, moves, 
 map, the GP factor rows ``gp_L, gp_W, gp_pos`` (only the ``gp_m`` rows in use: rows beyond are overwritten
 by ``gp_commit`` before they are read), step counts, done flags and the ground truth.
 
-Kinematics without an env (``safe_mask``, ``move``) repeat the env's rules (``common/env.py``): a move adds
+Kinematics without an env (``safe_mask``, ``move``) repeat the env's rules (``common/lake/env.py``): a move adds
 ``step_length * HEADINGS[a]`` rounded to ``POSITION_DECIMALS``; its target cell (the floor) must be water.
 """
 
@@ -22,15 +22,14 @@ import dataclasses
 import numpy as np
 
 from common.config import EnvSettings
-from common.env import HEADINGS, LakeBatch, LakeEnv
-from common.fleet import POSITION_DECIMALS, safe_headings
+from common.lake.env import HEADINGS, LakeBatch, LakeEnv
+from common.lake.fleet import N_HEADINGS, POSITION_DECIMALS, safe_headings
 
 DEATH_PENALTY = -1000.0  # fitness of a plan in which any boat hits land
 # Rollouts drop kernel values below this (the env's default is 1e-9): at nu 1.5, l 0.75 the GP's locality
 # radius shrinks from 10.4 to 7.2 cells and a rollout runs ~2.9x faster, while a 101-step return moves by
 # less than 1e-8 (measured on the default scenarios); plans are ranked as the exact env would rank them.
 ROLLOUT_KERNEL_CUTOFF = 9.9e-7
-N_HEADINGS = len(HEADINGS)
 REVERSE = (np.arange(N_HEADINGS) + N_HEADINGS // 2) % N_HEADINGS  # heading index -> opposite heading
 
 
@@ -42,7 +41,7 @@ def move(positions: np.ndarray, headings: np.ndarray, step_length: float) -> np.
 
 def safe_mask(nav: np.ndarray, positions: np.ndarray, step_length: float) -> np.ndarray:
     """``(n, 8)`` bool: which headings keep a boat at each of ``positions (n, 2)`` on water (the env's rule,
-    ``common.fleet.safe_headings``)."""
+    ``common.lake.fleet.safe_headings``)."""
     return safe_headings(nav, positions, step_length)
 
 

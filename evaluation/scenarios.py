@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from common.config import EnvSettings, env_settings
-from common.maps import load_map
+from common.lake.maps import load_map
 
 DEFAULT_SCENARIOS = Path(__file__).resolve().parent.parent / "common" / "scenarios" / "default.json"
 DEFAULT_SEED = 2022  # the generator seed of the shipped file

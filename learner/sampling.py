@@ -14,8 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common import wire
-from common.transition import TransitionBatch
+from common.protocol import wire
+from common.protocol.transition import TransitionBatch
 from replay.store import importance_weights
 
 

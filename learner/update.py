@@ -36,7 +36,8 @@ import torch
 import torch.nn.functional as F
 
 from common.config import LearnerConfig, NetworkConfig
-from common.fleet import unpack_headings
+from common.lake.fleet import unpack_headings
+from common.lake.obs import LakeGeometry, build_observations
 from common.network import (
     N_ACTIONS,
     build_network,
@@ -45,8 +46,7 @@ from common.network import (
     select_actions,
     state_to_arrays,
 )
-from common.obs import LakeGeometry, build_observations
-from common.transition import TransitionBatch
+from common.protocol.transition import TransitionBatch
 
 ArrayLike = np.ndarray | torch.Tensor
 

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from common.transition import TransitionBatch
+from common.protocol.transition import TransitionBatch
 from replay.sumtree import PriorityTree
 
 STATE_VERSION = 2  # 2: safe-heading masks and the demonstration flag

@@ -21,9 +21,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common import wire
 from common.config import ReplayConfig
-from common.transition import TransitionBatch
+from common.protocol import wire
+from common.protocol.transition import TransitionBatch
 from replay.store import PrioritizedStore
 
 

@@ -11,10 +11,10 @@ import torch
 
 from actors.actor import FleetActor
 from common.config import NetworkConfig
-from common.env import LakeBatch
-from common.fleet import pack_headings
+from common.lake.env import LakeBatch
+from common.lake.fleet import pack_headings
 from common.network import build_network
-from common.transition import TransitionBatch
+from common.protocol.transition import TransitionBatch
 
 GAMMA = 0.9
 
@@ -131,14 +131,14 @@ def test_masked_actor_only_takes_safe_headings_and_priorities_use_the_safe_max(t
     lakes = LoggedLakes(4, map=lake_map(tmp_path), n_agents=3, distance_budget=8.0)
     torch.manual_seed(1)
     net = build_network(NetworkConfig(kind="ego", noisy=False), (4, 9, 8))
-    actor = FleetActor(lakes, net, gamma=GAMMA, n_step=1, seed=2)
+    actor = FleetActor(lakes, net, gamma=GAMMA, n_step=1, mask_unsafe=True, seed=2)
     batch, priorities = run_actor(actor, 30)
     for record in lakes.log:
         taken = np.take_along_axis(record["before"]["safe"], record["before"]["actions"][..., None], axis=2)[..., 0]
         assert taken.all(), "an unsafe heading was taken"
     assert sum(r["terminated"].sum() for r in lakes.log) == 0  # no collision, ever
     # priorities: |r + d max_{safe'} Q(s') - Q(s, a)| with the (deterministic) network, one by one
-    from common.obs import build_observations
+    from common.lake.obs import build_observations
 
     geometry = lakes.geometry
     with torch.no_grad():
@@ -155,7 +155,7 @@ def test_teacher_actor_takes_the_greedy_headings_and_flags_demonstrations(tmp_pa
     lakes = LoggedLakes(2, map=lake_map(tmp_path), n_agents=2, distance_budget=8.0)
     twin = LakeBatch(2, map=lake_map(tmp_path), n_agents=2, distance_budget=8.0)
     net = build_network(NetworkConfig(kind="ego"), (4, 9, 8))
-    actor = FleetActor(lakes, net, gamma=GAMMA, n_step=2, seed=3, teacher=True)
+    actor = FleetActor(lakes, net, gamma=GAMMA, n_step=2, mask_unsafe=True, seed=3, teacher=True)
     twin.reset(seed=3)
     batch, _ = run_actor(actor, 20)
     for record in lakes.log:  # the twin follows the greedy rule by itself and stays in step

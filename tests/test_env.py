@@ -11,8 +11,8 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from common.config import EnvSettings
-from common.env import HEADINGS, LakeBatch, LakeEnv, ground_truth
-from common.gp import (
+from common.lake.env import HEADINGS, LakeBatch, LakeEnv, ground_truth
+from common.lake.gp import (
     legacy_map_dense,
     legacy_normaliser,
     matern,
@@ -20,8 +20,8 @@ from common.gp import (
     posterior_variance_dense,
     single_sample_reduction,
 )
-from common.maps import load_map, validate_map
-from common.obs import build_observations
+from common.lake.maps import load_map, validate_map
+from common.lake.obs import build_observations
 
 
 def open_water(height: int = 14, width: int = 12) -> np.ndarray:
@@ -499,7 +499,7 @@ def test_safe_headings_are_exactly_the_moves_that_do_not_collide(tmp_path):
 
 
 def test_heading_masks_pack_into_one_byte_and_back():
-    from common.fleet import pack_headings, unpack_headings
+    from common.lake.fleet import pack_headings, unpack_headings
 
     masks = np.random.default_rng(0).random((50, 3, 8)) < 0.5
     bits = pack_headings(masks)
@@ -569,3 +569,31 @@ def test_greedy_rule_matches_a_brute_force_search_and_leaves_the_lake_unchanged(
             env.step(step)
             history += [p.copy() for p in env.positions]
     assert compared == 24 and refused
+
+
+@pytest.mark.parametrize("name", ["ypacarai_58x38", "ypacarai_75x60"])
+def test_lake_geometry_without_a_lake_matches_the_lakes_own(name: str) -> None:
+    from common.lake.env import lake_geometry
+
+    settings = EnvSettings(map=name)
+    geometry = lake_geometry(settings)
+    lakes = LakeBatch(1, map=name)
+    assert geometry.shape == lakes.geometry.shape
+    np.testing.assert_array_equal(geometry.water_flat, lakes.geometry.water_flat)
+    nav = load_map(name)  # the oracle: the map's own water cells
+    np.testing.assert_array_equal(geometry.water_cells, np.argwhere(nav == 1))
+
+
+def test_render_draws_water_land_and_the_boats() -> None:
+    env = LakeEnv(render_mode="rgb_array")
+    env.reset(seed=3)
+    image = env.render()
+    nav = load_map("ypacarai_58x38")
+    assert image.shape == (*nav.shape, 3) and image.dtype == np.uint8
+    assert (image[nav == 0] == 0).all()  # land is black
+    cells = env.state.cells()[0]
+    assert all(tuple(image[r, c]) == (255, 255, 0) for r, c in cells)  # boats are yellow
+    water = nav.astype(bool).copy()
+    water[cells[:, 0], cells[:, 1]] = False
+    assert (image[water][:, 1] == 60).all() and (image[water][:, 2] >= 80).all()
+    assert LakeEnv().render() is None  # no render mode: nothing drawn

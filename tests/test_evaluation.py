@@ -10,7 +10,7 @@ import json
 import numpy as np
 import pytest
 
-from common.env import LakeEnv
+from common.lake.env import LakeEnv
 from evaluation import harness
 from evaluation.genetic import GASettings, optimise
 from evaluation.policies import (

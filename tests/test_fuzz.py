@@ -30,8 +30,9 @@ import numpy as np
 import psutil
 import pytest
 
-from common import transport, wire
-from common.transition import TransitionBatch
+from common.protocol import wire
+from common.protocol.transition import TransitionBatch
+from common.runtime import transport
 
 REPO = Path(__file__).resolve().parents[1]
 

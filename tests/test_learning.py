@@ -16,7 +16,7 @@ import pytest
 import torch
 
 from common.config import TrainConfig, load_config, parse_overrides
-from common.env import LakeEnv
+from common.lake.env import LakeEnv
 from deploy.local import LocalTrainer, configure_threads
 
 SMALL_LAKE = (12, 10)  # rows, cols, land border included

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from common.transition import TransitionBatch
+from common.protocol.transition import TransitionBatch
 from replay.store import PrioritizedStore, importance_weights, storage_bytes, td_priorities
 from replay.sumtree import PriorityTree, _set_paths
 

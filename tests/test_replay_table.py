@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common import wire
 from common.config import ReplayConfig
+from common.protocol import wire
 from learner.sampling import combine
 from replay.table import ReplayTable, table_capacity
 from tests.test_distributed import SHAPE, transitions

@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from common import transport
+from common.runtime import transport
 
 REPO = Path(__file__).resolve().parents[1]
 OTHER_LOOPBACK = "127.0.0.2"

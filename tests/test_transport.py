@@ -15,9 +15,10 @@ import numpy as np
 import pytest
 import zenoh
 
-from common import transport, wire
-from common.transition import TransitionBatch
-from common.transport import keys
+from common.protocol import wire
+from common.protocol.keys import keys
+from common.protocol.transition import TransitionBatch
+from common.runtime import transport
 
 REPO = Path(__file__).resolve().parents[1]
 RUN = "test"

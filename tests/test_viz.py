@@ -1,4 +1,4 @@
-"""Rerun logging (``common.viz``), headless: what a file holds when read back with Rerun's own reader, the
+"""Rerun logging (``common.runtime.recording``), headless: what a file holds when read back with Rerun's own reader, the
 episode sampling of an actor's lakes, the file layout of a run, the ``--rerun`` modes and ``off``."""
 
 from __future__ import annotations
@@ -12,8 +12,9 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
-from common import viz
-from common.env import LakeBatch, LakeEnv
+from common.lake.env import LakeBatch, LakeEnv
+from common.runtime import recording as viz
+from deploy import viewer
 
 
 def read_recording(path: Path) -> dict[str, dict]:
@@ -175,7 +176,7 @@ def test_every_process_writes_its_own_file_of_the_one_recording_and_a_restart_ke
     assert [r.path.name for r in recorders] == ["learner-0.rrd", "actor-0.rrd", "actor-0.1.rrd"]
     ids = {(s.application_id, s.recording_id) for r in recorders for s in RrdReader(r.path).recordings()}
     assert ids == {("lakefleet", "up-1")}
-    assert viz.recording_files(run) == sorted(r.path for r in recorders)
+    assert viewer.recording_files(run) == sorted(r.path for r in recorders)
 
 
 def test_off_logs_nothing_and_creates_no_file(tmp_path):
@@ -207,7 +208,7 @@ def test_spawn_without_a_display_is_refused_before_anything_starts(tmp_path, mon
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     monkeypatch.setattr(viz.sys, "platform", "linux")
-    for call in (lambda: viz.open_recording("spawn", tmp_path, "actor", 0), lambda: viz.plan_stack("spawn")):
+    for call in (lambda: viz.open_recording("spawn", tmp_path, "actor", 0), lambda: viewer.plan_stack("spawn")):
         with pytest.raises(ValueError, match="--rerun: spawn needs a display"):
             call()
     assert list(tmp_path.iterdir()) == []
@@ -217,15 +218,15 @@ def test_modes_parse_and_the_stack_gets_one_server_that_every_process_joins(monk
     monkeypatch.setenv("DISPLAY", ":0")
     assert str(viz.parse_mode("SAVE")) == "save"
     assert viz.parse_mode("connect=rerun+http://10.0.0.2:9000/proxy").url == "rerun+http://10.0.0.2:9000/proxy"
-    plan = viz.plan_stack("serve=9911", python="/py")
+    plan = viewer.plan_stack("serve=9911", python="/py")
     assert plan.child_mode == "connect=rerun+http://127.0.0.1:9911/proxy"
     assert plan.server_command.endswith(" --serve-grpc --bind 127.0.0.1 --port 9911 --server-memory-limit 1GiB")
-    assert plan.server_command.split()[0] in (viz.server_executable("/py"), "/py")
-    spawn = viz.plan_stack("spawn=9912")
+    assert plan.server_command.split()[0] in (viewer.server_executable("/py"), "/py")
+    spawn = viewer.plan_stack("spawn=9912")
     assert (spawn.child_mode, spawn.server_command, spawn.spawn_port) == (plan.child_mode.replace("9911", "9912"),
                                                                          None, 9912)
-    assert viz.plan_stack("save") == viz.StackPlan("save")
-    assert viz.plan_stack("off").describe() == "rerun: off"
+    assert viewer.plan_stack("save") == viewer.StackPlan("save")
+    assert viewer.plan_stack("off").describe() == "rerun: off"
 
 
 def test_an_evaluation_mission_and_the_summary_table_are_logged_under_evaluation(tmp_path):
@@ -259,14 +260,14 @@ def test_an_evaluation_mission_and_the_summary_table_are_logged_under_evaluation
 def test_view_opens_every_file_of_the_run_and_refuses_a_run_without_one(tmp_path, capsys):
     run = tmp_path / "run"
     with pytest.raises(ValueError, match="no Rerun recording"):
-        viz.view_command(run)
+        viewer.view_command(run)
     for role in ("learner", "actor"):
         viz.open_recording("save", run, role, 0).close()
-    command = viz.view_command(run)
+    command = viewer.view_command(run)
     assert command[-2:] == [str(run / "rerun" / "actor-0.rrd"), str(run / "rerun" / "learner-0.rrd")]
-    assert viz.view(run, dry_run=True) == 0
+    assert viewer.view(run, dry_run=True) == 0
     assert "2 file(s) of recording 'run'" in capsys.readouterr().out
-    assert "--serve-web" in viz.view_command(run, web=True)
+    assert "--serve-web" in viewer.view_command(run, web=True)
 
 
 def test_path_rows_pad_each_row_with_its_last_point_and_thin_long_paths():

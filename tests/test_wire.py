@@ -12,8 +12,8 @@ import msgpack
 import numpy as np
 import pytest
 
-from common import wire
-from common.transition import TransitionBatch
+from common.protocol import wire
+from common.protocol.transition import TransitionBatch
 
 N_WATER, N_AGENTS, GRID = 827, 4, (58, 38)
 SHAPE = wire.BatchShape(N_WATER, N_AGENTS, GRID)
@@ -404,7 +404,7 @@ def test_bad_input_counter_counts_every_reject_and_logs_once_per_period(caplog):
     counter = wire.BadInputCounter("shard 0 insert", period_s=10.0, max_reasons=2, clock=lambda: now[0])
     errors = [wire.WireError("transitions.batch.cells", "cells must lie on the 58x38 grid"),
               wire.WireError("transitions.seq", "missing")]
-    with caplog.at_level(logging.WARNING, logger="common.wire"):
+    with caplog.at_level(logging.WARNING, logger="common.protocol.wire"):
         logged = [counter.reject(errors[0]) for _ in range(5)] + [counter.reject(errors[1])]
         assert logged == [True, False, False, False, False, True]
         now[0] += 10.5
@@ -442,7 +442,7 @@ def test_transitions_encode_decode_throughput():
 def test_batch_check_kernels_match_their_numpy_twins():
     """``unit_f16`` and ``cells_on_grid`` (one-pass numba) against the numpy checks, on random bit patterns
     that cover every float16 class (negative, -0.0, NaN, inf, above 1) and on cells just off the grid."""
-    from common.transition import cells_on_grid, cells_on_grid_reference, unit_f16, unit_f16_reference
+    from common.protocol.transition import cells_on_grid, cells_on_grid_reference, unit_f16, unit_f16_reference
 
     rng = np.random.default_rng(11)
     special = np.array([0x0000, 0x8000, 0x3C00, 0x3C01, 0x7C00, 0x7E00, 0xFC00, 0x8001, 0xBC00], np.uint16)

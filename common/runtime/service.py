@@ -7,7 +7,7 @@ rates, a ``wire.Status`` put on ``lakefleet/<run>/status/<role>/<id>``, and ``RU
 (written atomically) that ``lakefleet status RUN`` reads; ``close()`` writes the last one.
 
 Endpoints: ``--listen``/``--connect`` (default: 127.0.0.1 only). Others need ``--allow-remote`` and either
-``--auth-file PATH`` (zenoh user/password, see ``common.transport``) or ``--insecure``; a refused endpoint or
+``--auth-file PATH`` (zenoh user/password, see ``common.runtime.transport``) or ``--insecure``; a refused endpoint or
 a bad auth file stops the process at start with a message naming it.
 """
 
@@ -24,8 +24,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from common import transport, wire
 from common.config import TrainConfig, load_config, parse_overrides
+from common.protocol import wire
+from common.runtime import transport
 
 log = logging.getLogger("lakefleet")
 
@@ -42,7 +43,7 @@ def add_service_arguments(parser: argparse.ArgumentParser) -> None:
                              "or --insecure")
     parser.add_argument("--auth-file", metavar="PATH",
                         help="zenoh user/password authentication: a file of user:password lines, the same on every "
-                             "host; this process presents the first line and accepts any (common.transport)")
+                             "host; this process presents the first line and accepts any (common.runtime.transport)")
     parser.add_argument("--insecure", action="store_true",
                         help="allow endpoints other than 127.0.0.1 without authentication (trusted networks only)")
 

@@ -51,7 +51,6 @@ from __future__ import annotations
 import dataclasses
 import logging
 import os
-import shutil
 import socket
 import sys
 import time
@@ -72,7 +71,7 @@ BATCH_TICK_S = 1.0  # seconds between two chunks of one entity's rr.log rows
 PATH_POINTS = 256  # a path with more points is drawn thinned to this many (long episodes stay cheap)
 MODES = ("off", "save", "serve", "connect", "spawn")
 MODES_HELP = ("off | save | serve[=PORT] | connect=URL | spawn (default save: RUN/rerun/*.rrd; "
-              "serve: a live gRPC server viewers can join; see common/viz.py)")
+              "serve: a live gRPC server viewers can join; see common/runtime/recording.py)")
 
 BOAT_COLOURS = np.array([(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
                          (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207)],
@@ -291,66 +290,6 @@ def open_recording(mode: str | RerunMode, run_dir: str | Path, role: str, index:
     recorder = Recorder(stream, path, url, parsed)
     log.info(recorder.describe())
     return recorder
-
-
-# ----------------------------------------------------------------------------------------------------------
-# The stack under ``lakefleet up``
-
-
-@dataclasses.dataclass(frozen=True)
-class StackPlan:
-    """How ``up`` wires Rerun: the mode every process gets, and the one server, if any."""
-
-    child_mode: str  # the ``--rerun`` value of the learner and actors
-    server_command: str | None = None  # a supervisord program ``rerun`` (serve)
-    spawn_port: int | None = None  # the launcher spawns a viewer on this port (spawn)
-    url: str | None = None  # where viewers join
-
-    def describe(self) -> str:
-        mode = parse_mode(self.child_mode)
-        if mode.kind == "off":
-            return "rerun: off"
-        text = "rerun: every process saves RUN/rerun/<role>-<index>.rrd (lakefleet view RUN)"
-        if self.url:
-            text += f"; live at {self.url} (rerun --connect {self.url})"
-        return text
-
-
-def plan_stack(mode: str | RerunMode, python: str = sys.executable) -> StackPlan:
-    """``serve``: a supervisord program ``rerun`` (a headless gRPC server bound to 127.0.0.1, 1 GiB buffer
-    for viewers that join late) and every process ``connect``s to it; ``spawn``: the launcher starts a viewer
-    (``spawn_viewer``) and every process connects to it; other modes pass through unchanged."""
-    parsed = parse_mode(mode)
-    if parsed.kind == "serve":
-        port = parsed.port or pick_port()
-        command = f"{server_executable(python)} --serve-grpc --bind 127.0.0.1 --port {port} --server-memory-limit 1GiB"
-        return StackPlan(f"connect={live_url(port)}", server_command=command, url=live_url(port))
-    if parsed.kind == "spawn":
-        _check_display()
-        port = parsed.port or pick_port()
-        return StackPlan(f"connect={live_url(port)}", spawn_port=port, url=live_url(port))
-    return StackPlan(str(parsed), url=parsed.url)
-
-
-def server_executable(python: str = sys.executable) -> str:
-    """The Rerun binary itself when it is found (``python -m rerun`` runs it as a child process, which a
-    SIGTERM to the wrapper would leave behind), else ``python -m rerun``."""
-    import importlib.util
-
-    spec = importlib.util.find_spec("rerun_cli")
-    if spec is not None and spec.origin and sys.platform != "darwin" and "RERUN_CLI_PATH" not in os.environ:
-        binary = Path(spec.origin).parent / ("rerun.exe" if sys.platform == "win32" else "rerun")
-        if binary.exists():
-            return str(binary)
-    return f"{python} -m rerun"
-
-
-def spawn_viewer(port: int) -> None:
-    """Start a Rerun viewer listening on ``port`` (returns once it listens; it outlives the caller)."""
-    import rerun as rr
-
-    _check_display()
-    rr.spawn(port=port, connect=False, hide_welcome_screen=True)
 
 
 def has_display() -> bool:
@@ -769,47 +708,3 @@ def _episode_views(prefix: str, name: str) -> Any:
         rrb.Vertical(rrb.TimeSeriesView(origin=f"{prefix}/reward", name="reward per boat"),
                      rrb.TimeSeriesView(origin=f"{prefix}/mean_uncertainty", name="mean uncertainty")),
         name=name, column_shares=[2, 2, 3])
-
-
-# ----------------------------------------------------------------------------------------------------------
-# Viewing
-
-
-def recording_files(run_dir: str | Path) -> list[Path]:
-    return sorted((Path(run_dir) / "rerun").glob("*.rrd"))
-
-
-def view_command(run_dir: str | Path, web: bool = False) -> list[str]:
-    """The command that opens a run's recording (every process's file: the viewer merges them)."""
-    files = recording_files(run_dir)
-    if not files:
-        raise ValueError(f"RUN: no Rerun recording in {Path(run_dir) / 'rerun'} (was the run started with "
-                         "--rerun off?)")
-    rerun = shutil.which("rerun", path=str(Path(sys.executable).parent))
-    base = [rerun] if rerun else [sys.executable, "-m", "rerun"]
-    return [*base, *(["--serve-web", "--bind", "127.0.0.1"] if web else []), *map(str, files)]
-
-
-def view(run_dir: str | Path, *, web: bool = False, dry_run: bool = False) -> int:
-    """``lakefleet view RUN``: open the run's recording in the Rerun viewer (``web``: serve the web viewer on
-    http://127.0.0.1:9090 instead, for a machine without a display)."""
-    import shlex
-
-    command = view_command(run_dir, web)
-    files = recording_files(run_dir)
-    print(f"lakefleet view: {len(files)} file(s) of recording {recording_id_for(run_dir)!r}: "
-          + ", ".join(f.name for f in files))
-    if dry_run:
-        print(shlex.join(command))
-        return 0
-    if not web and not has_display():
-        print("no display here: the viewer needs one. Copy RUN/rerun to a machine with a display and run\n"
-              f"  {shlex.join(['rerun', *[str(f) for f in files]])}\n"
-              "or serve the web viewer from here (then open http://127.0.0.1:9090, through ssh -L 9090:127.0.0.1:9090 "
-              "-L 9876:127.0.0.1:9876):\n"
-              f"  lakefleet view {shlex.quote(str(run_dir))} --web")
-        return 1
-    print(shlex.join(command))
-    import subprocess
-
-    return subprocess.call(command)

@@ -1,7 +1,7 @@
 """Zenoh sessions, the key-expression layout, and the few helpers every process uses to talk.
 
 Key layout (``keys.*`` builds each one; ``<run>`` and ``<role>`` are single chunks, ``<shard>`` and ``<id>``
-integers >= 0). Payloads are ``common.wire`` messages.
+integers >= 0). Payloads are ``common.protocol.wire`` messages.
 
     lakefleet/<run>/replay/<shard>/insert      put        actor -> shard       wire.Transitions
     lakefleet/<run>/replay/<shard>/sample      queryable  learner <-> shard    SampleRequest -> SampleReply
@@ -78,7 +78,8 @@ from pathlib import Path
 
 import zenoh
 
-from common import wire
+from common.protocol import wire
+from common.protocol.keys import keys
 
 DEFAULT_PORT = 7461  # not zenohd's 7447, so a router on the same machine does not collide
 LOOPBACK = "127.0.0.1"
@@ -88,7 +89,6 @@ SHARED_MEMORY = False  # see the module docstring (Bytes): under CPU starvation 
 
 log = logging.getLogger(__name__)
 
-_CHUNK_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}")
 _ENDPOINT_RE = re.compile(r"tcp/(?P<host>[^:/]+):(?P<port>\d{1,5})")
 
 _opened_in_pid: int | None = None
@@ -106,90 +106,6 @@ os.register_at_fork(after_in_child=_after_fork_in_child)
 
 # ----------------------------------------------------------------------------------------------------------
 # Key expressions.
-
-
-def _chunk(what: str, value: str) -> str:
-    if not isinstance(value, str) or not _CHUNK_RE.fullmatch(value):
-        raise ValueError(f"{what}: must match {_CHUNK_RE.pattern}, got {value!r}")
-    return value
-
-
-def _index(what: str, value: int) -> str:
-    if not isinstance(value, int) or isinstance(value, bool) or value < 0:
-        raise ValueError(f"{what}: must be an integer >= 0, got {value!r}")
-    return str(value)
-
-
-class keys:  # noqa: N801 (a namespace, read as keys.insert(run, shard))
-    """The key expressions of a run (see the module docstring)."""
-
-    ROOT = "lakefleet"
-
-    @staticmethod
-    def run(run: str) -> str:
-        return f"{keys.ROOT}/{_chunk('run', run)}"
-
-    @staticmethod
-    def insert(run: str, shard: int) -> str:
-        return f"{keys.run(run)}/replay/{_index('shard', shard)}/insert"
-
-    @staticmethod
-    def sample(run: str, shard: int) -> str:
-        return f"{keys.run(run)}/replay/{_index('shard', shard)}/sample"
-
-    @staticmethod
-    def priorities(run: str, shard: int) -> str:
-        return f"{keys.run(run)}/replay/{_index('shard', shard)}/priorities"
-
-    @staticmethod
-    def flow(run: str, shard: int) -> str:
-        return f"{keys.run(run)}/replay/{_index('shard', shard)}/flow"
-
-    @staticmethod
-    def weights(run: str) -> str:
-        return f"{keys.run(run)}/weights"
-
-    @staticmethod
-    def weights_latest(run: str) -> str:
-        return f"{keys.run(run)}/weights/latest"
-
-    @staticmethod
-    def weights_version(run: str) -> str:
-        return f"{keys.run(run)}/weights/version"
-
-    @staticmethod
-    def status(run: str, role: str, id: int) -> str:
-        return f"{keys.run(run)}/status/{_chunk('role', role)}/{_index('id', id)}"
-
-    @staticmethod
-    def episodes(run: str, actor: int) -> str:
-        return f"{keys.run(run)}/episodes/{_index('actor', actor)}"
-
-    @staticmethod
-    def episodes_all(run: str) -> str:
-        return f"{keys.run(run)}/episodes/*"
-
-    @staticmethod
-    def status_all(run: str) -> str:
-        return f"{keys.run(run)}/status/*/*"
-
-    @staticmethod
-    def alive(run: str, role: str, id: int) -> str:
-        return f"{keys.run(run)}/alive/{_chunk('role', role)}/{_index('id', id)}"
-
-    @staticmethod
-    def alive_all(run: str) -> str:
-        return f"{keys.run(run)}/alive/*/*"
-
-    @staticmethod
-    def role_and_id(key: str) -> tuple[str, int]:
-        """``(role, id)`` from a ``status`` or ``alive`` key; ``ValueError`` for any other key."""
-        parts = str(key).split("/")
-        if len(parts) != 5 or parts[0] != keys.ROOT or parts[2] not in ("status", "alive"):
-            raise ValueError(f"not a status or alive key: {key!r}")
-        if not _CHUNK_RE.fullmatch(parts[3]) or not parts[4].isdigit():
-            raise ValueError(f"bad role or id in {key!r}")
-        return parts[3], int(parts[4])
 
 
 # ----------------------------------------------------------------------------------------------------------

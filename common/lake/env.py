@@ -12,12 +12,12 @@ Rules (units: cells; a cell ``(r, c)`` is the point with integer coordinates ``(
 - After ``reset`` and after every step every boat samples at its position (in boat order).
 - Truncated when the fleet's mean travelled distance exceeds ``distance_budget`` (101 steps by default);
   terminated when the fleet's total collisions exceed ``max_collisions``.
-- ``model="gp"``: the uncertainty map is the GP posterior variance on water cells (see ``common.gp``);
+- ``model="gp"``: the uncertainty map is the GP posterior variance on water cells (see ``common.lake.gp``);
   ``model="legacy"``: the public code's shortcut.
 - Reward of boat ``i`` (Eq. 11-12): ``U_i / normaliser - distance_weight * sum_j clip((d_max - d_ij) /
   (d_max - d_min), 0, 1)``, or ``collision_reward`` if it collided. ``U_i`` is the reduction of the map's
   sum that boat i's sample alone would have made from the previous step's map. The GP normaliser is the
-  reduction one sample makes on an empty, land-free lattice (``common.gp.single_sample_reduction``, 1.561 at
+  reduction one sample makes on an empty, land-free lattice (``common.lake.gp.single_sample_reduction``, 1.561 at
   the defaults); the legacy one is the public code's constant (1.786). In the legacy model the three
   terms are added (``U_i / norm + collision_reward * collided - crowding``), as the public code does.
   ``reward="coupled"`` replaces ``U_i`` by the fleet's total reduction divided by ``n_agents``.
@@ -46,16 +46,22 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from common import fleet
 from common.config import EnvSettings, env_settings
-from common.fleet import HEADING_NAMES, HEADINGS, MODEL_GP, MODEL_LEGACY
-from common.gp import kernel_radius, legacy_normaliser, matern_matrix, single_sample_reduction
-from common.maps import load_map
-from common.obs import LakeGeometry
+from common.lake import fleet
+from common.lake.fleet import HEADING_NAMES, HEADINGS, MODEL_GP, MODEL_LEGACY
+from common.lake.gp import kernel_radius, legacy_normaliser, matern_matrix, single_sample_reduction
+from common.lake.maps import load_map
+from common.lake.obs import LakeGeometry
 
 __all__ = ["HEADINGS", "HEADING_NAMES", "LakeEnv", "LakeBatch", "LakeState", "ground_truth", "EnvSettings"]
 
 SHEKEL_C = 0.1
+
+
+def lake_geometry(settings: EnvSettings | None = None) -> LakeGeometry:
+    """The water cells of the lake ``settings`` name (default: the default lake), without building a lake:
+    what the replay shards and the learner need to size their arrays."""
+    return LakeGeometry.from_map(load_map((settings or EnvSettings()).map))
 
 
 def ground_truth(nav: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -125,7 +131,7 @@ class LakeState:
     ``steps (B,)``, ``done (B,)``  steps taken in the episode, whether it ended (``LakeEnv``)
     ``truth (B, H, W)``        the episode's water-quality field
     ``gp_L (B, M, M)``, ``gp_W (B, M, n)``, ``gp_pos (B, M, 2)``, ``gp_m (B,)``  the GP's factor rows and sample
-                               positions (``common.gp``); only the first ``gp_m`` rows are in use
+                               positions (``common.lake.gp``); only the first ``gp_m`` rows are in use
     ``nav``, ``geometry``, ``settings``, ``normaliser``, ``radius``  what does not change
 
     ``snapshot(b)`` copies what lake ``b`` is (the arrays above, the rows in use) and ``restore(b, snap)``
@@ -367,7 +373,7 @@ def _observation_space(s: EnvSettings, shape: tuple[int, int]) -> gym.spaces.Box
 
 class LakeEnv(gym.Env):
     """A fleet of ``n_agents`` boats on one lake. Observation ``(n_agents, 4, H, W)`` float32 (see
-    ``common.obs``); action: one heading index per boat (``MultiDiscrete([8] * n_agents)``)."""
+    ``common.lake.obs``); action: one heading index per boat (``MultiDiscrete([8] * n_agents)``)."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
@@ -464,7 +470,7 @@ class LakeEnv(gym.Env):
         return self.state.safe_headings()[0]
 
     def greedy_headings(self) -> np.ndarray:
-        """``(n_agents,)`` int64: the greedy rule's headings now (see ``common.fleet.greedy_headings``); the
+        """``(n_agents,)`` int64: the greedy rule's headings now (see ``common.lake.fleet.greedy_headings``); the
         lake is left as it was."""
         return self.state.greedy(0)
 
@@ -604,4 +610,4 @@ class LakeBatch(VectorEnv):
 
 
 if "lakefleet/Lake-v0" not in gym.registry:
-    gym.register(id="lakefleet/Lake-v0", entry_point="common.env:LakeEnv")
+    gym.register(id="lakefleet/Lake-v0", entry_point="common.lake.env:LakeEnv")

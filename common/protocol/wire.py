@@ -15,7 +15,7 @@ Values on the wire:
 The two uncertainty fields of a batch travel as float16 (``"f16"``, the default: exact) or as uint8 with one
 scale per batch (``"u8"``: half the bytes, absolute error <= scale / 2 <= 1/510); ``decode`` always returns
 float16. The navigation map and the position channels are not sent: the map is fixed per run and the
-position one-hots are rebuilt from ``cells`` (``common.obs.build_observations``).
+position one-hots are rebuilt from ``cells`` (``common.lake.obs.build_observations``).
 
 ``"crc32"`` (optional, ``encode(..., checksum=True)``) is ``zlib.crc32`` chained over the raw bytes of every
 array of the message, in field order (a batch in ``TransitionBatch`` field order, weights by sorted name).
@@ -46,8 +46,8 @@ from typing import Any, ClassVar, TypeVar
 import msgpack
 import numpy as np
 
-from common.obs import LakeGeometry
-from common.transition import TransitionBatch, unit_f16
+from common.lake.obs import LakeGeometry
+from common.protocol.transition import TransitionBatch, unit_f16
 
 FORMAT_VERSION = 2  # 2: transitions carry safe-heading masks and a demonstration flag
 

@@ -1,6 +1,6 @@
 """The fleet's step for a batch of lakes, compiled: kinematics, collisions, sampling, rewards, observations.
 
-Pure functions over the batch's state arrays (one leading lake axis); ``common.env`` owns the state and
+Pure functions over the batch's state arrays (one leading lake axis); ``common.lake.env`` owns the state and
 wraps these into the gymnasium environment and its vectorised form. Units: positions and distances in cells.
 """
 
@@ -11,7 +11,7 @@ import math
 import numpy as np
 from numba import njit
 
-from common.gp import gp_commit, gp_conditional, gp_extend, legacy_commit, legacy_reduction, window
+from common.lake.gp import gp_commit, gp_conditional, gp_extend, legacy_commit, legacy_reduction, window
 
 # Eight unit headings (d_row, d_col), clockwise from north; row 0 is the top (north) of the map.
 _D = math.sqrt(0.5)
@@ -28,6 +28,7 @@ HEADINGS = np.array(
     ]
 )
 HEADINGS.setflags(write=False)
+N_HEADINGS = len(HEADINGS)  # the action count of every policy and network
 HEADING_NAMES = ("N", "NE", "E", "SE", "S", "SW", "W", "NW")
 
 MODEL_GP = 0

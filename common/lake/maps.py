@@ -1,7 +1,7 @@
 """Navigation maps: binary occupancy grids, ``map[row, col] == 1`` for water.
 
-The three Ypacaraí grids ship inside the package (``common/maps/``, copied byte for byte; see
-``common/maps/SOURCE.md`` for where they come from). A map is named by one of the keys of ``BUILTIN_MAPS``
+The three Ypacaraí grids ship inside the package (``common/lake/maps/``, copied byte for byte; see
+``common/lake/maps/SOURCE.md`` for where they come from). A map is named by one of the keys of ``BUILTIN_MAPS``
 or given as a path to a ``.csv`` (comma separated), whitespace-separated ``.txt`` or ``.npy`` file of 0/1.
 
 A map is refused (``ValueError`` naming the problem) when it is not 2-D, not binary, has no water, or when

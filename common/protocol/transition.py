@@ -1,13 +1,13 @@
 """The transition: one boat's ``(obs, action, reward, next obs, discount)``, in compact form.
 
 One network is shared by every boat, so each boat's step is one transition. Observations are compact
-(see ``common.obs``): the uncertainty on water cells as float16 plus every boat's cell. The n-step return is
+(see ``common.lake.obs``): the uncertainty on water cells as float16 plus every boat's cell. The n-step return is
 folded in by the actor: ``reward`` is the discounted sum of the next n rewards and ``discount`` is
 ``gamma**n`` when the episode goes on (or was truncated: the budget ran out, we bootstrap) and 0 when it
 terminated (too many collisions). The learner's target is ``reward + discount * Q_target(next_obs)``.
 
-The safe headings (those that keep the boat on water, ``common.fleet.safe_headings``) of the observing boat
-travel as uint8 bitmasks (bit ``h`` = heading ``h``, ``common.fleet.pack_headings``): ``safe`` at the first
+The safe headings (those that keep the boat on water, ``common.lake.fleet.safe_headings``) of the observing boat
+travel as uint8 bitmasks (bit ``h`` = heading ``h``, ``common.lake.fleet.pack_headings``): ``safe`` at the first
 state (the large-margin loss compares the demonstrated heading with these only) and ``next_safe`` at the
 bootstrap state (the target's max runs over these only, as acting does). ``demo`` is 1 when the heading came
 from a teacher (the greedy planner) rather than the policy.
@@ -22,9 +22,10 @@ from dataclasses import dataclass, fields
 import numpy as np
 from numba import njit
 
+from common.lake.fleet import N_HEADINGS
+
 UNCERTAINTY_DTYPE = np.float16
 CELL_DTYPE = np.int16
-N_HEADINGS = 8
 
 
 @dataclass

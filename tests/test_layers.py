@@ -1,0 +1,125 @@
+"""The code's layers, as the README draws them, hold: every import points down (or stays in its package).
+
+    common.config            settings, no project imports
+    common.lake              the lake: maps, GP, fleet rules, observations, the Gymnasium envs (numpy/scipy)
+    common.network           the Q-network (torch) | common.protocol: transitions and the msgpack wire format
+    common.runtime           Zenoh transport, the service loop, Rerun recording
+    actors replay learner evaluation   the roles (the allowed sideways edges are named below)
+    deploy bench             launchers and benchmarks, which may use anything
+
+The oracle is the source text itself (``ast``), not the modules' own idea of their layer; the positive control
+shows that the checker does find an upward import when one is planted.
+"""
+
+from __future__ import annotations
+
+import ast
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+LAYER = {"common.config": 0, "common.lake": 1, "common.network": 2, "common.protocol": 2, "common.runtime": 3,
+         "actors": 4, "replay": 4, "learner": 4, "evaluation": 4, "deploy": 5, "bench": 5}
+# Sideways edges that the design allows: the in-process trainer keeps a replay store, the evaluation plays the
+# shipped policies, and the command line (deploy.cli) dispatches to the benchmarks, which start stacks.
+SIDEWAYS = {("learner", "replay"), ("evaluation", "learner"), ("deploy", "bench"), ("bench", "deploy")}
+# Third-party packages that only the runtime layer and above may import.
+RUNTIME_ONLY = {"zenoh": 3, "rerun": 3, "torch": 2}
+
+
+def unit(module: str) -> str | None:
+    """The layer unit of a dotted module name (``common.lake.gp`` -> ``common.lake``), None when outside."""
+    parts = module.split(".")
+    for length in (2, 1):
+        name = ".".join(parts[:length])
+        if name in LAYER:
+            return name
+    return None
+
+
+def imports(source: str, module: str) -> list[str]:
+    """Every module ``source`` imports, at any depth (functions included), relative imports resolved."""
+    found = []
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Import):
+            found.extend(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = module.split(".")[: -node.level]
+                found.append(".".join(base + ([node.module] if node.module else [])))
+            elif node.module:
+                found.append(node.module)
+                found.extend(f"{node.module}.{alias.name}" for alias in node.names)
+    return found
+
+
+def violations(module: str, source: str) -> list[str]:
+    """What is wrong with the imports of ``module`` (its text ``source``)."""
+    own = unit(module)
+    if own is None:
+        return []
+    bad = []
+    for target in imports(source, module):
+        top = target.split(".")[0]
+        if top in RUNTIME_ONLY and LAYER[own] < RUNTIME_ONLY[top]:
+            bad.append(f"{module} imports {target} (third-party package reserved for layer >= {RUNTIME_ONLY[top]})")
+        other = unit(target)
+        if other is None or other == own or LAYER[other] < LAYER[own] or (own, other) in SIDEWAYS:
+            continue
+        bad.append(f"{module} (layer {LAYER[own]}) imports {target} (layer {LAYER[other]})")
+    return bad
+
+
+def project_modules() -> list[tuple[str, Path]]:
+    out = []
+    for path in sorted(ROOT.glob("*/**/*.py")):
+        relative = path.relative_to(ROOT)
+        if relative.parts[0] in {"tests", ".venv"} or relative.parts[0].startswith("."):
+            continue
+        parts = list(relative.with_suffix("").parts)
+        if parts[-1] == "__init__":
+            parts.pop()
+        out.append((".".join(parts), path))
+    return out
+
+
+def test_every_import_points_down_the_layers() -> None:
+    modules = project_modules()
+    assert len(modules) > 30 and {"common.lake.env", "common.runtime.transport", "deploy.cli"} <= {
+        name for name, _ in modules}
+    bad = [line for name, path in modules for line in violations(name, path.read_text())]
+    assert not bad, "\n".join(bad)
+
+
+@pytest.mark.parametrize(("module", "line"), [
+    ("common.lake.env", "from common.runtime import transport"),
+    ("common.lake.gp", "import torch"),
+    ("common.protocol.wire", "import zenoh"),
+    ("common.runtime.service", "from learner import update"),
+    ("replay.service", "from learner.update import td_errors"),
+    ("learner.service", "def f():\n    from deploy.up import main"),
+    ("common.protocol.wire", "from ..runtime import transport"),
+])
+def test_the_checker_finds_a_planted_upward_import(module: str, line: str) -> None:
+    assert violations(module, line), f"{module}: {line!r} should break the layers"
+
+
+def test_the_checker_accepts_downward_and_allowed_imports() -> None:
+    assert not violations("learner.service", "from replay.store import PrioritizedStore\nimport torch")
+    assert not violations("common.runtime.transport", "import zenoh\nfrom common.protocol import wire")
+    assert not violations("deploy.up", "from learner import service\nimport rerun")
+
+
+def test_the_lake_imports_without_the_transport_the_viewer_or_torch() -> None:
+    code = ("import sys, common.lake.env, common.protocol.wire\n"
+            "loaded = sorted(m for m in ('zenoh', 'rerun', 'torch') if m in sys.modules)\n"
+            "print(','.join(loaded))")
+    result = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == ""
+    probe = "import sys, common.runtime.transport; print('zenoh' in sys.modules)"  # positive control
+    control = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert control.stdout.strip() == "True", control.stderr
