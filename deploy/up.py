@@ -7,13 +7,13 @@ SIGTERM to every process group and waits for them; ``up`` returns when superviso
 left behind. While running, one progress line every few seconds shows the rates from the processes' own
 reports (``RUN/status/*.json``) and the recent episodes from ``RUN/metrics.csv``.
 
-Rerun (``--rerun``, ``common.viz.plan_stack``): by default every learner and actor writes
+Rerun (``--rerun``, ``deploy.viewer.plan_stack``): by default every learner and actor writes
 ``RUN/rerun/<role>-<index>.rrd`` (``lakefleet view RUN``); with ``serve`` a supervisord program ``rerun`` runs
 one gRPC server (127.0.0.1, port 9876 or a free one, printed) that every process streams to and viewers join
 at any time; with ``spawn`` the launcher starts a viewer and every process streams to it.
 
 The learner listens on ``tcp/127.0.0.1:<port>``; shards and actors connect to it and find each other by
-gossip (see ``common.transport``). Actors on other hosts join with ``lakefleet actor --connect`` (see
+gossip (see ``common.runtime.transport``). Actors on other hosts join with ``lakefleet actor --connect`` (see
 ``deploy/README.md``).
 """
 
@@ -32,8 +32,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-from common import transport, viz
 from common.config import TrainConfig, dump_toml, load_config, parse_overrides
+from common.runtime import recording as viz
+from common.runtime import transport
+from deploy import viewer
 
 
 def default_actors(shards: int) -> int:
@@ -76,10 +78,10 @@ def _socket_path(run_dir: Path) -> Path:
 
 
 def supervisord_conf(config: TrainConfig, run_dir: Path, python: str = sys.executable,
-                     rerun: viz.StackPlan | None = None, rerun_every: int = viz.DEFAULT_EVERY) -> str:
+                     rerun: viewer.StackPlan | None = None, rerun_every: int = viz.DEFAULT_EVERY) -> str:
     """The supervisord configuration of a run (every path absolute); ``rerun``: how the processes log to
     Rerun (default: each saves its own file)."""
-    rerun = rerun or viz.plan_stack("save", python)
+    rerun = rerun or viewer.plan_stack("save", python)
     run_dir = run_dir.resolve()
     logs = run_dir / "logs"
     seed = transport.endpoint(config.distributed.port)
@@ -156,7 +158,7 @@ def progress_line(run_dir: Path) -> str:
 
 
 def up(args: Any) -> int:
-    rerun = viz.plan_stack(getattr(args, "rerun", "save"))  # refuses a bad --rerun before anything is written
+    rerun = viewer.plan_stack(getattr(args, "rerun", "save"))  # refuses a bad --rerun before anything is written
     if getattr(args, "resume", None):
         run_dir = Path(args.resume)
         if not (run_dir / "config.toml").exists():
@@ -171,7 +173,7 @@ def up(args: Any) -> int:
     (run_dir / "logs").mkdir(exist_ok=True)
     (run_dir / "config.toml").write_text(dump_toml(config))
     if rerun.spawn_port:
-        viz.spawn_viewer(rerun.spawn_port)
+        viewer.spawn_viewer(rerun.spawn_port)
     conf = run_dir / "supervisord.conf"
     conf.write_text(supervisord_conf(config, run_dir, rerun=rerun,
                                      rerun_every=getattr(args, "rerun_every", viz.DEFAULT_EVERY)))
@@ -233,7 +235,7 @@ def status(args: Any) -> int:
     states = _supervisor_states(run_dir)
     table = Table(title=f"lakefleet status {run_dir}")
     for column in ("process", "state", "age s", "env steps/s", "inserts/s", "samples/s", "updates/s", "version",
-                   "lag", "size", "rejected"):
+                   "lag", "size", "rejected", "refused msgs", "missing msgs"):
         table.add_column(column)
     reports = read_status(run_dir)
     learner_version = reports.get("learner-0", {}).get("values", {}).get("weights_version", 0)
@@ -244,7 +246,9 @@ def status(args: Any) -> int:
         lag = learner_version - version if (version is not None and name.startswith("actor")) else None
         table.add_row(name, states.get(name, "-"), f"{age:.0f}", _f(v.get("env_steps_per_s")),
                       _f(v.get("inserts_per_s")), _f(v.get("samples_per_s")), _f(v.get("updates_per_s")),
-                      _f(version), _f(lag), _f(v.get("size")), _f(v.get("rejected")))
+                      _f(version), _f(lag), _f(v.get("size")), _f(v.get("rejected")),
+                      *(_f(v.get(key, 0.0 if name.startswith("replay") else None))
+                        for key in ("refused_messages", "missing_messages")))
     Console().print(table)
     print(progress_line(run_dir))
     return 0

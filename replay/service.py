@@ -1,6 +1,7 @@
 """A replay shard process: one ``PrioritizedStore`` (a slice of the capacity) served over Zenoh.
 
     lakefleet/<run>/replay/<k>/insert      actors put ``wire.Transitions``        -> bounded queue -> store
+                                           (past the bound: refused and counted per sender, never blocking)
     lakefleet/<run>/replay/<k>/sample      queryable: ``SampleRequest`` -> ``SampleReply`` (or an error reply
                                            refused rate-limited / not-ready: the learner waits and retries)
     lakefleet/<run>/replay/<k>/priorities  the learner puts ``PriorityUpdate``; ids of overwritten slots drop
@@ -18,7 +19,7 @@ actors send only to shards that accept and wait when none does (backpressure, no
 is bounded by that signal plus what is in flight; a peer ignoring it meets a hard bound 8x higher, where the
 callback blocks as a last resort.
 
-Every message is decoded and validated first (``common.wire``); a bad one is dropped, counted and logged at
+Every message is decoded and validated first (``common.protocol.wire``); a bad one is dropped, counted and logged at
 a limited rate, and the shard keeps serving. The store is snapshotted to ``RUN/replay/shard-<k>.npz`` every
 ``distributed.shard_snapshot_s`` seconds and on shutdown, atomically; on start the latest is restored (a
 corrupt or mismatched snapshot is reported and skipped, never half-loaded).
@@ -36,10 +37,11 @@ from pathlib import Path
 
 import numpy as np
 
-from common import transport, wire
 from common.config import TrainConfig
-from common.env import LakeBatch
-from common.service import Service, add_service_arguments
+from common.lake.env import lake_geometry
+from common.protocol import wire
+from common.runtime import transport
+from common.runtime.service import Service, add_service_arguments
 from replay.table import ReplayTable, table_capacity
 
 log = logging.getLogger("lakefleet.replay")
@@ -70,6 +72,11 @@ class ShardServer:
         self.bad_input = bad_input or wire.BadInputCounter(f"replay-{shard}", logger=log)
         self.rng = np.random.default_rng(seed + 7919 * shard)
         self.last_seq: dict[int, int] = {}
+        # messages refused at the inbox's hard bound, per sender: counted, and their sequence numbers kept so
+        # that the gap they leave is not also counted as missing
+        self.refused_by_sender: dict[int, int] = {}
+        self._refused_seqs: dict[int, list[int]] = {}
+        self._refused_lock = threading.Lock()
 
     def _count(self, name: str, n: float = 1) -> None:
         if self.rates is not None:
@@ -84,7 +91,20 @@ class ShardServer:
         except wire.WireError as err:
             self.bad_input.reject(err)
             return
-        self.inbox.put(message)  # only blocks past the hard bound (a sender ignoring the flow signal)
+        try:
+            self.inbox.put_nowait(message)
+        except queue.Full:  # a sender ignoring the flow signal: refuse, never block zenoh's receive threads
+            with self._refused_lock:
+                sender = message.actor_id
+                self.refused_by_sender[sender] = self.refused_by_sender.get(sender, 0) + 1
+                self._refused_seqs.setdefault(sender, []).append(message.seq)
+            self._count("refused_inserts", len(message.batch))
+            self._count("refused_messages")
+            if sum(self.refused_by_sender.values()) in (1, 10, 100, 1000) or \
+                    self.refused_by_sender[sender] % 10_000 == 0:
+                log.warning("inbox full (%d messages): refused transitions from sender %d (%d messages so far); "
+                            "it does not wait on the flow signal replay/<k>/flow", self.inbox.maxsize, sender,
+                            self.refused_by_sender[sender])
 
     def on_priorities(self, _key: str, payload: bytes) -> None:
         try:
@@ -143,9 +163,15 @@ class ShardServer:
             self._count("inserts", n)
             previous = self.last_seq.get(message.actor_id)
             if previous is not None and message.seq != previous + 1:
-                self._count("seq_gaps")
-                if message.seq > previous + 1:  # messages sent but never received (a link that died with them)
-                    self._count("missing_messages", message.seq - previous - 1)
+                with self._refused_lock:  # the refused messages in between are counted already
+                    pending = self._refused_seqs.get(message.actor_id, [])
+                    refused = sum(previous < q < message.seq for q in pending)
+                    self._refused_seqs[message.actor_id] = [q for q in pending if q > message.seq]
+                unexplained = message.seq - previous - 1 - refused
+                if unexplained:
+                    self._count("seq_gaps")
+                if unexplained > 0:  # messages sent but never received (a link that died with them)
+                    self._count("missing_messages", unexplained)
             self.last_seq[message.actor_id] = message.seq
             inserted += n
             if time.monotonic() >= deadline:
@@ -174,6 +200,8 @@ class ShardServer:
         with self.lock:
             values = {"size": self.store.size, "capacity": self.store.capacity,
                       "total_priority": self.store.total_priority, "queue": self.inbox.qsize()}
+        with self._refused_lock:
+            values.update({f"refused_from_{sender}": float(n) for sender, n in self.refused_by_sender.items()})
         return values
 
     # -- snapshots -------------------------------------------------------------------------------------
@@ -223,7 +251,7 @@ def main(argv: list[str] | None = None) -> int:
     config = service.config
     if not 0 <= args.shard < config.replay.shards:
         raise SystemExit(f"--shard: must be in [0, {config.replay.shards}), got {args.shard}")
-    geometry = LakeBatch(1, **_env_kwargs(config)).geometry
+    geometry = lake_geometry(config.env)
     shape = wire.BatchShape.of(geometry, config.env.n_agents)
     server = ShardServer(config, args.shard, shape, seed=config.seed, rates=service.rates,
                          bad_input=service.bad_input)
@@ -258,12 +286,6 @@ def main(argv: list[str] | None = None) -> int:
         server.snapshot(path)
         service.close()
     return 0
-
-
-def _env_kwargs(config: TrainConfig) -> dict:
-    import dataclasses
-
-    return dataclasses.asdict(config.env)
 
 
 if __name__ == "__main__":

@@ -8,11 +8,12 @@ bounded, so the backpressure must reach the senders (their puts block) instead o
 memory, and in the end the counters must balance exactly: transitions sent = transitions inserted, bad
 messages sent = rejects counted, no message missing from any sender's sequence.
 
-A rate-limited shard (``replay.samples_per_insert > 0``: a slow learner holds the actors) does not survive
-this: once two senders are blocked on one shard, its zenoh receive threads are all held inside the insert
-callback, the learner's sample queries are never served, the rate limiter never frees the queue: a deadlock
-(``test_rate_limited_shard_keeps_serving_many_senders``, expected to fail until the insert path has its own
-flow control).
+Past its inbox's hard bound a shard refuses a message and counts it (per sender) rather than block zenoh's
+receive threads, so the balance is: transitions sent = inserted + refused. Real actors never meet the bound
+(they wait on the shard's flow signal); these raw senders can. A rate-limited shard
+(``replay.samples_per_insert > 0``: a slow learner holds the inserts) under three such senders keeps
+answering the learner's sample queries (``test_rate_limited_shard_keeps_serving_many_senders``): before the
+refusal, its receive threads all blocked in the insert callback and the queries starved.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from pathlib import Path
 import psutil
 import pytest
 
-from common import transport
+from common.runtime import transport
 from tests.test_fuzz import REPO, Stack, processes_of, tiny_lake, tiny_settings, wait_until
 
 N_FLOODERS = 4
@@ -41,7 +42,8 @@ FLOODER = r"""
 import json, signal, sys, time
 import numpy as np
 sys.path.insert(0, {repo!r})
-from common import transport, wire
+from common.protocol import wire
+from common.runtime import transport
 from tests.test_fuzz import transitions
 
 stop = []
@@ -177,9 +179,11 @@ def test_flood_with_a_stalled_shard_blocks_the_senders_and_loses_nothing(tmp_pat
     inserted = sum(final[f"replay-{k}"]["inserts"] for k in range(SHARDS))
     rejected = sum(final[f"replay-{k}"]["rejected"] for k in range(SHARDS))
     missing = sum(final[f"replay-{k}"].get("missing_messages", 0) for k in range(SHARDS))
+    refused = sum(final[f"replay-{k}"].get("refused_inserts", 0) for k in range(SHARDS))
     bad_sent = sum(sum(f["bad"]) for f in floods)
     print(f"\nflood: sent {sent:.0f} transitions ({sum(f['first_second'] or 0 for f in floods):.0f} by the "
-          f"flooders in their first second), inserted {inserted:.0f}, bad sent {bad_sent}, rejected {rejected:.0f}, "
+          f"flooders in their first second), inserted {inserted:.0f}, refused at the bound {refused:.0f}, "
+          f"bad sent {bad_sent}, rejected {rejected:.0f}, "
           f"missing messages {missing:.0f}; stored by the other shard in the {STALL_S:.0f} s stall "
           f"{stored_in_stall:.0f}; "
           f"queue after {queues:.0f}; longest put {max(f['longest_put_s'] for f in floods):.1f} s, "
@@ -194,9 +198,10 @@ def test_flood_with_a_stalled_shard_blocks_the_senders_and_loses_nothing(tmp_pat
     assert all(f["longest_put_s"] > STALL_S / 2 for f in floods)
     # memory: no process grew by more than a bounded amount while the flood went on
     assert growth and all(grew < 64 for _, _, grew in growth.values()), growth
-    # nothing dropped silently: every transition sent was inserted, every bad message counted
+    # nothing dropped silently: every transition sent was inserted or refused and counted, every bad message
+    # counted
     assert missing == 0
-    assert inserted == sent, (inserted, sent)
+    assert inserted + refused == sent, (inserted, refused, sent)
     assert rejected == bad_sent
 
 
@@ -208,9 +213,10 @@ RATE_LIMITED_SENDERS = 3  # one alone keeps going (50k inserts in 6 s measured);
 SHARD_HOST = r"""
 import json, sys, threading, time
 sys.path.insert(0, {repo!r})
-from common import transport, wire
+from common.protocol import wire
+from common.runtime import transport
 from common.config import TrainConfig, load_config
-from common.service import Rates
+from common.runtime.service import Rates
 from replay.service import ShardServer
 from tests.test_fuzz import SHAPE
 
@@ -238,7 +244,8 @@ while True:
 SAMPLER = r"""
 import sys, time
 sys.path.insert(0, {repo!r})
-from common import transport, wire
+from common.protocol import wire
+from common.runtime import transport
 session = transport.open_session(listen=[transport.endpoint(0)], connect=[transport.endpoint({port})])
 request = 0
 while True:  # the learner's side: sample as fast as the shard allows
@@ -252,10 +259,6 @@ while True:  # the learner's side: sample as fast as the shard allows
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="raw senders that ignore the shards' flow signal (replay/<k>/flow), as these "
-                   "do, fill a rate-limited shard's inbox to its hard bound; there on_insert blocks zenoh's receive "
-                   "threads, which the sample queries need. Real actors wait on the flow signal: see "
-                   "tests/test_distributed.py::test_rate_limited_stack_with_two_actors_keeps_learning")
 def test_rate_limited_shard_keeps_serving_many_senders(tmp_path):
     port, run, out = transport.free_port(), "flood", tmp_path / "shard.json"
     host = subprocess.Popen([sys.executable, "-c", SHARD_HOST.format(repo=str(REPO), port=port, run=run,
@@ -280,6 +283,7 @@ def test_rate_limited_shard_keeps_serving_many_senders(tmp_path):
         print(f"\nrate-limited shard, {RATE_LIMITED_SENDERS} senders: in 4 s {inserts:.0f} inserts, "
               f"{samples:.0f} samples")
         assert inserts > 0 and samples > 0
+        assert after.get("refused_inserts", 0) > 0  # the senders did reach the bound: refused and counted
     finally:
         for proc in procs:
             proc.kill()
