@@ -66,12 +66,20 @@ def save_checkpoint(path: str | Path, learner: DQNLearner, extra: dict[str, Any]
 
 def save_policy(path: str | Path, learner: DQNLearner, extra: dict[str, Any] | None = None) -> Path:
     """Write the learner's online network as a policy file (float16 weights), atomically."""
+    return write_policy(path, dataclasses.asdict(learner.network_config), learner.obs_shape, learner.n_actions,
+                        learner.online.state_dict(), extra)
+
+
+def write_policy(path: str | Path, network_config: dict[str, Any], obs_shape, n_actions: int,
+                 weights: dict[str, torch.Tensor], extra: dict[str, Any] | None = None) -> Path:
+    """Write a policy file from its parts (what ``load_policy`` returns), float16 weights, atomically."""
     extra = dict(extra or {})
     _check_plain(extra, "extra")
-    weights = {name: t.detach().to("cpu", torch.float16).clone() for name, t in learner.online.state_dict().items()}
     contents = {"format": POLICY_FORMAT, "format_version": POLICY_FORMAT_VERSION,
-                "network_config": dataclasses.asdict(learner.network_config), "obs_shape": list(learner.obs_shape),
-                "n_actions": learner.n_actions, "weights": weights, "extra": extra}
+                "network_config": dict(network_config), "obs_shape": [int(n) for n in obs_shape],
+                "n_actions": int(n_actions),
+                "weights": {name: t.detach().to("cpu", torch.float16).clone() for name, t in weights.items()},
+                "extra": extra}
     return _write_atomically(Path(path), contents)
 
 
@@ -125,7 +133,10 @@ def load_checkpoint(path: str | Path, learner: DQNLearner | None = None) -> dict
     Returns the file's contents: ``{"format_version", "learner", "extra"}``. Raises ``ValueError`` when the
     file is not a checkpoint of this format or when a network parameter's shape differs from the learner's.
     """
-    contents = torch.load(path, map_location="cpu", weights_only=True)
+    try:
+        contents = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # noqa: BLE001 - torch raises many kinds for a truncated or corrupt file
+        raise ValueError(f"{path}: cannot read it as a checkpoint ({type(err).__name__}: {err})") from None
     if not isinstance(contents, dict) or contents.get("format_version") != FORMAT_VERSION:
         version = contents.get("format_version") if isinstance(contents, dict) else None
         raise ValueError(f"{path}: not a lakefleet checkpoint of format {FORMAT_VERSION} "
@@ -136,6 +147,23 @@ def load_checkpoint(path: str | Path, learner: DQNLearner | None = None) -> dict
         except ValueError as err:
             raise ValueError(f"{path}: {err}") from None
     return contents
+
+
+def load_newest_valid(directory: str | Path, learner: DQNLearner) -> tuple[Path | None, dict[str, Any] | None,
+                                                                           list[tuple[Path, str]]]:
+    """Restore ``learner`` from the newest checkpoint in ``directory`` that reads and fits, skipping damaged
+    ones (truncated by a kill mid-write, corrupt, another network's). Returns ``(path, contents, skipped)``
+    with ``skipped`` the newer files passed over and why; ``(None, None, skipped)`` when none is usable, in
+    which case ``learner`` may hold part of a failed load and should be rebuilt."""
+    skipped: list[tuple[Path, str]] = []
+    for path in reversed(list_checkpoints(directory)):
+        try:
+            contents = load_checkpoint(path, learner)
+        except (ValueError, KeyError, RuntimeError) as err:
+            skipped.append((path, str(err)))
+            continue
+        return path, contents, skipped
+    return None, None, skipped
 
 
 class PolicyKeeper:

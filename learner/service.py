@@ -11,7 +11,7 @@
 - Episodes reported by actors land in ``RUN/metrics.csv`` (the columns of ``train --local``); the
   learner's own rates go to ``RUN/learner.csv``. Checkpoints every ``distributed.checkpoint_every`` updates
   and on shutdown (``RUN/checkpoints``); on start the latest checkpoint is restored.
-- Rerun (``--rerun``, ``common.viz``): loss, mean Q, mean |TD| every ``RERUN_EVERY`` updates, updates/s,
+- Rerun (``--rerun``, ``common.runtime.recording``): loss, mean Q, mean |TD| every ``RERUN_EVERY`` updates, updates/s,
   weights version and each shard's replay fill every status period under ``learner/``, the reported episodes
   under ``training/episodes/`` (``RUN/rerun/learner-0.rrd``); it also sends the viewer's default layout.
 """
@@ -30,14 +30,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from common import transport, viz, wire
-from common.env import LakeBatch
-from common.service import Service, add_service_arguments
+from common.lake.env import lake_geometry
+from common.protocol import wire
+from common.runtime import recording as viz
+from common.runtime import transport
+from common.runtime.service import Service, add_service_arguments
 from learner.checkpoint import (
     PolicyKeeper,
     checkpoint_path,
-    latest_checkpoint,
-    load_checkpoint,
+    load_newest_valid,
     prune_checkpoints,
     save_checkpoint,
 )
@@ -128,7 +129,7 @@ class LearnerNode:
         self.recorder = viz.open_recording(rerun, service.run_dir, "learner", 0)
         self.recorder.send_layout(viz.layout(actors=range(config.distributed.actors)))
         self.training = viz.TrainingLogger(self.recorder)
-        geometry = LakeBatch(1, **dataclasses.asdict(config.env)).geometry
+        geometry = lake_geometry(config.env)
         self.geometry = geometry
         self.shape = wire.BatchShape.of(geometry, config.env.n_agents)
         self.learner = DQNLearner(config.network, config.learner, (4, *geometry.shape), seed=config.seed)
@@ -136,11 +137,16 @@ class LearnerNode:
         self.episodes = 0
         self.started = time.monotonic()
         self.keeper = PolicyKeeper(service.run_dir / "policies", config.keep_every_minutes, self.started)
-        latest = latest_checkpoint(self.ckpt_dir)
+        latest, contents, skipped = load_newest_valid(self.ckpt_dir, self.learner)
+        for _path, reason in skipped:  # a damaged checkpoint: fall back to an older one rather than crash-loop
+            log.error("checkpoint skipped: %s", reason)
+            service.rates.add("checkpoints_skipped")
         if latest is not None:
-            extra = load_checkpoint(latest, self.learner)["extra"]
-            self.episodes = int(extra.get("episodes", 0))
+            self.episodes = int(contents["extra"].get("episodes", 0))
             log.info("resumed from %s at update %d", latest, self.learner.updates)
+        elif skipped:  # none usable: start afresh from a clean learner, said loudly
+            log.error("no usable checkpoint in %s: training starts from scratch", self.ckpt_dir)
+            self.learner = DQNLearner(config.network, config.learner, (4, *geometry.shape), seed=config.seed)
         # After a crash the model resumes from its last checkpoint, but the update count and the weights
         # version it reports and publishes continue from the last report: they never go backwards.
         previous = service.previous

@@ -10,9 +10,9 @@ import pytest
 import torch
 
 from common.config import LearnerConfig, NetworkConfig
+from common.lake.obs import LakeGeometry, build_observations
 from common.network import QNetwork, noise_off
-from common.obs import LakeGeometry, build_observations
-from common.transition import TransitionBatch
+from common.protocol.transition import TransitionBatch
 from learner.checkpoint import (
     checkpoint_path,
     latest_checkpoint,
@@ -377,3 +377,29 @@ def test_compare_windows_and_plots_runs_against_wall_clock(tmp_path, capsys) -> 
     assert "one" in out and "b " in out
     assert main(["compare", str(tmp_path / "missing"), "--out", str(png)]) == 2
     assert "no metrics.csv" in capsys.readouterr().err
+
+
+def test_resume_falls_back_past_damaged_checkpoints_to_the_newest_valid(tmp_path) -> None:
+    from learner.checkpoint import load_newest_valid
+
+    older, newer = _learner(seed=1), _learner(seed=2)
+    older.update(**_batch(seed=3))  # an optimizer step, so the restored state differs from a fresh learner's
+    save_checkpoint(checkpoint_path(tmp_path, 1), older)
+    save_checkpoint(checkpoint_path(tmp_path, 2), newer)
+    truncated = checkpoint_path(tmp_path, 3)
+    truncated.write_bytes(checkpoint_path(tmp_path, 2).read_bytes()[:5000])  # a kill in the middle of a write
+    checkpoint_path(tmp_path, 4).write_bytes(b"not a checkpoint at all")
+    # positive control: with the damaged ones gone, the newest (index 2) is the one restored
+    fresh = _learner(seed=9)
+    path, _, skipped = load_newest_valid(tmp_path, fresh)
+    assert path == checkpoint_path(tmp_path, 2) and [p for p, _ in skipped] == [checkpoint_path(tmp_path, 4),
+                                                                                 truncated]
+    _assert_same_learners(fresh, newer)
+    checkpoint_path(tmp_path, 2).write_bytes(b"\0" * 100)  # now the newest whole one is damaged too
+    fresh = _learner(seed=9)
+    path, contents, skipped = load_newest_valid(tmp_path, fresh)
+    assert path == checkpoint_path(tmp_path, 1) and len(skipped) == 3
+    assert all("cannot read it as a checkpoint" in reason for _, reason in skipped)
+    _assert_same_learners(fresh, older)  # the oracle: the learner that wrote it, weights and optimizer alike
+    checkpoint_path(tmp_path, 1).write_bytes(b"")
+    assert load_newest_valid(tmp_path, _learner(seed=9))[0] is None
