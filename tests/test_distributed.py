@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import subprocess
 import sys
 import time
@@ -14,9 +15,10 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from common import transport, wire
 from common.config import TrainConfig, load_config
-from common.transition import TransitionBatch
+from common.protocol import wire
+from common.protocol.transition import TransitionBatch
+from common.runtime import transport
 from learner.sampling import combine, plan_counts
 from learner.service import Prefetcher
 from replay.service import ShardServer
@@ -135,7 +137,7 @@ def test_learner_prefetcher_samples_shards_over_zenoh_and_stale_updates_drop(ses
         shard.store.insert(transitions(20, rng, 100 * k), rng.exponential(size=20) + 0.1)
     import threading
 
-    from common.service import Rates
+    from common.runtime.service import Rates
 
     stop = threading.Event()
     prefetcher = Prefetcher(client, "t1", 2, 16, lambda: 0.6, 2, stop, Rates(), seed=0)
@@ -171,7 +173,8 @@ def test_learner_prefetcher_samples_shards_over_zenoh_and_stale_updates_drop(ses
 SENDER = r"""
 import sys, numpy as np
 sys.path.insert(0, {repo!r})
-from common import transport, wire
+from common.protocol import wire
+from common.runtime import transport
 from tests.test_distributed import transitions
 session = transport.open_session(listen=[transport.endpoint(0)], connect=[transport.endpoint({port})])
 pub = transport.declare_data_publisher(session, transport.keys.insert("t2", 0))
@@ -188,9 +191,10 @@ session.close()
 def test_every_transition_sent_arrives_once_byte_identical(sessions):
     server_session, _, port = sessions
     config = small_config(**{"replay.capacity": 10_000, "replay.shards": 1})
-    shard = ShardServer(config, 0, SHAPE, seed=0, queue_messages=4)
-    entities = serve(server_session, shard, "t2")
     n_messages = 60
+    # this raw sender does not wait on the flow signal: an inbox that holds every message means none is refused
+    shard = ShardServer(config, 0, SHAPE, seed=0, queue_messages=n_messages)
+    entities = serve(server_session, shard, "t2")
     code = SENDER.format(repo=str(REPO), port=port, n_messages=n_messages)
     sender = subprocess.Popen([sys.executable, "-c", code], cwd=REPO)
     try:
@@ -211,6 +215,37 @@ def test_every_transition_sent_arrives_once_byte_identical(sessions):
     order = np.argsort(stored.reward)
     for name in TransitionBatch.field_names():
         assert getattr(stored, name)[order].tobytes() == getattr(expected, name).tobytes(), name
+
+
+def test_a_full_inbox_refuses_and_counts_per_sender_and_the_gap_is_not_missing() -> None:
+    from common.runtime.service import Rates
+
+    rates = Rates()
+    shard = ShardServer(small_config(**{"replay.capacity": 1000}), 0, SHAPE, seed=0, rates=rates, queue_messages=1)
+    bound = shard.inbox.maxsize  # 8 messages
+    rng = np.random.default_rng(4)
+
+    def message(sender: int, seq: int) -> bytes:
+        return wire.encode(wire.Transitions(sender, seq, 0, np.ones(4, dtype=np.float32), transitions(4, rng)))
+
+    def drain_all() -> None:
+        while shard.inbox.qsize():
+            shard.drain(timeout=0.2)
+
+    for seq in range(bound + 3):  # nobody drains: the last three of sender 5 find the inbox full
+        shard.on_insert("k", message(5, seq))
+    assert shard.refused_by_sender == {5: 3} and rates.totals["refused_inserts"] == 12
+    drain_all()
+    assert shard.store.size == 4 * bound
+    shard.on_insert("k", message(5, bound + 3))  # the next one: the refused three are the only gap
+    shard.on_insert("k", message(9, 0))
+    drain_all()
+    assert shard.store.size == 4 * (bound + 2)
+    assert rates.totals.get("missing_messages", 0) == 0 and rates.totals.get("seq_gaps", 0) == 0
+    shard.on_insert("k", message(9, 3))  # positive control: two messages of sender 9 never arrived
+    drain_all()
+    assert rates.totals["missing_messages"] == 2 and rates.totals["seq_gaps"] == 1
+    assert shard.status()["refused_from_5"] == 3
 
 
 def test_shard_drops_bad_messages_and_keeps_serving(sessions):
@@ -278,6 +313,17 @@ def test_stack_end_to_end_through_the_launcher(tmp_path):
     time.sleep(1.0)
     assert processes_of(run_dir) == []
     assert "network compact" in proc.stdout and "env steps/s" in proc.stdout
+    shown = subprocess.run([sys.executable, "-m", "deploy.cli", "status", str(run_dir)], cwd=REPO,
+                           capture_output=True, text=True, timeout=60, env={**os.environ, "COLUMNS": "200"})
+    assert shown.returncode == 0, shown.stderr
+    for name in ("learner-0", "replay-0", "replay-1", "actor-0", "refused msgs", "missing msgs"):
+        assert name in shown.stdout, name
+    size = status["replay-0"]["size"]  # the oracle: the shard's own report (its JSON status file)
+    size = f"{size:,.0f}" if size >= 100 else f"{size:.3g}"
+    assert size in shown.stdout
+    missing = subprocess.run([sys.executable, "-m", "deploy.cli", "status", str(tmp_path / "nothing")], cwd=REPO,
+                             capture_output=True, text=True, timeout=60)
+    assert missing.returncode == 2 and "does not exist" in missing.stderr
 
 
 @pytest.mark.slow

@@ -1,0 +1,37 @@
+"""Settings: TOML written by ``dump_toml`` reads back to the same config; bad values name their field."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+
+from common.config import TrainConfig, dump_toml, load_config, parse_overrides
+
+
+def test_dump_then_load_gives_back_every_field(tmp_path) -> None:
+    changed = {"env.model": "legacy", "env.distance_weight": 0.0, "network.kind": "compact", "replay.alpha": 0.7,
+               "learner.n_step": 5, "learner.loss": "huber", "distributed.actors": 3, "teacher_lakes": 0,
+               "keep_every_minutes": 2.5}
+    config = load_config(TrainConfig, overrides=changed)
+    path = tmp_path / "config.toml"
+    path.write_text(dump_toml(config))
+    again = load_config(TrainConfig, path)
+    assert dataclasses.asdict(again) == dataclasses.asdict(config)
+    flat = {f"{table}.{key}": value for table, values in dataclasses.asdict(again).items()
+            if isinstance(values, dict) for key, value in values.items()}
+    for key, value in changed.items():  # the oracle: the values asked for, not the code's idea of them
+        assert flat.get(key, getattr(again, key, None)) == value, key
+    assert dataclasses.asdict(load_config(TrainConfig)) != dataclasses.asdict(again)  # positive control
+
+
+@pytest.mark.parametrize(("pairs", "field"), [(["learner.gamma=1.5"], "gamma"), (["replay.shards=0"], "shards"),
+                                               (["env.nosuch=1"], "nosuch"), (["network.kind=\"vit\""], "kind")])
+def test_a_bad_value_names_its_field(pairs: list[str], field: str) -> None:
+    with pytest.raises(ValueError, match=field):
+        load_config(TrainConfig, overrides=parse_overrides(pairs))
+
+
+def test_set_without_equals_is_refused() -> None:
+    with pytest.raises(ValueError, match="expected key=value"):
+        parse_overrides(["learner.gamma"])
