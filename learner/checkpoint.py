@@ -196,6 +196,14 @@ def list_policies(directory: str | Path) -> list[tuple[float, Path]]:
     return sorted(found)
 
 
+def checkpoint_index(path: str | Path) -> int:
+    """The index in a checkpoint's name (``checkpoint_000000123.pt`` -> 123); ``ValueError`` otherwise."""
+    match = _NAME.match(Path(path).name)
+    if match is None:
+        raise ValueError(f"{path}: not a checkpoint name (checkpoint_<index>.pt)")
+    return int(match.group(1))
+
+
 def list_checkpoints(directory: str | Path) -> list[Path]:
     """The checkpoints in ``directory``, oldest (lowest index) first."""
     directory = Path(directory)

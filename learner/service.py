@@ -34,9 +34,10 @@ from common.lake.env import lake_geometry
 from common.protocol import wire
 from common.runtime import recording as viz
 from common.runtime import transport
-from common.runtime.service import Service, add_service_arguments
+from common.runtime.service import Service, add_service_arguments, digest
 from learner.checkpoint import (
     PolicyKeeper,
+    checkpoint_index,
     checkpoint_path,
     load_newest_valid,
     prune_checkpoints,
@@ -120,6 +121,20 @@ class Prefetcher(threading.Thread):
                     continue
 
 
+
+def resume_report(learner: DQNLearner, path: Path) -> dict[str, float]:
+    """What a resume loaded, as status values: the checkpoint's index, the update count, digests of both
+    networks' weights and of the random generators, and the optimizer's step (what a test compares with the
+    checkpoint file itself)."""
+    state = learner.state_dict()
+    steps = [float(s["step"]) for s in state["optimizer"]["state"].values() if "step" in s]
+    return {"resumed_checkpoint": float(checkpoint_index(path)), "resumed_updates": float(learner.updates),
+            "resumed_weights_digest": digest({k: v.cpu().numpy() for k, v in state["online"].items()}),
+            "resumed_target_digest": digest({k: v.cpu().numpy() for k, v in state["target"].items()}),
+            "resumed_optimizer_step": max(steps, default=0.0),
+            "resumed_rng_digest": digest({"torch": state["torch_rng"].numpy(),
+                                          "numpy": np.frombuffer(state["numpy_rng"].encode(), dtype=np.uint8)})}
+
 class LearnerNode:
     """The learner's role, wired to a ``Service``."""
 
@@ -141,8 +156,10 @@ class LearnerNode:
         for _path, reason in skipped:  # a damaged checkpoint: fall back to an older one rather than crash-loop
             log.error("checkpoint skipped: %s", reason)
             service.rates.add("checkpoints_skipped")
+        self.resumed: dict[str, float] = {}  # what a resume loaded, for the status: proof, not just counters
         if latest is not None:
             self.episodes = int(contents["extra"].get("episodes", 0))
+            self.resumed = resume_report(self.learner, latest)
             log.info("resumed from %s at update %d", latest, self.learner.updates)
         elif skipped:  # none usable: start afresh from a clean learner, said loudly
             log.error("no usable checkpoint in %s: training starts from scratch", self.ckpt_dir)
@@ -275,6 +292,7 @@ class LearnerNode:
                   "waiting_s": self.prefetcher.waiting_s, "prefetched": self.prefetcher.ready.qsize()}
         if self.last is not None:
             values.update(loss=self.last.loss, mean_q=self.last.mean_q, mean_abs_td=self.last.mean_abs_td)
+        values.update(self.resumed)
         now = time.monotonic()
         totals = self.service.rates.totals
         dt = max(now - self._last_row[0], 1e-9)

@@ -41,7 +41,7 @@ from common.config import TrainConfig
 from common.lake.env import lake_geometry
 from common.protocol import wire
 from common.runtime import transport
-from common.runtime.service import Service, add_service_arguments
+from common.runtime.service import Service, add_service_arguments, digest
 from replay.table import ReplayTable, table_capacity
 
 log = logging.getLogger("lakefleet.replay")
@@ -72,6 +72,7 @@ class ShardServer:
         self.bad_input = bad_input or wire.BadInputCounter(f"replay-{shard}", logger=log)
         self.rng = np.random.default_rng(seed + 7919 * shard)
         self.last_seq: dict[int, int] = {}
+        self.restored: dict[str, float] = {}  # what a restore loaded: its size and a digest of every array
         # messages refused at the inbox's hard bound, per sender: counted, and their sequence numbers kept so
         # that the gap they leave is not also counted as missing
         self.refused_by_sender: dict[int, int] = {}
@@ -202,6 +203,7 @@ class ShardServer:
                       "total_priority": self.store.total_priority, "queue": self.inbox.qsize()}
         with self._refused_lock:
             values.update({f"refused_from_{sender}": float(n) for sender, n in self.refused_by_sender.items()})
+        values.update(self.restored)
         return values
 
     # -- snapshots -------------------------------------------------------------------------------------
@@ -217,7 +219,9 @@ class ShardServer:
         os.replace(tmp, path)
 
     def restore(self, path: Path) -> bool:
-        """Load a snapshot; a corrupt or mismatched file is reported and skipped (the store stays empty)."""
+        """Load a snapshot; a corrupt or mismatched file is reported (logged, ``restore_failures`` in the
+        status) and skipped, the store left empty. After a restore the status carries ``restored_size`` and
+        ``restored_digest`` (``digest`` of the store's arrays as loaded), to compare with the file's."""
         if not path.exists():
             return False
         try:
@@ -228,9 +232,13 @@ class ShardServer:
                     state[key] = value.item()
             with self.lock:
                 self.table.load_state_dict(state)
-        except Exception as err:  # noqa: BLE001 - any unreadable snapshot is skipped, not half-loaded
+                loaded = self.table.state_dict()
+        except Exception as err:  # noqa: BLE001 - np.load and zipfile raise many kinds for a damaged file
             log.error("snapshot %s not restored: %s: %s", path, type(err).__name__, err)
+            self.restored = {"restore_failures": 1.0}
             return False
+        arrays = {k: v for k, v in loaded.items() if isinstance(v, np.ndarray) and v.ndim > 0}
+        self.restored = {"restored_size": float(self.store.size), "restored_digest": digest(arrays)}
         log.info("restored %d transitions from %s", self.store.size, path)
         return True
 

@@ -1,5 +1,7 @@
 """Crash recovery with real processes: kill -9 each role of a running stack; supervisord restarts it and
-training goes on, counters never go backwards, a restarted shard comes back from its snapshot."""
+training goes on, counters never go backwards, a restarted shard comes back from its snapshot; a resumed run
+is proven restored by state (digests of the weights, the generators and every replay array, and the optimizer
+step, compared with the checkpoint and snapshot files themselves), not by counters that carry over."""
 
 from __future__ import annotations
 
@@ -11,8 +13,11 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
+import torch
 
+from tests.test_distributed import fingerprint
 from tests.test_fuzz import tiny_lake
 
 REPO = Path(__file__).resolve().parents[1]
@@ -139,9 +144,31 @@ def test_up_resume_continues_a_stopped_run(tmp_path):
     updates = value(before, "learner-0", "updates")
     sizes = [value(before, f"replay-{k}", "size") for k in range(2)]
     assert updates > 0 and list((run_dir / "checkpoints").glob("*.pt"))
+    # the oracles, read from the files before the second run: the newest checkpoint, the shards' snapshots
+    newest = max((run_dir / "checkpoints").glob("checkpoint_*.pt"))  # zero-padded names: max is the newest
+    saved = torch.load(newest, map_location="cpu", weights_only=True)["learner"]
+    snapshots = []
+    for k in range(2):
+        with np.load(run_dir / "replay" / f"shard-{k}.npz") as data:
+            snapshots.append({name: data[name] for name in data.files if data[name].ndim > 0})
     second = [sys.executable, "-m", "deploy.cli", "up", "--resume", str(run_dir), "--duration", "40"]
     assert subprocess.run(second, cwd=REPO, capture_output=True, timeout=120).returncode == 0
     after = read_status(run_dir)
+    # restore proven by state, not by counters that carry over: weights, optimizer step, random generators
+    resumed = after["learner-0"]["values"]
+    assert resumed["resumed_checkpoint"] == int(newest.stem.split("_")[1])
+    assert resumed["resumed_updates"] == saved["updates"]
+    assert resumed["resumed_weights_digest"] == fingerprint({k: v.numpy() for k, v in saved["online"].items()})
+    assert resumed["resumed_target_digest"] == fingerprint({k: v.numpy() for k, v in saved["target"].items()})
+    assert resumed["resumed_optimizer_step"] == max(float(s["step"]) for s in saved["optimizer"]["state"].values())
+    assert resumed["resumed_rng_digest"] == fingerprint(
+        {"torch": saved["torch_rng"].numpy(), "numpy": np.frombuffer(saved["numpy_rng"].encode(), dtype=np.uint8)})
+    changed = {k: v.numpy() + (1.0 if i == 0 else 0.0) for i, (k, v) in enumerate(saved["online"].items())}
+    assert resumed["resumed_weights_digest"] != fingerprint(changed)  # positive control: the digest can differ
+    for k in range(2):  # each shard's contents as loaded equal its snapshot file
+        shard = after[f"replay-{k}"]["values"]
+        assert shard["restored_size"] == len(snapshots[k]["writes"]) > 0
+        assert shard["restored_digest"] == fingerprint(snapshots[k])
     assert value(after, "learner-0", "updates") > updates
     assert value(after, "learner-0", "weights_version") >= value(before, "learner-0", "weights_version")
     for k in range(2):  # replay came back from the shutdown snapshots and grew

@@ -49,6 +49,18 @@ def transitions(n: int, rng: np.random.Generator, start: int = 0) -> TransitionB
     )
 
 
+def fingerprint(arrays: dict) -> float:
+    """The status reports' digest as documented (``common.runtime.service.digest``), written out here:
+    SHA-256 over ``name:dtype:shape;`` and the bytes of each array in name order, its first 48 bits."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(np.asarray(arrays[name]))
+        h.update(f"{name}:{a.dtype.str}:{a.shape};".encode() + a.tobytes())
+    return float(int(h.hexdigest()[:12], 16))
+
+
 def small_config(**overrides) -> TrainConfig:
     flat = {"replay.capacity": 400, "replay.shards": 2, "replay.min_fill": 1, **overrides}
     return load_config(TrainConfig, overrides=flat)
@@ -279,9 +291,16 @@ def test_shard_snapshot_round_trip_and_corrupt_snapshot_is_skipped(tmp_path):
     other = ShardServer(small_config(), 0, SHAPE, seed=0)
     assert other.restore(path) and other.store.size == 15
     np.testing.assert_array_equal(other.store.get(np.arange(15)).reward, shard.store.get(np.arange(15)).reward)
+    with np.load(path) as data:  # the oracle: the file's own arrays
+        saved = {name: data[name] for name in data.files if data[name].ndim > 0}
+    assert other.status()["restored_size"] == 15
+    assert other.status()["restored_digest"] == fingerprint(saved)
+    saved["reward"] = saved["reward"] + 1.0  # positive control: the digest tells a changed row apart
+    assert other.status()["restored_digest"] != fingerprint(saved)
     path.write_bytes(path.read_bytes()[:200])
     third = ShardServer(small_config(), 0, SHAPE, seed=0)
     assert not third.restore(path) and third.store.size == 0
+    assert third.status()["restore_failures"] == 1 and "restored_digest" not in third.status()
 
 
 # ----------------------------------------------------------------------------------------------------------

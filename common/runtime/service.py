@@ -59,6 +59,22 @@ def read_config(args: argparse.Namespace) -> TrainConfig:
     return load_config(TrainConfig, path if os.path.exists(path) else None, parse_overrides(args.set))
 
 
+def digest(arrays: dict[str, Any]) -> float:
+    """A fingerprint of named arrays (their names, dtypes, shapes and bytes, in name order) as a float that
+    a status report can carry exactly (48 bits of a SHA-256): how a restored store or model is shown to
+    equal what was saved."""
+    import hashlib
+
+    import numpy as np
+
+    h = hashlib.sha256()
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        h.update(f"{name}:{a.dtype.str}:{a.shape};".encode())
+        h.update(a.tobytes())
+    return float(int(h.hexdigest()[:12], 16))
+
+
 def write_json_atomic(path: Path, document: dict[str, Any]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
