@@ -142,14 +142,16 @@ def serve(session, server: ShardServer, run: str):
 def test_learner_prefetcher_samples_shards_over_zenoh_and_stale_updates_drop(sessions):
     server_session, client, _ = sessions
     config = small_config(**{"replay.capacity": 40})
-    shards = [ShardServer(config, k, SHAPE, seed=k) for k in range(2)]
+    import threading
+
+    from common.runtime.service import Rates
+
+    rates = Rates()
+    shards = [ShardServer(config, k, SHAPE, seed=k, rates=rates if k == 0 else None) for k in range(2)]
     entities = [e for s in shards for e in serve(server_session, s, "t1")]
     rng = np.random.default_rng(1)
     for k, shard in enumerate(shards):
         shard.store.insert(transitions(20, rng, 100 * k), rng.exponential(size=20) + 0.1)
-    import threading
-
-    from common.runtime.service import Rates
 
     stop = threading.Event()
     prefetcher = Prefetcher(client, "t1", 2, 16, lambda: 0.6, 2, stop, Rates(), seed=0)
@@ -173,8 +175,19 @@ def test_learner_prefetcher_samples_shards_over_zenoh_and_stale_updates_drop(ses
         pub = transport.declare_data_publisher(client, transport.keys.priorities("t1", 0))
         assert transport.wait_matched(pub)
         pub.put(wire.encode(wire.PriorityUpdate(old_ids, np.full(len(old_ids), 50.0))))
-        time.sleep(0.5)
+        # wait for the message itself (counted as stale on arrival), not a fixed sleep: it did arrive
+        deadline = time.monotonic() + 20
+        while rates.totals.get("stale_updates", 0) < len(old_ids) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert rates.totals.get("stale_updates", 0) == len(old_ids) and rates.totals.get("priority_updates", 0) == 0
         np.testing.assert_array_equal(before, shards[0].store.state_dict()["priorities_alpha"])
+        # positive control: an update for ids the shard holds now, sent the same way, is applied
+        fresh = np.unique(shards[0].table.sample(4, np.random.default_rng(3)).ids)
+        pub.put(wire.encode(wire.PriorityUpdate(fresh, np.full(len(fresh), 50.0))))
+        while rates.totals.get("priority_updates", 0) < len(fresh) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert rates.totals.get("priority_updates", 0) == len(fresh)
+        assert not np.array_equal(before, shards[0].store.state_dict()["priorities_alpha"])
         pub.undeclare()
     finally:
         stop.set()

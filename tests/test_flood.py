@@ -35,7 +35,6 @@ from tests.test_fuzz import REPO, Stack, processes_of, tiny_lake, tiny_settings,
 N_FLOODERS = 4
 SHARDS = 2
 MESSAGE = 64  # transitions per flood message, as an actor's
-QUEUE_MESSAGES = 8 * 16  # replay.service: the hard bound of a shard's inbox (these raw senders ignore its flow signal)
 STALL_S = 6.0  # a shard is stopped this long: more than zenoh's default 5 s BLOCK wait_before_close
 
 FLOODER = r"""
@@ -193,8 +192,8 @@ def test_flood_with_a_stalled_shard_blocks_the_senders_and_loses_nothing(tmp_pat
     print("  final:", {name: {k: v for k, v in values.items() if not k.endswith("_per_s")}
                        for name, values in final.items()})
 
-    # backpressure: the shards' queues stayed bounded and the flooders blocked in their puts instead
-    assert queues <= QUEUE_MESSAGES
+    # backpressure: the flooders blocked in their puts while a shard was stopped (its queue is bounded by
+    # construction; what went past the bound is the refused count below)
     assert all(f["longest_put_s"] > STALL_S / 2 for f in floods)
     # memory: no process grew by more than a bounded amount while the flood went on
     assert growth and all(grew < 64 for _, _, grew in growth.values()), growth

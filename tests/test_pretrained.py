@@ -42,3 +42,47 @@ def test_a_policy_trained_on_other_settings_is_refused_by_its_config(name: str) 
     assert "env.lengthscale" in config_difference(changed, PRETRAINED[name])
     other_network = {**trained, "network": {**trained["network"], "kind": "compact"}}
     assert "network.kind" in config_difference(other_network, PRETRAINED[name])
+
+
+@pytest.mark.parametrize("kind", ["checkpoint", "kept policy"])
+def test_export_writes_the_runs_weights_and_config(tmp_path, monkeypatch, kind: str) -> None:
+    import torch
+
+    import learner.pretrained as pretrained
+    from common.config import LearnerConfig, NetworkConfig, TrainConfig, dump_toml, load_config
+    from learner.checkpoint import save_checkpoint, save_policy
+    from learner.update import DQNLearner
+
+    monkeypatch.setattr(pretrained, "HERE", tmp_path / "shipped")
+    (tmp_path / "shipped").mkdir()
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    config = load_config(TrainConfig, overrides={"network.hidden": 16, "env.map": "ypacarai_58x38"})
+    (run / "config.toml").write_text(dump_toml(config))
+    learner = DQNLearner(NetworkConfig(**dataclasses.asdict(config.network)), LearnerConfig(), (4, 38, 58), seed=3)
+    source = None
+    if kind == "checkpoint":
+        save_checkpoint(run / "checkpoints" / "checkpoint_000000001.pt", learner)
+    else:
+        source = save_policy(run / "minute-5.0.pt", learner, {"minute": 5.0, "updates": 7})
+    out = pretrained.export(run, "gp", source)
+    shipped = load_policy(out)
+    assert shipped["extra"]["config"] == dataclasses.asdict(config)
+    assert (tmp_path / "shipped" / "gp.toml").read_text() == dump_toml(config)
+    expected = learner.online.state_dict()
+    assert set(shipped["weights"]) == set(expected)
+    for name, tensor in expected.items():  # the oracle: the learner's own weights, to float16 precision
+        torch.testing.assert_close(shipped["weights"][name], tensor.half().float())
+    with pytest.raises(ValueError, match="not legacy"):
+        pretrained.export(run, "legacy", source)
+
+
+@pytest.mark.parametrize(("name", "model"), [("pretrained", "gp"), ("pretrained-legacy", "legacy")])
+def test_demo_plays_a_shipped_policy_without_collisions(capsys, name: str, model: str) -> None:
+    from deploy.cli import main
+
+    assert main(["demo", "--policy", f"drl:{name}", "--model", model, "--episodes", "1"]) == 0
+    printed = capsys.readouterr().out
+    assert f"drl:{name}: 4 boats" in printed and "steps 101" in printed and "collisions 0" in printed
+    assert main(["demo", "--policy", "drl:no-such-policy-file.pt", "--episodes", "1"]) == 2  # negative control
+    assert "no-such-policy-file.pt" in capsys.readouterr().err
