@@ -597,3 +597,15 @@ def test_render_draws_water_land_and_the_boats() -> None:
     water[cells[:, 0], cells[:, 1]] = False
     assert (image[water][:, 1] == 60).all() and (image[water][:, 2] >= 80).all()
     assert LakeEnv().render() is None  # no render mode: nothing drawn
+
+
+def test_gymnasium_make_and_make_vec_build_the_lake() -> None:
+    env = gym.make("lakefleet/Lake-v0", n_agents=3)
+    obs, _ = env.reset(seed=1)
+    assert obs.shape[0] == 3
+    vec = gym.make_vec("lakefleet/Lake-v0", num_envs=2, vectorization_mode="vector_entry_point", n_agents=3)
+    assert isinstance(vec, LakeBatch) and vec.num_envs == 2
+    obs, _ = vec.reset(seed=1)
+    assert obs.shape[:2] == (2, 3)
+    single, _ = LakeEnv(n_agents=3).reset(seed=1)  # lake 0 of the batch is the single env with the same seed
+    np.testing.assert_array_equal(obs[0], single)

@@ -609,5 +609,13 @@ class LakeBatch(VectorEnv):
         return self.state.observations(self._all)
 
 
+def make_lake_batch(num_envs: int = 1, **settings: Any) -> LakeBatch:
+    """``gymnasium.make_vec("lakefleet/Lake-v0", num_envs=N, vectorization_mode="vector_entry_point")``:
+    ``N`` lakes stepped together by the compiled code (``LakeBatch``), not ``N`` copies of ``LakeEnv``."""
+    settings.pop("render_mode", None)  # the batch draws nothing
+    return LakeBatch(int(num_envs), **settings)
+
+
 if "lakefleet/Lake-v0" not in gym.registry:
-    gym.register(id="lakefleet/Lake-v0", entry_point="common.lake.env:LakeEnv")
+    gym.register(id="lakefleet/Lake-v0", entry_point="common.lake.env:LakeEnv",
+                 vector_entry_point="common.lake.env:make_lake_batch")
