@@ -162,10 +162,20 @@ def _evaluate(args: argparse.Namespace) -> int:
     return harness.run(args)
 
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("lakefleet")
+    except PackageNotFoundError:  # run from a checkout that is not installed
+        return "unknown (not installed)"
+
+
 def build_parser() -> argparse.ArgumentParser:
     from common.runtime.recording import add_rerun_arguments
 
     parser = argparse.ArgumentParser(prog="lakefleet", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"lakefleet {_version()}")
     sub = parser.add_subparsers(dest="command", required=True)
 
     demo = sub.add_parser("demo", help="a fleet on the lake (random safe search, or --policy), printing the metrics")

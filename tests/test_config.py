@@ -35,3 +35,16 @@ def test_a_bad_value_names_its_field(pairs: list[str], field: str) -> None:
 def test_set_without_equals_is_refused() -> None:
     with pytest.raises(ValueError, match="expected key=value"):
         parse_overrides(["learner.gamma"])
+
+
+def test_version_is_the_packages() -> None:
+    import subprocess
+    import sys
+    import tomllib
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    declared = tomllib.loads((root / "pyproject.toml").read_text())["project"]["version"]
+    shown = subprocess.run([sys.executable, "-m", "deploy.cli", "--version"], cwd=root, capture_output=True,
+                           text=True, timeout=60)
+    assert shown.returncode == 0 and shown.stdout.strip() == f"lakefleet {declared}"
