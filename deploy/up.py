@@ -46,9 +46,9 @@ def default_actors(shards: int) -> int:
 def resolve_config(args: Any) -> TrainConfig:
     """The run's config from --config/--set and the launcher flags (flags win)."""
     overrides = parse_overrides(getattr(args, "set", None))
-    if getattr(args, "shards", None):
+    if getattr(args, "shards", None) is not None:  # --shards 0 is refused by the config, not ignored
         overrides["replay.shards"] = args.shards
-    if getattr(args, "actors", None):
+    if getattr(args, "actors", None) is not None:  # 0: one per spare core, as distributed.actors
         overrides["distributed.actors"] = args.actors
     if getattr(args, "device", None):
         overrides["learner.device"] = args.device
@@ -229,6 +229,8 @@ def status(args: Any) -> int:
     run_dir = Path(args.run)
     if not run_dir.exists():
         raise ValueError(f"RUN: {run_dir} does not exist")
+    if not (run_dir / "config.toml").is_file() and not (run_dir / "status").is_dir():
+        raise ValueError(f"RUN: {run_dir} is not a run directory (no config.toml, no status/)")
     from rich.console import Console
     from rich.table import Table
 

@@ -343,7 +343,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from common.lake.maps import load_map
-    from evaluation.policies import DEFAULT_OFFLINE_GA, DEFAULT_RECEDING_GA, check_spec, policy_label
+    from evaluation.policies import DEFAULT_OFFLINE_GA, DEFAULT_RECEDING_GA, check_spec, make_policy, policy_label
     from evaluation.scenarios import load_scenarios
 
     specs = [p.strip() for p in args.policies.split(",") if p.strip()]
@@ -367,6 +367,9 @@ def run(args: argparse.Namespace) -> int:
                                   generations=args.ga_generations)
     receding = dataclasses.replace(DEFAULT_RECEDING_GA, population=args.rh_population,
                                    generations=args.rh_generations)
+    for spec in specs:  # a policy file that cannot play these missions is refused before anything is written
+        if spec.startswith("drl:"):
+            make_policy(spec, settings, offline, receding)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     recorder = viz.open_recording(getattr(args, "rerun", "off"), out, "evaluate", 0)

@@ -221,6 +221,12 @@ class NetworkPolicy:
         except ValueError as err:
             raise ValueError(f"drl:{err}") from None
         obs_shape = tuple(int(x) for x in policy["obs_shape"])
+        from common.lake.env import lake_geometry
+
+        lake = tuple(lake_geometry(settings).shape)
+        if tuple(obs_shape[1:]) != lake:
+            raise ValueError(f"drl:{path}: the network takes a {obs_shape[1]}x{obs_shape[2]} lake (rows x "
+                             f"columns), the missions' map {settings.map} is {lake[0]}x{lake[1]}")
         # a network saved before masks existed was trained to avoid land by itself: act as it learned
         config = NetworkConfig(**{"mask_unsafe": False, **policy["network_config"]})
         self.mask_unsafe = config.mask_unsafe

@@ -68,9 +68,18 @@ def plot_curves(metrics_csv: Path, png: Path, x: str = "episode") -> None:
 
 
 def read_series(metrics_csv: Path, key: str = "final_uncertainty") -> tuple[np.ndarray, np.ndarray]:
-    """``(wall_seconds, key)`` of every episode in a run's metrics.csv."""
-    rows = list(csv.DictReader(metrics_csv.open()))
-    return (np.array([float(r["wall_seconds"]) for r in rows]), np.array([float(r[key]) for r in rows]))
+    """``(wall_seconds, key)`` of every episode in a run's metrics.csv; ``ValueError`` naming the file and the
+    column when one is missing or a value is not a number."""
+    with metrics_csv.open(newline="") as f:
+        reader = csv.DictReader(f)
+        for column in ("wall_seconds", key):
+            if column not in (reader.fieldnames or []):
+                raise ValueError(f"{metrics_csv}: no {column!r} column (has {', '.join(reader.fieldnames or [])})")
+        rows = list(reader)
+    try:
+        return (np.array([float(r["wall_seconds"]) for r in rows]), np.array([float(r[key]) for r in rows]))
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{metrics_csv}: a {key!r} or 'wall_seconds' value is not a number ({err})") from None
 
 
 def windowed(t: np.ndarray, y: np.ndarray, window_s: float = 300.0) -> list[dict[str, float]]:

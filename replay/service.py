@@ -41,7 +41,7 @@ from common.config import TrainConfig
 from common.lake.env import lake_geometry
 from common.protocol import wire
 from common.runtime import transport
-from common.runtime.service import Service, add_service_arguments, digest
+from common.runtime.service import Service, add_service_arguments, digest, read_config, refuse_usage
 from replay.table import ReplayTable, table_capacity
 
 log = logging.getLogger("lakefleet.replay")
@@ -255,10 +255,14 @@ def main(argv: list[str] | None = None) -> int:
     from threadpoolctl import threadpool_limits
 
     threadpool_limits(limits=1)
+    try:  # the shard index is checked before the process joins the run (or writes anything)
+        shards = read_config(args).replay.shards
+    except ValueError as err:
+        refuse_usage(f"lakefleet replay: error: {err}")
+    if not 0 <= args.shard < shards:
+        refuse_usage(f"lakefleet replay: error: --shard: must be in [0, {shards}), got {args.shard}")
     service = Service("replay", args.shard, args)
     config = service.config
-    if not 0 <= args.shard < config.replay.shards:
-        raise SystemExit(f"--shard: must be in [0, {config.replay.shards}), got {args.shard}")
     geometry = lake_geometry(config.env)
     shape = wire.BatchShape.of(geometry, config.env.n_agents)
     server = ShardServer(config, args.shard, shape, seed=config.seed, rates=service.rates,

@@ -79,6 +79,7 @@ def test_a_missing_auth_file_is_refused(tmp_path):
 
 
 def test_a_role_refuses_to_start_on_a_remote_endpoint_without_auth(tmp_path):
+    (tmp_path / "config.toml").write_text("")  # a run directory (defaults): the endpoint is what is refused
     result = subprocess.run([sys.executable, "-m", "deploy.cli", "replay", "--run-dir", str(tmp_path), "--shard", "0",
                              "--listen", f"tcp/{OTHER_LOOPBACK}:0", "--allow-remote"],
                             cwd=REPO, capture_output=True, text=True, timeout=120)

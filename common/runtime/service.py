@@ -55,8 +55,15 @@ def run_name(run_dir: str | Path) -> str:
 
 
 def read_config(args: argparse.Namespace) -> TrainConfig:
+    """The run's config: ``--config`` or ``RUN_DIR/config.toml``, then ``--set``. A bad setting is named first;
+    then a run directory without a config.toml (and no ``--config``) is refused: a role started on a
+    directory that is not a run must not create one and wait for peers forever."""
     path = args.config or os.path.join(args.run_dir, "config.toml")
-    return load_config(TrainConfig, path if os.path.exists(path) else None, parse_overrides(args.set))
+    config = load_config(TrainConfig, path if os.path.exists(path) else None, parse_overrides(args.set))
+    if not args.config and not os.path.isfile(path):
+        raise ValueError(f"--run-dir: {args.run_dir} is not a run directory (it has no config.toml; "
+                         "`lakefleet up` writes one, or give --config)")
+    return config
 
 
 def digest(arrays: dict[str, Any]) -> float:
@@ -108,6 +115,14 @@ class Rates:
             return out
 
 
+def refuse_usage(message: str) -> None:
+    """Bad usage (a setting, a run directory, an endpoint): one line on stderr, exit status 2."""
+    import sys
+
+    print(message, file=sys.stderr)
+    raise SystemExit(2)
+
+
 class Service:
     """A process of the run: session, liveliness, status reports, SIGTERM handling."""
 
@@ -119,7 +134,7 @@ class Service:
         try:
             self.config = read_config(args)
         except ValueError as err:  # a bad setting: name it, no traceback
-            raise SystemExit(f"lakefleet {role}: error: {err}") from None
+            refuse_usage(f"lakefleet {role}: error: {err}")
         self.stop = threading.Event()
         signal.signal(signal.SIGTERM, lambda *_: self.stop.set())
         signal.signal(signal.SIGINT, lambda *_: self.stop.set())
@@ -129,7 +144,7 @@ class Service:
                 listen, args.connect or [], allow_remote=args.allow_remote,
                 auth_file=getattr(args, "auth_file", None), insecure=getattr(args, "insecure", False))
         except ValueError as err:  # a refused endpoint or a bad auth file: say why, no traceback
-            raise SystemExit(f"lakefleet {role}: error: {err}") from None
+            refuse_usage(f"lakefleet {role}: error: {err}")
         self.token = transport.declare_alive(self.session, self.run, role, index)
         self.rates = Rates()
         self.previous = self._previous_report()
