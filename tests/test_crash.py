@@ -87,7 +87,9 @@ def test_kill_each_role_and_training_goes_on(tmp_path):
                "--network", "compact", "--actors", "1", "--shards", "2"]
     for s in settings:
         command += ["--set", s]
-    up = subprocess.Popen(command, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    # its own process group, so the clean-up below can kill the launcher and what it started, and nothing else
+    up = subprocess.Popen(command, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                          start_new_session=True)
     watch = Watcher(run_dir)
     try:
         status = watch.wait(lambda s: value(s, "learner-0", "updates") > 30 and value(s, "replay-0", "size") > 0)
