@@ -279,10 +279,18 @@ class LearnerNode:
         self.keeper.maybe_keep(self.learner, time.monotonic(), {"config": dataclasses.asdict(self.config),
                                                                  "episodes": self.episodes})
 
-    def checkpoint(self) -> Path:
+    def checkpoint(self) -> Path | None:
+        """Write a checkpoint; a failed write (a full disk) is logged and counted, the previous checkpoints
+        stay as they were and training goes on."""
         path = checkpoint_path(self.ckpt_dir, self.learner.updates)
-        save_checkpoint(path, self.learner, {"episodes": self.episodes,
-                                             "config": dataclasses.asdict(self.config)})
+        try:
+            save_checkpoint(path, self.learner, {"episodes": self.episodes,
+                                                 "config": dataclasses.asdict(self.config)})
+        except (OSError, RuntimeError) as err:  # torch reports a short write as RuntimeError
+            log.error("checkpoint %s not written (%s: %s); the previous ones are kept", path, type(err).__name__,
+                      err)
+            self.service.rates.add("checkpoint_failures")
+            return None
         prune_checkpoints(self.ckpt_dir, self.config.keep_checkpoints)
         return path
 

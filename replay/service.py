@@ -207,16 +207,25 @@ class ShardServer:
         return values
 
     # -- snapshots -------------------------------------------------------------------------------------
-    def snapshot(self, path: Path) -> None:
+    def snapshot(self, path: Path) -> bool:
+        """Write the table to ``path`` through a temporary file renamed over it when complete; a failed write
+        (a full disk) is logged and counted (``snapshot_failures``), the previous snapshot left as it was."""
         with self.lock:
             state = self.table.state_dict()
-        path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.tmp")
-        with tmp.open("wb") as f:
-            np.savez(f, **{k: np.asarray(v) for k, v in state.items()})
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            with tmp.open("wb") as f:
+                np.savez(f, **{k: np.asarray(v) for k, v in state.items()})
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        except OSError as err:
+            tmp.unlink(missing_ok=True)
+            log.error("snapshot %s not written (%s); the previous one is kept", path, err)
+            self._count("snapshot_failures")
+            return False
+        return True
 
     def restore(self, path: Path) -> bool:
         """Load a snapshot; a corrupt or mismatched file is reported (logged, ``restore_failures`` in the
