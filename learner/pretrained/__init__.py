@@ -52,7 +52,8 @@ def stale_reason(name: str) -> str | None:
     """None when the shipped ``drl:<name>`` matches today's defaults (lake of its model, network) and its
     weights fit the network they build; otherwise why not."""
     from common.config import TrainConfig, load_config
-    from common.env import LakeBatch
+    from common.lake.env import lake_geometry
+    from common.lake.obs import N_CHANNELS
     from common.network import build_network
     from learner.checkpoint import load_policy
 
@@ -65,7 +66,7 @@ def stale_reason(name: str) -> str | None:
     if reason is not None:
         return reason
     today = load_config(TrainConfig, overrides={"env.model": model})
-    shape = (4, *LakeBatch(1, **dataclasses.asdict(today.env)).geometry.shape)
+    shape = (N_CHANNELS, *lake_geometry(today.env).shape)
     for key, tensor in build_network(today.network, shape).state_dict().items():
         if key not in policy["weights"] or tuple(policy["weights"][key].shape) != tuple(tensor.shape):
             return f"its weights do not fit today's {today.network.kind} network ({key})"
@@ -74,10 +75,10 @@ def stale_reason(name: str) -> str | None:
 
 def export(run_dir: str | Path, model: str, source: str | Path | None = None) -> Path:
     """Make ``learner/pretrained/<model>.pt`` (and ``<model>.toml``) from a training run: its final checkpoint
-    (or ``source``, a checkpoint or kept policy of it) as a float16 policy file carrying the run's config."""
+    (or ``source``: a checkpoint or a kept policy file of it) as a float16 policy file carrying the run's
+    config."""
     from common.config import TrainConfig, dump_toml, load_config
-    from learner.checkpoint import latest_checkpoint, load_checkpoint, save_policy
-    from learner.update import DQNLearner
+    from learner.checkpoint import latest_checkpoint, load_policy, write_policy
 
     run_dir = Path(run_dir)
     config = load_config(TrainConfig, run_dir / "config.toml")
@@ -86,11 +87,16 @@ def export(run_dir: str | Path, model: str, source: str | Path | None = None) ->
     source = Path(source) if source is not None else latest_checkpoint(run_dir / "checkpoints")
     if source is None:
         raise ValueError(f"{run_dir}: no checkpoint")
-    state = load_checkpoint(source)["learner"]
-    learner = DQNLearner.from_state(state, device="cpu")
-    out = HERE / f"{model}.pt"
-    save_policy(out, learner, {"config": dataclasses.asdict(config), "updates": learner.updates,
-                               "source": f"{run_dir.name}/{source.relative_to(run_dir)}"})
+    policy = load_policy(source)
+    if policy["network_config"] != dataclasses.asdict(config.network):
+        raise ValueError(f"{source}: its network settings differ from {run_dir}/config.toml")
+    origin = str(source.resolve().relative_to(run_dir.resolve())) if source.resolve().is_relative_to(
+        run_dir.resolve()) else source.name
+    extra = {"config": dataclasses.asdict(config), "source": f"{run_dir.name}/{origin}"}
+    if "updates" in policy["extra"]:
+        extra["updates"] = int(policy["extra"]["updates"])
+    out = write_policy(HERE / f"{model}.pt", policy["network_config"], policy["obs_shape"], policy["n_actions"],
+                       policy["weights"], extra)
     (HERE / f"{model}.toml").write_text(dump_toml(config))
     return out
 
@@ -102,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
                                      description="make a shipped policy from a training run")
     parser.add_argument("run", help="the run directory (lakefleet up --out RUN)")
     parser.add_argument("model", choices=sorted(set(PRETRAINED.values())))
-    parser.add_argument("--checkpoint", help="a checkpoint of the run (default: its final one)")
+    parser.add_argument("--checkpoint", help="a checkpoint or kept policy of the run (default: its final checkpoint)")
     args = parser.parse_args(argv)
     print(f"wrote {export(args.run, args.model, args.checkpoint)}")
     return 0
