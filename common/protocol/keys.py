@@ -1,5 +1,5 @@
-"""The key-expression layout of a run: every key one of ``keys.*`` builds (see ``common.runtime.transport``
-for what travels on each). ``<run>`` and ``<role>`` are single chunks of letters, digits and ``_.-`` (at most
+"""The key-expression layout of a run: every key one of ``keys.*`` builds, who puts it and what travels on it.
+``<run>`` and ``<role>`` are single chunks of letters, digits and ``_.-`` (at most
 64), ``<shard>`` and ``<id>`` integers >= 0.
 
     lakefleet/<run>/replay/<shard>/insert      put        actor -> shard       wire.Transitions

@@ -1,18 +1,7 @@
 """Zenoh sessions, the key-expression layout, and the few helpers every process uses to talk.
 
-Key layout (``keys.*`` builds each one; ``<run>`` and ``<role>`` are single chunks, ``<shard>`` and ``<id>``
-integers >= 0). Payloads are ``common.protocol.wire`` messages.
-
-    lakefleet/<run>/replay/<shard>/insert      put        actor -> shard       wire.Transitions
-    lakefleet/<run>/replay/<shard>/sample      queryable  learner <-> shard    SampleRequest -> SampleReply
-    lakefleet/<run>/replay/<shard>/priorities  put        learner -> shard     wire.PriorityUpdate
-    lakefleet/<run>/replay/<shard>/flow        put        shard -> actors      wire.Status {accepting, queue}
-    lakefleet/<run>/weights                    put        learner -> actors    wire.Weights
-    lakefleet/<run>/weights/latest             queryable  learner's last       wire.Weights (for late joiners)
-    lakefleet/<run>/weights/version            put        learner -> actors    wire.WeightsVersion
-    lakefleet/<run>/status/<role>/<id>         put        any, each period     wire.Status
-    lakefleet/<run>/episodes/<actor>           put        actor -> learner     wire.Status (one finished episode)
-    lakefleet/<run>/alive/<role>/<id>          liveliness token while the process is up
+Key layout: ``common.protocol.keys`` (its docstring has the table of every key, who puts it and what travels).
+Payloads are ``common.protocol.wire`` messages.
 
 A subscriber on ``lakefleet/<run>/weights`` does not see ``weights/latest`` or ``weights/version`` (key
 expressions match whole chunks); ``keys.status_all(run)`` and ``keys.alive_all(run)`` are the wildcards.
