@@ -43,8 +43,12 @@ def _rate(step: Callable[[], int], seconds: float) -> float:
             return items / elapsed
 
 
-def run(n_water: int = 827, n_agents: int = 4, capacity: int = 100_000, seconds: float = 2.0) -> list[dict]:
-    """Measure the store; about ``seconds`` of timing after filling it (which takes well under a second)."""
+def run(n_water: int = 827, n_agents: int = 4, capacity: int = 100_000, seconds: float = 2.0,
+        quick: bool = False) -> list[dict]:
+    """Measure the store; about ``seconds`` of timing after filling it (which takes well under a second).
+    ``quick``: a tenth of the capacity and half a second."""
+    if quick:
+        capacity, seconds = capacity // 10, min(seconds, 0.5)
     rng = np.random.default_rng(0)
     store = PrioritizedStore(capacity, n_water, n_agents, seed=0)
     message = {size: _random_transitions(size, n_water, n_agents, rng) for size in (64, 256)}

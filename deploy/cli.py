@@ -50,6 +50,7 @@ BENCHMARKS = {
     "pipeline": "bench.pipeline",
     "viz": "bench.viz",
     "learning": "bench.learning",
+    "chaos": "bench.chaos",
 }
 
 
@@ -65,7 +66,7 @@ def _bench(args: argparse.Namespace) -> int:
     kwargs = {"quick": True} if args.quick else {}
     if args.device and args.name == "agent":
         kwargs["device"] = args.device
-    rows = module.run(args) if args.name == "learning" else module.run(**kwargs)
+    rows = module.run(args) if args.name in ("learning", "chaos") else module.run(**kwargs)
     tables = rows if isinstance(rows, dict) else {f"lakefleet bench {args.name}": rows}
     for title, table in tables.items():
         print_table(title, table)
@@ -196,6 +197,9 @@ def build_parser() -> argparse.ArgumentParser:
     from bench.learning import add_arguments as add_learning_arguments
 
     add_learning_arguments(bench)
+    from bench.chaos import add_arguments as add_chaos_arguments
+
+    add_chaos_arguments(bench)
     bench.set_defaults(func=_bench)
 
     train = sub.add_parser("train", help="train in one process (--local): env + agent + replay")

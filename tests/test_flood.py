@@ -36,6 +36,8 @@ N_FLOODERS = 4
 SHARDS = 2
 MESSAGE = 64  # transitions per flood message, as an actor's
 STALL_S = 6.0  # a shard is stopped this long: more than zenoh's default 5 s BLOCK wait_before_close
+PRE_WINDOW_S = 3.0  # shard 1's insert rate is measured this long before the stall, as the stall's control
+LATE_STALL_S = 3.0  # ... and in the stall's last seconds
 
 FLOODER = r"""
 import json, signal, sys, time
@@ -142,14 +144,18 @@ def test_flood_with_a_stalled_shard_blocks_the_senders_and_loses_nothing(tmp_pat
             wait_until(lambda: all(stack.value(f"replay-{k}", "inserts") > 20_000 for k in range(SHARDS)), 60,
                        "the flood to reach the shards")
             flood_start = time.monotonic()  # memory is compared from here on, after start-up
-            time.sleep(1.0)
+            before_at = stack.value("replay-1", "inserts")
+            time.sleep(PRE_WINDOW_S)
+            stored_before = stack.value("replay-1", "inserts") - before_at  # the same shard, nothing stalled
             shard = psutil.Process(int(stack.status()["replay-0"]["pid"]))
             shard.suspend()  # a stalled shard: it takes nothing, its queue and socket buffers fill
             try:
-                time.sleep(1.0)
+                time.sleep(STALL_S - LATE_STALL_S)  # by now the buffers towards shard 0 are full
                 stalled_at = stack.value("replay-1", "inserts")
-                time.sleep(STALL_S - 1.0)
+                report_at = stack.status()["replay-0"]["time"]
+                time.sleep(LATE_STALL_S)
                 stored_in_stall = stack.value("replay-1", "inserts") - stalled_at  # the senders wait on shard 0
+                assert stack.status()["replay-0"]["time"] == report_at, "shard 0 went on reporting: not stopped"
             finally:
                 shard.resume()
             time.sleep(3.0)
@@ -183,9 +189,10 @@ def test_flood_with_a_stalled_shard_blocks_the_senders_and_loses_nothing(tmp_pat
     print(f"\nflood: sent {sent:.0f} transitions ({sum(f['first_second'] or 0 for f in floods):.0f} by the "
           f"flooders in their first second), inserted {inserted:.0f}, refused at the bound {refused:.0f}, "
           f"bad sent {bad_sent}, rejected {rejected:.0f}, "
-          f"missing messages {missing:.0f}; stored by the other shard in the {STALL_S:.0f} s stall "
-          f"{stored_in_stall:.0f}; "
-          f"queue after {queues:.0f}; longest put {max(f['longest_put_s'] for f in floods):.1f} s, "
+          f"missing messages {missing:.0f}; stored by the other shard in the last {LATE_STALL_S:.0f} s of the "
+          f"{STALL_S:.0f} s stall "
+          f"{stored_in_stall:.0f} (before it, {stored_before:.0f} in {PRE_WINDOW_S:.0f} s); "
+          f"queue after {queues:.0f}; longest puts {[round(f['longest_put_s'], 1) for f in floods]} s, "
           f"blocked {[round(f['blocked_s'], 1) for f in floods]} s")
     for name, (first, peak, grew) in sorted(growth.items()):
         print(f"  {name:>22}: RSS {first:7.1f} MB -> peak {peak:7.1f} MB (+{grew:.1f})")
@@ -195,6 +202,11 @@ def test_flood_with_a_stalled_shard_blocks_the_senders_and_loses_nothing(tmp_pat
     # backpressure: the flooders blocked in their puts while a shard was stopped (its queue is bounded by
     # construction; what went past the bound is the refused count below)
     assert all(f["longest_put_s"] > STALL_S / 2 for f in floods)
+    # ... and so the other shard, which they feed in turn, stored far less in the stall than in as long a
+    # window before it (the control: it did store then)
+    rate_before, rate_in_stall = stored_before / PRE_WINDOW_S, stored_in_stall / LATE_STALL_S
+    assert rate_before > 1000, stored_before
+    assert rate_in_stall < 0.25 * rate_before, (rate_in_stall, rate_before)
     # memory: no process grew by more than a bounded amount while the flood went on
     assert growth and all(grew < 64 for _, _, grew in growth.values()), growth
     # nothing dropped silently: every transition sent was inserted or refused and counted, every bad message

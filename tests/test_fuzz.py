@@ -33,6 +33,7 @@ import pytest
 from common.protocol import wire
 from common.protocol.transition import TransitionBatch
 from common.runtime import transport
+from tests import wire_oracle
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -243,7 +244,7 @@ def structure_cases(valid_payload: bytes) -> list[bytes]:
     cases = [_with(valid, ("v",), v) for v in (0, 2, -1, "1", 1.0, None, True, 2**40)]
     cases += [_with(valid, ("kind",), k) for k in (*(k for k in wire.MESSAGE_TYPES if k != own), "", "X", 7, None)]
     cases += [_with(valid, ("crc32",), c) for c in (0, 12345, "x", -1)]
-    cases.append(pack({**valid, "extra": 1}))
+    cases += [pack({**valid, "extra": 1}), pack({**valid, b"extra": 1}), pack({**valid, 7: 1})]
     for path in _paths(valid):
         if path in (("v",), ("kind",)):
             continue
@@ -254,19 +255,19 @@ def structure_cases(valid_payload: bytes) -> list[bytes]:
         if isinstance(current, dict) and not _is_array(current):
             cases.append(_with(valid, (*path, "zz_extra"), 1))
             cases.append(_with(valid, (*path, "bad key!"), 1.0))
+            cases.append(_with(valid, (*path, b"raw"), 1))  # a bytes key (msgpack's strict_map_key allows it)
         if _is_array(current):
             cases += _array_cases(valid, path)
     return cases
 
 
-def verdict(expect: type, payload: bytes, role_check: Callable[[Any], bool] | None = None) -> bool:
-    """Whether the receiving role rejects ``payload``: the decoder (``WireError``) or the role's own check
-    (``role_check(message)`` -> True for bad). Any other exception from the decoder fails the test."""
+def decoder_rejects(expect: type, payload: bytes) -> bool:
+    """Whether ``wire.decode`` refuses ``payload`` (with a ``WireError``; any other exception fails the test)."""
     try:
-        message = wire.decode(payload, expect, shape=SHAPE)
+        wire.decode(payload, expect, shape=SHAPE)
     except wire.WireError:
         return True
-    return bool(role_check and role_check(message))
+    return False
 
 
 def transitions(n: int, rng: np.random.Generator) -> TransitionBatch:
@@ -283,49 +284,105 @@ def transitions(n: int, rng: np.random.Generator) -> TransitionBatch:
 
 BATCH_LIMIT = 64  # learner.batch_size of the run: the largest sample a shard serves
 ALIEN_SIGNATURE = "0123456789abcdef"  # a WeightsVersion for some other network: the actor must refuse it
+NEVER_ISSUED = 2**40  # no shard of the test's run issues an id this large (capacity x writes is far below)
+
+
+def role_rule(target: str, message: dict[str, Any]) -> str | None:
+    """What the receiving role refuses beyond the wire's rules, on the oracle's reading of a valid message.
+
+    ``None`` for a message the role takes (it is then not sent by the stack test: a valid insert would be
+    stored, a valid sample request served)."""
+    if target == "priorities" and len(message["ids"]) and int(message["ids"].max()) >= NEVER_ISSUED:
+        return "priorities: an id the shard never issued"
+    if target == "sample" and message["batch_size"] > BATCH_LIMIT:
+        return "sample_request.batch_size: more than learner.batch_size"
+    if target == "weights_version":  # every valid announcement here carries the alien signature
+        return "weights_version: another network's signature"
+    return None
+
+
+def base_payloads() -> dict[str, tuple[type, bytes]]:
+    """``target -> (kind, a valid payload)``: what each mutation starts from. Targets: ``insert``,
+    ``priorities``, ``sample`` (a shard), ``episodes`` (the learner), ``weights_version`` (an actor)."""
+    batch = transitions(4, np.random.default_rng(0))
+    return {
+        "insert": (wire.Transitions, wire.encode(wire.Transitions(99, 0, 0, np.ones(4, np.float32), batch))),
+        "insert_u8": (wire.Transitions, wire.encode(wire.Transitions(99, 0, 0, np.ones(4, np.float32), batch),
+                                                    uncertainty_codec="u8", checksum=True)),
+        "priorities": (wire.PriorityUpdate, wire.encode(wire.PriorityUpdate(np.array([2**60, 2**61]),
+                                                                            np.array([0.5, 1.0])))),
+        "sample": (wire.SampleRequest, wire.encode(wire.SampleRequest(1, 16, 0.5))),
+        "episodes": (wire.Status, wire.encode(wire.Status("actor", 99, {"reward": 1.0, "length": 10}))),
+        "weights_version": (wire.WeightsVersion, wire.encode(wire.WeightsVersion(5, "compact", ALIEN_SIGNATURE))),
+    }
+
+
+def mutations(seed: int = 0) -> dict[str, tuple[type, list[bytes]]]:
+    """``target -> (kind, every mutated payload)``, good and bad alike (the oracle tells which is which)."""
+    rng = np.random.default_rng(seed)
+    return {target: (expect, byte_cases(payload, rng) + structure_cases(payload))
+            for target, (expect, payload) in base_payloads().items()}
+
+
+def judged(seed: int = 0) -> dict[str, list[tuple[bytes, str | None, str | None]]]:
+    """``target -> [(payload, the wire rule it breaks, the role's rule it breaks)]``, from the oracle alone."""
+    out: dict[str, list[tuple[bytes, str | None, str | None]]] = {}
+    for target, (expect, payloads) in mutations(seed).items():
+        rows = []
+        for payload in payloads:
+            rule, message = wire_oracle.broken_rule(expect.KIND, payload, SHAPE)
+            rows.append((payload, rule, None if rule else role_rule(target.removesuffix("_u8"), message)))
+        out[target] = rows
+    return out
 
 
 def fuzz_corpus(seed: int = 0) -> dict[str, list[bytes]]:
-    """``target -> bad payloads``, each checked to be rejected by the role that receives it.
-
-    Targets: ``insert``, ``priorities``, ``sample`` (a shard), ``episodes``, ``weights_query`` (the learner),
-    ``weights_version`` (an actor)."""
-    rng = np.random.default_rng(seed)
-    batch = transitions(4, rng)
-    valid = {
-        "insert": (wire.Transitions, wire.encode(wire.Transitions(99, 0, 0, np.ones(4, np.float32), batch)),
-                   lambda m: len(m.priorities) == 0),
-        "insert_u8": (wire.Transitions, wire.encode(wire.Transitions(99, 0, 0, np.ones(4, np.float32), batch),
-                                                    uncertainty_codec="u8", checksum=True),
-                      lambda m: len(m.priorities) == 0),
-        # ids never issued by a shard of this size: a decodable update is still refused by the store
-        "priorities": (wire.PriorityUpdate, wire.encode(wire.PriorityUpdate(np.array([2**60, 2**61]),
-                                                                            np.array([0.5, 1.0]))),
-                       lambda m: len(m.ids) > 0 and int(m.ids.min()) >= 2**40),
-        "sample": (wire.SampleRequest, wire.encode(wire.SampleRequest(1, 16, 0.5)),
-                   lambda m: m.batch_size > BATCH_LIMIT),
-        "episodes": (wire.Status, wire.encode(wire.Status("actor", 99, {"reward": 1.0, "length": 10})), None),
-        # any decodable announcement here carries a signature other than the actor's network's
-        "weights_version": (wire.WeightsVersion, wire.encode(wire.WeightsVersion(5, "compact", ALIEN_SIGNATURE)),
-                            lambda m: True),
-    }
-    corpus: dict[str, list[bytes]] = {}
-    for target, (expect, payload, role_check) in valid.items():
-        wire.decode(payload, expect, shape=SHAPE)  # the base case itself is well formed
-        candidates = byte_cases(payload, rng) + structure_cases(payload)
-        corpus[target] = [c for c in candidates if verdict(expect, c, role_check)]
+    """``target -> bad payloads``: every mutation the oracle says its receiver must refuse. Targets as in
+    ``base_payloads``, the u8 inserts among the inserts, and ``weights_query`` (the learner's weights/latest
+    takes no payload: anything at all is bad)."""
+    corpus = {target: [payload for payload, rule, role in rows if rule or role]
+              for target, rows in judged(seed).items()}
     corpus["insert"] += corpus.pop("insert_u8")
-    # the learner's weights/latest takes no payload: anything at all is bad
-    sample = valid["sample"][1]
-    corpus["weights_query"] = [c for c in byte_cases(sample, rng) + structure_cases(sample) if c]
+    sample = base_payloads()["sample"][1]
+    corpus["weights_query"] = [c for c in byte_cases(sample, np.random.default_rng(seed)) + structure_cases(sample)
+                               if c]
     return corpus
 
 
-def test_decoder_refuses_the_fuzz_corpus_with_wire_errors_only():
-    """Building the corpus runs every candidate through ``wire.decode``: anything but a ``WireError`` (or an
-    accepted message, left out) would fail here, in-process, before the stack sees it."""
-    corpus = fuzz_corpus()
-    sizes = {target: len(cases) for target, cases in corpus.items()}
+def test_the_base_payloads_are_valid_by_both_the_decoder_and_the_oracle():
+    for target, (expect, payload) in base_payloads().items():
+        wire.decode(payload, expect, shape=SHAPE)
+        assert wire_oracle.broken_rule(expect.KIND, payload, SHAPE)[0] is None, target
+
+
+def test_the_decoder_agrees_with_the_independent_oracle_on_every_mutation():
+    """Each mutation is judged by ``tests/wire_oracle.py`` (the format's rules restated from its
+    documentation); the decoder must refuse exactly those the oracle names a broken rule for, and accept the
+    rest (the mutations that keep a message valid: a flipped bit in a float's mantissa, a beta of 1.5 -> no,
+    1 -> yes, ...). Both directions are checked, so a decoder that began to accept a bad value fails here."""
+    disagreements, rules, accepted = [], {}, 0
+    for target, rows in judged().items():
+        expect = base_payloads()[target][0]
+        for payload, rule, _ in rows:
+            rejected = decoder_rejects(expect, payload)
+            if rejected != (rule is not None):
+                error = ""
+                try:
+                    wire.decode(payload, expect, shape=SHAPE)
+                except wire.WireError as err:
+                    error = str(err)
+                disagreements.append((target, rule, error, payload[:60]))
+            if rule is None:
+                accepted += 1
+            else:
+                rules[rule] = rules.get(rule, 0) + 1
+    assert not disagreements, disagreements[:10]
+    assert len(rules) >= 40, sorted(rules)  # the mutations reach many distinct rules
+    assert accepted >= 20, accepted  # and some keep the message valid: the decoder's positive controls
+
+
+def test_the_fuzz_corpus_is_large():
+    sizes = {target: len(cases) for target, cases in fuzz_corpus().items()}
     assert all(size >= 100 for size in sizes.values()), sizes
     assert sum(sizes.values()) >= 1500, sizes
 

@@ -145,6 +145,13 @@ def test_weights_round_trip_keeps_dtypes_and_signature():
     assert wire.weights_signature("qnet-v2", as_f32) != weights.signature
 
 
+def test_a_status_with_a_bytes_value_name_is_refused():
+    payload = msgpack.packb({"v": wire.FORMAT_VERSION, "kind": "status", "role": "actor", "id": 1,
+                             "values": {"reward": 1.0, b"raw": 1}}, use_bin_type=True)
+    with pytest.raises(wire.WireError, match=r"^status\.values: bad value name"):
+        wire.decode(payload, wire.Status)
+
+
 def test_weights_version_and_status_round_trip():
     announce = wire.WeightsVersion(version=12, network="qnet-v1", signature=make_weights().signature)
     assert wire.decode(wire.encode(announce), wire.WeightsVersion) == announce
@@ -366,6 +373,8 @@ def test_weights_reject_bad_arrays_and_signature():
         (_set(("arrays", "conv1.bias", "dtype"), "<f8"), r"^weights\.arrays\.conv1\.bias: dtype must be"),
         (_set(("arrays", "conv1.bias", "shape"), [1] * 9), r"^weights\.arrays\.conv1\.bias: expected <= 8"),
         (_set(("arrays", "../etc"), _array_bytes(np.ones(2, np.float32))), r"^weights\.arrays: bad array"),
+        # msgpack lets bytes keys through its strict_map_key; they must be refused, not raise a TypeError
+        (_set(("arrays", b"conv9"), _array_bytes(np.ones(2, np.float32))), r"^weights\.arrays: bad array"),
         (_set(("arrays",), {}), r"^weights\.arrays: expected a non-empty map"),
         (_set(("arrays", "conv1.bias", "shape"), [4, 4]), r"^weights\.signature: does not match"),
         (_set(("signature",), "0" * 16), r"^weights\.signature: does not match"),

@@ -388,11 +388,12 @@ def _encode_array_map(name: str, spec: ArrayMap, value: Mapping[str, np.ndarray]
 def _decode_array_map(name: str, spec: ArrayMap, value: Any, crc: list) -> dict[str, np.ndarray]:
     if type(value) is not dict or not value:
         raise WireError(name, f"expected a non-empty map of arrays, got {_short(value)}")
+    for key in value:  # before sorting: msgpack lets bytes keys through, and str and bytes do not sort
+        if type(key) is not str or not _NAME_RE.fullmatch(key):
+            raise WireError(name, f"bad array name {_short(key)}")
     out: dict[str, np.ndarray] = {}
     total = 0
     for key in sorted(value):
-        if not _NAME_RE.fullmatch(key):
-            raise WireError(name, f"bad array name {_short(key)}")
         out[key] = Array(spec.dtypes, ndim=None).decode(f"{name}.{key}", value[key], crc)
         total += out[key].size
         if total > MAX_ARRAY_ELEMENTS:
@@ -405,7 +406,7 @@ def _decode_number_map(name: str, value: Any) -> dict[str, int | float]:
         raise WireError(name, f"expected a map of numbers, got {type(value).__name__}")
     out: dict[str, int | float] = {}
     for key, number in value.items():
-        if not _NAME_RE.fullmatch(key):
+        if type(key) is not str or not _NAME_RE.fullmatch(key):  # msgpack lets bytes keys through
             raise WireError(name, f"bad value name {_short(key)}")
         if type(number) is int:
             out[key] = number
