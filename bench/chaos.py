@@ -36,6 +36,8 @@ from typing import Any
 
 import numpy as np
 
+from common.config import CommandError
+
 MEMORY_PERIOD_S = 2.0
 
 
@@ -174,7 +176,7 @@ def run(args) -> dict[str, list[dict[str, Any]]]:
         while len([n for n in _status(run_dir) if n.startswith(("learner", "replay", "actor"))]) < 3 or \
                 _value(_status(run_dir), "learner-0", "updates") <= 0:
             if up.poll() is not None or time.monotonic() > deadline:
-                raise ValueError(f"the stack did not start training; see {run_dir / 'bench.log'}")
+                raise CommandError(f"the stack did not start training; see {run_dir / 'bench.log'}")
             time.sleep(1.0)
         roles = sorted(n for n in _status(run_dir) if n.startswith(("learner", "replay", "actor")))
         shards = sum(1 for n in roles if n.startswith("replay"))
@@ -228,8 +230,10 @@ def run(args) -> dict[str, list[dict[str, Any]]]:
         if up.poll() is None:
             os.killpg(up.pid, signal.SIGKILL)
         log.close()
+    # what only this process saw, kept before the report is made (``report(OUT)`` remakes it from here)
+    (out / "chaos-raw.json").write_text(json.dumps({"events": events, "memory": memory, "spray": spray.sent}))
     if code != 0:
-        raise ValueError(f"lakefleet up ended with exit code {code}; see {run_dir / 'bench.log'}")
+        raise CommandError(f"lakefleet up ended with exit code {code}; see {run_dir / 'bench.log'}")
     return _report(out, run_dir, events, memory, spray, scenarios, evaluate_spec, kept_policies, args)
 
 
@@ -248,10 +252,11 @@ def _report(out, run_dir, events, memory, spray, scenarios, evaluate_spec, kept_
            "sample_error_replies": spray.sent["sample_errors"]}
     policies = kept_policies(run_dir)
     print(f"evaluating {len(policies)} kept policies on {len(scenarios.scenarios)} missions ...", flush=True)
-    curve = [{"minute": minute, **{k: v for k, v in evaluate_spec(f"drl:{path}", scenarios, scenarios.model).items()
-                                   if k in ("uncertainty_mean", "uncertainty_std", "collisions_mean", "updates")}}
+    keep = ("uncertainty_mean", "uncertainty_std", "collisions_mean", "updates")
+    curve = [{"minute": minute, **{k: v for k, v in evaluate_spec(f"drl:{path}", scenarios, scenarios.model,
+                                                                  rmse=False).items() if k in keep}}
              for minute, path in policies]
-    greedy = evaluate_spec("greedy", scenarios, scenarios.model)
+    greedy = evaluate_spec("greedy", scenarios, scenarios.model, rmse=False)
     memory_rows = []
     for name, series in sorted(memory.items()):
         mb = np.array([m for _, m in series])

@@ -32,6 +32,8 @@ from typing import Any
 
 import numpy as np
 
+from common.config import CommandError
+
 BASELINE_STYLE = {"greedy": ("tab:red", "--"), "rss": ("tab:gray", ":"), "rw": ("tab:brown", ":"),
                   "ga": ("tab:green", "-."), "rh5": ("tab:purple", "--"), "rh10": ("tab:blue", "-.")}
 
@@ -130,7 +132,7 @@ def train(args, run_dir: Path) -> None:
         code = subprocess.call(command, stdout=log, stderr=subprocess.STDOUT, env={**os.environ,
                                                                                     "PYTHONUNBUFFERED": "1"})
     if code != 0:
-        raise ValueError(f"the training command failed with exit code {code}; see {run_dir / 'bench.log'}")
+        raise CommandError(f"the training command failed with exit code {code}; see {run_dir / 'bench.log'}")
     print(f"trained for {(time.monotonic() - started) / 60:.1f} minutes", flush=True)
 
 
@@ -157,12 +159,13 @@ def _final_minute(run_dir: Path) -> float:
         return float("nan")
 
 
-def evaluate_spec(spec: str, scenarios, model: str) -> dict[str, Any]:
-    """Mean and std of the final uncertainty, RMSE, AER and collisions of ``spec`` over the missions."""
+def evaluate_spec(spec: str, scenarios, model: str, rmse: bool = True) -> dict[str, Any]:
+    """Mean and std of the final uncertainty, RMSE, AER and collisions of ``spec`` over the missions
+    (``rmse=False``: without the GP regression of the field, several times faster; its RMSE is then nan)."""
     from evaluation.harness import run_mission
     from evaluation.policies import DEFAULT_OFFLINE_GA, DEFAULT_RECEDING_GA
 
-    settings = dataclasses.asdict(scenarios.settings(model=model))
+    settings = dataclasses.asdict(scenarios.settings(model=model, track_rmse=rmse))
     results = [run_mission({"policy": spec, "index": k, "scenario": s.to_dict(), "settings": settings,
                             "offline_ga": dataclasses.asdict(DEFAULT_OFFLINE_GA),
                             "receding_ga": dataclasses.asdict(DEFAULT_RECEDING_GA)})

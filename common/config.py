@@ -22,6 +22,12 @@ MODELS = ("gp", "legacy")
 REWARDS = ("decoupled", "coupled")
 
 
+class CommandError(RuntimeError):
+    """A command used correctly that could not do its job (a training run that crashed, a stack that never
+    started): ``lakefleet`` prints one line and exits with status 1. Bad settings and input raise
+    ``ValueError`` and exit with 2."""
+
+
 def _check(cond: bool, field: str, value: Any, why: str) -> None:
     if not cond:
         raise ValueError(f"{field}: {why} (got {value!r})")

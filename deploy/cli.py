@@ -9,7 +9,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from common.config import NETWORKS
+from common.config import NETWORKS, CommandError
 
 
 def _demo(args: argparse.Namespace) -> int:
@@ -172,14 +172,41 @@ def _version() -> str:
         return "unknown (not installed)"
 
 
+_FORMAT = argparse.RawDescriptionHelpFormatter
+
+# An example for each command, shown at the end of ``lakefleet COMMAND --help``.
+EXAMPLES = {
+    "demo": ["lakefleet demo --policy drl:pretrained --episodes 1", "lakefleet demo --policy greedy --model legacy"],
+    "bench": ["lakefleet bench env --quick", "lakefleet bench learning --minutes 60 --every 5",
+              "lakefleet bench chaos --duration 1800"],
+    "train": ["lakefleet train --local --network compact --max-seconds 600 --set learner.lr=3e-4"],
+    "up": ["lakefleet up", "lakefleet up --duration 3600 --set env.model=legacy --out runs/legacy",
+           "lakefleet up --resume runs/legacy --duration 1800"],
+    "status": ["lakefleet status runs/legacy"],
+    "compare": ["lakefleet compare gp=runs/gp legacy=runs/legacy --out compare.png"],
+    "view": ["lakefleet view runs/legacy --web"],
+    "evaluate": ["lakefleet evaluate --policies greedy,drl:pretrained --out runs/eval",
+                 "lakefleet evaluate --paper --out runs/table3"],
+}
+EXIT_CODES = "exit status: 0 done, 2 bad usage or input (one line naming it), 1 the command failed."
+
+
+def _epilog(command: str) -> str:
+    return "examples:\n" + "\n".join(f"  {line}" for line in EXAMPLES[command]) + f"\n\n{EXIT_CODES}"
+
+
+def _command(sub, name: str, text: str) -> argparse.ArgumentParser:
+    return sub.add_parser(name, help=text, epilog=_epilog(name), formatter_class=_FORMAT)
+
+
 def build_parser() -> argparse.ArgumentParser:
     from common.runtime.recording import add_rerun_arguments
 
-    parser = argparse.ArgumentParser(prog="lakefleet", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="lakefleet", description=__doc__.splitlines()[0], epilog=EXIT_CODES)
     parser.add_argument("--version", action="version", version=f"lakefleet {_version()}")
     sub = parser.add_subparsers(dest="command", required=True)
 
-    demo = sub.add_parser("demo", help="a fleet on the lake (random safe search, or --policy), printing the metrics")
+    demo = _command(sub, "demo", "a fleet on the lake (random safe search, or --policy), printing the metrics")
     demo.add_argument("--policy", default="rss",
                       help="rss, rw, greedy, ga, rhH, drl:PATH, drl:pretrained, drl:pretrained-legacy (rss)")
     demo.add_argument("--map", default="ypacarai_58x38")
@@ -189,7 +216,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--seed", type=int, default=0)
     demo.set_defaults(func=_demo)
 
-    bench = sub.add_parser("bench", help="run a benchmark: print a table and write JSON")
+    bench = _command(sub, "bench", "run a benchmark: print a table and write JSON")
     bench.add_argument("name", choices=sorted(BENCHMARKS))
     bench.add_argument("--json", help="where to write the JSON (default runs/bench/NAME.json)")
     bench.add_argument("--quick", action="store_true", help="shorter timings")
@@ -202,7 +229,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_chaos_arguments(bench)
     bench.set_defaults(func=_bench)
 
-    train = sub.add_parser("train", help="train in one process (--local): env + agent + replay")
+    train = _command(sub, "train", "train in one process (--local): env + agent + replay")
     train.add_argument("--local", action="store_true", help="run every part in this process")
     train.add_argument("--config", help="TOML file of settings (a run's config.toml works)")
     train.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -216,7 +243,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_rerun_arguments(train)
     train.set_defaults(func=_train)
 
-    up = sub.add_parser("up", help="run a local training stack (learner, replay shards, actors) under supervisord")
+    up = _command(sub, "up", "run a local training stack (learner, replay shards, actors) under supervisord")
     up.add_argument("--actors", type=int, help="actor processes (default: one per spare core)")
     up.add_argument("--shards", type=int, help="replay shard processes (default 2)")
     up.add_argument("--config", help="TOML file of settings")
@@ -229,11 +256,11 @@ def build_parser() -> argparse.ArgumentParser:
     add_rerun_arguments(up)
     up.set_defaults(func=_up)
 
-    status = sub.add_parser("status", help="each process's state and latest rates of a run")
+    status = _command(sub, "status", "each process's state and latest rates of a run")
     status.add_argument("run", metavar="RUN", help="the run directory")
     status.set_defaults(func=_status)
 
-    compare = sub.add_parser("compare", help="runs' final uncertainty against wall-clock time: a PNG and a table")
+    compare = _command(sub, "compare", "runs' final uncertainty against wall-clock time: a PNG and a table")
     compare.add_argument("runs", nargs="+", metavar="LABEL=RUN",
                          help="run directories (their metrics.csv), each optionally labelled")
     compare.add_argument("--out", required=True, help="the PNG to write")
@@ -241,7 +268,7 @@ def build_parser() -> argparse.ArgumentParser:
     compare.add_argument("--key", default="final_uncertainty", help="the metrics.csv column (final_uncertainty)")
     compare.set_defaults(func=_compare)
 
-    view = sub.add_parser("view", help="open a run's Rerun recording (every process's file) in the viewer")
+    view = _command(sub, "view", "open a run's Rerun recording (every process's file) in the viewer")
     view.add_argument("run", metavar="RUN", help="the run directory (or an evaluation's --out)")
     view.add_argument("--web", action="store_true", help="serve the web viewer on http://127.0.0.1:9090 instead")
     view.add_argument("--print", action="store_true", help="only print the command that opens it")
@@ -252,11 +279,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     from evaluation import harness  # part of the package: a broken import must fail loudly, not hide a command
 
-    evaluate = sub.add_parser("evaluate", help="run policies on scenarios; write the comparison table")
+    evaluate = _command(sub, "evaluate", "run policies on scenarios; write the comparison table")
     harness.add_arguments(evaluate)
     evaluate.set_defaults(func=_evaluate)
 
     return parser
+
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -272,6 +300,9 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as err:  # bad settings and inputs: a clear message, no traceback
         print(f"lakefleet: error: {err}", file=sys.stderr)
         return 2
+    except CommandError as err:  # used correctly, but it could not do its job
+        print(f"lakefleet: failed: {err}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         return 130
 

@@ -93,7 +93,7 @@ def run_mission(task: dict[str, Any]) -> dict[str, Any]:
     seconds, wall_seconds = time.process_time() - cpu, time.perf_counter() - wall
     log: dict[str, list] = {"reward": [0.0], "uncertainty": [info["mean_uncertainty"]],
                             "water_uncertainty": [info["water_uncertainty"]], "distance": [info["distance"]],
-                            "collisions": [int(info["collisions"].sum())], "rmse": [info["rmse"]]}
+                            "collisions": [int(info["collisions"].sum())], "rmse": [info.get("rmse", np.nan)]}
     positions = [info["positions"].tolist()]
     # the viewer's frames: the map after every step (float16 is plenty for a colour), the boats' rewards
     frames = {"uncertainty": [env.uncertainty.astype(np.float16)], "rewards": [],
@@ -109,7 +109,7 @@ def run_mission(task: dict[str, Any]) -> dict[str, Any]:
         log["reward"].append(total)
         for key, value in (("uncertainty", info["mean_uncertainty"]), ("water_uncertainty",
                            info["water_uncertainty"]), ("distance", info["distance"]),
-                           ("collisions", int(info["collisions"].sum())), ("rmse", info["rmse"])):
+                           ("collisions", int(info["collisions"].sum())), ("rmse", info.get("rmse", np.nan))):
             log[key].append(value)
         positions.append(info["positions"].tolist())
         if frames is not None:
