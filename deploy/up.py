@@ -28,6 +28,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -138,9 +139,82 @@ def recent_episodes(run_dir: Path, n: int = 50) -> list[dict[str, str]]:
     return rows[-n:]
 
 
-def progress_line(run_dir: Path) -> str:
-    status = read_status(run_dir)
-    fresh = {k: v for k, v in status.items() if time.time() - v.get("time", 0) < 30}
+BOTTLENECK_EVERY_S = 60.0  # the progress output names the bottleneck this often, over this window
+BASELINES_FILE = "baselines.json"  # in the run directory: what greedy and rss reach on the run's lake
+WAIT_SHARE = 0.25  # a side that waits this share of its time is the one kept waiting by the other
+
+
+def fresh_reports(run_dir: Path, max_age_s: float = 30.0) -> dict[str, dict[str, Any]]:
+    """The processes' latest reports, leaving out those older than ``max_age_s`` (a dead or frozen process)."""
+    return {k: v for k, v in read_status(run_dir).items() if time.time() - v.get("time", 0) < max_age_s}
+
+
+def wait_shares(fresh: dict[str, dict[str, Any]]) -> tuple[float | None, float | None]:
+    """(the actors' mean share of time waiting on the shards' flow signal, the learner's share of time
+    waiting for a batch), from the rates of their latest reports; None where no such process reported."""
+    actors = [v["values"].get("flow_wait_s_per_s", 0.0) for k, v in fresh.items() if k.startswith("actor")]
+    learner = fresh.get("learner-0", {}).get("values", {})
+    actor_wait = min(1.0, sum(actors) / len(actors)) if actors else None
+    learner_wait = min(1.0, learner["batch_wait_s_per_s"]) if "batch_wait_s_per_s" in learner else None
+    return actor_wait, learner_wait
+
+
+def bottleneck_line(actor_wait: float | None, learner_wait: float | None, window: str) -> str:
+    """One line naming what holds the run back: the learner (the actors wait on the rate limiter's flow
+    signal), the actors (the learner waits for batches), or neither."""
+    if actor_wait is None or learner_wait is None:
+        return f"bottleneck: not known yet (no {'actor' if actor_wait is None else 'learner'} report)"
+    both = f"actors waited {actor_wait:.0%} of {window} on the flow signal, the learner {learner_wait:.0%} for batches"
+    if actor_wait >= WAIT_SHARE and actor_wait >= learner_wait:
+        return f"learner-bound: {both} (more actors would idle; a faster learner would use them)"
+    if learner_wait >= WAIT_SHARE:
+        return f"actor-bound: {both} (more actors, or more lakes per actor, would feed it)"
+    return f"balanced: {both}"
+
+
+class WaitHistory:
+    """The wait shares of the progress lines of the last ``window_s`` seconds, for the bottleneck line."""
+
+    def __init__(self, window_s: float = 60.0) -> None:
+        self.window_s = window_s
+        self.samples: list[tuple[float, float, float]] = []
+
+    def observe(self, fresh: dict[str, dict[str, Any]], now: float) -> None:
+        actor_wait, learner_wait = wait_shares(fresh)
+        if actor_wait is not None and learner_wait is not None:
+            self.samples.append((now, actor_wait, learner_wait))
+        self.samples = [s for s in self.samples if now - s[0] <= self.window_s]
+
+    def line(self) -> str:
+        if not self.samples:
+            return bottleneck_line(None, None, "")
+        span = self.samples[-1][0] - self.samples[0][0]
+        window = f"the last {span:.0f} s" if span >= 1 else "the last report"
+        return bottleneck_line(sum(s[1] for s in self.samples) / len(self.samples),
+                               sum(s[2] for s in self.samples) / len(self.samples), window)
+
+
+def write_baselines(run_dir: Path, env: dict[str, Any]) -> None:
+    """Compute what greedy and random safe search reach on the run's lake and write ``baselines.json``
+    (``lakefleet up`` runs it in a thread at start; a failure is one log line, the run goes on)."""
+    try:
+        from evaluation.harness import baseline_levels
+
+        levels = baseline_levels(env)
+        (run_dir / BASELINES_FILE).write_text(json.dumps(levels))
+    except (OSError, ValueError, RuntimeError) as err:
+        print(f"lakefleet up: baselines not computed ({type(err).__name__}: {err})", flush=True)
+
+
+def read_baselines(run_dir: Path) -> dict[str, Any]:
+    try:
+        return json.loads((run_dir / BASELINES_FILE).read_text())
+    except (OSError, json.JSONDecodeError):
+        return {}
+
+
+def progress_line(run_dir: Path, fresh: dict[str, dict[str, Any]] | None = None) -> str:
+    fresh = fresh_reports(run_dir) if fresh is None else fresh
 
     def total(role: str, key: str) -> float:
         return sum(v["values"].get(key, 0.0) for k, v in fresh.items() if k.startswith(role))
@@ -154,7 +228,14 @@ def progress_line(run_dir: Path) -> str:
             f"inserts/s {total('replay', 'inserts_per_s'):7.0f}  samples/s {total('replay', 'samples_per_s'):6.0f}  "
             f"updates/s {learner.get('updates_per_s', 0):5.1f}  updates {learner.get('updates', 0):.0f}  "
             f"version {learner.get('weights_version', 0):.0f}  replay {total('replay', 'size'):.0f}  "
-            f"episodes {learner.get('episodes', 0):.0f}  reward {reward:7.3f}  final uncertainty {unc:.4f}")
+            f"episodes {learner.get('episodes', 0):.0f}  reward {reward:7.3f}  final uncertainty {unc:.4f}"
+            f"{_baselines_note(run_dir)}")
+
+
+def _baselines_note(run_dir: Path) -> str:
+    levels = read_baselines(run_dir)
+    shown = [f"{name} {levels[name]:.4f}" for name in ("greedy", "rss") if name in levels]
+    return f" ({', '.join(shown)} on {levels.get('missions', '?')} missions)" if shown else ""
 
 
 def up(args: Any) -> int:
@@ -199,9 +280,11 @@ def up(args: Any) -> int:
                 pass
 
     previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+    threading.Thread(target=write_baselines, args=(run_dir, dataclasses.asdict(config.env)), daemon=True).start()
     started = time.monotonic()
     period = max(2.0, config.distributed.status_period_s)
-    next_line = started + period
+    next_line, next_bottleneck = started + period, started + BOTTLENECK_EVERY_S
+    waits = WaitHistory(BOTTLENECK_EVERY_S)
     try:
         while proc.poll() is None:
             time.sleep(0.2)
@@ -209,8 +292,13 @@ def up(args: Any) -> int:
             if args.duration is not None and now - started >= args.duration:
                 stop()
             if now >= next_line and not stopping["flag"]:
-                print(f"[{now - started:6.0f} s] {progress_line(run_dir)}", flush=True)
+                fresh = fresh_reports(run_dir)
+                waits.observe(fresh, now)
+                print(f"[{now - started:6.0f} s] {progress_line(run_dir, fresh)}", flush=True)
                 next_line = now + period
+                if now >= next_bottleneck:
+                    print(f"[{now - started:6.0f} s] {waits.line()}", flush=True)
+                    next_bottleneck = now + BOTTLENECK_EVERY_S
         code = proc.wait()
     finally:
         if proc.poll() is None:
@@ -237,7 +325,7 @@ def status(args: Any) -> int:
     states = _supervisor_states(run_dir)
     table = Table(title=f"lakefleet status {run_dir}")
     for column in ("process", "state", "age s", "env steps/s", "inserts/s", "samples/s", "updates/s", "version",
-                   "lag", "size", "rejected", "refused msgs", "missing msgs"):
+                   "lag", "waited %", "size", "rejected", "refused msgs", "missing msgs"):
         table.add_column(column)
     reports = read_status(run_dir)
     learner_version = reports.get("learner-0", {}).get("values", {}).get("weights_version", 0)
@@ -246,13 +334,18 @@ def status(args: Any) -> int:
         age = time.time() - reports[name]["time"] if name in reports else float("nan")
         version = v.get("weights_version")
         lag = learner_version - version if (version is not None and name.startswith("actor")) else None
+        # an actor's share of time waiting on the flow signal, the learner's waiting for a batch
+        waited = v.get("flow_wait_s_per_s", v.get("batch_wait_s_per_s"))
         table.add_row(name, states.get(name, "-"), f"{age:.0f}", _f(v.get("env_steps_per_s")),
                       _f(v.get("inserts_per_s")), _f(v.get("samples_per_s")), _f(v.get("updates_per_s")),
-                      _f(version), _f(lag), _f(v.get("size")), _f(v.get("rejected")),
+                      _f(version), _f(lag), "" if waited is None else f"{100 * min(1.0, waited):.0f}",
+                      _f(v.get("size")), _f(v.get("rejected")),
                       *(_f(v.get(key, 0.0 if name.startswith("replay") else None))
                         for key in ("refused_messages", "missing_messages")))
     Console().print(table)
-    print(progress_line(run_dir))
+    fresh = fresh_reports(run_dir)
+    print(progress_line(run_dir, fresh))
+    print(bottleneck_line(*wait_shares(fresh), "the last report"))
     return 0
 
 
@@ -273,5 +366,5 @@ def _supervisor_states(run_dir: Path) -> dict[str, str]:
     for line in out.splitlines():
         parts = line.split()
         if len(parts) >= 2 and parts[1].isupper():
-            states[parts[0]] = parts[1]
+            states["learner-0" if parts[0] == "learner" else parts[0]] = parts[1]  # its status file's name
     return states

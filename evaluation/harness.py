@@ -421,3 +421,26 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+def baseline_levels(settings: dict[str, Any], missions: int = 3, policies: tuple[str, ...] = ("greedy", "rss"),
+                    seed: int = 0) -> dict[str, Any]:
+    """What the cheap planners reach on the run's own lake: ``policy -> mean final uncertainty`` over
+    ``missions`` random open-water starts of ``settings`` (a dict of ``EnvSettings``), without the RMSE
+    regression. The default lake and fleet use the first missions of the shipped default scenarios, so the
+    numbers match ``lakefleet evaluate``'s. ``lakefleet up`` computes them once at start, for its progress line."""
+    from common.config import EnvSettings
+    from evaluation.scenarios import default_scenarios, load_scenarios
+
+    values = {**settings, "track_rmse": False}
+    if values.get("map") == EnvSettings.map and values.get("n_agents") == EnvSettings.n_agents:
+        starts = [s.to_dict() for s in load_scenarios(None).scenarios[:missions]]
+    else:
+        starts = default_scenarios(missions, seed, values["map"], values["n_agents"])["scenarios"]
+    ga = {"offline_ga": {}, "receding_ga": {}}
+    out: dict[str, Any] = {"missions": len(starts)}
+    for policy in policies:
+        results = [run_mission({"policy": policy, "index": k, "scenario": start, "settings": values, **ga})
+                   for k, start in enumerate(starts)]
+        out[policy] = float(np.mean([r["uncertainty"] for r in results]))
+    return out

@@ -257,10 +257,13 @@ class LearnerNode:
         self.service.rates.add("episodes")
 
     def step(self) -> None:
+        started = time.monotonic()
         try:
             batch = self.prefetcher.ready.get(timeout=0.1)
         except queue.Empty:
             return
+        finally:  # batch_wait_s_per_s: the share of the learner's time spent waiting for a batch
+            self.service.rates.add("batch_wait_s", time.monotonic() - started)
         result = self.learner.update_from_batch(self.geometry, batch.transitions, batch.weights)
         self.last = result
         self.service.rates.add("updates")

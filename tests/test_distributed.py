@@ -345,11 +345,17 @@ def test_stack_end_to_end_through_the_launcher(tmp_path):
     time.sleep(1.0)
     assert processes_of(run_dir) == []
     assert "network compact" in proc.stdout and "env steps/s" in proc.stdout
+    levels = json.loads((run_dir / "baselines.json").read_text())  # greedy and rss on the run's own lake
+    assert 0 < levels["greedy"] < levels["rss"] <= 1, levels
+    assert f"greedy {levels['greedy']:.4f}, rss {levels['rss']:.4f}" in proc.stdout  # beside the run's own level
     shown = subprocess.run([sys.executable, "-m", "deploy.cli", "status", str(run_dir)], cwd=REPO,
                            capture_output=True, text=True, timeout=60, env={**os.environ, "COLUMNS": "200"})
     assert shown.returncode == 0, shown.stderr
-    for name in ("learner-0", "replay-0", "replay-1", "actor-0", "refused msgs", "missing msgs"):
+    for name in ("learner-0", "replay-0", "replay-1", "actor-0", "refused msgs", "missing msgs", "waited %"):
         assert name in shown.stdout, name
+    verdict = [line for line in shown.stdout.splitlines()
+                if line.startswith(("learner-bound: ", "actor-bound: ", "balanced: "))]
+    assert len(verdict) == 1 and "on the flow signal" in verdict[0], shown.stdout
     size = status["replay-0"]["size"]  # the oracle: the shard's own report (its JSON status file)
     size = f"{size:,.0f}" if size >= 100 else f"{size:.3g}"
     assert size in shown.stdout

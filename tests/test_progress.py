@@ -1,0 +1,62 @@
+"""What a run says about itself: the bottleneck line from the processes' wait shares, and the baselines."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from deploy.up import WaitHistory, bottleneck_line, progress_line, wait_shares
+from evaluation.harness import baseline_levels
+from tests.test_fuzz import tiny_lake
+
+
+def _reports(actor_waits: list[float], learner_wait: float | None) -> dict:
+    now = time.time()
+    reports = {f"actor-{i}": {"time": now, "values": {"flow_wait_s_per_s": w}} for i, w in enumerate(actor_waits)}
+    if learner_wait is not None:
+        reports["learner-0"] = {"time": now, "values": {"batch_wait_s_per_s": learner_wait, "updates_per_s": 9.0}}
+    return reports
+
+
+def test_wait_shares_average_the_actors_and_read_the_learner():
+    assert wait_shares(_reports([0.5, 0.7], 0.1)) == (0.6, 0.1)
+    assert wait_shares(_reports([], 0.2)) == (None, 0.2)
+    assert wait_shares(_reports([0.3], None)) == (0.3, None)
+    assert wait_shares(_reports([1.4], 1.2)) == (1.0, 1.0)  # a rate over a late report can pass 1: capped
+
+
+def test_the_bottleneck_line_names_the_side_that_keeps_the_other_waiting():
+    assert bottleneck_line(0.61, 0.02, "the last minute").startswith(
+        "learner-bound: actors waited 61% of the last minute on the flow signal, the learner 2% for batches")
+    assert bottleneck_line(0.05, 0.40, "the last 60 s").startswith("actor-bound: actors waited 5%")
+    assert bottleneck_line(0.10, 0.10, "the last report").startswith("balanced: ")
+    assert bottleneck_line(None, 0.1, "x") == "bottleneck: not known yet (no actor report)"
+    assert bottleneck_line(0.1, None, "x") == "bottleneck: not known yet (no learner report)"
+
+
+def test_the_wait_history_averages_its_window_only():
+    history = WaitHistory(window_s=60.0)
+    history.observe(_reports([0.9], 0.0), now=0.0)  # falls out of the window below
+    for t in (100.0, 110.0, 120.0):
+        history.observe(_reports([0.2], 0.6), now=t)
+    assert history.line().startswith("actor-bound: actors waited 20% of the last 20 s")
+
+
+def test_the_progress_line_shows_the_baselines_of_the_run(tmp_path):
+    (tmp_path / "status").mkdir()
+    (tmp_path / "baselines.json").write_text('{"missions": 3, "greedy": 0.1845, "rss": 0.3043}')
+    assert progress_line(tmp_path).endswith("(greedy 0.1845, rss 0.3043 on 3 missions)")
+    (tmp_path / "baselines.json").unlink()
+    assert "greedy" not in progress_line(tmp_path)  # not computed (yet): nothing shown
+
+
+def test_baseline_levels_on_a_small_lake_rank_greedy_below_random_safe_search(tmp_path):
+    lake = tiny_lake(tmp_path, (12, 11))
+    from common.config import EnvSettings
+
+    settings = {**EnvSettings(map=str(lake), n_agents=2, distance_budget=20).__dict__}
+    levels = baseline_levels(settings, missions=3)
+    assert levels["missions"] == 3
+    assert 0 < levels["greedy"] < levels["rss"] <= 1, levels
+    assert np.isfinite([levels["greedy"], levels["rss"]]).all()
