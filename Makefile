@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 ARGS ?=
 
-.PHONY: setup run test lint bench
+.PHONY: setup run test lint bench docs
 
 $(VENV)/.installed: pyproject.toml
 	python3 -m venv $(VENV)
@@ -26,3 +26,7 @@ lint: setup
 
 bench: setup
 	$(VENV)/bin/lakefleet bench env
+
+# The viewer screenshots and figures in docs/ (needs Chromium and a screenshot tool: see deploy/screenshots.py)
+docs: setup
+	$(PY) -m deploy.screenshots --out docs $(ARGS)

@@ -159,6 +159,8 @@ class ActorNode:
             return
         self.actor.load_weights({k: np.asarray(v, dtype=np.float32) for k, v in message.arrays.items()},
                                 message.version)
+        if isinstance(self.lakes, viz.RecordedLakes):  # the recorded frames carry the weights' update
+            self.lakes.set_update(message.version)
         self.fetcher.have = max(self.fetcher.have, message.version)
 
     def step(self) -> None:

@@ -47,7 +47,8 @@ class LocalTrainer:
         (self.out / "config.toml").write_text(dump_toml(config))
         settings = dataclasses.asdict(config.env)
         self.recorder = viz.open_recording(rerun, self.out, "local", 0)
-        self.recorder.send_layout(viz.layout(actors=[0]))
+        self.recorder.send_layout(viz.layout(actors=[0], distributed=False))
+        viz.log_colour_bars(self.recorder)
         self.training = viz.TrainingLogger(self.recorder)
         self.lakes = viz.record_episodes(LakeBatch(config.lakes, **settings), self.recorder, actor=0,
                                          every=rerun_every)
@@ -112,6 +113,8 @@ class LocalTrainer:
                     break
                 if not config.network.noisy:
                     self.actor.epsilon = epsilon_at(self.progress, config.learner)
+                if isinstance(self.lakes, viz.RecordedLakes):  # the recorded frames carry the update count
+                    self.lakes.set_update(self.learner.updates)
                 batch, priorities, finished = self.actor.step()
                 if batch is not None:
                     self.table.insert(batch, priorities)

@@ -375,6 +375,7 @@ def run(args: argparse.Namespace) -> int:
     recorder = viz.open_recording(getattr(args, "rerun", "off"), out, "evaluate", 0)
     recorder.send_layout(viz.layout(missions=[(label, k) for label in labels for k in range(len(scenarios))],
                                     training=False))
+    viz.log_colour_bars(recorder)
     tasks = [{"policy": spec, "index": k, "scenario": scenario.to_dict(),
               "settings": dataclasses.asdict(settings), "offline_ga": dataclasses.asdict(offline),
               "receding_ga": dataclasses.asdict(receding), "rerun": bool(recorder)}

@@ -143,6 +143,8 @@ class LearnerNode:
         config = self.config = service.config
         self.recorder = viz.open_recording(rerun, service.run_dir, "learner", 0)
         self.recorder.send_layout(viz.layout(actors=range(config.distributed.actors)))
+        viz.log_colour_bars(self.recorder)
+        viz.name_series(self.recorder, "learner/replay_fill", {k: f"shard {k}" for k in range(config.replay.shards)})
         self.training = viz.TrainingLogger(self.recorder)
         geometry = lake_geometry(config.env)
         self.geometry = geometry

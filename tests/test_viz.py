@@ -278,3 +278,51 @@ def test_path_rows_pad_each_row_with_its_last_point_and_thin_long_paths():
     assert np.array_equal(rows[3], path[:4, 1])  # row 1, boat 1
     long = viz._path_rows(np.zeros((1000, 1, 2)), [1000], limit=100)
     assert long.shape == (1, 100, 2)
+
+
+def _names(container) -> list:
+    """Every view's name under a blueprint container, depth first."""
+    out = []
+    for item in container.contents:
+        out += _names(item) if hasattr(item, "kind") else [item.name]  # a container has a kind, a view not
+    return out
+
+
+def test_the_layout_leads_with_the_users_curves_and_shows_no_empty_panel():
+    local = viz.layout(actors=[0], training=True, distributed=False)
+    tabs = {tab.name: tab for tab in local.root_container.contents}
+    assert list(tabs) == ["training", "diagnostics", "actor 0"]
+    assert _names(tabs["training"]) == ["final uncertainty per episode", "episode reward", "collisions per episode",
+                                        "loss"]
+    assert _names(tabs["diagnostics"]) == ["mean Q", "mean |TD|"]  # a local run logs no stack rates
+    stack = viz.layout(actors=[0, 1], training=True)
+    tabs = {tab.name: tab for tab in stack.root_container.contents}
+    assert "replay fill per shard" in _names(tabs["diagnostics"]) and "actor 1" in tabs
+    assert "uncertainty colours: 0 (left) to 1 (right)" in _names(tabs["actor 0"])
+    assert all(name for tab in tabs.values() for name in _names(tab))  # every panel says what it shows
+
+
+def test_the_evaluation_layout_puts_every_policy_of_a_scenario_side_by_side():
+    missions = [(policy, k) for policy in ("greedy", "drl", "rh5") for k in (0, 4)]
+    tabs = {tab.name: tab for tab in viz.layout(missions=missions, training=False).root_container.contents}
+    assert list(tabs) == ["scenario 0", "scenario 4"]
+    assert _names(tabs["scenario 0"])[:3] == ["greedy", "drl", "rh5"]
+    assert "evaluation summary" in _names(tabs["scenario 0"])  # the table beside the first scenario
+    assert "evaluation summary" not in _names(tabs["scenario 4"])
+
+
+def test_recorded_frames_carry_the_update_of_the_weights_they_were_played_with(tmp_path):
+    from common.lake.env import LakeBatch
+
+    recorder = viz.open_recording("save", tmp_path / "run", "actor", 0)
+    lakes = viz.record_episodes(LakeBatch(1, distance_budget=4), recorder, actor=0, every=1)
+    lakes.reset(seed=0)
+    lakes.set_update(120)
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        lakes.step(rng.integers(0, 8, (1, lakes.n_agents)))
+    lakes.flush()
+    recorder.close()
+    entities = read_recording(recorder.path)
+    frames = entities["actors/0/episode/uncertainty"]
+    assert frames["rows"] == 4 and frames["update"] == [120] * 4  # step 0 and three steps, sent at the flush

@@ -380,6 +380,7 @@ class EpisodeLogger:
         self.prefix = prefix.rstrip("/")
         self.flush_every = max(1, int(flush_every))
         self.episode = 0
+        self.update: int | None = None  # the learner update of the weights acting now (training runs)
         self.origin = 0  # the `step` of this episode's step 0
         self._next_origin = 0
         self._water: np.ndarray | None = None
@@ -491,9 +492,12 @@ class EpisodeLogger:
     def _times(self, steps: list[int], wall: list[float]) -> list[Any]:
         import rerun as rr
 
-        return [rr.TimeColumn("step", sequence=np.asarray(steps, dtype=np.int64)),
-                rr.TimeColumn("episode", sequence=np.full(len(steps), self.episode, dtype=np.int64)),
-                rr.TimeColumn("log_time", timestamp=np.asarray(wall, dtype=np.float64))]
+        columns = [rr.TimeColumn("step", sequence=np.asarray(steps, dtype=np.int64)),
+                   rr.TimeColumn("episode", sequence=np.full(len(steps), self.episode, dtype=np.int64)),
+                   rr.TimeColumn("log_time", timestamp=np.asarray(wall, dtype=np.float64))]
+        if self.update is not None:  # so that the maps follow the training curves' cursor
+            columns.append(rr.TimeColumn("update", sequence=np.full(len(steps), self.update, dtype=np.int64)))
+        return columns
 
     def _boat_styles(self, n_boats: int) -> None:
         import rerun as rr
@@ -531,6 +535,10 @@ class RecordedLakes:
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self.lakes, name)
+
+    def set_update(self, update: int) -> None:
+        """The learner update of the weights the fleet acts with now: the recorded frames' ``update`` time."""
+        self.logger.update = int(update)
 
     def reset(self, *args: Any, **kwargs: Any):
         out = self.lakes.reset(*args, **kwargs)
@@ -662,49 +670,104 @@ def _finite(value: Any) -> bool:
 # Layout
 
 
-LEARNER_PLOTS = ("loss", "mean_q", "mean_abs_td", "updates_per_s", "weights_version", "replay_fill")
+# The training tab leads with what a user asks; the learner's internals have a tab of their own.
+TRAINING_PLOTS = (("training/episodes/final_uncertainty", "final uncertainty per episode"),
+                  ("training/episodes/reward", "episode reward"),
+                  ("training/episodes/collisions", "collisions per episode"), ("learner/loss", "loss"))
+DIAGNOSTIC_PLOTS = (("learner/mean_q", "mean Q"), ("learner/mean_abs_td", "mean |TD|"))
+DISTRIBUTED_PLOTS = (("learner/updates_per_s", "updates/s"), ("learner/weights_version", "weights version"),
+                     ("learner/replay_fill", "replay fill per shard"))
+COLOUR_BARS = {"uncertainty": ("viridis", "uncertainty colours: 0 (left) to 1 (right)"),
+               "ground_truth": ("RdBu_r", f"field colours: -{GROUND_TRUTH_RANGE:g} sd (left) to "
+                                          f"+{GROUND_TRUTH_RANGE:g} sd (right)")}
 
 
-def layout(actors: Iterable[int] = (), missions: Iterable[tuple[str, int]] = (), training: bool = True) -> Any:
-    """The default viewer layout: a ``training`` tab (learner curves and reported episodes), a tab per actor,
-    a tab per evaluated policy (its missions side by side). The time panel starts on ``log_time``, the
-    timeline every entity has (choose ``step`` to play episodes frame by frame, ``update`` for the curves); on
-    ``step`` for an evaluation alone (its missions are logged when they end, each at one instant)."""
+def _curve(origin: str, name: str) -> Any:
+    """A curve over the whole run: every x the data has, on whichever timeline is active."""
+    import rerun as rr
+    import rerun.blueprint as rrb
+
+    whole = rr.TimeRange(start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.infinite())
+    return rrb.TimeSeriesView(origin=origin, name=name, axis_x=rrb.TimeAxis(view_range=whole))
+
+
+def log_colour_bars(recorder: Recorder) -> None:
+    """The maps' colour legends, as static images under ``legend/`` (a gradient, low on the left)."""
+    if not recorder:
+        return
+    import rerun as rr
+
+    for name, (lut, _) in COLOUR_BARS.items():
+        bar = np.repeat(_lut(lut)[None, :256], 12, axis=0)  # (12, 256, 3)
+        recorder.log(f"legend/{name}", rr.Image(bar), static=True)
+
+
+def name_series(recorder: Recorder, entity: str, names: Mapping[int, str]) -> None:
+    """Legend names of the series ``entity/<k>`` (e.g. ``learner/replay_fill/0`` -> "shard 0")."""
+    if not recorder:
+        return
+    import rerun as rr
+
+    for k, name in names.items():
+        recorder.log(f"{entity}/{k}", rr.SeriesLines(names=[name]), static=True)
+
+
+def layout(actors: Iterable[int] = (), missions: Iterable[tuple[str, int]] = (), training: bool = True,
+           distributed: bool = True) -> Any:
+    """The default viewer layout.
+
+    - ``training``: final uncertainty, reward, collisions per reported episode and the loss, each over the
+      whole run; ``diagnostics``: mean Q, mean |TD| and, for a distributed run, updates/s, the weights
+      version and each shard's fill (a local run logs no such curves, so it gets no empty panels).
+    - a tab per actor: its latest recorded episode on the uncertainty map and on the field, the boats' paths
+      on both, the colour legends and the recorded episodes' summaries.
+    - a tab per evaluated scenario: every policy's final map side by side (the paper's Fig. 15), the summary
+      table beside the first.
+
+    The time panel starts on ``update`` when there is training (episodes carry the update of the weights they
+    were played with), on ``step`` for an evaluation alone; the side panels start collapsed."""
     import rerun as rr
     import rerun.blueprint as rrb
 
     actors = list(actors)
     tabs: list[Any] = []
     if training:
-        plots = [rrb.TimeSeriesView(origin=f"learner/{key}", name=key) for key in LEARNER_PLOTS]
-        plots += [rrb.TimeSeriesView(origin=f"training/episodes/{key}", name=f"episode {key}")
-                  for key in EPISODE_KEYS[:3]]
-        tabs.append(rrb.Grid(*plots, name="training", grid_columns=3))
+        tabs.append(rrb.Grid(*[_curve(o, n) for o, n in TRAINING_PLOTS], name="training", grid_columns=2))
+        diagnostics = DIAGNOSTIC_PLOTS + (DISTRIBUTED_PLOTS if distributed else ())
+        tabs.append(rrb.Grid(*[_curve(o, n) for o, n in diagnostics], name="diagnostics",
+                             grid_columns=3 if distributed else 2))
     for actor in actors:
         tabs.append(_episode_views(f"actors/{actor}/episode", f"actor {actor}"))
-    by_policy: dict[str, list[int]] = {}
+    by_scenario: dict[int, list[str]] = {}
     for policy, scenario in missions:
-        by_policy.setdefault(policy, []).append(int(scenario))
-    for policy, scenarios in by_policy.items():
-        part = rr.escape_entity_path_part(policy)
-        views = [rrb.Spatial2DView(origin=f"evaluation/{part}/{s}", name=f"{policy} #{s}",
-                                   contents=[f"$origin/{e}" for e in ("uncertainty", "paths", "boats")])
-                 for s in scenarios]
-        tabs.append(rrb.Grid(*views, name=f"evaluation {policy}"))
-    if by_policy:
-        tabs.append(rrb.TextDocumentView(origin="evaluation/summary", name="evaluation summary"))
-    timeline = "log_time" if training or actors else "step"
-    return rrb.Blueprint(rrb.Tabs(*tabs), rrb.TimePanel(timeline=timeline), collapse_panels=False)
+        by_scenario.setdefault(int(scenario), []).append(policy)
+    for k, (scenario, policies) in enumerate(sorted(by_scenario.items())):
+        maps = [rrb.Spatial2DView(origin=f"evaluation/{rr.escape_entity_path_part(policy)}/{scenario}", name=policy,
+                                  contents=[f"$origin/{e}" for e in ("uncertainty", "paths", "boats")])
+                for policy in policies]
+        grid = rrb.Grid(*maps, grid_columns=min(len(maps), 3))
+        side = [rrb.Spatial2DView(origin="legend/uncertainty", name=COLOUR_BARS["uncertainty"][1])]
+        if k == 0:
+            side.insert(0, rrb.TextDocumentView(origin="evaluation/summary", name="evaluation summary"))
+        tabs.append(rrb.Horizontal(grid, rrb.Vertical(*side, row_shares=[6, 1] if k == 0 else [1]),
+                                   name=f"scenario {scenario}", column_shares=[3, 2] if k == 0 else [5, 1]))
+    timeline = "update" if training else "step"
+    # the side panels start collapsed (the views get the width); the time panel shows its controls only
+    return rrb.Blueprint(rrb.Tabs(*tabs), rrb.TimePanel(timeline=timeline, state="collapsed"),
+                         rrb.SelectionPanel(state="collapsed"), rrb.BlueprintPanel(state="collapsed"),
+                         collapse_panels=False)
 
 
 def _episode_views(prefix: str, name: str) -> Any:
     import rerun.blueprint as rrb
 
     return rrb.Horizontal(
-        rrb.Spatial2DView(origin=prefix, name=f"{name}: uncertainty",
+        rrb.Spatial2DView(origin=prefix, name=f"{name}: uncertainty and paths",
                           contents=[f"$origin/{e}" for e in ("uncertainty", "paths", "boats")]),
-        rrb.Spatial2DView(origin=prefix, name=f"{name}: ground truth",
+        rrb.Spatial2DView(origin=prefix, name=f"{name}: water-quality field and paths",
                           contents=[f"$origin/{e}" for e in ("nav", "ground_truth", "paths", "boats")]),
-        rrb.Vertical(rrb.TimeSeriesView(origin=f"{prefix}/reward", name="reward per boat"),
-                     rrb.TimeSeriesView(origin=f"{prefix}/mean_uncertainty", name="mean uncertainty")),
-        name=name, column_shares=[2, 2, 3])
+        rrb.Vertical(rrb.Spatial2DView(origin="legend/uncertainty", name=COLOUR_BARS["uncertainty"][1]),
+                     rrb.Spatial2DView(origin="legend/ground_truth", name=COLOUR_BARS["ground_truth"][1]),
+                     rrb.TextLogView(origin=f"{prefix}/summary", name="recorded episodes"),
+                     row_shares=[1, 1, 4]),
+        name=name, column_shares=[2, 2, 1.2])
