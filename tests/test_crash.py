@@ -100,7 +100,9 @@ def test_kill_each_role_and_training_goes_on(tmp_path):
         status = watch.wait(lambda s: s["actor-0"]["pid"] != pid and value(s, "actor-0", "env_steps") > steps + 50)
         assert value(status, "actor-0", "weights_version") > 0
         # 2. a shard dies: it restores its snapshot; what it lost is bounded by the snapshot period
-        time.sleep(2.5)  # let at least one snapshot happen
+        snapshot = run_dir / "replay" / "shard-0.npz"
+        since = time.time()
+        watch.wait(lambda s: snapshot.exists() and snapshot.stat().st_mtime > since)  # a snapshot made from now
         status = watch.sample()
         pid, size_before = status["replay-0"]["pid"], value(status, "replay-0", "size")
         rate = max(value(status, "replay-0", "inserts_per_s"), 1.0)

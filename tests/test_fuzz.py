@@ -446,7 +446,9 @@ def test_stack_counts_every_bad_message_and_keeps_training(tmp_path):
             return {name: stack.value(name, "rejected") for name in expected}
 
         wait_until(lambda: all(counted()[n] >= expected[n] for n in expected), 60, f"the rejects {expected}")
-        time.sleep(1.5)  # two more reports: nothing is counted twice
+        reported = {name: stack.status()[name]["time"] for name in expected}
+        wait_until(lambda: all(stack.status()[n]["time"] > reported[n] + 1.0 for n in expected), 30,
+                   "two more reports of each process")  # ... in which nothing may be counted twice
         during = stack.values()
         assert counted() == expected
         assert replies == {"error": len(corpus["sample"]) * 2 + len(corpus["weights_query"]), "other": 0}
