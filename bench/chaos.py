@@ -87,6 +87,7 @@ class Spray:
         # a batch of the wrong lake (8 water cells, 1 boat): well formed, refused by every shard of the run
         self.base = wire.encode(wire.Transitions(7777, 0, 0, np.ones(n, np.float32), batch))
         self.sent = {"shards": 0, "learner": 0, "sample_errors": 0}
+        self.publishers: dict[str, Any] = {}
 
     def _payloads(self, count: int) -> list[bytes]:
         rng, base = self.rng, self.base
@@ -103,12 +104,18 @@ class Spray:
                 out.append(base)  # the wrong lake's shape
         return out
 
+    def _publisher(self, key: str):
+        """A blocking, reliable publisher per key (as the roles' own), so that nothing is dropped here."""
+        if key not in self.publishers:
+            self.publishers[key] = self.transport.declare_data_publisher(self.session, key)
+        return self.publishers[key]
+
     def spray(self, count: int = 20) -> None:
         keys = self.transport.keys
         for k in range(self.shards):
             for key in (keys.insert(self.run, k), keys.priorities(self.run, k)):
                 for payload in self._payloads(count):
-                    self.session.put(key, payload)
+                    self._publisher(key).put(payload)
                     self.sent["shards"] += 1
             for payload in self._payloads(2):
                 try:
@@ -119,10 +126,12 @@ class Spray:
                     pass
                 self.sent["shards"] += 1
         for payload in self._payloads(count):
-            self.session.put(keys.episodes(self.run, 7777), payload)
+            self._publisher(keys.episodes(self.run, 7777)).put(payload)
             self.sent["learner"] += 1
 
     def close(self) -> None:
+        for publisher in self.publishers.values():
+            publisher.undeclare()
         self.session.close()
 
 
@@ -169,6 +178,7 @@ def run(args) -> dict[str, list[dict[str, Any]]]:
                           env={**os.environ, "PYTHONUNBUFFERED": "1"})
     events: list[dict[str, Any]] = []
     memory: dict[str, list[tuple[float, float]]] = {}
+    rejects: dict[tuple[str, int], float] = {}  # (role, pid) -> the most rejects that process reported
     spray: Spray | None = None
     started = time.monotonic()
     try:
@@ -191,6 +201,9 @@ def run(args) -> dict[str, list[dict[str, Any]]]:
         while time.monotonic() < end and up.poll() is None:
             now = time.monotonic()
             status = _status(run_dir)
+            for name, report in status.items():  # a restarted process counts its rejects from zero again
+                key = (name, int(report.get("pid", 0)))
+                rejects[key] = max(rejects.get(key, 0.0), float(report.get("values", {}).get("rejected", 0.0)))
             if now >= next_memory:
                 for name, mb in _memory(run_dir, status, up.pid).items():
                     memory.setdefault(name, []).append((round(now - began, 1), round(mb, 1)))
@@ -231,6 +244,13 @@ def run(args) -> dict[str, list[dict[str, Any]]]:
             os.killpg(up.pid, signal.SIGKILL)
         log.close()
     # what only this process saw, kept before the report is made (``report(OUT)`` remakes it from here)
+    for name, report in _status(run_dir).items():
+        key = (name, int(report.get("pid", 0)))
+        rejects[key] = max(rejects.get(key, 0.0), float(report.get("values", {}).get("rejected", 0.0)))
+    counted = {}
+    for (name, _), n in rejects.items():
+        counted[name] = counted.get(name, 0.0) + n
+    spray.sent["counted"] = counted
     (out / "chaos-raw.json").write_text(json.dumps({"events": events, "memory": memory, "spray": spray.sent}))
     if code != 0:
         raise CommandError(f"lakefleet up ended with exit code {code}; see {run_dir / 'bench.log'}")
@@ -247,8 +267,10 @@ def _report(out, run_dir, events, memory, spray, scenarios, evaluate_spec, kept_
     balance = {"sent": sent, "inserted": inserted, "refused_at_bound": refused, "missing_counted": missing,
                "unaccounted": sent - inserted - refused - missing, "kills": len(kills),
                "cuts": sum(1 for e in events if e["event"].startswith("cut"))}
+    counted = spray.sent.get("counted", {})  # summed over each role's processes (a restart starts at zero)
     bad = {"sprayed_at_shards": spray.sent["shards"], "sprayed_at_learner": spray.sent["learner"],
-           "rejected_by_shards": total("replay", "rejected"), "rejected_by_learner": total("learner", "rejected"),
+           "rejected_by_shards": sum(n for k, n in counted.items() if k.startswith("replay")),
+           "rejected_by_learner": sum(n for k, n in counted.items() if k.startswith("learner")),
            "sample_error_replies": spray.sent["sample_errors"]}
     policies = kept_policies(run_dir)
     print(f"evaluating {len(policies)} kept policies on {len(scenarios.scenarios)} missions ...", flush=True)

@@ -24,6 +24,7 @@ import dataclasses
 import os
 import re
 import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
@@ -173,8 +174,9 @@ class PolicyKeeper:
     def __init__(self, directory: str | Path, every_minutes: float, started: float) -> None:
         self.directory = Path(directory)
         self.every_s = 60.0 * every_minutes
-        self.started = started  # time.monotonic() when training started
-        self.kept = 0
+        self.started = started  # time.monotonic() when training started (earlier than now for a resumed run)
+        # a resumed run keeps its next policy at the next multiple, not again at those it kept before
+        self.kept = int(max(0.0, time.monotonic() - started) // self.every_s) if self.every_s > 0 else 0
 
     def maybe_keep(self, learner: DQNLearner, now: float, extra: dict[str, Any]) -> Path | None:
         if self.every_s <= 0 or now - self.started < (self.kept + 1) * self.every_s:

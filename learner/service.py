@@ -152,7 +152,10 @@ class LearnerNode:
         self.learner = DQNLearner(config.network, config.learner, (4, *geometry.shape), seed=config.seed)
         self.ckpt_dir = service.run_dir / "checkpoints"
         self.episodes = 0
-        self.started = time.monotonic()
+        # The run's training clock (metrics.csv's wall_seconds, the kept policies' minutes) goes on from the
+        # last report after a restart, so a killed learner neither restarts its minutes nor overwrites the
+        # policies it kept; the seconds it was down are not counted.
+        self.started = time.monotonic() - float(service.previous.get("run_seconds", 0.0))
         self.keeper = PolicyKeeper(service.run_dir / "policies", config.keep_every_minutes, self.started)
         latest, contents, skipped = load_newest_valid(self.ckpt_dir, self.learner)
         for _path, reason in skipped:  # a damaged checkpoint: fall back to an older one rather than crash-loop
@@ -301,6 +304,7 @@ class LearnerNode:
 
     def status(self) -> dict[str, float]:
         values = {"updates": self.updates, "weights_version": self.weights_version,
+                  "run_seconds": time.monotonic() - self.started,
                   "episodes": self.episodes, "replay_size": sum(self.prefetcher.sizes.values()),
                   "waiting_s": self.prefetcher.waiting_s, "prefetched": self.prefetcher.ready.qsize()}
         if self.last is not None:

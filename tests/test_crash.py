@@ -115,9 +115,12 @@ def test_kill_each_role_and_training_goes_on(tmp_path):
         # 3. the learner dies: it resumes from its checkpoint while the actors keep going
         status = watch.sample()
         pid, updates = status["learner-0"]["pid"], value(status, "learner-0", "updates")
+        clock = value(status, "learner-0", "run_seconds")
         os.kill(pid, signal.SIGKILL)
-        watch.wait(lambda s: s["learner-0"]["pid"] != pid and value(s, "learner-0", "updates") > updates + 20,
-                   timeout=90)
+        status = watch.wait(lambda s: s["learner-0"]["pid"] != pid and value(s, "learner-0", "updates") > updates + 20,
+                            timeout=90)
+        # its training clock (metrics.csv's wall_seconds, the kept policies' minutes) went on, not from zero
+        assert value(status, "learner-0", "run_seconds") > clock > 0
         final = watch.wait(lambda s: value(s, "replay-1", "inserts") > 0)
         assert value(final, "actor-0", "weights_version") > 0
     finally:

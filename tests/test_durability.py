@@ -173,3 +173,23 @@ def test_a_full_disk_while_writing_a_snapshot_keeps_the_old_one_and_the_shard_go
     assert list(tmp_path.iterdir()) == [path]
     restored = ShardServer(small_config(**{"replay.capacity": 40_000}), 0, SHAPE, seed=0)
     assert restored.restore(path) and restored.store.size == 100
+
+
+def test_the_policy_keeper_goes_on_from_a_resumed_clock_and_keeps_what_it_kept(tmp_path):
+    """A learner restarted 400 s into a run with policies every 5 minutes keeps its next policy at minute 10,
+    not again at minute 5 (which would overwrite the policy kept before the crash with resumed weights)."""
+    import time
+
+    from common.config import LearnerConfig, NetworkConfig
+    from learner.checkpoint import PolicyKeeper, list_policies
+    from learner.update import DQNLearner
+
+    learner = DQNLearner(NetworkConfig(kind="compact", hidden=8), LearnerConfig(), (4, 9, 9), seed=0)
+    now = time.monotonic()
+    fresh = PolicyKeeper(tmp_path / "fresh", 5.0, started=now)
+    assert fresh.maybe_keep(learner, now + 299.0, {}) is None
+    assert fresh.maybe_keep(learner, now + 300.5, {}).name == "minute-0005.0.pt"
+    resumed = PolicyKeeper(tmp_path / "resumed", 5.0, started=now - 400.0)
+    assert resumed.maybe_keep(learner, now + 150.0, {}) is None  # 550 s: minute 5 was kept before the crash
+    assert resumed.maybe_keep(learner, now + 201.0, {}).name == "minute-0010.0.pt"
+    assert [minute for minute, _ in list_policies(tmp_path / "resumed")] == [10.0]
