@@ -99,8 +99,9 @@ def _rows(network: str, device: str, threads: int, values: dict[str, tuple[float
 
 def run(networks: Sequence[str] = ("paper", "compact", "ego"), threads: Sequence[int] = (1, 2), device: str = "cpu",
         quick: bool = False) -> dict[str, list[dict]]:
-    """The measurements as two tables: one row per (network, device, threads), and the replay store's."""
-    rows = measure(networks, threads, device, quick)
+    """The measurements as two tables: one row per (network, device, threads), and the replay store's.
+    ``quick``: shorter timings, one thread only."""
+    rows = measure(networks, threads[:1] if quick else threads, device, quick)
     wide: dict[tuple, dict] = {}
     for row in rows:
         if "network" not in row:

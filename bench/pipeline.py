@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import signal
 import subprocess
 import sys
 import tempfile
@@ -257,14 +258,24 @@ def wire_and_weights() -> list[dict[str, Any]]:
     return rows
 
 
+def _learner_updates(run_dir: Path) -> float:
+    try:
+        return float(json.loads((run_dir / "status" / "learner-0.json").read_text())["values"].get("updates", 0))
+    except (OSError, ValueError, KeyError):
+        return 0.0
+
+
 def cpu_shares(seconds: float) -> list[dict[str, Any]]:
     import psutil
 
     run_dir = Path(tempfile.mkdtemp(prefix="lakefleet-bench-up-")) / "run"
     up = subprocess.Popen([sys.executable, "-m", "deploy.cli", "up", "--out", str(run_dir), "--duration",
-                           str(seconds + 25), "--network", "compact", "--actors", "1", "--set", "replay.min_fill=500"],
+                           str(seconds + 180), "--network", "compact", "--actors", "1", "--rerun", "off",
+                           "--set", "replay.min_fill=500"],
                           cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    time.sleep(20)
+    deadline = time.monotonic() + 120  # measured from the learner's first updates on: every role is at work
+    while not _learner_updates(run_dir) and time.monotonic() < deadline and up.poll() is None:
+        time.sleep(0.5)
     procs = {}
     for proc in psutil.process_iter(["cmdline"]):
         cmd = " ".join(proc.info["cmdline"] or [])
@@ -283,8 +294,9 @@ def cpu_shares(seconds: float) -> list[dict[str, Any]]:
                          "rss_mb": proc.memory_info().rss / 1e6})
         except psutil.NoSuchProcess:
             continue
-    up.wait(timeout=120)
     status = {p.stem: json.loads(p.read_text())["values"] for p in (run_dir / "status").glob("*.json")}
+    up.send_signal(signal.SIGTERM)
+    up.wait(timeout=120)
     for row in rows:
         values = status.get(row["process"], {})
         for key in ("env_steps_per_s", "inserts_per_s", "samples_per_s", "updates_per_s"):

@@ -13,9 +13,9 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402  (the backend is chosen before pyplot is imported)
-import numpy as np  # noqa: E402
-from matplotlib.colors import ListedColormap  # noqa: E402
+import matplotlib.pyplot as plt  # the backend is chosen first (ruff allows matplotlib.use before imports)
+import numpy as np
+from matplotlib.colors import ListedColormap
 
 LAKE_COLOURS = ListedColormap(["#9a9a9a", "#eef4fa"])  # land, water
 

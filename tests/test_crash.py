@@ -158,7 +158,7 @@ def test_up_resume_continues_a_stopped_run(tmp_path):
     for k in range(2):
         with np.load(run_dir / "replay" / f"shard-{k}.npz") as data:
             snapshots.append({name: data[name] for name in data.files if data[name].ndim > 0})
-    second = [sys.executable, "-m", "deploy.cli", "up", "--resume", str(run_dir), "--duration", "40"]
+    second = [sys.executable, "-m", "deploy.cli", "up", "--resume", str(run_dir), "--duration", "25"]
     assert subprocess.run(second, cwd=REPO, capture_output=True, timeout=120).returncode == 0
     after = read_status(run_dir)
     # restore proven by state, not by counters that carry over: weights, optimizer step, random generators

@@ -372,8 +372,53 @@ def _observation_space(s: EnvSettings, shape: tuple[int, int]) -> gym.spaces.Box
 
 
 class LakeEnv(gym.Env):
-    """A fleet of ``n_agents`` boats on one lake. Observation ``(n_agents, 4, H, W)`` float32 (see
-    ``common.lake.obs``); action: one heading index per boat (``MultiDiscrete([8] * n_agents)``)."""
+    """## Description
+
+    A fleet of ``n_agents`` autonomous surface vehicles (default 4) samples the water of a lake (default Lake
+    Ypacarai on a 58x38 grid). Every sample shrinks the uncertainty of a Gaussian-process model of the water
+    (Matern kernel); the fleet must leave as little uncertainty as possible within a distance budget.
+    ``gymnasium.make("lakefleet/Lake-v0", **settings)``; many lakes at once: ``LakeBatch`` (a ``VectorEnv``,
+    ``gymnasium.make_vec("lakefleet/Lake-v0", num_envs=N)``). Settings are the fields of
+    ``common.config.EnvSettings``; a bad one is a ``ValueError`` naming it.
+
+    ## Action Space
+
+    ``MultiDiscrete([8] * n_agents)``: one heading per boat, clockwise from north (decreasing row):
+    N, NE, E, SE, S, SW, W, NW. A move is ``step_length`` cells along the heading.
+
+    ## Observation Space
+
+    ``Box(0, max(1, n_agents - 1), (n_agents, 4, H, W), float32)``, one image per boat (the shared policy's
+    input): the navigation map (1 on water), the uncertainty map (in [0, 1]), the boat's own position, the
+    other boats' positions (a count per cell, hence the bound) (``common.lake.obs``).
+
+    ## Rewards
+
+    The scalar reward is the mean of the boats' rewards (so the return is the paper's AER); ``info["rewards"]``
+    holds each boat's: the uncertainty reduction its own sample made, normalised, minus ``distance_weight``
+    times its crowding of the other boats (between ``d_min`` and ``d_max`` cells), or ``collision_reward`` for
+    a boat whose move would have left the water (``reward="coupled"``: the fleet's reduction, shared).
+
+    ## Starting State
+
+    Boats start on random open-water cells (or ``options["start"]``, one ``(row, col)`` per boat) with the
+    prior uncertainty; the episode's water-quality field is drawn from the env's generator (or
+    ``options["ground_truth_seed"]``).
+
+    ## Episode End
+
+    Terminated when the fleet's collisions exceed ``max_collisions``; truncated when the boats' mean distance
+    exceeds ``distance_budget`` (101 steps by default).
+
+    ## Arguments
+
+    ``render_mode``: None or ``"rgb_array"`` (the uncertainty map with the boats); ``**settings``: any field
+    of ``EnvSettings`` (``map``, ``n_agents``, ``model`` = "gp" | "legacy", ``distance_budget``, ...).
+
+    ## Version History
+
+    - v0: the lake of lakefleet 0.1 (exact GP posterior variance, decoupled rewards).
+    """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
