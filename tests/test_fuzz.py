@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import signal
 import subprocess
 import sys
@@ -283,6 +284,7 @@ def transitions(n: int, rng: np.random.Generator) -> TransitionBatch:
 
 
 BATCH_LIMIT = 64  # learner.batch_size of the run: the largest sample a shard serves
+GAP_SENDER = 4242  # an actor id of nobody else: its messages 0 and 3 make one gap of two
 ALIEN_SIGNATURE = "0123456789abcdef"  # a WeightsVersion for some other network: the actor must refuse it
 NEVER_ISSUED = 2**40  # no shard of the test's run issues an id this large (capacity x writes is far below)
 
@@ -457,6 +459,24 @@ def test_stack_counts_every_bad_message_and_keeps_training(tmp_path):
                           ("learner-0", "updates"), ("actor-0", "weights_version")):
             assert during[name].get(key, 0) > before[name].get(key, 0), (name, key)
         assert {name: report["pid"] for name, report in stack.status().items()} == pids  # nothing restarted
+        # a real gap: a sender whose messages 1 and 2 never arrive; shard 0 counts them, `lakefleet status`
+        # shows them (the positive control of the zero-gap check below)
+        session = transport.open_session(listen=[transport.endpoint(0)], connect=[transport.endpoint(stack.port)])
+        try:
+            publisher = transport.declare_data_publisher(session, transport.keys.insert(run, 0))
+            assert transport.wait_matched(publisher, 20)
+            rng = np.random.default_rng(7)
+            for seq in (0, 3):
+                publisher.put(wire.encode(wire.Transitions(GAP_SENDER, seq, 0, np.ones(4, np.float32),
+                                                           transitions(4, rng))))
+            publisher.undeclare()
+        finally:
+            session.close()
+        wait_until(lambda: stack.value("replay-0", "missing_messages") == 2, 30, "the gap to be counted")
+        shown = subprocess.run([sys.executable, "-m", "deploy.cli", "status", str(stack.run_dir)], cwd=REPO,
+                               capture_output=True, text=True, timeout=60, env={**os.environ, "COLUMNS": "250"})
+        row = next(line for line in shown.stdout.splitlines() if "replay-0" in line)
+        assert [cell.strip() for cell in row.split("│") if cell.strip()][-1] == "2", row  # the missing msgs column
         code = stack.stop()
     final = stack.values()
     total = sum(len(c) for c in corpus.values()) + len(corpus["insert"]) + len(corpus["priorities"]) \
@@ -466,8 +486,8 @@ def test_stack_counts_every_bad_message_and_keeps_training(tmp_path):
     assert code == 0
     assert stack.problems() == []
     inserted = final["replay-0"]["inserts"] + final["replay-1"]["inserts"]
-    assert inserted == final["actor-0"]["sent"], (inserted, final["actor-0"]["sent"])
-    assert all(final[f"replay-{k}"].get("seq_gaps", 0) == 0 for k in (0, 1))
+    assert inserted == final["actor-0"]["sent"] + 8, (inserted, final["actor-0"]["sent"])  # + the gap sender's
+    assert final["replay-0"].get("seq_gaps", 0) == 1 and final["replay-1"].get("seq_gaps", 0) == 0
 
 
 # ----------------------------------------------------------------------------------------------------------

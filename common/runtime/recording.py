@@ -629,6 +629,12 @@ class TrainingLogger:
 
     def __init__(self, recorder: Recorder) -> None:
         self.recorder = recorder
+        if recorder:  # episodes from many lakes and actors interleave: one dot each, not a joined line
+            import rerun as rr
+
+            for key in EPISODE_KEYS:
+                recorder.log(f"training/episodes/{key}", rr.SeriesPoints(names=[key.replace("_", " ")],
+                                                                         marker_sizes=[2.5]), static=True)
 
     def __bool__(self) -> bool:
         return bool(self.recorder)
