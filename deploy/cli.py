@@ -13,33 +13,64 @@ from common.config import NETWORKS, CommandError
 
 
 def _demo(args: argparse.Namespace) -> int:
-    """A fleet driven by ``--policy`` (any ``lakefleet evaluate`` policy; default random safe search) on the
-    lake, printing each episode's metrics."""
+    """The shipped policy and greedy (or the ``--policy`` specs) on the same missions, printing each
+    mission's metrics and recording them side by side in Rerun (a viewer where there is a display, else
+    ``--out/rerun/demo-0.rrd``): no training first."""
     import dataclasses
+    import time
 
-    import numpy as np
-
-    from common.config import env_settings
-    from common.lake.env import LakeEnv
-    from evaluation.policies import make_policy
+    from common.config import EnvSettings, env_settings
+    from common.runtime import recording as viz
+    from evaluation import harness
+    from evaluation.policies import make_policy, policy_label
+    from evaluation.scenarios import default_scenarios, load_scenarios
 
     settings = env_settings(map=args.map, model=args.model, n_agents=args.agents, track_rmse=True)
-    policy = make_policy(args.policy, settings)
-    env = LakeEnv(**dataclasses.asdict(settings))
-    rng = np.random.default_rng(args.seed)
-    print(f"{args.policy}: {args.agents} boats on {args.map}, model {args.model}")
-    for episode in range(args.episodes):
-        obs, info = env.reset(seed=args.seed + episode)
-        policy.reset(env, rng)
-        total = 0.0
-        while True:
-            obs, reward, terminated, truncated, info = env.step(policy.act(env, obs))
-            total += reward
-            if terminated or truncated:
-                break
-        print(f"episode {episode}: steps {info['step']}  return {total:7.3f}  mean uncertainty "
-              f"{info['mean_uncertainty']:.4f}  water uncertainty {info['water_uncertainty']:.4f}  "
-              f"rmse {info['rmse']:.4f}  collisions {int(info['collisions'].sum())}")
+    shipped = "drl:pretrained-legacy" if args.model == "legacy" else "drl:pretrained"
+    specs = args.policy or [shipped, "greedy"]
+    for spec in specs:  # refused before anything is written or opened
+        make_policy(spec, settings)
+    if args.episodes < 1:
+        raise ValueError(f"--episodes: must be >= 1, got {args.episodes}")
+    if args.map == EnvSettings.map and args.agents == EnvSettings.n_agents:
+        missions = [m.to_dict() for m in load_scenarios(None).scenarios]
+    else:
+        missions = default_scenarios(args.episodes + args.seed, 0, args.map, args.agents)["scenarios"]
+    missions = (missions * (1 + (args.seed + args.episodes) // len(missions)))[args.seed : args.seed + args.episodes]
+    mode = args.rerun or ("spawn" if viz.has_display() else "save")
+    out = Path(args.out or f"runs/demo-{time.strftime('%Y%m%d-%H%M%S')}")
+    recorder = viz.open_recording(mode, out, "demo", 0)
+    labels: list[str] = []  # the shipped policies by name, other drl files as drl, drl-2, ...
+    for spec in specs:
+        label = spec if spec in ("drl:pretrained", "drl:pretrained-legacy") else policy_label(spec)
+        labels.append(label if label not in labels else f"{label}-{len(labels) + 1}")
+    recorder.send_layout(viz.layout(missions=[(label, k) for k in range(len(missions)) for label in labels],
+                                    training=False))
+    viz.log_colour_bars(recorder)
+    rows = ["| policy | mission | U(t=T) | AER | RMSE | collisions |", "|---|---|---|---|---|---|"]
+    nav = None
+    for spec, label in zip(specs, labels, strict=True):
+        print(f"{spec}: {args.agents} boats on {args.map}, model {args.model}")
+        for k, mission in enumerate(missions):
+            result = harness.run_mission({"policy": spec, "index": k, "scenario": mission,
+                                          "settings": dataclasses.asdict(settings), "offline_ga": {},
+                                          "receding_ga": {}, "rerun": bool(recorder)})
+            result["policy"] = label
+            if recorder:
+                if nav is None:
+                    from common.lake.maps import load_map
+
+                    nav = load_map(args.map)
+                harness.log_mission(recorder, result, nav)
+            log = result["log"]
+            print(f"episode {k}: steps {len(log['uncertainty']) - 1}  return {result['aer']:7.3f}  mean uncertainty "
+                  f"{result['uncertainty']:.4f}  rmse {result['rmse']:.4f}  collisions {int(result['collisions'])}")
+            rows.append(f"| {label} | {k} | {result['uncertainty']:.4f} | {result['aer']:.2f} | "
+                        f"{result['rmse']:.4f} | {int(result['collisions'])} |")
+    viz.log_summary_text(recorder, "\n".join(rows))
+    recorder.close()
+    if recorder and mode == "save":
+        print(f"recorded in {out / 'rerun'}; open it with: lakefleet view {out} (--web on a headless machine)")
     return 0
 
 
@@ -176,7 +207,8 @@ _FORMAT = argparse.RawDescriptionHelpFormatter
 
 # An example for each command, shown at the end of ``lakefleet COMMAND --help``.
 EXAMPLES = {
-    "demo": ["lakefleet demo --policy drl:pretrained --episodes 1", "lakefleet demo --policy greedy --model legacy"],
+    "demo": ["lakefleet demo", "lakefleet demo --model legacy --episodes 3",
+             "lakefleet demo --policy drl:runs/r1/policies/minute-0060.0.pt --policy greedy --policy rh5"],
     "bench": ["lakefleet bench env --quick", "lakefleet bench learning --minutes 60 --every 5",
               "lakefleet bench chaos --duration 1800"],
     "train": ["lakefleet train --local --network compact --max-seconds 600 --set learner.lr=3e-4"],
@@ -200,20 +232,24 @@ def _command(sub, name: str, text: str) -> argparse.ArgumentParser:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from common.runtime.recording import add_rerun_arguments
+    from common.runtime.recording import add_rerun_arguments, mode_argument
 
     parser = argparse.ArgumentParser(prog="lakefleet", description=__doc__.splitlines()[0], epilog=EXIT_CODES)
     parser.add_argument("--version", action="version", version=f"lakefleet {_version()}")
     sub = parser.add_subparsers(dest="command", required=True)
 
     demo = _command(sub, "demo", "a fleet on the lake (random safe search, or --policy), printing the metrics")
-    demo.add_argument("--policy", default="rss",
-                      help="rss, rw, greedy, ga, rhH, drl:PATH, drl:pretrained, drl:pretrained-legacy (rss)")
+    demo.add_argument("--policy", action="append", metavar="SPEC",
+                      help="rss, rw, greedy, ga, rhH, drl:PATH, drl:pretrained, drl:pretrained-legacy; repeat it "
+                           "for several side by side (default: the shipped policy and greedy)")
     demo.add_argument("--map", default="ypacarai_58x38")
     demo.add_argument("--model", default="gp", choices=("gp", "legacy"))
     demo.add_argument("--agents", type=int, default=4)
-    demo.add_argument("--episodes", type=int, default=3)
-    demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("--episodes", type=int, default=1, help="missions, from the default ones (1)")
+    demo.add_argument("--seed", type=int, default=0, help="the first mission's index (0)")
+    demo.add_argument("--rerun", type=mode_argument, default=None, metavar="MODE",
+                      help="off, save, spawn, serve, connect=URL (default: spawn with a display, else save)")
+    demo.add_argument("--out", help="where a saved recording goes (default runs/demo-TIME)")
     demo.set_defaults(func=_demo)
 
     bench = _command(sub, "bench", "run a benchmark: print a table and write JSON")

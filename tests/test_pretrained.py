@@ -81,8 +81,24 @@ def test_export_writes_the_runs_weights_and_config(tmp_path, monkeypatch, kind: 
 def test_demo_plays_a_shipped_policy_without_collisions(capsys, name: str, model: str) -> None:
     from deploy.cli import main
 
-    assert main(["demo", "--policy", f"drl:{name}", "--model", model, "--episodes", "1"]) == 0
+    assert main(["demo", "--policy", f"drl:{name}", "--model", model, "--episodes", "1", "--rerun", "off"]) == 0
     printed = capsys.readouterr().out
     assert f"drl:{name}: 4 boats" in printed and "steps 101" in printed and "collisions 0" in printed
-    assert main(["demo", "--policy", "drl:no-such-policy-file.pt", "--episodes", "1"]) == 2  # negative control
+    assert main(["demo", "--policy", "drl:no-such-policy-file.pt", "--episodes", "1", "--rerun", "off"]) == 2
     assert "no-such-policy-file.pt" in capsys.readouterr().err
+
+
+def test_demo_records_the_shipped_policy_beside_greedy_on_the_same_mission(tmp_path, capsys) -> None:
+    from deploy.cli import main
+    from tests.test_viz import read_recording
+
+    assert main(["demo", "--rerun", "save", "--out", str(tmp_path / "demo")]) == 0
+    printed = capsys.readouterr().out
+    assert "drl:pretrained: 4 boats" in printed and "greedy: 4 boats" in printed
+    entities = read_recording(tmp_path / "demo" / "rerun" / "demo-0.rrd")
+    for label in ("drl:pretrained", "greedy"):  # both on mission 0, the same starts
+        import rerun as rr
+
+        prefix = f"evaluation/{rr.escape_entity_path_part(label)}/0"
+        assert entities[f"{prefix}/uncertainty"]["rows"] == 102, label  # step 0 and 101 steps
+    assert entities["evaluation/summary"]["static"]
