@@ -264,9 +264,18 @@ def _report(out, run_dir, events, memory, spray, scenarios, evaluate_spec, kept_
     sent, inserted = total("actor", "sent"), total("replay", "inserts")
     refused, missing = total("replay", "refused_inserts"), total("replay", "missing_messages")
     kills = [e for e in events if e["event"] == "kill -9"]
+    # What a kill -9 can take uncounted: a shard, the messages in its inbox (an actor sends while the inbox is
+    # below the flow threshold) and the inserts since its last report; an actor, its sends since its last
+    # report (then inserted > sent). Two report periods at the run's mean rate, to be safe.
+    seconds = max(1.0, max((t for series in memory.values() for t, _ in series), default=1.0))
+    rate, period = sent / seconds, 2 * 1.0  # transitions/s over the run; distributed.status_period_s=1.0, twice
+    shard_kills = sum(1 for e in kills if e["role"].startswith("replay"))
+    actor_kills = sum(1 for e in kills if e["role"].startswith("actor"))
+    bound = shard_kills * (16 * 64 + rate * period) + actor_kills * rate * period
+    unaccounted = sent - inserted - refused - missing
     balance = {"sent": sent, "inserted": inserted, "refused_at_bound": refused, "missing_counted": missing,
-               "unaccounted": sent - inserted - refused - missing, "kills": len(kills),
-               "cuts": sum(1 for e in events if e["event"].startswith("cut"))}
+               "unaccounted": unaccounted, "bound": round(bound), "within_bound": abs(unaccounted) <= bound,
+               "kills": len(kills), "cuts": sum(1 for e in events if e["event"].startswith("cut"))}
     counted = spray.sent.get("counted", {})  # summed over each role's processes (a restart starts at zero)
     bad = {"sprayed_at_shards": spray.sent["shards"], "sprayed_at_learner": spray.sent["learner"],
            "rejected_by_shards": sum(n for k, n in counted.items() if k.startswith("replay")),
