@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from common.config import CommandError
+from deploy.up import read_status
 
 MEMORY_PERIOD_S = 2.0
 
@@ -52,14 +53,11 @@ def add_arguments(parser) -> None:
     group.add_argument("--seed", type=int, default=0, help="seed of the fault schedule (0)")
 
 
-def _status(run_dir: Path) -> dict[str, dict[str, Any]]:
-    out = {}
-    for path in (run_dir / "status").glob("*.json"):
-        try:
-            out[path.stem] = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError):
-            continue
-    return out
+def _note_rejects(rejects: dict[tuple[str, int], float], status: dict[str, dict[str, Any]]) -> None:
+    """Keep the most rejects each process (role, pid) reported: a restarted one counts from zero again."""
+    for name, report in status.items():
+        key = (name, int(report.get("pid", 0)))
+        rejects[key] = max(rejects.get(key, 0.0), float(report.get("values", {}).get("rejected", 0.0)))
 
 
 def _value(status: dict[str, dict[str, Any]], role: str, key: str) -> float:
@@ -183,12 +181,12 @@ def run(args) -> dict[str, list[dict[str, Any]]]:
     started = time.monotonic()
     try:
         deadline = started + 300
-        while len([n for n in _status(run_dir) if n.startswith(("learner", "replay", "actor"))]) < 3 or \
-                _value(_status(run_dir), "learner-0", "updates") <= 0:
+        while len([n for n in read_status(run_dir) if n.startswith(("learner", "replay", "actor"))]) < 3 or \
+                _value(read_status(run_dir), "learner-0", "updates") <= 0:
             if up.poll() is not None or time.monotonic() > deadline:
                 raise CommandError(f"the stack did not start training; see {run_dir / 'bench.log'}")
             time.sleep(1.0)
-        roles = sorted(n for n in _status(run_dir) if n.startswith(("learner", "replay", "actor")))
+        roles = sorted(n for n in read_status(run_dir) if n.startswith(("learner", "replay", "actor")))
         shards = sum(1 for n in roles if n.startswith("replay"))
         spray = Spray(run_dir.name, port, shards, np.random.default_rng(args.seed))
         began = time.monotonic()
@@ -200,10 +198,8 @@ def run(args) -> dict[str, list[dict[str, Any]]]:
         print(f"training; faults begin (roles {roles})", flush=True)
         while time.monotonic() < end and up.poll() is None:
             now = time.monotonic()
-            status = _status(run_dir)
-            for name, report in status.items():  # a restarted process counts its rejects from zero again
-                key = (name, int(report.get("pid", 0)))
-                rejects[key] = max(rejects.get(key, 0.0), float(report.get("values", {}).get("rejected", 0.0)))
+            status = read_status(run_dir)
+            _note_rejects(rejects, status)
             if now >= next_memory:
                 for name, mb in _memory(run_dir, status, up.pid).items():
                     memory.setdefault(name, []).append((round(now - began, 1), round(mb, 1)))
@@ -244,9 +240,7 @@ def run(args) -> dict[str, list[dict[str, Any]]]:
             os.killpg(up.pid, signal.SIGKILL)
         log.close()
     # what only this process saw, kept before the report is made (``report(OUT)`` remakes it from here)
-    for name, report in _status(run_dir).items():
-        key = (name, int(report.get("pid", 0)))
-        rejects[key] = max(rejects.get(key, 0.0), float(report.get("values", {}).get("rejected", 0.0)))
+    _note_rejects(rejects, read_status(run_dir))
     counted = {}
     for (name, _), n in rejects.items():
         counted[name] = counted.get(name, 0.0) + n
@@ -258,7 +252,7 @@ def run(args) -> dict[str, list[dict[str, Any]]]:
 
 
 def _report(out, run_dir, events, memory, spray, scenarios, evaluate_spec, kept_policies, args):
-    final = _status(run_dir)
+    final = read_status(run_dir)
     values = {name: report.get("values", {}) for name, report in final.items()}
     total = lambda prefix, key: sum(float(v.get(key, 0)) for n, v in values.items() if n.startswith(prefix))  # noqa: E731
     sent, inserted = total("actor", "sent"), total("replay", "inserts")
