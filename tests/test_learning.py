@@ -26,18 +26,20 @@ DISTANCE_BUDGET = 30.0
 EVAL_EPISODES = 20
 EVAL_SEED = 10_000  # evaluation episode k resets with seed EVAL_SEED + k (start cells and ground truth)
 
-# What the test trains with, measured on the 2-core development machine (one torch thread). The paper's lr
-# 1e-4, gamma 0.99 and target copy every 1000 updates learn too little in a minute (greedy 0.60 vs 0.665 for
-# random safe search); a higher lr, a shorter horizon (gamma 0.9: the reward of a heading comes almost at
-# once), a target copy every 250 updates and one update per 4 lake steps (data is cheap, updates are not)
-# reach 0.19-0.40 after 700 episodes over seeds 0-6 (seed 0: 0.32) and 0.33-0.41 after 300. 700 episodes
-# (~5,200 updates) take about a minute on an idle machine; on a loaded one MAX_TRAIN_SECONDS stops training
-# earlier (466-682 episodes seen) and the policy still clears the bar.
+# What the test trains with, measured on the 2-core development machine (one torch thread). No teacher
+# (teacher_lakes=0): this test is the proof that reinforcement learning alone learns, where the distributed
+# test below runs the defaults (a greedy teacher's demonstrations among them). The paper's lr 1e-4, gamma
+# 0.99 and target copy every 1000 updates learn too little in a minute (greedy 0.60 vs 0.665 for random safe
+# search); a higher lr, a shorter horizon (gamma 0.9: the reward of a heading comes almost at once), a target
+# copy every 250 updates and one update per 4 lake steps (data is cheap, updates are not) reached 0.19-0.40
+# after 700 episodes over seeds 0-6 (seed 0: 0.32) and 0.33-0.41 after 300 on a faster CPU. On the 2.0 GHz
+# Xeon of the last sessions MAX_TRAIN_SECONDS stops it first: 224 episodes (1,708 updates) in 60 s gave 0.438,
+# 256 episodes (1,932 updates) in 75 s 0.426, against the bar of 0.75 x 0.655 = 0.49.
 TRAIN_SETTINGS = [
     "network.kind='compact'",
     f"env.n_agents={N_AGENTS}",
     f"env.distance_budget={DISTANCE_BUDGET}",
-    "episodes=700",
+    "episodes=400",
     "lakes=8",
     "updates_per_step=0.25",
     "learner.lr=1e-3",
@@ -45,9 +47,10 @@ TRAIN_SETTINGS = [
     "learner.target_update=250",
     "replay.min_fill=500",
     "checkpoint_every=100000",
+    "teacher_lakes=0",
     "seed=0",
 ]
-MAX_TRAIN_SECONDS = 90.0
+MAX_TRAIN_SECONDS = 75.0
 
 Policy = Callable[[LakeEnv, np.ndarray], np.ndarray]
 
@@ -121,9 +124,9 @@ def test_compact_network_learns_to_beat_random_safe_search(tmp_path: Path, one_t
 
 # The distributed stack, as `lakefleet up` starts it with its defaults (ego network, masks, n-step, teacher):
 # the same small lake, real processes (learner, one shard, one actor) for DISTRIBUTED_SECONDS, then its final
-# checkpoint against random safe search from the same starts. On the 2-core development machine it clears
-# the bar after about 40 s of training; the rest is margin for a loaded machine.
-DISTRIBUTED_SECONDS = 100
+# checkpoint against random safe search from the same starts. On the 2-core development machine it cleared
+# the bar after about 40 s of training; 60 s of it (1,253 updates) gave 0.192 against 0.655.
+DISTRIBUTED_SECONDS = 60
 
 
 @pytest.mark.slow
