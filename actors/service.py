@@ -27,6 +27,7 @@ import dataclasses
 import logging
 import threading
 import time
+from typing import Any
 
 import numpy as np
 import torch
@@ -39,6 +40,7 @@ from common.protocol.transition import TransitionBatch
 from common.runtime import recording as viz
 from common.runtime import transport
 from common.runtime.service import Service, add_service_arguments
+from common.runtime.shards import ShardSet
 
 log = logging.getLogger("lakefleet.actor")
 FLOW_STALE_S = 2.0
@@ -126,12 +128,14 @@ class ActorNode:
             self.teacher = FleetActor.from_config(LakeBatch(config.teacher_lakes, **dataclasses.asdict(config.env)),
                                                   self.network, config, seed=seed + 7_777_777, teacher=True)
         run, session = service.run, service.session
-        self.publishers = [transport.declare_data_publisher(session, transport.keys.insert(run, k))
-                           for k in range(config.replay.shards)]
-        self.episode_pub = transport.declare_data_publisher(session, transport.keys.episodes(run, index))
+        # the run's shards: the declared ones, and those a joining host added while they are up
+        self.shards = ShardSet(session, run, config.replay.shards)
+        self.publishers: dict[int, Any] = {}
+        self.flow_subs: dict[int, Any] = {}
         self.flow: dict[int, tuple[bool, float]] = {}
-        self.flow_subs = [transport.subscribe(session, transport.keys.flow(run, k), self.on_flow)
-                          for k in range(config.replay.shards)]
+        self._shards_seen = -1
+        self._follow_shards()
+        self.episode_pub = transport.declare_data_publisher(session, transport.keys.episodes(run, index))
         self.signature = wire.weights_signature(config.network.kind, state_to_arrays(self.network))
         self.fetcher = WeightsFetcher(session, run, service.stop, service.rates, signature=self.signature,
                                       bad_input=service.bad_input)
@@ -139,9 +143,9 @@ class ActorNode:
         self.fetcher.start()
         self.pending: list[tuple[TransitionBatch, np.ndarray]] = []
         self.pending_count = 0
-        self.seq = [0] * config.replay.shards  # per shard, so a shard can spot a lost message
+        self.seq: dict[int, int] = {}  # per shard, so a shard can spot a lost message
         self.steps = 0
-        self.next_shard = index % config.replay.shards
+        self.turn = index  # round robin over the shards in rotation, each actor starting elsewhere
         service.extra_status = self.status
 
     def _wait_for_first_weights(self) -> None:
@@ -200,15 +204,33 @@ class ActorNode:
         accepting, when = self.flow.get(shard, (True, 0.0))
         return accepting or time.monotonic() - when > FLOW_STALE_S
 
+    def _follow_shards(self) -> None:
+        """Declare a publisher and a flow subscription for each shard that joined the rotation, drop those of
+        shards that left it (on this thread: zenoh entities are not declared from its callbacks)."""
+        if self.shards.version == self._shards_seen:
+            return
+        self._shards_seen = self.shards.version
+        run, session = self.service.run, self.service.session
+        current = self.shards.current()
+        for k in current:
+            if k not in self.publishers:
+                self.publishers[k] = transport.declare_data_publisher(session, transport.keys.insert(run, k))
+                self.flow_subs[k] = transport.subscribe(session, transport.keys.flow(run, k), self.on_flow)
+        for k in [k for k in self.publishers if k not in current]:
+            for entity in (self.publishers.pop(k), self.flow_subs.pop(k)):
+                _undeclare(entity)
+            self.flow.pop(k, None)
+
     def _pick_shard(self) -> int | None:
         """The next shard (round robin) that accepts; waits while none does. None when stopping."""
-        n = len(self.publishers)
         started = time.monotonic()
         while True:
-            for offset in range(n):
-                shard = (self.next_shard + offset) % n
+            self._follow_shards()
+            rotation = self.shards.current()
+            for offset in range(len(rotation)):
+                shard = rotation[(self.turn + offset) % len(rotation)]
                 if self._accepting(shard):
-                    self.next_shard = (shard + 1) % n
+                    self.turn = (self.turn + offset + 1) % len(rotation)
                     if time.monotonic() - started > 0.001:
                         self.service.rates.add("flow_wait_s", time.monotonic() - started)
                     return shard
@@ -225,27 +247,34 @@ class ActorNode:
         size = self.config.distributed.message_size
         for start in range(0, len(batch), size):
             part = slice(start, start + size)
-            shard = self._pick_shard()
-            if shard is None:
-                self.service.rates.add("unsent", len(priorities[part]))  # stopping while every shard is full
-                continue
-            message = wire.Transitions(self.index, self.seq[shard], self.actor.weights_version, priorities[part],
-                                       batch.take(np.arange(len(batch))[part]))
-            if not self._wait_for_shard(self.publishers[shard]):
-                self.service.rates.add("unsent", len(message.priorities))  # stopping, and no shard to take it
-                continue
-            self.publishers[shard].put(wire.encode(message))  # BLOCK: waits when the shard is busy
-            self.seq[shard] += 1
-            self.service.rates.add("sent", len(message.priorities))
+            while True:  # until a shard takes it, or stopping
+                shard = self._pick_shard()
+                if shard is None:
+                    self.service.rates.add("unsent", len(priorities[part]))  # stopping while every shard is full
+                    break
+                if not self._wait_for_shard(shard):
+                    if self.service.stop.is_set():
+                        self.service.rates.add("unsent", len(priorities[part]))  # stopping, no shard to take it
+                        break
+                    continue  # that shard left the run (its host did): another one takes the message
+                seq = self.seq.get(shard, 0)
+                message = wire.Transitions(self.index, seq, self.actor.weights_version, priorities[part],
+                                           batch.take(np.arange(len(batch))[part]))
+                self.publishers[shard].put(wire.encode(message))  # BLOCK: waits when the shard is busy
+                self.seq[shard] = seq + 1
+                self.service.rates.add("sent", len(message.priorities))
+                break
 
-    def _wait_for_shard(self, publisher) -> bool:
-        """Wait while no shard subscribes to ``publisher``'s key (not up yet, or the link to it is down and
-        zenoh is reconnecting): a put then goes nowhere. Returns False if told to stop first."""
+    def _wait_for_shard(self, shard: int) -> bool:
+        """Wait while nobody subscribes to ``shard``'s insert key (not up yet, or the link to it is down and
+        zenoh is reconnecting): a put then goes nowhere. False if told to stop first, or if the shard left
+        the rotation meanwhile (a joined shard whose host went)."""
+        publisher = self.publishers[shard]
         if transport.is_matched(publisher):
             return True
         started = time.monotonic()
         while not transport.is_matched(publisher):
-            if self.service.stop.is_set():
+            if self.service.stop.is_set() or shard not in self.shards:
                 return False
             time.sleep(0.02)
         self.service.rates.add("unmatched_wait_s", time.monotonic() - started)
@@ -260,16 +289,21 @@ class ActorNode:
 
     def status(self) -> dict[str, float]:
         return {"weights_version": self.actor.weights_version, "announced_version": self.fetcher.announced,
-                "epsilon": self.actor.epsilon}
+                "epsilon": self.actor.epsilon, "shards_in_rotation": len(self.shards)}
 
     def close(self) -> None:
         self.flush()
-        for entity in (*self.publishers, self.episode_pub, self.fetcher.subscriber, *self.flow_subs):
-            try:
-                entity.undeclare()
-            except Exception:  # noqa: BLE001
-                pass
+        self.shards.close()
+        for entity in (*self.publishers.values(), self.episode_pub, self.fetcher.subscriber, *self.flow_subs.values()):
+            _undeclare(entity)
         self.recorder.close()
+
+
+def _undeclare(entity: Any) -> None:
+    try:
+        entity.undeclare()
+    except Exception:  # noqa: BLE001 - the session may be closing already
+        pass
 
 
 def main(argv: list[str] | None = None) -> int:

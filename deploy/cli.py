@@ -213,7 +213,9 @@ EXAMPLES = {
               "lakefleet bench chaos --duration 1800"],
     "train": ["lakefleet train --local --network compact --max-seconds 600 --set learner.lr=3e-4"],
     "up": ["lakefleet up", "lakefleet up --duration 3600 --set env.model=legacy --out runs/legacy",
-           "lakefleet up --resume runs/legacy --duration 1800"],
+           "lakefleet up --resume runs/legacy --duration 1800",
+           "lakefleet up --listen tcp/10.0.0.1:7447 --auth-file ~/.lakefleet-auth   # the learner's host",
+           "lakefleet up --join tcp/10.0.0.1:7447 --actors 8 --shards 1 --auth-file ~/.lakefleet-auth"],
     "status": ["lakefleet status runs/legacy"],
     "compare": ["lakefleet compare gp=runs/gp legacy=runs/legacy --out compare.png"],
     "view": ["lakefleet view runs/legacy --web"],
@@ -289,6 +291,18 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--out", help="run directory (default runs/up-TIMESTAMP)")
     up.add_argument("--duration", type=float, help="stop cleanly after this many seconds")
     up.add_argument("--resume", metavar="RUN", help="continue a stopped run from its directory")
+    up.add_argument("--listen", metavar="ENDPOINT",
+                    help="learner's host: where other hosts join (tcp/ADDRESS:PORT; not 127.0.0.1 needs "
+                         "--auth-file or --insecure). Joining host: the address its processes listen on (each "
+                         "on a port of its own; default: the address that routes to the learner)")
+    up.add_argument("--join", metavar="ENDPOINT",
+                    help="join the run whose learner listens at ENDPOINT (its `up --listen`): start only this "
+                         "host's --actors and --shards, with the run's name and config fetched from the learner")
+    up.add_argument("--run", metavar="NAME", help="with --join: which run, where one endpoint serves several")
+    up.add_argument("--auth-file", metavar="PATH",
+                    help="zenoh user:password lines (see deploy/README.md): this host presents the first")
+    up.add_argument("--insecure", action="store_true",
+                    help="other hosts without authentication (a trusted network only)")
     add_rerun_arguments(up)
     up.set_defaults(func=_up)
 

@@ -23,8 +23,10 @@ import csv
 import dataclasses
 import json
 import os
+import re
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -33,9 +35,11 @@ import time
 from pathlib import Path
 from typing import Any
 
-from common.config import TrainConfig, dump_toml, load_config, parse_overrides
+from common.config import CommandError, TrainConfig, dump_toml, load_config, parse_overrides
+from common.protocol import wire
 from common.runtime import recording as viz
 from common.runtime import transport
+from common.runtime.service import run_name, write_json_atomic
 from deploy import viewer
 
 
@@ -78,16 +82,91 @@ def _socket_path(run_dir: Path) -> Path:
     return Path(tempfile.mkdtemp(prefix="lakefleet-")) / "supervisor.sock"
 
 
+@dataclasses.dataclass(frozen=True)
+class HostPlan:
+    """What one host's supervisord runs, and how its processes reach the run.
+
+    The learner's host (``lakefleet up``) runs the learner, shards ``0 .. K-1`` and actors ``0 .. N-1``; a
+    joining host (``lakefleet up --join``) runs only the actors and shards whose ids the learner handed it.
+    ``seed`` is the endpoint the learner listens on and every other process connects to; ``listen`` what
+    each of those listens on itself (a port of its own on an address the other hosts reach; None: a loopback
+    port); ``remote`` the flags that let a process use such endpoints (``--allow-remote`` with
+    ``--auth-file PATH`` or ``--insecure``)."""
+
+    run: str
+    seed: str
+    learner: bool = True
+    shards: tuple[int, ...] = ()
+    joined_shards: bool = False
+    actors: tuple[int, ...] = ()
+    actors_total: int = 1
+    listen: str | None = None
+    remote: tuple[str, ...] = ()
+
+    def process_names(self) -> list[str]:
+        """The names of this host's processes as their status files and reports name them."""
+        return ((["learner-0"] if self.learner else []) + [f"replay-{k}" for k in self.shards]
+                + [f"actor-{i}" for i in self.actors])
+
+
+def remote_flags(endpoints: list[str], auth_file: str | None, insecure: bool) -> tuple[str, ...]:
+    """The processes' flags for ``endpoints``: none for loopback ones without authentication; otherwise
+    ``--allow-remote`` and ``--auth-file`` (absolute) or ``--insecure``, which one of them must be given."""
+    if auth_file and insecure:
+        raise ValueError("--auth-file and --insecure: give one of them, not both")
+    if auth_file:
+        transport.read_auth_file(auth_file)  # a missing or malformed file is refused here, before anything starts
+        return ("--allow-remote", "--auth-file", str(Path(auth_file).resolve()))
+    if insecure:
+        return ("--allow-remote", "--insecure")
+    remote = [e for e in endpoints if not transport.is_loopback(e)]
+    if remote:
+        raise ValueError(f"--auth-file: the endpoint {remote[0]} is reachable from other hosts, so the run needs "
+                         "zenoh authentication (--auth-file F, see deploy/README.md) or --insecure on a trusted "
+                         "network")
+    return ()
+
+
+def host_and_port(what: str, endpoint: str) -> tuple[str, int]:
+    """``("10.0.0.1", 7447)`` from ``tcp/10.0.0.1:7447``; ``ValueError`` naming ``what`` otherwise."""
+    match = re.fullmatch(r"tcp/([^:/\s]+|\[[0-9a-fA-F:.]+\]):(\d{1,5})", str(endpoint))
+    if not match or not 0 <= int(match.group(2)) <= 65535:
+        raise ValueError(f"{what}: expected a zenoh TCP endpoint tcp/HOST:PORT, got {endpoint!r}")
+    return match.group(1).strip("[]"), int(match.group(2))
+
+
+def any_port(endpoint: str) -> str:
+    """The same address with port 0: each process listens on a port of its own there."""
+    host, _ = host_and_port("--listen", endpoint)
+    return f"tcp/{'[' + host + ']' if ':' in host else host}:0"
+
+
+def local_plan(config: TrainConfig, run_dir: Path, listen: str | None = None, auth_file: str | None = None,
+               insecure: bool = False) -> HostPlan:
+    """The learner's host: every role of the run. ``listen`` (``up --listen``): the endpoint other hosts
+    join at; the learner listens there and this host's other processes on the same address."""
+    if listen is not None:
+        host_and_port("--listen", listen)
+    seed = listen or transport.endpoint(config.distributed.port)
+    return HostPlan(run=run_name(run_dir), seed=seed, shards=tuple(range(config.replay.shards)),
+                    actors=tuple(range(config.distributed.actors)), actors_total=config.distributed.actors,
+                    listen=any_port(listen) if listen else None,
+                    remote=remote_flags([seed], auth_file, insecure))
+
+
 def supervisord_conf(config: TrainConfig, run_dir: Path, python: str = sys.executable,
-                     rerun: viewer.StackPlan | None = None, rerun_every: int = viz.DEFAULT_EVERY) -> str:
-    """The supervisord configuration of a run (every path absolute); ``rerun``: how the processes log to
-    Rerun (default: each saves its own file)."""
+                     rerun: viewer.StackPlan | None = None, rerun_every: int = viz.DEFAULT_EVERY,
+                     plan: HostPlan | None = None) -> str:
+    """The supervisord configuration of one host of a run (every path absolute); ``rerun``: how the
+    processes log to Rerun (default: each saves its own file); ``plan``: which processes (default: every
+    role, on this machine's loopback)."""
     rerun = rerun or viewer.plan_stack("save", python)
     run_dir = run_dir.resolve()
+    plan = plan or local_plan(config, run_dir)
     logs = run_dir / "logs"
-    seed = transport.endpoint(config.distributed.port)
     base = f"{python} -m deploy.cli"
-    common = f"--run-dir {run_dir}"
+    common = f"--run-dir {run_dir} --run {plan.run}"
+    reach = " ".join([*(["--listen", plan.listen] if plan.listen else []), *plan.remote])
     env = 'OMP_NUM_THREADS="1",OPENBLAS_NUM_THREADS="1",MKL_NUM_THREADS="1",NUMBA_NUM_THREADS="1",PYTHONUNBUFFERED="1"'
     sections = [
         "[supervisord]\nnodaemon=true\n"
@@ -99,7 +178,8 @@ def supervisord_conf(config: TrainConfig, run_dir: Path, python: str = sys.execu
     ]
 
     def program(name: str, command: str, priority: int) -> str:
-        return (f"[program:{name}]\ncommand={command}\ndirectory={Path.cwd()}\npriority={priority}\n"
+        return (f"[program:{name}]\ncommand={' '.join(command.split())}\ndirectory={Path.cwd()}\n"
+                f"priority={priority}\n"
                 "autostart=true\nautorestart=true\nstartsecs=2\nstartretries=1000\n"
                 "stopsignal=TERM\nstopwaitsecs=30\nstopasgroup=true\nkillasgroup=true\n"
                 f"redirect_stderr=true\nstdout_logfile={logs / (name + '.log')}\nstdout_logfile_maxbytes=20MB\n"
@@ -109,14 +189,17 @@ def supervisord_conf(config: TrainConfig, run_dir: Path, python: str = sys.execu
         sections.append(program("rerun", rerun.server_command, 5))
     rerun_flag = f"--rerun {rerun.child_mode}"
     threads = config.distributed.learner_threads
-    sections.append(program("learner", f"{base} learner {common} --listen {seed} --threads {threads} {rerun_flag}",
-                            10))
-    for k in range(config.replay.shards):
-        sections.append(program(f"replay-{k}", f"{base} replay {common} --shard {k} --connect {seed}", 20))
-    n = config.distributed.actors
-    for i in range(n):
-        sections.append(program(f"actor-{i}", f"{base} actor {common} --id {i} --actors {n} --connect {seed} "
-                                              f"{rerun_flag} --rerun-every {rerun_every}", 30))
+    if plan.learner:
+        sections.append(program("learner", f"{base} learner {common} --listen {plan.seed} {' '.join(plan.remote)} "
+                                           f"--threads {threads} {rerun_flag}", 10))
+    joined = "--joined" if plan.joined_shards else ""
+    for k in plan.shards:
+        sections.append(program(f"replay-{k}", f"{base} replay {common} --shard {k} {joined} --connect {plan.seed} "
+                                               f"{reach}", 20))
+    for i in plan.actors:
+        sections.append(program(f"actor-{i}", f"{base} actor {common} --id {i} --actors {plan.actors_total} "
+                                              f"--connect {plan.seed} {reach} {rerun_flag} "
+                                              f"--rerun-every {rerun_every}", 30))
     return "\n".join(sections)
 
 
@@ -238,7 +321,124 @@ def _baselines_note(run_dir: Path) -> str:
     return f" ({', '.join(shown)} on {levels.get('missions', '?')} missions)" if shown else ""
 
 
+LEARNER_GONE_S = 60.0  # a joining host stops when the learner's liveliness token has been gone this long
+JOIN_TIMEOUT_S = 10.0  # how long `up --join` waits for the TCP connection, the zenoh session and the reply
+
+
+class HostLink:
+    """The launcher's own zenoh session: it mirrors the reports of other hosts' processes into
+    ``RUN/status`` (so ``lakefleet status`` and the progress line show every host), and on the learner's host
+    announces the run's stop on ``control``; on a joining host it hears that announcement, writes the
+    episodes the run's actors report into its own ``RUN/metrics.csv`` and watches the learner's liveliness."""
+
+    def __init__(self, session, plan: HostPlan, run_dir: Path, config: TrainConfig) -> None:
+        self.session, self.plan, self.run_dir, self.config = session, plan, run_dir, config
+        self.local = set(plan.process_names())
+        self.stop_heard = threading.Event()
+        self.why = ""
+        self.rejected = 0
+        self.learner_gone_since: float | None = None
+        self._entities = [transport.subscribe(session, transport.keys.status_all(plan.run), self.on_status)]
+        self.metrics = None
+        if not plan.learner:
+            from learner.metrics import MetricsWriter
+
+            self.metrics = MetricsWriter(run_dir / "metrics.csv")
+            self.episodes = 0
+            self._entities += [transport.subscribe(session, transport.keys.control(plan.run), self.on_control),
+                               transport.subscribe(session, transport.keys.episodes_all(plan.run), self.on_episode),
+                               transport.watch_alive(session, plan.run, self.on_alive)]
+
+    def _decode(self, payload: bytes) -> wire.Status | None:
+        try:
+            return wire.decode(payload, wire.Status)
+        except wire.WireError as err:
+            self.rejected += 1
+            print(f"lakefleet up: a message refused ({err})", flush=True)
+            return None
+
+    def host_label(self, role: str, index: int) -> str:
+        from learner.joins import host_of, read_hosts
+
+        joined = host_of(read_hosts(self.run_dir), role, index)
+        if joined:
+            return joined
+        declared = {"learner": 1, "actor": self.config.distributed.actors, "replay": self.config.replay.shards}
+        if index < declared.get(role, 0):
+            return "the learner's host" if not self.plan.learner else "this host"
+        return "another host"
+
+    def on_status(self, _key: str, payload: bytes) -> None:
+        message = self._decode(payload)
+        if message is None:
+            return
+        name = f"{message.role}-{message.id}"
+        if name in self.local:  # this host's processes write their own files
+            return
+        write_json_atomic(self.run_dir / "status" / f"{name}.json",
+                          {"role": message.role, "id": message.id, "pid": None, "time": time.time(),
+                           "host": self.host_label(message.role, message.id), "values": dict(message.values)})
+
+    def on_control(self, _key: str, payload: bytes) -> None:
+        message = self._decode(payload)
+        if message is not None and message.values.get("stopping", 0) > 0:
+            self.why = "the learner's host stops the run"
+            self.stop_heard.set()
+
+    def on_episode(self, _key: str, payload: bytes) -> None:
+        message = self._decode(payload)
+        if message is not None and self.metrics is not None:
+            self.episodes += 1
+            self.metrics.write({**message.values, "episode": self.episodes})
+
+    def on_alive(self, role: str, index: int, alive: bool) -> None:
+        if role == "learner":
+            self.learner_gone_since = None if alive else time.monotonic()
+
+    def check_learner(self, now: float) -> None:
+        """A joining host stops once the learner has been gone ``LEARNER_GONE_S`` (its host died or was cut
+        off without saying so; a learner restarted by supervisord comes back within seconds)."""
+        if self.learner_gone_since is not None and now - self.learner_gone_since >= LEARNER_GONE_S:
+            self.why = f"the learner has been gone for {LEARNER_GONE_S:.0f} s"
+            self.stop_heard.set()
+
+    def announce_stop(self) -> None:
+        try:
+            transport.put(self.session, transport.keys.control(self.plan.run),
+                          wire.encode(wire.Status("launcher", 0, {"stopping": 1.0})))
+            time.sleep(0.3)  # let it leave before the session closes
+        except Exception as err:  # noqa: BLE001 - stopping goes on regardless
+            print(f"lakefleet up: the stop was not announced to joined hosts ({err})", flush=True)
+
+    def close(self) -> None:
+        for entity in self._entities:
+            try:
+                entity.undeclare()
+            except Exception:  # noqa: BLE001
+                pass
+        if self.metrics is not None:
+            self.metrics.close()
+        self.session.close()
+
+
+def _open_link(plan: HostPlan, run_dir: Path, config: TrainConfig, session=None) -> HostLink | None:
+    """The launcher's session (connected to the seed) and its ``HostLink``; None, with a line, if zenoh
+    refuses (the run goes on without the mirror)."""
+    if session is None:
+        try:
+            auth = plan.remote[plan.remote.index("--auth-file") + 1] if "--auth-file" in plan.remote else None
+            session = transport.open_session([plan.listen or transport.endpoint(0)], [plan.seed],
+                                             allow_remote=bool(plan.remote), auth_file=auth,
+                                             insecure="--insecure" in plan.remote)
+        except (ValueError, RuntimeError) as err:  # zenoh raises its own errors as RuntimeError-like
+            print(f"lakefleet up: no launcher session ({err}); other hosts' processes are not shown", flush=True)
+            return None
+    return HostLink(session, plan, run_dir, config)
+
+
 def up(args: Any) -> int:
+    if getattr(args, "join", None):
+        return join(args)
     rerun = viewer.plan_stack(getattr(args, "rerun", "save"))  # refuses a bad --rerun before anything is written
     if getattr(args, "resume", None):
         run_dir = Path(args.resume)
@@ -250,6 +450,8 @@ def up(args: Any) -> int:
     else:
         config = resolve_config(args)
         run_dir = Path(args.out or f"runs/up-{time.strftime('%Y%m%d-%H%M%S')}")
+    plan = local_plan(config, run_dir, getattr(args, "listen", None), getattr(args, "auth_file", None),
+                      getattr(args, "insecure", False))
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "logs").mkdir(exist_ok=True)
     (run_dir / "config.toml").write_text(dump_toml(config))
@@ -257,30 +459,42 @@ def up(args: Any) -> int:
         viewer.spawn_viewer(rerun.spawn_port)
     conf = run_dir / "supervisord.conf"
     conf.write_text(supervisord_conf(config, run_dir, rerun=rerun,
-                                     rerun_every=getattr(args, "rerun_every", viz.DEFAULT_EVERY)))
+                                     rerun_every=getattr(args, "rerun_every", viz.DEFAULT_EVERY), plan=plan))
     print(f"lakefleet up: run directory {run_dir}")
     print(f"  network {config.network.kind} on {config.learner.device} "
           f"({'CUDA present' if config.learner.device.startswith('cuda') else 'no CUDA'}), "
           f"{config.distributed.actors} actors x {config.lakes} lakes, {config.replay.shards} replay shards, "
           f"map {config.env.map}, {config.env.n_agents} boats, model {config.env.model}")
+    if getattr(args, "listen", None):
+        print(f"  other hosts join with: lakefleet up --join {plan.seed} --auth-file F [--actors N] [--shards K]")
     print(f"  {rerun.describe()}")
+    threading.Thread(target=write_baselines, args=(run_dir, dataclasses.asdict(config.env)), daemon=True).start()
+    return _supervise(run_dir, conf, config, plan, getattr(args, "duration", None))
+
+
+def _supervise(run_dir: Path, conf: Path, config: TrainConfig, plan: HostPlan, duration: float | None,
+               session=None) -> int:
+    """Run this host's supervisord in the foreground with the progress lines until a signal, ``duration``,
+    or (a joining host) the learner's host stopping the run; then stop every process and return."""
     supervisord = shutil.which("supervisord", path=str(Path(sys.executable).parent)) or shutil.which("supervisord")
     command = [supervisord, "-n", "-c", str(conf)] if supervisord else [sys.executable, "-m",
                                                                        "supervisor.supervisord", "-n", "-c", str(conf)]
     proc = subprocess.Popen(command, start_new_session=True)
+    link = _open_link(plan, run_dir, config, session)
     stopping = {"flag": False}
 
     def stop(*_: Any) -> None:
         if not stopping["flag"]:
             stopping["flag"] = True
             print("\nstopping every process ...", flush=True)
+            if link is not None and plan.learner:
+                link.announce_stop()  # joined hosts stop theirs
             try:
                 proc.send_signal(signal.SIGTERM)
             except ProcessLookupError:
                 pass
 
     previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
-    threading.Thread(target=write_baselines, args=(run_dir, dataclasses.asdict(config.env)), daemon=True).start()
     started = time.monotonic()
     period = max(2.0, config.distributed.status_period_s)
     next_line, next_bottleneck = started + period, started + BOTTLENECK_EVERY_S
@@ -289,8 +503,13 @@ def up(args: Any) -> int:
         while proc.poll() is None:
             time.sleep(0.2)
             now = time.monotonic()
-            if args.duration is not None and now - started >= args.duration:
+            if duration is not None and now - started >= duration:
                 stop()
+            if link is not None and not stopping["flag"]:
+                link.check_learner(now)
+                if link.stop_heard.is_set():
+                    print(f"\nlakefleet up: {link.why}", flush=True)
+                    stop()
             if now >= next_line and not stopping["flag"]:
                 fresh = fresh_reports(run_dir)
                 waits.observe(fresh, now)
@@ -309,8 +528,107 @@ def up(args: Any) -> int:
                 os.killpg(proc.pid, signal.SIGKILL)
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+        if link is not None:
+            link.close()
     print(f"stopped; {progress_line(run_dir)}")
     return 0 if code in (0, -signal.SIGTERM) else code
+
+
+def _host_name() -> str:
+    name = "".join(ch if ch.isalnum() or ch in "_.-" else "-" for ch in socket.gethostname()).strip("-_.")
+    return (name or "host")[:64]
+
+
+def _local_address(host: str, port: int) -> str:
+    """This machine's address on the route to ``host`` (a UDP socket's connect picks it; nothing is sent)."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_DGRAM) as probe:
+        probe.connect((host, port))
+        return probe.getsockname()[0]
+
+
+def join(args: Any) -> int:
+    """``lakefleet up --join ENDPOINT``: start this host's share of a running run (see ``HostPlan``)."""
+    for flag in ("resume", "config", "network", "device"):
+        if getattr(args, flag, None):
+            raise ValueError(f"--{flag}: a joining host takes the run's settings from its learner; leave it out")
+    if getattr(args, "set", None):
+        raise ValueError("--set: a joining host takes the run's settings from its learner; leave it out")
+    endpoint = args.join
+    host, port = host_and_port("--join", endpoint)
+    shards = 0 if args.shards is None else args.shards
+    # default: one actor per core not given to a shard (at least one if no shard); --actors 0: shards only
+    cores = os.cpu_count() or 1
+    actors = args.actors if args.actors is not None else max(0 if shards else 1, cores - shards)
+    if shards < 0 or actors < 0:
+        raise ValueError(f"--actors/--shards: must be >= 0, got {actors} and {shards}")
+    if actors > wire.MAX_JOIN_ROLES or shards > wire.MAX_JOIN_ROLES:
+        raise ValueError(f"--actors/--shards: at most {wire.MAX_JOIN_ROLES} each")
+    try:
+        listen = args.listen or any_port(f"tcp/{_local_address(host, port)}:0")
+    except OSError as err:
+        why = err.strerror or err
+        raise CommandError(f"lakefleet up --join: {endpoint} is unreachable (no route: {why})") from None
+    remote = remote_flags([endpoint, listen], args.auth_file, args.insecure)
+    rerun = viewer.plan_stack(getattr(args, "rerun", "save"))
+    try:  # a plain TCP connection first: "unreachable" is then told apart from "refused our password"
+        socket.create_connection((host, port), timeout=JOIN_TIMEOUT_S).close()
+    except OSError as err:
+        raise CommandError(f"lakefleet up --join: {endpoint} is unreachable ({err.strerror or err})") from None
+    session = transport.open_session([listen], [endpoint], allow_remote=bool(remote), auth_file=args.auth_file,
+                                     insecure=args.insecure)
+    try:
+        reply = _ask_to_join(session, endpoint, args.auth_file, getattr(args, "run", None), actors, shards)
+        run_dir = Path(args.out or f"runs/{reply.run}-{_host_name()}")
+        (run_dir / "logs").mkdir(parents=True, exist_ok=True)
+        (run_dir / "config.toml").write_text(reply.config_text())
+        try:
+            config = load_config(TrainConfig, run_dir / "config.toml")
+        except ValueError as err:
+            raise CommandError(f"lakefleet up --join: the run's config is refused here ({err}); are both hosts "
+                               "on the same lakefleet version?") from None
+    except BaseException:
+        session.close()
+        raise
+    plan = HostPlan(run=reply.run, seed=endpoint, learner=False,
+                    shards=tuple(range(reply.first_shard, reply.first_shard + reply.shards)), joined_shards=True,
+                    actors=tuple(range(reply.first_actor, reply.first_actor + reply.actors)),
+                    actors_total=reply.actors_total, listen=any_port(listen), remote=remote)
+    conf = run_dir / "supervisord.conf"
+    conf.write_text(supervisord_conf(config, run_dir, rerun=rerun,
+                                     rerun_every=getattr(args, "rerun_every", viz.DEFAULT_EVERY), plan=plan))
+    print(f"lakefleet up: joined run {reply.run} at {endpoint} as {_host_name()}; run directory {run_dir}")
+    print(f"  this host runs {', '.join(plan.process_names())} (listening on {plan.listen})")
+    print(f"  {rerun.describe()}")
+    return _supervise(run_dir, conf, config, plan, getattr(args, "duration", None), session=session)
+
+
+def _ask_to_join(session, endpoint: str, auth_file: str | None, run: str | None, actors: int,
+                 shards: int) -> wire.JoinReply:
+    if not transport.wait_for_peers(session, 1, JOIN_TIMEOUT_S):
+        who = f"the first line of {auth_file}" if auth_file else "no password (--insecure)"
+        raise CommandError(f"lakefleet up --join: {endpoint} takes TCP connections but refused this host within "
+                           f"{JOIN_TIMEOUT_S:.0f} s: a wrong password (this host presents {who}; the learner's "
+                           "auth file must list it) or not a lakefleet learner")
+    key = transport.keys.join(run) if run else transport.keys.join_any()
+    request = wire.encode(wire.JoinRequest(_host_name(), actors, shards))
+    answers = transport.query_all(session, key, request, timeout=JOIN_TIMEOUT_S)
+    replies = []
+    for _key, answer in answers:
+        if isinstance(answer, transport.QueryError):
+            raise CommandError(f"lakefleet up --join: the learner refused to hand out ids ({answer})")
+        try:
+            replies.append(wire.decode(answer, wire.JoinReply))
+        except wire.WireError as err:
+            raise CommandError(f"lakefleet up --join: the learner's answer is refused ({err})") from None
+    if not replies:
+        raise CommandError(f"lakefleet up --join: no lakefleet learner answered at {endpoint} within "
+                           f"{JOIN_TIMEOUT_S:.0f} s{f' for run {run}' if run else ''}")
+    runs = sorted({r.run for r in replies})
+    if len(runs) > 1:
+        raise CommandError(f"lakefleet up --join: {len(runs)} runs answer at {endpoint} ({', '.join(runs)}); "
+                           "choose one with --run NAME")
+    return replies[0]
 
 
 def status(args: Any) -> int:
@@ -324,7 +642,7 @@ def status(args: Any) -> int:
 
     states = _supervisor_states(run_dir)
     table = Table(title=f"lakefleet status {run_dir}")
-    for column in ("process", "state", "age s", "env steps/s", "inserts/s", "samples/s", "updates/s", "version",
+    for column in ("process", "host", "state", "age s", "env steps/s", "inserts/s", "samples/s", "updates/s", "version",
                    "lag", "waited %", "size", "rejected", "refused msgs", "missing msgs"):
         table.add_column(column)
     reports = read_status(run_dir)
@@ -336,7 +654,8 @@ def status(args: Any) -> int:
         lag = learner_version - version if (version is not None and name.startswith("actor")) else None
         # an actor's share of time waiting on the flow signal, the learner's waiting for a batch
         waited = v.get("flow_wait_s_per_s", v.get("batch_wait_s_per_s"))
-        table.add_row(name, states.get(name, "-"), f"{age:.0f}", _f(v.get("env_steps_per_s")),
+        host = "this host" if name in states else reports.get(name, {}).get("host", "this host")
+        table.add_row(name, host, states.get(name, "-"), f"{age:.0f}", _f(v.get("env_steps_per_s")),
                       _f(v.get("inserts_per_s")), _f(v.get("samples_per_s")), _f(v.get("updates_per_s")),
                       _f(version), _f(lag), "" if waited is None else f"{100 * min(1.0, waited):.0f}",
                       _f(v.get("size")), _f(v.get("rejected")),

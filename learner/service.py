@@ -35,6 +35,7 @@ from common.protocol import wire
 from common.runtime import recording as viz
 from common.runtime import transport
 from common.runtime.service import Service, add_service_arguments, digest
+from common.runtime.shards import ShardSet
 from learner.checkpoint import (
     PolicyKeeper,
     checkpoint_index,
@@ -43,6 +44,7 @@ from learner.checkpoint import (
     prune_checkpoints,
     save_checkpoint,
 )
+from learner.joins import JoinDesk
 from learner.metrics import MetricsWriter, beta_at
 from learner.sampling import ShardedBatch, combine, plan_counts
 from learner.update import DQNLearner
@@ -54,30 +56,44 @@ RERUN_EVERY = 10  # updates between two logged losses (a log call costs ~0.1 ms;
 class Prefetcher(threading.Thread):
     """Fills a bounded queue with ``ShardedBatch``es sampled across the shards."""
 
-    def __init__(self, session, run: str, n_shards: int, batch_size: int, beta, depth: int, stop: threading.Event,
-                 rates, seed: int = 0, timeout: float = 5.0) -> None:
+    def __init__(self, session, run: str, shards: ShardSet | int, batch_size: int, beta, depth: int,
+                 stop: threading.Event, rates, seed: int = 0, timeout: float = 5.0) -> None:
+        """``shards``: the run's ``ShardSet``, or a count for a fixed set ``0 .. shards-1``."""
         super().__init__(daemon=True, name="prefetcher")
-        self.session, self.run_name, self.n_shards, self.batch_size = session, run, n_shards, batch_size
+        shards = ShardSet(None, run, shards) if isinstance(shards, int) else shards
+        self.session, self.run_name, self.shards, self.batch_size = session, run, shards, batch_size
         self.beta = beta  # callable: the current importance exponent
         self.ready: queue.Queue[ShardedBatch] = queue.Queue(maxsize=depth)
         self.stop = stop
         self.rates = rates
         self.rng = np.random.default_rng(seed)
         self.timeout = timeout
-        self.masses = {k: 1.0 for k in range(n_shards)}  # unknown until the first replies: equal
-        self.sizes = {k: 0 for k in range(n_shards)}
+        self.masses = {k: 1.0 for k in shards.current()}  # unknown until the first replies: equal
+        self.sizes = {k: 0 for k in shards.current()}
         self.min_priorities: dict[int, float] = {}
         self.request_id = 0
         self.waiting_s = 0.0
 
+    def follow(self, shard: int, added: bool) -> None:
+        """A joined shard came (unknown mass: the mean of the others') or went (its data with it)."""
+        if added:
+            known = [m for m in self.masses.values() if m > 0]
+            self.masses.setdefault(shard, float(np.mean(known)) if known else 1.0)
+            self.sizes.setdefault(shard, 0)
+        else:
+            self.masses.pop(shard, None)
+            self.sizes.pop(shard, None)
+            self.min_priorities.pop(shard, None)
+
     def sample_once(self) -> ShardedBatch | None:
-        masses = np.array([self.masses[k] for k in range(self.n_shards)])
+        shards = self.shards.current()
+        masses = np.array([self.masses.get(k, 1.0) for k in shards])
         if masses.sum() <= 0:
-            masses = np.ones(self.n_shards)
+            masses = np.ones(len(shards))
         counts = plan_counts(masses, self.batch_size, self.rng)
         beta = float(self.beta())
         replies = []
-        for shard, count in enumerate(counts):
+        for shard, count in zip(shards, counts, strict=True):
             if count == 0:
                 continue
             self.request_id += 1
@@ -99,7 +115,10 @@ class Prefetcher(threading.Thread):
         if not replies:
             return None
         self.rates.add("samples", self.batch_size)
-        return combine(replies, beta, self.masses, self.sizes, self.min_priorities)
+        live = set(shards)  # a shard that left while this batch was drawn no longer counts in the weights
+        return combine(replies, beta, {k: m for k, m in self.masses.items() if k in live},
+                       {k: n for k, n in self.sizes.items() if k in live},
+                       {k: p for k, p in self.min_priorities.items() if k in live})
 
     def run(self) -> None:
         while not self.stop.is_set():
@@ -109,7 +128,7 @@ class Prefetcher(threading.Thread):
                 time.sleep(0.05)  # replay not ready or rate limited: wait, do not overfit
                 self.waiting_s += time.monotonic() - started
                 # a shard we marked empty may have filled: probe it again now and then
-                for k, m in self.masses.items():
+                for k, m in list(self.masses.items()):
                     if m == 0.0:
                         self.masses[k] = 1e-12
                 continue
@@ -182,8 +201,10 @@ class LearnerNode:
         if self.learner_csv.tell() == 0:
             self.learner_rows.writerow(["wall_seconds", "updates", "updates_per_s", "samples_per_s", "weights_version",
                                         "loss", "mean_q", "mean_abs_td", "replay_size", "waiting_s"])
-        self.priority_pubs = [transport.declare_data_publisher(session, transport.keys.priorities(run, k))
-                              for k in range(config.replay.shards)]
+        self.priority_pubs: dict[int, object] = {}  # shard -> publisher, declared on the training thread
+        self.shards = ShardSet(session, run, config.replay.shards, on_change=self._shard_changed)
+        self.joins = JoinDesk(service.run_dir, service.run, config, service.bad_input)
+        self.join_queryable = transport.declare_responder(session, transport.keys.join(run), self.joins.answer)
         self.version_pub = transport.declare_data_publisher(session, transport.keys.weights_version(run))
         self.latest_weights = b""
         self.weights_version = -1
@@ -196,7 +217,7 @@ class LearnerNode:
                                                     self.on_shard_status)
         self.episode_lock = threading.Lock()
         self.last = None
-        self.prefetcher = Prefetcher(session, run, config.replay.shards, config.learner.batch_size,
+        self.prefetcher = Prefetcher(session, run, self.shards, config.learner.batch_size,
                                      lambda: beta_at(self.progress, config), config.distributed.prefetch,
                                      service.stop, service.rates, seed=config.seed)
         self.prefetcher.shape = self.shape
@@ -239,7 +260,7 @@ class LearnerNode:
             return
         k, values = message.id, message.values
         prefetcher = getattr(self, "prefetcher", None)  # reports may come in before it exists
-        if prefetcher is None or not 0 <= k < self.config.replay.shards:
+        if prefetcher is None or k not in self.shards:
             return
         if values.get("size", 0) > 0 and values.get("total_priority", 0) > 0:
             prefetcher.masses[k] = float(values["total_priority"])
@@ -272,10 +293,9 @@ class LearnerNode:
         result = self.learner.update_from_batch(self.geometry, batch.transitions, batch.weights)
         self.last = result
         self.service.rates.add("updates")
-        for shard, pub in enumerate(self.priority_pubs):  # |TD|: the shards add their eps
+        for shard in np.unique(batch.shards):  # |TD|: the shards add their eps
             mine = batch.shards == shard
-            if mine.any():
-                pub.put(wire.encode(wire.PriorityUpdate(batch.ids[mine], result.abs_td[mine])))
+            self._priority_pub(int(shard)).put(wire.encode(wire.PriorityUpdate(batch.ids[mine], result.abs_td[mine])))
         updates = self.updates
         if self.training and updates % RERUN_EVERY == 0:
             self.training.log(updates, time.monotonic() - self.started,
@@ -286,6 +306,18 @@ class LearnerNode:
             self.checkpoint()
         self.keeper.maybe_keep(self.learner, time.monotonic(), {"config": dataclasses.asdict(self.config),
                                                                  "episodes": self.episodes})
+
+    def _shard_changed(self, shard: int, added: bool) -> None:
+        prefetcher = getattr(self, "prefetcher", None)  # tokens already up are reported before it exists
+        if prefetcher is not None:
+            prefetcher.follow(shard, added)
+
+    def _priority_pub(self, shard: int):
+        pub = self.priority_pubs.get(shard)
+        if pub is None:
+            pub = self.priority_pubs[shard] = transport.declare_data_publisher(
+                self.service.session, transport.keys.priorities(self.service.run, shard))
+        return pub
 
     def checkpoint(self) -> Path | None:
         """Write a checkpoint; a failed write (a full disk) is logged and counted, the previous checkpoints
@@ -306,7 +338,8 @@ class LearnerNode:
         values = {"updates": self.updates, "weights_version": self.weights_version,
                   "run_seconds": time.monotonic() - self.started,
                   "episodes": self.episodes, "replay_size": sum(self.prefetcher.sizes.values()),
-                  "waiting_s": self.prefetcher.waiting_s, "prefetched": self.prefetcher.ready.qsize()}
+                  "waiting_s": self.prefetcher.waiting_s, "prefetched": self.prefetcher.ready.qsize(),
+                  "shards_in_rotation": len(self.shards), "hosts_joined": self.joins.joined}
         if self.last is not None:
             values.update(loss=self.last.loss, mean_q=self.last.mean_q, mean_abs_td=self.last.mean_abs_td)
         values.update(self.resumed)
@@ -332,8 +365,9 @@ class LearnerNode:
     def close(self) -> None:
         self.prefetcher.join(timeout=2.0)
         self.checkpoint()
-        for entity in (self.weights_queryable, self.episode_sub, self.shard_status_sub, *self.priority_pubs,
-                       self.version_pub):
+        self.shards.close()
+        for entity in (self.weights_queryable, self.join_queryable, self.episode_sub, self.shard_status_sub,
+                       *self.priority_pubs.values(), self.version_pub):
             try:
                 entity.undeclare()
             except Exception:  # noqa: BLE001

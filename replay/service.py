@@ -60,7 +60,11 @@ class ShardServer:
         self.config = config
         self.shard = shard
         self.shape = shape
-        self.table = ReplayTable(config.replay, shape, index=shard, batch_size=config.learner.batch_size,
+        # a joined shard (index >= replay.shards, from `lakefleet up --join`) holds a declared shard's share:
+        # the last one's (its capacity and min_fill slices)
+        declared = config.replay.shards
+        self.table = ReplayTable(config.replay, shape, index=min(shard, declared - 1), tables=declared,
+                                 batch_size=config.learner.batch_size,
                                  message_size=config.distributed.message_size, seed=seed)
         self.store, self.limiter = self.table.store, self.table.limiter
         self.lock = threading.Lock()
@@ -260,6 +264,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="lakefleet replay", description="a replay shard process")
     add_service_arguments(parser)
     parser.add_argument("--shard", type=int, required=True)
+    parser.add_argument("--joined", action="store_true",
+                        help="a shard a joining host adds (`lakefleet up --join`): its index, handed out by the "
+                             "learner, is replay.shards or more")
     args = parser.parse_args(argv)
     from threadpoolctl import threadpool_limits
 
@@ -268,7 +275,10 @@ def main(argv: list[str] | None = None) -> int:
         shards = read_config(args).replay.shards
     except ValueError as err:
         refuse_usage(f"lakefleet replay: error: {err}")
-    if not 0 <= args.shard < shards:
+    if args.joined and args.shard < shards:
+        refuse_usage(f"lakefleet replay: error: --shard: a joined shard's index is {shards} or more (the run "
+                     f"declares 0..{shards - 1}), got {args.shard}")
+    if not args.joined and not 0 <= args.shard < shards:
         refuse_usage(f"lakefleet replay: error: --shard: must be in [0, {shards}), got {args.shard}")
     service = Service("replay", args.shard, args)
     config = service.config

@@ -305,7 +305,8 @@ def role_rule(target: str, message: dict[str, Any]) -> str | None:
 
 def base_payloads() -> dict[str, tuple[type, bytes]]:
     """``target -> (kind, a valid payload)``: what each mutation starts from. Targets: ``insert``,
-    ``priorities``, ``sample`` (a shard), ``episodes`` (the learner), ``weights_version`` (an actor)."""
+    ``priorities``, ``sample`` (a shard), ``episodes`` and ``join`` (the learner), ``weights_version`` (an
+    actor), ``join_reply`` (what a joining host reads; judged against the decoder, not sent to the stack)."""
     batch = transitions(4, np.random.default_rng(0))
     return {
         "insert": (wire.Transitions, wire.encode(wire.Transitions(99, 0, 0, np.ones(4, np.float32), batch))),
@@ -316,6 +317,9 @@ def base_payloads() -> dict[str, tuple[type, bytes]]:
         "sample": (wire.SampleRequest, wire.encode(wire.SampleRequest(1, 16, 0.5))),
         "episodes": (wire.Status, wire.encode(wire.Status("actor", 99, {"reward": 1.0, "length": 10}))),
         "weights_version": (wire.WeightsVersion, wire.encode(wire.WeightsVersion(5, "compact", ALIEN_SIGNATURE))),
+        "join": (wire.JoinRequest, wire.encode(wire.JoinRequest("fuzz-host", 1, 1))),
+        "join_reply": (wire.JoinReply, wire.encode(wire.JoinReply("run-1", np.frombuffer(b"seed = 3\n", np.uint8),
+                                                                  4, 1, 5, 2, 1))),
     }
 
 
@@ -345,6 +349,7 @@ def fuzz_corpus(seed: int = 0) -> dict[str, list[bytes]]:
     corpus = {target: [payload for payload, rule, role in rows if rule or role]
               for target, rows in judged(seed).items()}
     corpus["insert"] += corpus.pop("insert_u8")
+    corpus.pop("join_reply")  # a joining host's input: the decoder agreement covers it, no role of the stack reads it
     sample = base_payloads()["sample"][1]
     corpus["weights_query"] = [c for c in byte_cases(sample, np.random.default_rng(seed)) + structure_cases(sample)
                                if c]
@@ -426,7 +431,8 @@ def test_stack_counts_every_bad_message_and_keeps_training(tmp_path):
                     publisher.put(payload)
                 publisher.undeclare()
             queries = [(transport.keys.sample(run, k), corpus["sample"]) for k in (0, 1)]
-            queries += [(transport.keys.weights_latest(run), corpus["weights_query"])]
+            queries += [(transport.keys.weights_latest(run), corpus["weights_query"]),
+                        (transport.keys.join(run), corpus["join"])]
             for key, payloads in queries:
                 for payload in payloads:
                     try:
@@ -441,7 +447,7 @@ def test_stack_counts_every_bad_message_and_keeps_training(tmp_path):
             session.close()
         shard_cases = len(corpus["insert"]) + len(corpus["priorities"]) + len(corpus["sample"])
         expected = {"replay-0": shard_cases + 1, "replay-1": shard_cases,
-                    "learner-0": len(corpus["episodes"]) + len(corpus["weights_query"]),
+                    "learner-0": len(corpus["episodes"]) + len(corpus["weights_query"]) + len(corpus["join"]),
                     "actor-0": len(corpus["weights_version"])}
 
         def counted() -> dict[str, float]:
@@ -453,7 +459,8 @@ def test_stack_counts_every_bad_message_and_keeps_training(tmp_path):
                    "two more reports of each process")  # ... in which nothing may be counted twice
         during = stack.values()
         assert counted() == expected
-        assert replies == {"error": len(corpus["sample"]) * 2 + len(corpus["weights_query"]), "other": 0}
+        assert replies == {"error": len(corpus["sample"]) * 2 + len(corpus["weights_query"]) + len(corpus["join"]),
+                           "other": 0}
         # the training traffic went on while the fuzzer ran, and no valid message was lost
         for name, key in (("actor-0", "sent"), ("replay-0", "inserts"), ("replay-1", "inserts"),
                           ("learner-0", "updates"), ("actor-0", "weights_version")):

@@ -212,3 +212,125 @@ def test_learner_and_actor_hosts_over_an_authenticated_link_survive_a_cut(tmp_pa
 
 def _sum(values: dict[str, dict[str, float]]) -> float:
     return sum(values.get(f"replay-{k}", {}).get("inserts", 0.0) for k in range(SHARDS))
+
+
+JOIN_PORT = 7481
+
+
+def _up(ns: str, logs: Path, name: str, *args: str) -> subprocess.Popen:
+    """``lakefleet up ...`` inside namespace ``ns``, its output in ``logs/name.log``."""
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    return subprocess.Popen(["ip", "netns", "exec", ns, sys.executable, "-m", "deploy.cli", "up", *args],
+                            cwd=REPO, stdout=(logs / f"{name}.log").open("w"), stderr=subprocess.STDOUT, env=env)
+
+
+def _rate(run_dir: Path, name: str, key: str, seconds: float) -> float:
+    """``key``'s increase per second in ``name``'s reports over ``seconds``."""
+    first = _values(run_dir).get(name, {}).get(key, 0.0)
+    time.sleep(seconds)
+    return (_values(run_dir).get(name, {}).get(key, 0.0) - first) / seconds
+
+
+@pytest.mark.slow
+def test_a_second_host_joins_a_running_stack_with_one_command(tmp_path):
+    """``lakefleet up --listen`` on the learner's host, ``lakefleet up --join`` on another: the joining host
+    fetches the run's name and config from the learner, runs only its actor and shard, and shows up in the
+    learner host's ``lakefleet status``; a wrong password and an unreachable endpoint fail with one line each
+    (the same command with the right file is their positive control); the joined host leaving leaves the run
+    going, and stopping the learner's host stops a joined one cleanly."""
+    reason = _netns_unavailable()
+    if reason:
+        pytest.skip(reason)
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    lake = tiny_lake(tmp_path)
+    settings = [arg for s in tiny_settings(lake) for arg in ("--set", s)]
+    secret = {"learner-host": secrets.token_hex(16), "joining-host": secrets.token_hex(16)}
+    auth = {}
+    for name, lines in (("learner", ["learner-host", "joining-host"]), ("joiner", ["joining-host", "learner-host"]),
+                        ("stranger", ["nobody"])):
+        path = tmp_path / f"auth-{name}"
+        path.write_text("".join(f"{user}:{secret.get(user, 'not-the-password')}\n" for user in lines))
+        path.chmod(0o600)
+        auth[name] = str(path)
+    endpoint = f"tcp/{LEARNER_ADDR}:{JOIN_PORT}"
+    run_dir, joined_dir, again_dir = tmp_path / "run", tmp_path / "joined", tmp_path / "joined-again"
+    common = ["--rerun", "off"]
+    procs: list[subprocess.Popen] = []
+    try:
+        _build_namespaces()
+        learner_host = _up(NS_LEARNER, logs, "learner-host", "--out", str(run_dir), "--listen", endpoint,
+                           "--auth-file", auth["learner"], "--actors", "1", "--shards", "1", *common, *settings)
+        procs.append(learner_host)
+        wait_until(lambda: _values(run_dir).get("learner-0", {}).get("updates", 0) > 0
+                   and _values(run_dir).get("replay-0", {}).get("inserts", 0) > 0, 120, "the learner's host to train")
+
+        # one clear line for a wrong password and for an unreachable endpoint (tried side by side)
+        failing = {
+            "wrong-password": ["--join", endpoint, "--auth-file", auth["stranger"]],
+            "unreachable": ["--join", f"tcp/{LEARNER_ADDR}:{JOIN_PORT + 50}", "--auth-file", auth["joiner"]],
+        }
+        tries = {name: subprocess.Popen(["ip", "netns", "exec", NS_ACTORS, sys.executable, "-m", "deploy.cli", "up",
+                                         *args, "--actors", "1", "--out", str(tmp_path / name), *common],
+                                        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                 for name, args in failing.items()}
+        outcomes = {name: (proc.wait(timeout=60), *proc.communicate()) for name, proc in tries.items()}
+        for name, want in (("wrong-password", "wrong password"), ("unreachable", "unreachable")):
+            code, out, err = outcomes[name]
+            lines = [line for line in err.splitlines() if line.strip()]
+            assert code == 1 and len(lines) == 1 and want in lines[0] and "Traceback" not in err, (name, out, err)
+            assert not (tmp_path / name / "supervisord.conf").exists()  # nothing was started
+        assert _values(run_dir).get("learner-0", {}).get("hosts_joined", 0) == 0
+
+        rate_alone = _rate(run_dir, "learner-0", "updates", 4.0)
+        joiner = _up(NS_ACTORS, logs, "joiner", "--join", endpoint, "--auth-file", auth["joiner"], "--actors", "1",
+                     "--shards", "1", "--out", str(joined_dir), *common)
+        procs.append(joiner)
+        # the joined actor (id 1) and shard (id 1): handed out by the learner, running in the other namespace,
+        # their transitions stored, and both seen from the learner's host
+        wait_until(lambda: _values(joined_dir).get("actor-1", {}).get("sent", 0) > 0
+                   and _values(run_dir).get("replay-1", {}).get("inserts", 0) > 0
+                   and _values(run_dir).get("actor-1", {}).get("sent", 0) > 0
+                   and _values(run_dir).get("learner-0", {}).get("shards_in_rotation", 0) == 2
+                   and _values(run_dir).get("actor-0", {}).get("shards_in_rotation", 0) == 2, 120,
+                   "the joined actor and shard to take part")
+        config_here = (run_dir / "config.toml").read_text()
+        assert (joined_dir / "config.toml").read_text() == config_here  # fetched, not copied by hand
+        assert json.loads((run_dir / "hosts.json").read_text())["hosts"][0]["actors"] == [1]
+        rate_joined = _rate(run_dir, "learner-0", "updates", 4.0)
+        # both "hosts" share this machine's cores here, so the joined processes take CPU from the learner;
+        # on real hosts they would not. What must not happen is a learner stalled by the new shard.
+        assert rate_joined >= 0.3 * rate_alone, (rate_alone, rate_joined)
+        shown = subprocess.run([sys.executable, "-m", "deploy.cli", "status", str(run_dir)], cwd=REPO,
+                               capture_output=True, text=True, timeout=60, env={**os.environ, "COLUMNS": "250"})
+        assert shown.returncode == 0, shown.stderr
+        rows = {line.split("│")[1].strip(): line for line in shown.stdout.splitlines() if line.count("│") > 3}
+        assert {"learner-0", "replay-0", "actor-0", "replay-1", "actor-1"} <= set(rows), shown.stdout
+        assert "this host" in rows["actor-0"] and "this host" not in rows["actor-1"], shown.stdout
+
+        # the joined host leaves: the run goes on, without its shard
+        joiner.send_signal(signal.SIGTERM)
+        assert joiner.wait(timeout=60) == 0
+        updates = _values(run_dir)["learner-0"]["updates"]
+        wait_until(lambda: _values(run_dir)["learner-0"].get("shards_in_rotation") == 1
+                   and _values(run_dir)["learner-0"]["updates"] > updates + 50, 60,
+                   "the learner to train on after the joined host left")
+        assert learner_host.poll() is None
+
+        # a host joins again (new ids), then the learner's host stops the run: the joined host stops too
+        again = _up(NS_ACTORS, logs, "joiner-again", "--join", endpoint, "--auth-file", auth["joiner"], "--actors",
+                    "1", "--out", str(again_dir), *common)
+        procs.append(again)
+        wait_until(lambda: _values(again_dir).get("actor-2", {}).get("sent", 0) > 0, 120, "the second join's actor")
+        learner_host.send_signal(signal.SIGTERM)
+        assert learner_host.wait(timeout=90) == 0
+        assert again.wait(timeout=60) == 0
+    finally:
+        _tear_down(procs)
+    said = (logs / "joiner-again.log").read_text()
+    assert "the learner's host stops the run" in said, said[-2000:]
+    problems = [f"{log}: {line}" for d in (run_dir, joined_dir, again_dir) for log in (d / "logs").glob("*.log")
+                for line in log.read_text(errors="replace").splitlines() if "Traceback" in line]
+    assert problems == []
+    final = _values(run_dir)
+    assert final["actor-1"]["sent"] > 0 and final["replay-1"]["inserts"] > 0

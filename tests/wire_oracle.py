@@ -27,6 +27,8 @@ NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.:\-]{0,127}")  # status-value and we
 ROLE = re.compile(r"[a-z][a-z0-9_]{0,31}")
 NETWORK = re.compile(r"[A-Za-z0-9_.:\-]{1,64}")
 SIGNATURE = re.compile(r"[0-9a-f]{16}")
+CHUNK = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}")  # a run or host name: one key chunk
+JOIN_MAX = 256  # actor or shard ids one join may ask for
 HEADINGS = 8
 INT_MAX = 2**63 - 1
 ITEMSIZE = {"<f2": 2, "<f4": 4, "<f8": 8, "<i2": 2, "<i8": 8, "|u1": 1}
@@ -180,12 +182,24 @@ def _fields(kind: str, value: dict, shape: wire.BatchShape | None, crc: list[byt
     if kind == "weights_version":
         return {"version": integer(value["version"], "version"), "network": text(value["network"], "network", NETWORK),
                 "signature": text(value["signature"], "signature", SIGNATURE)}
+    if kind == "join_request":
+        return {"host": text(value["host"], "host", CHUNK), "actors": integer(value["actors"], "actors", 0, JOIN_MAX),
+                "shards": integer(value["shards"], "shards", 0, JOIN_MAX)}
+    if kind == "join_reply":
+        out = {"run": text(value["run"], "run", CHUNK), "config": array(value["config"], "config", "|u1", 1, crc)}
+        for name in ("first_actor", "actors_total", "first_shard"):
+            out[name] = integer(value[name], name)
+        for name in ("actors", "shards"):
+            out[name] = integer(value[name], name, 0, JOIN_MAX)
+        return out
     raise ValueError(f"the oracle does not know kind {kind!r}")
 
 
 KEYS = {"transitions": ("actor_id", "seq", "weights_version", "priorities", "batch"),
         "priority_update": ("ids", "priorities"), "sample_request": ("request_id", "batch_size", "beta"),
-        "status": ("role", "id", "values"), "weights_version": ("version", "network", "signature")}
+        "status": ("role", "id", "values"), "weights_version": ("version", "network", "signature"),
+        "join_request": ("host", "actors", "shards"),
+        "join_reply": ("run", "config", "first_actor", "actors", "actors_total", "first_shard", "shards")}
 
 
 def _check(kind: str, payload: bytes, shape: wire.BatchShape | None) -> dict[str, Any]:

@@ -12,6 +12,10 @@
     lakefleet/<run>/status/<role>/<id>         put        any, each period     wire.Status
     lakefleet/<run>/episodes/<actor>           put        actor -> learner     wire.Status (one finished episode)
     lakefleet/<run>/alive/<role>/<id>          liveliness token while the process is up
+    lakefleet/<run>/join                       queryable  host <-> learner     JoinRequest -> JoinReply
+    lakefleet/<run>/control                    put        launcher -> hosts    wire.Status {stopping}
+
+``lakefleet/*/join`` (``keys.join_any()``) is how a joining host that knows only an endpoint finds the run.
 """
 
 from __future__ import annotations
@@ -93,6 +97,26 @@ class keys:  # noqa: N801 (a namespace, read as keys.insert(run, shard))
     @staticmethod
     def alive_all(run: str) -> str:
         return f"{keys.run(run)}/alive/*/*"
+
+    @staticmethod
+    def join(run: str) -> str:
+        return f"{keys.run(run)}/join"
+
+    @staticmethod
+    def join_any() -> str:
+        return f"{keys.ROOT}/*/join"
+
+    @staticmethod
+    def control(run: str) -> str:
+        return f"{keys.run(run)}/control"
+
+    @staticmethod
+    def run_of(key: str) -> str:
+        """The run name of any key of the layout; ``ValueError`` for a key outside it."""
+        parts = str(key).split("/")
+        if len(parts) < 3 or parts[0] != keys.ROOT or not _CHUNK_RE.fullmatch(parts[1]):
+            raise ValueError(f"not a lakefleet key: {key!r}")
+        return parts[1]
 
     @staticmethod
     def role_and_id(key: str) -> tuple[str, int]:

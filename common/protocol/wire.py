@@ -76,6 +76,8 @@ _NAME_RE = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.:\-]{0,127}")  # weight and stat
 _ROLE_RE = re.compile(r"[a-z][a-z0-9_]{0,31}")
 _NETWORK_RE = re.compile(r"[A-Za-z0-9_.:\-]{1,64}")
 _SIGNATURE_RE = re.compile(r"[0-9a-f]{16}")
+_CHUNK_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}")  # a run or host name (one key chunk)
+MAX_JOIN_ROLES = 256  # actors, or shards, one host may ask for in a JoinRequest
 
 log = logging.getLogger(__name__)
 _Buffers = list[memoryview | bytes]  # the arrays' raw bytes, in checksum order
@@ -550,12 +552,52 @@ class Status:
     values: dict[str, int | float] = _spec(NumberMap())
 
 
-Message = Transitions | SampleRequest | SampleReply | PriorityUpdate | Weights | WeightsVersion | Status
-MESSAGE_TYPES: dict[str, type] = {
-    cls.KIND: cls
-    for cls in (Transitions, SampleRequest, SampleReply, PriorityUpdate, Weights, WeightsVersion, Status)
-}
-M = TypeVar("M", Transitions, SampleRequest, SampleReply, PriorityUpdate, Weights, WeightsVersion, Status)
+@dataclass
+class JoinRequest:
+    """A joining host -> the learner (a query on ``join``): ``host`` asks for ``actors`` actor ids and
+    ``shards`` shard ids (``lakefleet up --join``)."""
+
+    KIND: ClassVar[str] = "join_request"
+    SAME_LENGTH: ClassVar[tuple[str, ...]] = ()
+
+    host: str = _spec(Str(_CHUNK_RE))
+    actors: int = _spec(Int(lo=0, hi=MAX_JOIN_ROLES))
+    shards: int = _spec(Int(lo=0, hi=MAX_JOIN_ROLES))
+
+
+@dataclass
+class JoinReply:
+    """The learner -> a joining host: the run's name in the key layout, its resolved config (``config.toml``'s
+    UTF-8 bytes, ``(L,)`` uint8: longer than a wire string may be), and the ids handed to that host: actors
+    ``first_actor .. first_actor + actors - 1``, shards ``first_shard ..`` likewise; ``actors_total`` is how
+    many actor ids the run has handed out (an actor's epsilon depends on it)."""
+
+    KIND: ClassVar[str] = "join_reply"
+    SAME_LENGTH: ClassVar[tuple[str, ...]] = ()
+
+    run: str = _spec(Str(_CHUNK_RE))
+    config: np.ndarray = _spec(Array(("|u1",)))
+    first_actor: int = _spec(Int())
+    actors: int = _spec(Int(lo=0, hi=MAX_JOIN_ROLES))
+    actors_total: int = _spec(Int())
+    first_shard: int = _spec(Int())
+    shards: int = _spec(Int(lo=0, hi=MAX_JOIN_ROLES))
+
+    def config_text(self) -> str:
+        """The config as TOML text; ``WireError`` if its bytes are not UTF-8."""
+        try:
+            return bytes(np.asarray(self.config, dtype=np.uint8)).decode("utf-8")
+        except UnicodeDecodeError as err:
+            raise WireError("join_reply.config", f"not UTF-8 text ({err.reason})") from None
+
+
+_KINDS = (Transitions, SampleRequest, SampleReply, PriorityUpdate, Weights, WeightsVersion, Status, JoinRequest,
+          JoinReply)
+Message = (Transitions | SampleRequest | SampleReply | PriorityUpdate | Weights | WeightsVersion | Status | JoinRequest
+           | JoinReply)
+MESSAGE_TYPES: dict[str, type] = {cls.KIND: cls for cls in _KINDS}
+M = TypeVar("M", Transitions, SampleRequest, SampleReply, PriorityUpdate, Weights, WeightsVersion, Status,
+            JoinRequest, JoinReply)
 
 
 _FIELDS = {cls: tuple((f.name, f.metadata["wire"]) for f in dataclasses.fields(cls)) for cls in MESSAGE_TYPES.values()}

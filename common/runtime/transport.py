@@ -113,7 +113,7 @@ def free_port() -> int:
         return int(probe.getsockname()[1])
 
 
-def _is_loopback(e: str) -> bool:
+def is_loopback(e: str) -> bool:
     match = _ENDPOINT_RE.fullmatch(e)
     return match is not None and match["host"] == LOOPBACK
 
@@ -169,7 +169,7 @@ def session_config(
     listen = _check_endpoints("listen", [endpoint(DEFAULT_PORT)] if listen is None else listen, allow_remote)
     connect = _check_endpoints("connect", connect or [], allow_remote)
     remote = [(what, e) for what, some in (("listen", listen), ("connect", connect)) for e in some
-              if not _is_loopback(e)]
+              if not is_loopback(e)]
     if remote and auth_file is None and not insecure:
         what, e = remote[0]
         raise ValueError(f"{what}: {e!r} is not on {LOOPBACK}, and endpoints other than {LOOPBACK} need Zenoh "
@@ -365,6 +365,24 @@ def query_one(
         raise QueryError(f"{key}: {problem}", code)
     elapsed = time.monotonic() - started
     raise TimeoutError(f"{key}: no reply after {elapsed:.2f} s (timeout {timeout} s)")
+
+
+def query_all(
+    session: zenoh.Session, key: str, payload: bytes | None = None, timeout: float = QUERY_TIMEOUT_S
+) -> list[tuple[str, bytes | QueryError]]:
+    """Send a query to ``key`` (wildcards allowed) and collect every reply within ``timeout`` seconds:
+    ``(the replier's key, its payload)`` or ``(key, QueryError)`` for an error reply."""
+    out: list[tuple[str, bytes | QueryError]] = []
+    replies = session.get(key, payload=payload, timeout=timeout, congestion_control=zenoh.CongestionControl.BLOCK,
+                          consolidation=zenoh.ConsolidationMode.NONE)
+    for reply in replies:
+        if reply.ok is not None:
+            out.append((str(reply.ok.key_expr), payload_bytes(reply.ok.payload)))
+        elif reply.replier_id is not None:
+            problem = payload_bytes(reply.err.payload if reply.err else None).decode(errors="replace")
+            if problem.strip() != "Timeout":
+                out.append((key, QueryError(f"{key}: {problem}")))
+    return out
 
 
 # ----------------------------------------------------------------------------------------------------------

@@ -1,0 +1,125 @@
+"""The parts of ``lakefleet up --join`` that need no second host: the learner's join desk (ids handed out
+once, kept across a restart, bad requests counted), the shard rotation rule, and the joining host's plan.
+The join over a real link is ``tests/test_hosts.py``."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import pytest
+
+from common.config import TrainConfig, load_config, parse_overrides
+from common.protocol import wire
+from common.runtime import transport
+from common.runtime.shards import ShardSet
+from deploy.up import HostPlan, any_port, host_and_port, local_plan, remote_flags, supervisord_conf
+from learner.joins import JoinDesk, host_of, read_hosts
+
+
+def _config(actors: int = 3, shards: int = 2) -> TrainConfig:
+    return load_config(TrainConfig, None, parse_overrides([f"distributed.actors={actors}", f"replay.shards={shards}"]))
+
+
+def _ask(desk: JoinDesk, host: str, actors: int, shards: int) -> wire.JoinReply:
+    return wire.decode(desk.answer(wire.encode(wire.JoinRequest(host, actors, shards))), wire.JoinReply)
+
+
+def test_the_join_desk_hands_out_each_id_once_and_remembers_across_a_restart(tmp_path):
+    config = _config(actors=3, shards=2)
+    desk = JoinDesk(tmp_path, "r1", config, wire.BadInputCounter("learner-0"))
+    first = _ask(desk, "host-a", 4, 1)
+    second = _ask(desk, "host-b", 2, 0)
+    # the learner's own host runs actors 0..2 and shards 0..1: the joiners get what follows, in order
+    assert (first.first_actor, first.actors, first.first_shard, first.shards) == (3, 4, 2, 1)
+    assert (second.first_actor, second.actors, second.first_shard, second.shards) == (7, 2, 3, 0)
+    assert (first.actors_total, second.actors_total) == (7, 9)
+    assert first.run == "r1"
+    assert load_config(TrainConfig, None, None) != config  # the reply's config is the run's, not the defaults
+    path = tmp_path / "from-reply.toml"
+    path.write_text(first.config_text())
+    assert load_config(TrainConfig, path) == config
+    hosts = read_hosts(tmp_path)
+    assert [h["host"] for h in hosts["hosts"]] == ["host-a", "host-b"]
+    assert host_of(hosts, "actor", 5) == "host-a" and host_of(hosts, "replay", 2) == "host-a"
+    assert host_of(hosts, "actor", 8) == "host-b" and host_of(hosts, "actor", 1) is None  # 1: the learner's host
+
+    restarted = JoinDesk(tmp_path, "r1", config, wire.BadInputCounter("learner-0"))  # a learner restart
+    third = _ask(restarted, "host-c", 1, 1)
+    assert (third.first_actor, third.first_shard) == (9, 3)  # not 3 and 2 again
+    assert json.loads((tmp_path / "hosts.json").read_text())["next_actor"] == 10
+
+
+def test_a_bad_join_request_is_refused_and_counted_and_the_desk_serves_on(tmp_path):
+    counter = wire.BadInputCounter("learner-0")
+    desk = JoinDesk(tmp_path, "r1", _config(), counter)
+    for bad in (b"", b"\x93\x01", wire.encode(wire.Status("actor", 1, {}))):
+        with pytest.raises(transport.Refusal) as refused:
+            desk.answer(bad)
+        assert refused.value.code == wire.REFUSAL_BAD_REQUEST
+    too_many = wire.encode(wire.JoinRequest("h", 1, 1)).replace(b"\xa6actors\x01", b"\xa6actors\xcd\x03\xe8")
+    with pytest.raises(transport.Refusal, match="actors"):
+        desk.answer(too_many)  # 1000 actors: past MAX_JOIN_ROLES
+    assert counter.total == 4 and not (tmp_path / "hosts.json").exists()  # nothing handed out
+    assert _ask(desk, "h", 1, 0).first_actor == 3  # positive control: a good one right after
+
+
+def test_the_rotation_holds_the_declared_shards_always_and_joined_ones_while_alive():
+    changes = []
+    shards = ShardSet(None, "r1", 2, on_change=lambda k, added: changes.append((k, added)))
+    assert shards.current() == (0, 1)
+    shards.update(5, True)
+    shards.update(3, True)
+    assert shards.current() == (0, 1, 3, 5) and 5 in shards and len(shards) == 4
+    version = shards.version
+    shards.update(3, True)  # already in: no change
+    assert shards.version == version
+    shards.update(5, False)
+    assert shards.current() == (0, 1, 3) and 5 not in shards
+    assert changes == [(5, True), (3, True), (5, False)]
+    shards._alive("replay", 1, False)  # a declared shard going down stays in (it is waited for)
+    shards._alive("actor", 7, True)  # other roles are not shards
+    assert shards.current() == (0, 1, 3)
+    with pytest.raises(ValueError, match="declared"):
+        ShardSet(None, "r1", 0)
+
+
+def test_a_joining_host_runs_only_its_share(tmp_path):
+    config = _config(actors=3, shards=2)
+    auth = tmp_path / "auth"
+    auth.write_text("me:secret\n")
+    auth.chmod(0o600)
+    remote = remote_flags(["tcp/10.0.0.5:7447", "tcp/10.0.0.6:0"], str(auth), False)
+    plan = HostPlan(run="r1", seed="tcp/10.0.0.5:7447", learner=False, shards=(2,), joined_shards=True,
+                    actors=(3, 4), actors_total=5, listen="tcp/10.0.0.6:0", remote=remote)
+    conf = supervisord_conf(config, tmp_path / "joined", plan=plan)
+    programs = [line.split(":", 1)[1].rstrip("]") for line in conf.splitlines() if line.startswith("[program:")]
+    assert programs == ["replay-2", "actor-3", "actor-4"]  # no learner, no declared shard
+    commands = [line for line in conf.splitlines() if line.startswith("command=")]
+    assert all("--run r1" in c and "--connect tcp/10.0.0.5:7447" in c and "--listen tcp/10.0.0.6:0" in c
+               and f"--auth-file {auth}" in c and "secret" not in c for c in commands), commands
+    assert "--shard 2 --joined" in commands[0] and "--actors 5" in commands[1]
+    assert plan.process_names() == ["replay-2", "actor-3", "actor-4"]
+
+    learner_host = local_plan(config, tmp_path / "run", "tcp/10.0.0.5:7447", str(auth))
+    assert learner_host.process_names() == ["learner-0", "replay-0", "replay-1", "actor-0", "actor-1", "actor-2"]
+    assert learner_host.listen == "tcp/10.0.0.5:0"
+    local = local_plan(dataclasses.replace(config, distributed=dataclasses.replace(config.distributed, port=7000)),
+                       tmp_path / "run")
+    assert local.seed == "tcp/127.0.0.1:7000" and local.remote == () and local.listen is None
+
+
+def test_endpoints_and_passwords_are_checked_before_anything_starts(tmp_path):
+    assert host_and_port("--join", "tcp/10.0.0.5:7447") == ("10.0.0.5", 7447)
+    assert any_port("tcp/10.0.0.5:7447") == "tcp/10.0.0.5:0"
+    for bad in ("10.0.0.5:7447", "udp/10.0.0.5:7447", "tcp/10.0.0.5", "tcp/10.0.0.5:99999"):
+        with pytest.raises(ValueError, match="--join"):
+            host_and_port("--join", bad)
+    with pytest.raises(ValueError, match="--auth-file"):
+        remote_flags(["tcp/10.0.0.5:7447"], None, False)  # another host's address, no password
+    with pytest.raises(ValueError, match="not both"):
+        remote_flags(["tcp/10.0.0.5:7447"], str(tmp_path / "a"), True)
+    with pytest.raises(ValueError):
+        remote_flags(["tcp/10.0.0.5:7447"], str(tmp_path / "missing"), False)
+    assert remote_flags(["tcp/127.0.0.1:7447"], None, False) == ()  # loopback needs nothing: positive control
+    assert remote_flags(["tcp/10.0.0.5:7447"], None, True) == ("--allow-remote", "--insecure")
