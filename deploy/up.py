@@ -600,6 +600,8 @@ def join(args: Any) -> int:
     print(f"lakefleet up: joined run {reply.run} at {endpoint} as {_host_name()}; run directory {run_dir}")
     print(f"  this host runs {', '.join(plan.process_names())} (listening on {plan.listen})")
     print(f"  {rerun.describe()}")
+    # the same progress line as the learner's host, baselines included
+    threading.Thread(target=write_baselines, args=(run_dir, dataclasses.asdict(config.env)), daemon=True).start()
     return _supervise(run_dir, conf, config, plan, getattr(args, "duration", None), session=session)
 
 
