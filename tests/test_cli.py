@@ -52,6 +52,10 @@ CASES: list[tuple[list[str], str]] = [
     (["up", "--set", "foo", "--duration", "1"], "expected key=value"),
     (["up", "--resume", "emptydir"], "emptydir has no config.toml"),
     (["up", "--bogus-flag"], "unrecognized arguments: --bogus-flag"),
+    (["up", "--listen", "tcp/10.213.9.9:7447", "--duration", "1"], "--auth-file"),  # another host, no password
+    (["up", "--join", "10.213.9.9:7447"], "--join: expected a zenoh TCP endpoint"),
+    (["up", "--join", "tcp/127.0.0.1:7447", "--set", "lakes=2"], "--set: a joining host takes"),
+    (["up", "--join", "tcp/127.0.0.1:7447", "--auth-file", "nofile"], "nofile"),
     (["train", "--local", "--set", "learner.gamma=2"], "learner.gamma"),
     (["train", "--local", "--config", "bad.toml"], "bad.toml"),
     (["evaluate", "--out", "o", "--scenarios", "cell3.json"], "scenarios[0].start"),
