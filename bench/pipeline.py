@@ -206,10 +206,11 @@ print(n / (time.perf_counter() - start))
 """
 
 
-def actor_scaling(seconds: float) -> list[dict[str, Any]]:
+def actor_scaling(seconds: float, most: int | None = None) -> list[dict[str, Any]]:
+    """Actor processes 1 .. ``most`` (default: one per core) side by side, each stepping 4 lakes."""
     rows = []
     single = None
-    for n in range(1, (os.cpu_count() or 1) + 1):
+    for n in range(1, (most or os.cpu_count() or 1) + 1):
         procs = [subprocess.Popen([sys.executable, "-c", _ACTOR_LOOP.format(repo=str(REPO), seed=i, seconds=seconds)],
                                   cwd=REPO, stdout=subprocess.PIPE, text=True,
                                   env={**os.environ, "OMP_NUM_THREADS": "1"}) for i in range(n)]
@@ -265,13 +266,15 @@ def _learner_updates(run_dir: Path) -> float:
         return 0.0
 
 
-def cpu_shares(seconds: float) -> list[dict[str, Any]]:
+def cpu_shares(seconds: float, min_fill: int = 500) -> list[dict[str, Any]]:
+    """Each role's CPU share and memory in a default ``lakefleet up`` (compact network, one actor), measured
+    for ``seconds`` from the learner's first update on (``min_fill`` transitions first)."""
     import psutil
 
     run_dir = Path(tempfile.mkdtemp(prefix="lakefleet-bench-up-")) / "run"
     up = subprocess.Popen([sys.executable, "-m", "deploy.cli", "up", "--out", str(run_dir), "--duration",
                            str(seconds + 180), "--network", "compact", "--actors", "1", "--rerun", "off",
-                           "--set", "replay.min_fill=500"],
+                           "--set", f"replay.min_fill={min_fill}"],
                           cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 120  # measured from the learner's first updates on: every role is at work
     while not _learner_updates(run_dir) and time.monotonic() < deadline and up.poll() is None:
@@ -310,7 +313,10 @@ def run(quick: bool = False) -> dict[str, list[dict[str, Any]]]:
     return {
         "insert path vs raw zenoh (64-transition messages, 58x38, 4 boats)": insert_throughput(seconds),
         "learner updates/s: zenoh vs local store (compact network, batch 64)": learner_feed(40 if quick else 150),
-        "actor scaling (processes x 4 lakes, compact network, one thread each)": actor_scaling(seconds),
+        # --quick (the test suite's run): one actor process only, a short CPU window after a small fill
+        "actor scaling (processes x 4 lakes, compact network, one thread each)": actor_scaling(
+            seconds, most=1 if quick else None),
         "wire and weights": wire_and_weights(),
-        "CPU share per role (lakefleet up, default lake, compact, 1 actor)": cpu_shares(seconds * 2),
+        "CPU share per role (lakefleet up, default lake, compact, 1 actor)": cpu_shares(
+            2.0 if quick else seconds * 2, min_fill=100 if quick else 500),
     }

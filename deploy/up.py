@@ -60,12 +60,13 @@ def resolve_config(args: Any) -> TrainConfig:
     network = getattr(args, "network", None)
     if network:
         overrides["network.kind"] = network
+    config = load_config(TrainConfig, getattr(args, "config", None), overrides)  # a bad setting stops here
     if "learner.device" not in overrides and not getattr(args, "config", None):
-        import torch
+        import torch  # (after the settings are checked: importing torch takes seconds)
 
         # the same network and settings either way (see README, "Defaults"); only the learner's device moves
-        overrides["learner.device"] = "cuda" if torch.cuda.is_available() else "cpu"
-    config = load_config(TrainConfig, getattr(args, "config", None), overrides)
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+        config = dataclasses.replace(config, learner=dataclasses.replace(config.learner, device=device))
     if config.distributed.actors == 0:
         config = dataclasses.replace(config, distributed=dataclasses.replace(
             config.distributed, actors=default_actors(config.replay.shards)))
@@ -448,6 +449,8 @@ def up(args: Any) -> int:
         config = dataclasses.replace(config, distributed=dataclasses.replace(config.distributed,
                                                                              port=transport.free_port()))
     else:
+        if getattr(args, "listen", None):  # a bad endpoint or a missing password file: said before any import
+            remote_flags([args.listen], getattr(args, "auth_file", None), getattr(args, "insecure", False))
         config = resolve_config(args)
         run_dir = Path(args.out or f"runs/up-{time.strftime('%Y%m%d-%H%M%S')}")
     plan = local_plan(config, run_dir, getattr(args, "listen", None), getattr(args, "auth_file", None),

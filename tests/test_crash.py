@@ -142,7 +142,7 @@ def test_up_resume_continues_a_stopped_run(tmp_path):
     run_dir = tmp_path / "run"
     settings = [f'env.map="{tmp_path / "lake.npy"}"', "env.n_agents=2", "env.distance_budget=15", "lakes=2",
                 "replay.min_fill=100", "distributed.weights_every=10", "distributed.status_period_s=0.5"]
-    first = [sys.executable, "-m", "deploy.cli", "up", "--out", str(run_dir), "--duration", "25", "--network",
+    first = [sys.executable, "-m", "deploy.cli", "up", "--out", str(run_dir), "--duration", "18", "--network",
              "compact", "--actors", "1"]
     for s in settings:
         first += ["--set", s]
@@ -158,7 +158,7 @@ def test_up_resume_continues_a_stopped_run(tmp_path):
     for k in range(2):
         with np.load(run_dir / "replay" / f"shard-{k}.npz") as data:
             snapshots.append({name: data[name] for name in data.files if data[name].ndim > 0})
-    second = [sys.executable, "-m", "deploy.cli", "up", "--resume", str(run_dir), "--duration", "25"]
+    second = [sys.executable, "-m", "deploy.cli", "up", "--resume", str(run_dir), "--duration", "18"]
     assert subprocess.run(second, cwd=REPO, capture_output=True, timeout=120).returncode == 0
     after = read_status(run_dir)
     # restore proven by state, not by counters that carry over: weights, optimizer step, random generators

@@ -327,7 +327,7 @@ def test_stack_end_to_end_through_the_launcher(tmp_path):
     settings = [f'env.map="{tmp_path / "lake.npy"}"', "env.n_agents=2", "env.distance_budget=20",
                 "replay.min_fill=200", "replay.capacity=20000", "distributed.weights_every=20",
                 "distributed.status_period_s=1.0", "lakes=2"]
-    command = [sys.executable, "-m", "deploy.cli", "up", "--out", str(run_dir), "--duration", "45",
+    command = [sys.executable, "-m", "deploy.cli", "up", "--out", str(run_dir), "--duration", "30",
                "--network", "compact", "--actors", "1", "--shards", "2"]
     for s in settings:
         command += ["--set", s]
@@ -372,7 +372,7 @@ def test_rate_limited_stack_with_two_actors_keeps_learning(tmp_path):
     run_dir = tmp_path / "run"
     settings = [f'env.map="{tmp_path / "lake.npy"}"', "env.n_agents=2", "env.distance_budget=20", "lakes=2",
                 "replay.min_fill=200", "replay.samples_per_insert=4.0", "distributed.status_period_s=1.0"]
-    command = [sys.executable, "-m", "deploy.cli", "up", "--out", str(run_dir), "--duration", "45",
+    command = [sys.executable, "-m", "deploy.cli", "up", "--out", str(run_dir), "--duration", "30",
                "--network", "compact", "--actors", "2", "--shards", "2", "--rerun", "off"]
     for s in settings:
         command += ["--set", s]

@@ -125,8 +125,8 @@ def test_compact_network_learns_to_beat_random_safe_search(tmp_path: Path, one_t
 # The distributed stack, as `lakefleet up` starts it with its defaults (ego network, masks, n-step, teacher):
 # the same small lake, real processes (learner, one shard, one actor) for DISTRIBUTED_SECONDS, then its final
 # checkpoint against random safe search from the same starts. On the 2-core development machine it cleared
-# the bar after about 40 s of training; 60 s of it (1,253 updates) gave 0.192 against 0.655.
-DISTRIBUTED_SECONDS = 60
+# the bar after about 40 s of training; 60 s of it (1,253 updates) gave 0.192 against 0.655, so 45 s.
+DISTRIBUTED_SECONDS = 45
 
 
 @pytest.mark.slow
