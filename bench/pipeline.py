@@ -166,8 +166,8 @@ def learner_feed(updates: int) -> list[dict[str, Any]]:
         from common.runtime.service import Rates
 
         stop = threading.Event()
-        prefetcher = Prefetcher(session, run_dir.name, 1, 64, lambda: 0.6, 4, stop, Rates())
-        prefetcher.shape = wire.BatchShape.of(geometry, 4)
+        prefetcher = Prefetcher(session, run_dir.name, 1, 64, lambda: 0.6, 4, stop, Rates(),
+                                shape=wire.BatchShape.of(geometry, 4))
         prefetcher.start()
         prio = transport.declare_data_publisher(session, transport.keys.priorities(run_dir.name, 0))
         prefetcher.ready.get(timeout=60)

@@ -26,6 +26,7 @@ import queue
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -57,7 +58,8 @@ class Prefetcher(threading.Thread):
     """Fills a bounded queue with ``ShardedBatch``es sampled across the shards."""
 
     def __init__(self, session, run: str, shards: ShardSet | int, batch_size: int, beta, depth: int,
-                 stop: threading.Event, rates, seed: int = 0, timeout: float = 5.0) -> None:
+                 stop: threading.Event, rates, *, shape: wire.BatchShape, seed: int = 0, timeout: float = 5.0
+) -> None:
         """``shards``: the run's ``ShardSet``, or a count for a fixed set ``0 .. shards-1``."""
         super().__init__(daemon=True, name="prefetcher")
         shards = ShardSet(None, run, shards) if isinstance(shards, int) else shards
@@ -73,6 +75,7 @@ class Prefetcher(threading.Thread):
         self.min_priorities: dict[int, float] = {}
         self.request_id = 0
         self.waiting_s = 0.0
+        self.shape = shape  # the transitions' shape, every reply is checked against it
 
     def follow(self, shard: int, added: bool) -> None:
         """A joined shard came (unknown mass: the mean of the others') or went (its data with it)."""
@@ -154,8 +157,149 @@ def resume_report(learner: DQNLearner, path: Path) -> dict[str, float]:
             "resumed_rng_digest": digest({"torch": state["torch_rng"].numpy(),
                                           "numpy": np.frombuffer(state["numpy_rng"].encode(), dtype=np.uint8)})}
 
+class WeightsServer:
+    """Publishes versioned weights: the encoded ``wire.Weights`` (float16 by default) becomes the answer of
+    the queryable ``weights/latest`` and a small ``WeightsVersion`` announcement goes out, so actors download
+    only when they see a newer version."""
+
+    def __init__(self, service: Service, network: str, dtype: str) -> None:
+        self.service, self.network = service, network
+        self.dtype = np.float16 if dtype == "float16" else np.float32
+        self.encoded = b""
+        self.version = -1
+        self.announcer = transport.declare_data_publisher(service.session,
+                                                          transport.keys.weights_version(service.run))
+        self.queryable = None
+
+    def publish(self, version: int, learner: DQNLearner) -> None:
+        started = time.perf_counter()
+        message = wire.Weights.build(version, self.network, learner.weights(self.dtype))
+        self.encoded = wire.encode(message)
+        self.version = version
+        self.announcer.put(wire.encode(wire.WeightsVersion(version, message.network, message.signature)))
+        self.service.rates.add("weights_publish_s", time.perf_counter() - started)
+        self.service.rates.add("weights_bytes", len(self.encoded))
+        if self.queryable is None:  # answer queries once there is something to answer with
+            self.queryable = transport.declare_responder(
+                self.service.session, transport.keys.weights_latest(self.service.run), self.answer)
+
+    def answer(self, payload: bytes) -> bytes:
+        """The answer of ``weights/latest``; the query carries no payload, anything else is counted as bad."""
+        if payload:
+            error = wire.WireError("weights_query", f"expected no payload, got {len(payload)} bytes")
+            self.service.bad_input.reject(error)
+            raise transport.Refusal(wire.REFUSAL_BAD_REQUEST, str(error))
+        return self.encoded
+
+    def close(self) -> None:
+        _undeclare(self.queryable, self.announcer)
+
+
+class PriorityRouter:
+    """Sends each sampled item's new priority ``|TD|`` back to the shard that holds it (the shard adds eps);
+    a publisher per shard, declared on first use on the training thread."""
+
+    def __init__(self, service: Service) -> None:
+        self.service = service
+        self.publishers: dict[int, Any] = {}
+
+    def send(self, batch: ShardedBatch, abs_td: np.ndarray) -> None:
+        for shard in np.unique(batch.shards):
+            mine = batch.shards == shard
+            self._publisher(int(shard)).put(wire.encode(wire.PriorityUpdate(batch.ids[mine], abs_td[mine])))
+
+    def _publisher(self, shard: int):
+        pub = self.publishers.get(shard)
+        if pub is None:
+            pub = self.publishers[shard] = transport.declare_data_publisher(
+                self.service.session, transport.keys.priorities(self.service.run, shard))
+        return pub
+
+    def close(self) -> None:
+        _undeclare(*self.publishers.values())
+
+
+class Checkpointer:
+    """``RUN/checkpoints``: restores the newest valid checkpoint at start (skipping damaged ones, said loudly)
+    and writes one every ``distributed.checkpoint_every`` updates and at the end. A failed write (a full disk)
+    is logged and counted; the previous checkpoints stay and training goes on."""
+
+    def __init__(self, service: Service, keep: int) -> None:
+        self.service = service
+        self.directory = service.run_dir / "checkpoints"
+        self.keep = keep
+        self.resumed: dict[str, float] = {}  # what a resume loaded, for the status: proof, not just counters
+
+    def restore(self, learner: DQNLearner, fresh) -> tuple[DQNLearner, dict[str, Any]]:
+        """``(the learner to train, the checkpoint's extra dict or {})``; ``fresh()`` builds a clean learner
+        when every checkpoint there was is damaged."""
+        latest, contents, skipped = load_newest_valid(self.directory, learner)
+        for _path, reason in skipped:  # a damaged checkpoint: fall back to an older one rather than crash-loop
+            log.error("checkpoint skipped: %s", reason)
+            self.service.rates.add("checkpoints_skipped")
+        if latest is not None:
+            self.resumed = resume_report(learner, latest)
+            log.info("resumed from %s at update %d", latest, learner.updates)
+            return learner, dict(contents["extra"])
+        if skipped:  # none usable: start afresh from a clean learner
+            log.error("no usable checkpoint in %s: training starts from scratch", self.directory)
+            return fresh(), {}
+        return learner, {}
+
+    def save(self, learner: DQNLearner, extra: dict[str, Any]) -> Path | None:
+        path = checkpoint_path(self.directory, learner.updates)
+        try:
+            save_checkpoint(path, learner, extra)
+        except (OSError, RuntimeError) as err:  # torch reports a short write as RuntimeError
+            log.error("checkpoint %s not written (%s: %s); the previous ones are kept", path, type(err).__name__,
+                      err)
+            self.service.rates.add("checkpoint_failures")
+            return None
+        prune_checkpoints(self.directory, self.keep)
+        return path
+
+
+class RatesLog:
+    """``RUN/learner.csv``: one row of the learner's rates per status report (``Service.after_report``)."""
+
+    COLUMNS = ("wall_seconds", "updates", "updates_per_s", "samples_per_s", "weights_version", "loss", "mean_q",
+               "mean_abs_td", "replay_size", "waiting_s")
+
+    def __init__(self, path: Path) -> None:
+        self.file = path.open("a", newline="")
+        self.rows = csv.writer(self.file)
+        if self.file.tell() == 0:
+            self.rows.writerow(self.COLUMNS)
+
+    def write(self, values: dict[str, float]) -> None:
+        if self.file.closed:  # the final report comes after close()
+            return
+        row = {"wall_seconds": round(values.get("run_seconds", 0.0), 3),
+               "updates_per_s": round(values.get("updates_per_s", 0.0), 3),
+               "samples_per_s": round(values.get("samples_per_s", 0.0), 1),
+               "waiting_s": round(values.get("waiting_s", 0.0), 3)}
+        self.rows.writerow([row.get(c, values.get(c, "")) for c in self.COLUMNS])
+        self.file.flush()
+
+    def close(self) -> None:
+        self.file.close()
+
+
+def _undeclare(*entities: Any) -> None:
+    for entity in entities:
+        if entity is None:
+            continue
+        try:
+            entity.undeclare()
+        except Exception:  # noqa: BLE001 - the session may be closing already
+            pass
+
+
 class LearnerNode:
-    """The learner's role, wired to a ``Service``."""
+    """The learner's role, wired to a ``Service``: the training loop (``step``) over its parts, a
+    ``Prefetcher`` (batches across the shards), a ``PriorityRouter`` (priorities back), a ``WeightsServer``
+    (versioned weights), a ``Checkpointer``, a ``PolicyKeeper``, the episode log (``metrics.csv``), the rates
+    log (``learner.csv``) and the ``JoinDesk`` (hosts joining the run)."""
 
     def __init__(self, service: Service, *, rerun: str = "off") -> None:
         self.service = service
@@ -168,49 +312,32 @@ class LearnerNode:
         geometry = lake_geometry(config.env)
         self.geometry = geometry
         self.shape = wire.BatchShape.of(geometry, config.env.n_agents)
-        self.learner = DQNLearner(config.network, config.learner, (4, *geometry.shape), seed=config.seed)
-        self.ckpt_dir = service.run_dir / "checkpoints"
-        self.episodes = 0
+
+        def fresh() -> DQNLearner:
+            return DQNLearner(config.network, config.learner, (4, *geometry.shape), seed=config.seed)
+
         # The run's training clock (metrics.csv's wall_seconds, the kept policies' minutes) goes on from the
         # last report after a restart, so a killed learner neither restarts its minutes nor overwrites the
         # policies it kept; the seconds it was down are not counted.
         self.started = time.monotonic() - float(service.previous.get("run_seconds", 0.0))
         self.keeper = PolicyKeeper(service.run_dir / "policies", config.keep_every_minutes, self.started)
-        latest, contents, skipped = load_newest_valid(self.ckpt_dir, self.learner)
-        for _path, reason in skipped:  # a damaged checkpoint: fall back to an older one rather than crash-loop
-            log.error("checkpoint skipped: %s", reason)
-            service.rates.add("checkpoints_skipped")
-        self.resumed: dict[str, float] = {}  # what a resume loaded, for the status: proof, not just counters
-        if latest is not None:
-            self.episodes = int(contents["extra"].get("episodes", 0))
-            self.resumed = resume_report(self.learner, latest)
-            log.info("resumed from %s at update %d", latest, self.learner.updates)
-        elif skipped:  # none usable: start afresh from a clean learner, said loudly
-            log.error("no usable checkpoint in %s: training starts from scratch", self.ckpt_dir)
-            self.learner = DQNLearner(config.network, config.learner, (4, *geometry.shape), seed=config.seed)
+        self.checkpoints = Checkpointer(service, config.keep_checkpoints)
+        self.learner, extra = self.checkpoints.restore(fresh(), fresh)
         # After a crash the model resumes from its last checkpoint, but the update count and the weights
         # version it reports and publishes continue from the last report: they never go backwards.
         previous = service.previous
         self.offset = max(0, int(previous.get("updates", 0)) - self.learner.updates)
-        self.episodes = max(self.episodes, int(previous.get("episodes", 0)))
-        self._last_row = (self.started, self.updates, 0.0)  # (time, updates, samples) of the last learner.csv row
+        self.episodes = max(int(extra.get("episodes", 0)), int(previous.get("episodes", 0)))
+        self._last_rates = (self.started, self.updates, 0.0)  # (time, updates, samples) at the last report
         run, session = service.run, service.session
         self.metrics = MetricsWriter(service.run_dir / "metrics.csv")
-        self.learner_csv = (service.run_dir / "learner.csv").open("a", newline="")
-        self.learner_rows = csv.writer(self.learner_csv)
-        if self.learner_csv.tell() == 0:
-            self.learner_rows.writerow(["wall_seconds", "updates", "updates_per_s", "samples_per_s", "weights_version",
-                                        "loss", "mean_q", "mean_abs_td", "replay_size", "waiting_s"])
-        self.priority_pubs: dict[int, object] = {}  # shard -> publisher, declared on the training thread
+        self.rates_log = RatesLog(service.run_dir / "learner.csv")
+        self.priorities = PriorityRouter(service)
         self.shards = ShardSet(session, run, config.replay.shards, on_change=self._shard_changed)
         self.joins = JoinDesk(service.run_dir, service.run, config, service.bad_input)
         self.join_queryable = transport.declare_responder(session, transport.keys.join(run), self.joins.answer)
-        self.version_pub = transport.declare_data_publisher(session, transport.keys.weights_version(run))
-        self.latest_weights = b""
-        self.weights_version = -1
-        self.publish_weights()
-        self.weights_queryable = transport.declare_responder(session, transport.keys.weights_latest(run),
-                                                             self.on_weights_query)
+        self.weights = WeightsServer(service, config.network.kind, config.distributed.weights_dtype)
+        self.weights.publish(self.updates, self.learner)
         self.episode_sub = transport.subscribe(session, transport.keys.episodes_all(run), self.on_episode)
         # the shards' own reports keep every shard's mass known, also one the sampler marked empty earlier
         self.shard_status_sub = transport.subscribe(session, f"{transport.keys.run(run)}/status/replay/*",
@@ -219,10 +346,10 @@ class LearnerNode:
         self.last = None
         self.prefetcher = Prefetcher(session, run, self.shards, config.learner.batch_size,
                                      lambda: beta_at(self.progress, config), config.distributed.prefetch,
-                                     service.stop, service.rates, seed=config.seed)
-        self.prefetcher.shape = self.shape
+                                     service.stop, service.rates, seed=config.seed, shape=self.shape)
         self.prefetcher.start()
         service.extra_status = self.status
+        service.after_report.append(self.rates_log.write)
 
     @property
     def progress(self) -> float:
@@ -232,25 +359,6 @@ class LearnerNode:
     def updates(self) -> int:
         """Updates made in this run, crashes included (monotone); also the weights version."""
         return self.learner.updates + self.offset
-
-    def publish_weights(self) -> None:
-        version = self.updates
-        dtype = np.float16 if self.config.distributed.weights_dtype == "float16" else np.float32
-        started = time.perf_counter()
-        message = wire.Weights.build(version, self.config.network.kind, self.learner.weights(dtype))
-        self.latest_weights = wire.encode(message)
-        self.weights_version = version
-        self.version_pub.put(wire.encode(wire.WeightsVersion(version, message.network, message.signature)))
-        self.service.rates.add("weights_publish_s", time.perf_counter() - started)
-        self.service.rates.add("weights_bytes", len(self.latest_weights))
-
-    def on_weights_query(self, payload: bytes) -> bytes:
-        """The answer of ``weights/latest``; the query carries no payload, anything else is counted as bad."""
-        if payload:
-            error = wire.WireError("weights_query", f"expected no payload, got {len(payload)} bytes")
-            self.service.bad_input.reject(error)
-            raise transport.Refusal(wire.REFUSAL_BAD_REQUEST, str(error))
-        return self.latest_weights
 
     def on_shard_status(self, _key: str, payload: bytes) -> None:
         try:
@@ -283,6 +391,8 @@ class LearnerNode:
         self.service.rates.add("episodes")
 
     def step(self) -> None:
+        """One update: a prefetched batch, the loss, the priorities back; then weights, checkpoints and kept
+        policies when their period comes."""
         started = time.monotonic()
         try:
             batch = self.prefetcher.ready.get(timeout=0.1)
@@ -293,15 +403,13 @@ class LearnerNode:
         result = self.learner.update_from_batch(self.geometry, batch.transitions, batch.weights)
         self.last = result
         self.service.rates.add("updates")
-        for shard in np.unique(batch.shards):  # |TD|: the shards add their eps
-            mine = batch.shards == shard
-            self._priority_pub(int(shard)).put(wire.encode(wire.PriorityUpdate(batch.ids[mine], result.abs_td[mine])))
+        self.priorities.send(batch, result.abs_td)
         updates = self.updates
         if self.training and updates % RERUN_EVERY == 0:
             self.training.log(updates, time.monotonic() - self.started,
                               {"loss": result.loss, "mean_q": result.mean_q, "mean_abs_td": result.mean_abs_td})
         if updates % self.config.distributed.weights_every == 0:
-            self.publish_weights()
+            self.weights.publish(updates, self.learner)
         if updates % self.config.distributed.checkpoint_every == 0:
             self.checkpoint()
         self.keeper.maybe_keep(self.learner, time.monotonic(), {"config": dataclasses.asdict(self.config),
@@ -312,68 +420,40 @@ class LearnerNode:
         if prefetcher is not None:
             prefetcher.follow(shard, added)
 
-    def _priority_pub(self, shard: int):
-        pub = self.priority_pubs.get(shard)
-        if pub is None:
-            pub = self.priority_pubs[shard] = transport.declare_data_publisher(
-                self.service.session, transport.keys.priorities(self.service.run, shard))
-        return pub
-
     def checkpoint(self) -> Path | None:
-        """Write a checkpoint; a failed write (a full disk) is logged and counted, the previous checkpoints
-        stay as they were and training goes on."""
-        path = checkpoint_path(self.ckpt_dir, self.learner.updates)
-        try:
-            save_checkpoint(path, self.learner, {"episodes": self.episodes,
-                                                 "config": dataclasses.asdict(self.config)})
-        except (OSError, RuntimeError) as err:  # torch reports a short write as RuntimeError
-            log.error("checkpoint %s not written (%s: %s); the previous ones are kept", path, type(err).__name__,
-                      err)
-            self.service.rates.add("checkpoint_failures")
-            return None
-        prune_checkpoints(self.ckpt_dir, self.config.keep_checkpoints)
-        return path
+        return self.checkpoints.save(self.learner, {"episodes": self.episodes,
+                                                    "config": dataclasses.asdict(self.config)})
 
     def status(self) -> dict[str, float]:
-        values = {"updates": self.updates, "weights_version": self.weights_version,
-                  "run_seconds": time.monotonic() - self.started,
+        """This period's values for the status report (no side effects but the rates' clock and the Rerun
+        curves; ``RatesLog`` writes ``learner.csv`` from the report)."""
+        now = time.monotonic()
+        totals = self.service.rates.totals
+        dt = max(now - self._last_rates[0], 1e-9)
+        updates_rate = (self.updates - self._last_rates[1]) / dt
+        self._last_rates = (now, self.updates, totals.get("samples", 0))  # (the report's rates: Service.rates)
+        values = {"updates": self.updates, "weights_version": self.weights.version, "run_seconds": now - self.started,
                   "episodes": self.episodes, "replay_size": sum(self.prefetcher.sizes.values()),
                   "waiting_s": self.prefetcher.waiting_s, "prefetched": self.prefetcher.ready.qsize(),
                   "shards_in_rotation": len(self.shards), "hosts_joined": self.joins.joined}
         if self.last is not None:
             values.update(loss=self.last.loss, mean_q=self.last.mean_q, mean_abs_td=self.last.mean_abs_td)
-        values.update(self.resumed)
-        now = time.monotonic()
-        totals = self.service.rates.totals
-        dt = max(now - self._last_row[0], 1e-9)
-        updates_rate = (self.updates - self._last_row[1]) / dt
-        samples_rate = (totals.get("samples", 0) - self._last_row[2]) / dt
-        self._last_row = (now, self.updates, totals.get("samples", 0))
+        values.update(self.checkpoints.resumed)
         capacity = self.config.replay.capacity / self.config.replay.shards
         self.training.log(self.updates, now - self.started,
-                          {"updates_per_s": updates_rate, "weights_version": self.weights_version,
+                          {"updates_per_s": updates_rate, "weights_version": self.weights.version,
                            **{f"replay_fill/{k}": size / capacity for k, size in self.prefetcher.sizes.items()}})
-        if self.learner_csv.closed:  # the final report, after close()
-            return values
-        self.learner_rows.writerow([round(now - self.started, 3), self.updates, round(updates_rate, 3),
-                                    round(samples_rate, 1), self.weights_version, values.get("loss", ""),
-                                    values.get("mean_q", ""), values.get("mean_abs_td", ""), values["replay_size"],
-                                    round(self.prefetcher.waiting_s, 3)])
-        self.learner_csv.flush()
         return values
 
     def close(self) -> None:
         self.prefetcher.join(timeout=2.0)
         self.checkpoint()
         self.shards.close()
-        for entity in (self.weights_queryable, self.join_queryable, self.episode_sub, self.shard_status_sub,
-                       *self.priority_pubs.values(), self.version_pub):
-            try:
-                entity.undeclare()
-            except Exception:  # noqa: BLE001
-                pass
+        self.weights.close()
+        self.priorities.close()
+        _undeclare(self.join_queryable, self.episode_sub, self.shard_status_sub)
         self.metrics.close()
-        self.learner_csv.close()
+        self.rates_log.close()
         self.recorder.close()
 
 

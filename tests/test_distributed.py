@@ -154,8 +154,7 @@ def test_learner_prefetcher_samples_shards_over_zenoh_and_stale_updates_drop(ses
         shard.store.insert(transitions(20, rng, 100 * k), rng.exponential(size=20) + 0.1)
 
     stop = threading.Event()
-    prefetcher = Prefetcher(client, "t1", 2, 16, lambda: 0.6, 2, stop, Rates(), seed=0)
-    prefetcher.shape = SHAPE
+    prefetcher = Prefetcher(client, "t1", 2, 16, lambda: 0.6, 2, stop, Rates(), seed=0, shape=SHAPE)
     try:
         batch = None
         for _ in range(50):

@@ -281,11 +281,39 @@ def test_observation_channels(small_map):
     np.testing.assert_allclose(obs[0, 1], env.uncertainty.astype(np.float32))
     assert obs[1, 2, 2, 3] == 1 and obs[1, 2].sum() == 1
     assert obs[1, 3, 2, 2] == 1 and obs[1, 3, 5, 5] == 1 and obs[1, 3].sum() == 2
-    rebuilt = build_observations(env.geometry, env.state.var[0][None].repeat(3, 0), env.cells[None].repeat(3, 0),
-                                 np.arange(3))
-    np.testing.assert_allclose(rebuilt, obs)
     assert set(info) >= {"mean_uncertainty", "water_uncertainty", "positions", "collisions", "distance", "rewards"}
     assert info["distance"] == pytest.approx((1 + math.hypot(3, 3) + math.hypot(3, 2)) / 3)
+
+
+def test_acting_and_learning_observations_come_from_one_builder_and_match_a_plain_loop():
+    """``LakeBatch`` observations (acting) and ``build_observations`` (learning, from a transition's compact
+    form) are one builder now; here both are held to the channels written out cell by cell, with two boats
+    on one cell (the others' channel counts them)."""
+    batch = LakeBatch(3, map="ypacarai_58x38", n_agents=3)
+    batch.reset(seed=4)
+    state = batch.state
+    state.pos[1, 2] = state.pos[1, 1]  # boats 1 and 2 of lake 1 share a cell
+    rng = np.random.default_rng(0)
+    state.var[:] = rng.random(state.var.shape)
+    lakes = np.array([2, 1])
+    obs = state.observations(lakes)
+    nav, water = state.geometry.nav, state.geometry.water_flat
+    height, width = nav.shape
+    for k, lake in enumerate(lakes):
+        for i in range(3):
+            want = np.zeros((4, height, width))
+            want[0] = nav
+            for w, f in enumerate(water):
+                want[1, f // width, f % width] = state.var[lake, w]
+            for j in range(3):
+                r, c = int(state.pos[lake, j, 0] // 1), int(state.pos[lake, j, 1] // 1)
+                want[2 if j == i else 3, r, c] += 1.0
+            np.testing.assert_allclose(obs[k, i], want.astype(np.float32), err_msg=f"lake {lake} boat {i}")
+    assert obs[1, 0, 3].max() == 2.0  # the shared cell counted twice for boat 0
+    cells = np.floor(state.pos[lakes]).astype(np.int64)
+    learned = build_observations(state.geometry, state.var[lakes].repeat(3, 0), cells.repeat(3, 0),
+                                 np.tile(np.arange(3), 2))
+    np.testing.assert_array_equal(learned.reshape(obs.shape), obs)
 
 
 def test_ground_truth_is_z_scored_on_water_and_seeded():

@@ -51,7 +51,7 @@ from common.lake import fleet
 from common.lake.fleet import HEADING_NAMES, HEADINGS, MODEL_GP, MODEL_LEGACY
 from common.lake.gp import kernel_radius, legacy_normaliser, matern_matrix, single_sample_reduction
 from common.lake.maps import load_map
-from common.lake.obs import LakeGeometry
+from common.lake.obs import N_CHANNELS, LakeGeometry, fill_observations
 
 __all__ = ["HEADINGS", "HEADING_NAMES", "LakeEnv", "LakeBatch", "LakeState", "ground_truth", "EnvSettings"]
 
@@ -335,9 +335,17 @@ class LakeState:
 
     # -- views -------------------------------------------------------------------------------------------
     def observations(self, lakes: np.ndarray) -> np.ndarray:
-        out = np.empty((len(lakes), self.n_agents, 4, self.height, self.width), dtype=np.float32)
-        fleet.build_obs(np.asarray(lakes, dtype=np.int64), self.nav, self.geometry.water_flat, self.var, self.pos,
-                        out)
+        """Every boat's observation of the listed lakes ``(len(lakes), n_agents, 4, H, W)`` float32, made by
+        the one builder acting and learning share (``obs.build_observations``, from the compact form a
+        transition stores: the lake's uncertainty, the boats' cells, which boat)."""
+        lakes = np.asarray(lakes, dtype=np.int64)
+        n, boats = len(lakes), self.n_agents
+        uncertainty = np.repeat(self.var[lakes], boats, axis=0)  # (n * boats, n_water)
+        cells = np.repeat(np.floor(self.pos[lakes]).astype(np.int64), boats, axis=0)  # (n * boats, boats, 2)
+        out = np.empty((n, boats, N_CHANNELS, self.height, self.width), dtype=np.float32)
+        # the builder's compiled core, without its checks: these arrays are made right here
+        fill_observations(self.nav, self.geometry.water_flat, uncertainty, cells, np.tile(np.arange(boats), n),
+                          out.reshape(n * boats, N_CHANNELS, self.height, self.width))
         return out
 
     def cells(self) -> np.ndarray:

@@ -1,4 +1,5 @@
-"""The fleet's step for a batch of lakes, compiled: kinematics, collisions, sampling, rewards, observations.
+"""The fleet's step for a batch of lakes, compiled: kinematics, collisions, sampling, rewards (the observations
+are built by ``common.lake.obs.build_observations``).
 
 Pure functions over the batch's state arrays (one leading lake axis); ``common.lake.env`` owns the state and
 wraps these into the gymnasium environment and its vectorised form. Units: positions and distances in cells.
@@ -224,34 +225,6 @@ def greedy_headings(lake: int, model: int, headings: np.ndarray, step_length: fl
             legacy_commit(lv, win_idx, win_k, n_win)
     for w in range(n_water):
         lv[w] = saved_var[w]
-
-
-@njit(cache=True)
-def build_obs(lakes: np.ndarray, nav: np.ndarray, water_flat: np.ndarray, var: np.ndarray, pos: np.ndarray,
-              out: np.ndarray) -> None:
-    """Observations of every boat of the listed lakes into ``out (len(lakes), n_agents, 4, H, W)`` float32."""
-    height, width = nav.shape
-    n_agents = pos.shape[1]
-    for k in range(lakes.shape[0]):
-        lake = lakes[k]
-        for i in range(n_agents):
-            o = out[k, i]
-            for r in range(height):
-                for c in range(width):
-                    o[0, r, c] = nav[r, c]
-                    o[1, r, c] = 0.0
-                    o[2, r, c] = 0.0
-                    o[3, r, c] = 0.0
-            for w in range(water_flat.shape[0]):
-                f = water_flat[w]
-                o[1, f // width, f % width] = var[lake, w]
-            for j in range(n_agents):
-                r = int(math.floor(pos[lake, j, 0]))
-                c = int(math.floor(pos[lake, j, 1]))
-                if j == i:
-                    o[2, r, c] = 1.0
-                else:
-                    o[3, r, c] += 1.0
 
 
 @njit(cache=True)

@@ -21,6 +21,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 N_CHANNELS = 4
 CH_NAV, CH_UNCERTAINTY, CH_OWN, CH_OTHERS = range(N_CHANNELS)
@@ -59,7 +60,8 @@ def build_observations(
     agent: np.ndarray,
     out: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Expand compact observations into full ones.
+    """Expand compact observations into full ones: the one builder, for acting (``LakeState.observations``)
+    and for learning (a sampled batch).
 
     uncertainty: ``(B, n_water)`` any float dtype; cells: ``(B, n_agents, 2)`` int; agent: ``(B,)`` int.
     Returns ``(B, 4, H, W)`` float32 (written into ``out`` when given).
@@ -76,17 +78,42 @@ def build_observations(
         raise ValueError(f"agent: expected shape ({batch},), got {agent.shape}")
     height, width = geometry.shape
     n_agents = cells.shape[1]
+    if batch and (cells.min() < 0 or cells[..., 0].max() >= height or cells[..., 1].max() >= width):
+        raise ValueError(f"cells: every cell must lie on the {height}x{width} grid")
+    if batch and (agent.min() < 0 or agent.max() >= n_agents):
+        raise ValueError(f"agent: must be a boat index in [0, {n_agents})")
     if out is None:
-        out = np.zeros((batch, N_CHANNELS, height, width), dtype=np.float32)
-    else:
-        out[:, CH_UNCERTAINTY:] = 0.0
-    out[:, CH_NAV] = geometry.nav
-    flat = out.reshape(batch, N_CHANNELS, height * width)
-    flat[:, CH_UNCERTAINTY, geometry.water_flat] = uncertainty
-    rows = np.arange(batch)
-    cell_flat = cells[..., 0].astype(np.int64) * width + cells[..., 1].astype(np.int64)  # (B, n_agents)
-    for j in range(n_agents):
-        own = agent == j
-        np.add.at(flat[:, CH_OTHERS], (rows[~own], cell_flat[~own, j]), 1.0)
-    flat[rows, CH_OWN, cell_flat[rows, agent]] = 1.0
+        out = np.empty((batch, N_CHANNELS, height, width), dtype=np.float32)
+    elif out.shape != (batch, N_CHANNELS, height, width) or out.dtype != np.float32:
+        raise ValueError(f"out: expected float32 {(batch, N_CHANNELS, height, width)}, got {out.dtype} {out.shape}")
+    if uncertainty.dtype not in (np.float32, np.float64):  # float16 from replay: the compiled code reads 32 bits
+        uncertainty = uncertainty.astype(np.float32)
+    fill_observations(geometry.nav, geometry.water_flat, uncertainty, cells.astype(np.int64, copy=False),
+                       agent.astype(np.int64, copy=False), out)
     return out
+
+
+@njit(cache=True)
+def fill_observations(nav: np.ndarray, water_flat: np.ndarray, uncertainty: np.ndarray, cells: np.ndarray,
+                      agent: np.ndarray, out: np.ndarray) -> None:
+    """The compiled core of ``build_observations``: no checks (a cell off the grid would write out of
+    bounds), so callers other than ``build_observations`` pass arrays they made themselves (float32/64
+    uncertainty, int64 cells and boats)."""
+    height, width = nav.shape
+    for b in range(uncertainty.shape[0]):
+        o = out[b]
+        for r in range(height):
+            for c in range(width):
+                o[CH_NAV, r, c] = nav[r, c]
+                o[CH_UNCERTAINTY, r, c] = 0.0
+                o[CH_OWN, r, c] = 0.0
+                o[CH_OTHERS, r, c] = 0.0
+        for w in range(water_flat.shape[0]):
+            f = water_flat[w]
+            o[CH_UNCERTAINTY, f // width, f % width] = uncertainty[b, w]
+        for j in range(cells.shape[1]):
+            r, c = cells[b, j, 0], cells[b, j, 1]
+            if j == agent[b]:
+                o[CH_OWN, r, c] = 1.0
+            else:
+                o[CH_OTHERS, r, c] += 1.0  # boats that share a cell add up

@@ -153,6 +153,8 @@ class Service:
         self.rates._last = dict(self.rates.totals)
         self.bad_input = wire.BadInputCounter(f"{role}-{index}", logger=log)
         self.extra_status: Callable[[], dict[str, float]] = dict
+        # called with each report's values once it went out (e.g. the learner's rates log, learner.csv)
+        self.after_report: list[Callable[[dict[str, float]], None]] = []
         self._status_path = self.run_dir / "status" / f"{role}-{index}.json"
         self._started = time.time()
 
@@ -175,6 +177,11 @@ class Service:
             log.warning("status put failed: %s", err)
         write_json_atomic(self._status_path, {"role": self.role, "id": self.index, "pid": os.getpid(),
                                               "time": time.time(), "values": values})
+        for hook in self.after_report:
+            try:
+                hook(values)
+            except Exception as err:  # noqa: BLE001 - a report must never take the process down
+                log.warning("after-report hook failed: %s: %s", type(err).__name__, err)
         shown = ", ".join(f"{k} {v:.4g}" for k, v in values.items() if k.endswith("_per_s") or k in _SHOWN)
         log.info(shown)
         return values
