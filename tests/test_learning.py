@@ -34,7 +34,8 @@ EVAL_SEED = 10_000  # evaluation episode k resets with seed EVAL_SEED + k (start
 # copy every 250 updates and one update per 4 lake steps (data is cheap, updates are not) reached 0.19-0.40
 # after 700 episodes over seeds 0-6 (seed 0: 0.32) and 0.33-0.41 after 300 on a faster CPU. On the 2.0 GHz
 # Xeon of the last sessions MAX_TRAIN_SECONDS stops it first: 224 episodes (1,708 updates) in 60 s gave 0.438,
-# 256 episodes (1,932 updates) in 75 s 0.426, against the bar of 0.75 x 0.655 = 0.49.
+# 256 episodes (1,932 updates) in 75 s 0.426, 240 episodes (1,798 updates) in 65 s 0.430, against the bar of
+# 0.75 x 0.655 = 0.49.
 TRAIN_SETTINGS = [
     "network.kind='compact'",
     f"env.n_agents={N_AGENTS}",
@@ -50,7 +51,7 @@ TRAIN_SETTINGS = [
     "teacher_lakes=0",
     "seed=0",
 ]
-MAX_TRAIN_SECONDS = 75.0
+MAX_TRAIN_SECONDS = 65.0
 
 Policy = Callable[[LakeEnv, np.ndarray], np.ndarray]
 
