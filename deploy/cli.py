@@ -97,7 +97,22 @@ def _bench(args: argparse.Namespace) -> int:
     kwargs = {"quick": True} if args.quick else {}
     if args.device and args.name == "agent":
         kwargs["device"] = args.device
-    rows = module.run(args) if args.name in ("learning", "chaos") else module.run(**kwargs)
+    if args.reference and args.name != "env":
+        raise ValueError("--reference: only `lakefleet bench env` compares against the reference")
+    if args.reference:
+        from bench.reference import check_checkout
+
+        check_checkout(Path(args.reference))  # before minutes of timing
+    if args.name in ("learning", "chaos"):
+        rows = module.run(args)
+    else:
+        rows = module.run(**kwargs)
+    if args.reference:  # the public code's lake beside ours, same run (bench/reference.py)
+        from bench import reference
+
+        rows = dict(rows) | {"against the reference (58x38, 4 boats, random safe headings, one core)":
+                             reference.run(Path(args.reference), args.reference_python,
+                                           seconds=5.0 if args.quick else 20.0)}
     tables = rows if isinstance(rows, dict) else {f"lakefleet bench {args.name}": rows}
     for title, table in tables.items():
         print_table(title, table)
@@ -259,6 +274,12 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--json", help="where to write the JSON (default runs/bench/NAME.json)")
     bench.add_argument("--quick", action="store_true", help="shorter timings")
     bench.add_argument("--device", help="torch device for the agent benchmark (default: cpu, and cuda if present)")
+    bench.add_argument("--reference", metavar="DIR",
+                       help="env only: also time the paper's public environment, a checkout of "
+                            "derpberk/MultiAgentEntropyDRL, beside ours (bench/reference.py)")
+    bench.add_argument("--reference-python", metavar="PYTHON",
+                       help="a Python with gym 0.26, scikit-learn, deap and matplotlib for --reference "
+                            "(default: this one)")
     from bench.learning import add_arguments as add_learning_arguments
 
     add_learning_arguments(bench)

@@ -52,6 +52,8 @@ CASES: list[tuple[list[str], str]] = [
     (["up", "--set", "foo", "--duration", "1"], "expected key=value"),
     (["up", "--resume", "emptydir"], "emptydir has no config.toml"),
     (["up", "--bogus-flag"], "unrecognized arguments: --bogus-flag"),
+    (["bench", "env", "--reference", "emptydir"], "is not a checkout of derpberk/MultiAgentEntropyDRL"),
+    (["bench", "agent", "--reference", "emptydir"], "only `lakefleet bench env`"),
     (["up", "--listen", "tcp/10.213.9.9:7447", "--duration", "1"], "--auth-file"),  # another host, no password
     (["up", "--join", "10.213.9.9:7447"], "--join: expected a zenoh TCP endpoint"),
     (["up", "--join", "tcp/127.0.0.1:7447", "--set", "lakes=2"], "--set: a joining host takes"),
