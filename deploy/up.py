@@ -39,7 +39,7 @@ from common.config import CommandError, TrainConfig, dump_toml, load_config, par
 from common.protocol import wire
 from common.runtime import recording as viz
 from common.runtime import transport
-from common.runtime.service import run_name, write_json_atomic
+from common.runtime.service import chunk_name, run_name, write_json_atomic
 from deploy import viewer
 
 
@@ -91,8 +91,7 @@ class HostPlan:
     joining host (``lakefleet up --join``) runs only the actors and shards whose ids the learner handed it.
     ``seed`` is the endpoint the learner listens on and every other process connects to; ``listen`` what
     each of those listens on itself (a port of its own on an address the other hosts reach; None: a loopback
-    port); ``remote`` the flags that let a process use such endpoints (``--allow-remote`` with
-    ``--auth-file PATH`` or ``--insecure``)."""
+    port); ``auth_file`` (absolute) or ``insecure``: how endpoints other than loopback are allowed."""
 
     run: str
     seed: str
@@ -102,7 +101,21 @@ class HostPlan:
     actors: tuple[int, ...] = ()
     actors_total: int = 1
     listen: str | None = None
-    remote: tuple[str, ...] = ()
+    auth_file: str | None = None
+    insecure: bool = False
+
+    @property
+    def remote(self) -> tuple[str, ...]:
+        """The processes' flags for those endpoints (none on loopback without a password file)."""
+        if self.auth_file:
+            return ("--allow-remote", "--auth-file", self.auth_file)
+        return ("--allow-remote", "--insecure") if self.insecure else ()
+
+    def open_session(self):
+        """A zenoh session as this host's processes open theirs: on ``listen``, connected to the seed."""
+        return transport.open_session([self.listen or transport.endpoint(0)], [self.seed],
+                                      allow_remote=bool(self.remote), auth_file=self.auth_file,
+                                      insecure=self.insecure)
 
     def process_names(self) -> list[str]:
         """The names of this host's processes as their status files and reports name them."""
@@ -110,22 +123,21 @@ class HostPlan:
                 + [f"actor-{i}" for i in self.actors])
 
 
-def remote_flags(endpoints: list[str], auth_file: str | None, insecure: bool) -> tuple[str, ...]:
-    """The processes' flags for ``endpoints``: none for loopback ones without authentication; otherwise
-    ``--allow-remote`` and ``--auth-file`` (absolute) or ``--insecure``, which one of them must be given."""
+def check_remote(endpoints: list[str], auth_file: str | None, insecure: bool) -> str | None:
+    """The absolute path of ``auth_file`` (read once here: a missing or malformed file is refused before
+    anything starts), or None; ``ValueError`` for both at once, or for an endpoint other than loopback with
+    neither."""
     if auth_file and insecure:
         raise ValueError("--auth-file and --insecure: give one of them, not both")
     if auth_file:
-        transport.read_auth_file(auth_file)  # a missing or malformed file is refused here, before anything starts
-        return ("--allow-remote", "--auth-file", str(Path(auth_file).resolve()))
-    if insecure:
-        return ("--allow-remote", "--insecure")
+        transport.read_auth_file(auth_file)
+        return str(Path(auth_file).resolve())
     remote = [e for e in endpoints if not transport.is_loopback(e)]
-    if remote:
+    if remote and not insecure:
         raise ValueError(f"--auth-file: the endpoint {remote[0]} is reachable from other hosts, so the run needs "
                          "zenoh authentication (--auth-file F, see deploy/README.md) or --insecure on a trusted "
                          "network")
-    return ()
+    return None
 
 
 def host_and_port(what: str, endpoint: str) -> tuple[str, int]:
@@ -139,7 +151,11 @@ def host_and_port(what: str, endpoint: str) -> tuple[str, int]:
 def any_port(endpoint: str) -> str:
     """The same address with port 0: each process listens on a port of its own there."""
     host, _ = host_and_port("--listen", endpoint)
-    return f"tcp/{'[' + host + ']' if ':' in host else host}:0"
+    return _tcp(host, 0)
+
+
+def _tcp(host: str, port: int) -> str:
+    return f"tcp/{'[' + host + ']' if ':' in host else host}:{port}"
 
 
 def local_plan(config: TrainConfig, run_dir: Path, listen: str | None = None, auth_file: str | None = None,
@@ -152,7 +168,7 @@ def local_plan(config: TrainConfig, run_dir: Path, listen: str | None = None, au
     return HostPlan(run=run_name(run_dir), seed=seed, shards=tuple(range(config.replay.shards)),
                     actors=tuple(range(config.distributed.actors)), actors_total=config.distributed.actors,
                     listen=any_port(listen) if listen else None,
-                    remote=remote_flags([seed], auth_file, insecure))
+                    auth_file=check_remote([seed], auth_file, insecure), insecure=insecure)
 
 
 def supervisord_conf(config: TrainConfig, run_dir: Path, python: str = sys.executable,
@@ -337,7 +353,7 @@ class HostLink:
         self.local = set(plan.process_names())
         self.stop_heard = threading.Event()
         self.why = ""
-        self.rejected = 0
+        self.labels: dict[str, str] = {}  # process name -> its host, looked up once per process
         self.learner_gone_since: float | None = None
         self._entities = [transport.subscribe(session, transport.keys.status_all(plan.run), self.on_status)]
         self.metrics = None
@@ -354,7 +370,6 @@ class HostLink:
         try:
             return wire.decode(payload, wire.Status)
         except wire.WireError as err:
-            self.rejected += 1
             print(f"lakefleet up: a message refused ({err})", flush=True)
             return None
 
@@ -376,9 +391,11 @@ class HostLink:
         name = f"{message.role}-{message.id}"
         if name in self.local:  # this host's processes write their own files
             return
+        if name not in self.labels:  # hosts.json changes only when a host joins: read it for a new process only
+            self.labels[name] = self.host_label(message.role, message.id)
         write_json_atomic(self.run_dir / "status" / f"{name}.json",
                           {"role": message.role, "id": message.id, "pid": None, "time": time.time(),
-                           "host": self.host_label(message.role, message.id), "values": dict(message.values)})
+                           "host": self.labels[name], "values": dict(message.values)})
 
     def on_control(self, _key: str, payload: bytes) -> None:
         message = self._decode(payload)
@@ -423,14 +440,11 @@ class HostLink:
 
 
 def _open_link(plan: HostPlan, run_dir: Path, config: TrainConfig, session=None) -> HostLink | None:
-    """The launcher's session (connected to the seed) and its ``HostLink``; None, with a line, if zenoh
-    refuses (the run goes on without the mirror)."""
+    """The launcher's ``HostLink`` over ``session`` (default: a new one, as the host's processes open theirs);
+    None, with a line, if zenoh refuses (the run goes on without the mirror)."""
     if session is None:
         try:
-            auth = plan.remote[plan.remote.index("--auth-file") + 1] if "--auth-file" in plan.remote else None
-            session = transport.open_session([plan.listen or transport.endpoint(0)], [plan.seed],
-                                             allow_remote=bool(plan.remote), auth_file=auth,
-                                             insecure="--insecure" in plan.remote)
+            session = plan.open_session()
         except (ValueError, RuntimeError) as err:  # zenoh raises its own errors as RuntimeError-like
             print(f"lakefleet up: no launcher session ({err}); other hosts' processes are not shown", flush=True)
             return None
@@ -450,7 +464,7 @@ def up(args: Any) -> int:
                                                                              port=transport.free_port()))
     else:
         if getattr(args, "listen", None):  # a bad endpoint or a missing password file: said before any import
-            remote_flags([args.listen], getattr(args, "auth_file", None), getattr(args, "insecure", False))
+            check_remote([args.listen], getattr(args, "auth_file", None), getattr(args, "insecure", False))
         config = resolve_config(args)
         run_dir = Path(args.out or f"runs/up-{time.strftime('%Y%m%d-%H%M%S')}")
     plan = local_plan(config, run_dir, getattr(args, "listen", None), getattr(args, "auth_file", None),
@@ -538,8 +552,7 @@ def _supervise(run_dir: Path, conf: Path, config: TrainConfig, plan: HostPlan, d
 
 
 def _host_name() -> str:
-    name = "".join(ch if ch.isalnum() or ch in "_.-" else "-" for ch in socket.gethostname()).strip("-_.")
-    return (name or "host")[:64]
+    return chunk_name(socket.gethostname(), "host")
 
 
 def _local_address(host: str, port: int) -> str:
@@ -568,18 +581,19 @@ def join(args: Any) -> int:
     if actors > wire.MAX_JOIN_ROLES or shards > wire.MAX_JOIN_ROLES:
         raise ValueError(f"--actors/--shards: at most {wire.MAX_JOIN_ROLES} each")
     try:
-        listen = args.listen or any_port(f"tcp/{_local_address(host, port)}:0")
+        listen = any_port(args.listen or _tcp(_local_address(host, port), 0))
     except OSError as err:
         why = err.strerror or err
         raise CommandError(f"lakefleet up --join: {endpoint} is unreachable (no route: {why})") from None
-    remote = remote_flags([endpoint, listen], args.auth_file, args.insecure)
+    # how this host reaches the run; what it runs comes with the learner's reply
+    reach = HostPlan(run="", seed=endpoint, learner=False, listen=listen,
+                     auth_file=check_remote([endpoint, listen], args.auth_file, args.insecure), insecure=args.insecure)
     rerun = viewer.plan_stack(getattr(args, "rerun", "save"))
     try:  # a plain TCP connection first: "unreachable" is then told apart from "refused our password"
         socket.create_connection((host, port), timeout=JOIN_TIMEOUT_S).close()
     except OSError as err:
         raise CommandError(f"lakefleet up --join: {endpoint} is unreachable ({err.strerror or err})") from None
-    session = transport.open_session([listen], [endpoint], allow_remote=bool(remote), auth_file=args.auth_file,
-                                     insecure=args.insecure)
+    session = reach.open_session()
     try:
         reply = _ask_to_join(session, endpoint, args.auth_file, getattr(args, "run", None), actors, shards)
         run_dir = Path(args.out or f"runs/{reply.run}-{_host_name()}")
@@ -593,10 +607,10 @@ def join(args: Any) -> int:
     except BaseException:
         session.close()
         raise
-    plan = HostPlan(run=reply.run, seed=endpoint, learner=False,
-                    shards=tuple(range(reply.first_shard, reply.first_shard + reply.shards)), joined_shards=True,
-                    actors=tuple(range(reply.first_actor, reply.first_actor + reply.actors)),
-                    actors_total=reply.actors_total, listen=any_port(listen), remote=remote)
+    plan = dataclasses.replace(reach, run=reply.run, joined_shards=True,
+                               shards=tuple(range(reply.first_shard, reply.first_shard + reply.shards)),
+                               actors=tuple(range(reply.first_actor, reply.first_actor + reply.actors)),
+                               actors_total=reply.actors_total)
     conf = run_dir / "supervisord.conf"
     conf.write_text(supervisord_conf(config, run_dir, rerun=rerun,
                                      rerun_every=getattr(args, "rerun_every", viz.DEFAULT_EVERY), plan=plan))

@@ -328,7 +328,7 @@ class LearnerNode:
         previous = service.previous
         self.offset = max(0, int(previous.get("updates", 0)) - self.learner.updates)
         self.episodes = max(int(extra.get("episodes", 0)), int(previous.get("episodes", 0)))
-        self._last_rates = (self.started, self.updates, 0.0)  # (time, updates, samples) at the last report
+        self._last_rates = (self.started, self.updates)  # (time, updates) at the last report, for Rerun
         run, session = service.run, service.session
         self.metrics = MetricsWriter(service.run_dir / "metrics.csv")
         self.rates_log = RatesLog(service.run_dir / "learner.csv")
@@ -428,10 +428,9 @@ class LearnerNode:
         """This period's values for the status report (no side effects but the rates' clock and the Rerun
         curves; ``RatesLog`` writes ``learner.csv`` from the report)."""
         now = time.monotonic()
-        totals = self.service.rates.totals
         dt = max(now - self._last_rates[0], 1e-9)
         updates_rate = (self.updates - self._last_rates[1]) / dt
-        self._last_rates = (now, self.updates, totals.get("samples", 0))  # (the report's rates: Service.rates)
+        self._last_rates = (now, self.updates)
         values = {"updates": self.updates, "weights_version": self.weights.version, "run_seconds": now - self.started,
                   "episodes": self.episodes, "replay_size": sum(self.prefetcher.sizes.values()),
                   "waiting_s": self.prefetcher.waiting_s, "prefetched": self.prefetcher.ready.qsize(),

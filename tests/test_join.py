@@ -13,7 +13,7 @@ from common.config import TrainConfig, load_config, parse_overrides
 from common.protocol import wire
 from common.runtime import transport
 from common.runtime.shards import ShardSet
-from deploy.up import HostPlan, any_port, host_and_port, local_plan, remote_flags, supervisord_conf
+from deploy.up import HostPlan, any_port, check_remote, host_and_port, local_plan, supervisord_conf
 from learner.joins import JoinDesk, host_of, read_hosts
 
 
@@ -89,9 +89,9 @@ def test_a_joining_host_runs_only_its_share(tmp_path):
     auth = tmp_path / "auth"
     auth.write_text("me:secret\n")
     auth.chmod(0o600)
-    remote = remote_flags(["tcp/10.0.0.5:7447", "tcp/10.0.0.6:0"], str(auth), False)
+    auth_file = check_remote(["tcp/10.0.0.5:7447", "tcp/10.0.0.6:0"], str(auth), False)
     plan = HostPlan(run="r1", seed="tcp/10.0.0.5:7447", learner=False, shards=(2,), joined_shards=True,
-                    actors=(3, 4), actors_total=5, listen="tcp/10.0.0.6:0", remote=remote)
+                    actors=(3, 4), actors_total=5, listen="tcp/10.0.0.6:0", auth_file=auth_file)
     conf = supervisord_conf(config, tmp_path / "joined", plan=plan)
     programs = [line.split(":", 1)[1].rstrip("]") for line in conf.splitlines() if line.startswith("[program:")]
     assert programs == ["replay-2", "actor-3", "actor-4"]  # no learner, no declared shard
@@ -116,10 +116,13 @@ def test_endpoints_and_passwords_are_checked_before_anything_starts(tmp_path):
         with pytest.raises(ValueError, match="--join"):
             host_and_port("--join", bad)
     with pytest.raises(ValueError, match="--auth-file"):
-        remote_flags(["tcp/10.0.0.5:7447"], None, False)  # another host's address, no password
+        check_remote(["tcp/10.0.0.5:7447"], None, False)  # another host's address, no password
     with pytest.raises(ValueError, match="not both"):
-        remote_flags(["tcp/10.0.0.5:7447"], str(tmp_path / "a"), True)
+        check_remote(["tcp/10.0.0.5:7447"], str(tmp_path / "a"), True)
     with pytest.raises(ValueError):
-        remote_flags(["tcp/10.0.0.5:7447"], str(tmp_path / "missing"), False)
-    assert remote_flags(["tcp/127.0.0.1:7447"], None, False) == ()  # loopback needs nothing: positive control
-    assert remote_flags(["tcp/10.0.0.5:7447"], None, True) == ("--allow-remote", "--insecure")
+        check_remote(["tcp/10.0.0.5:7447"], str(tmp_path / "missing"), False)
+    seed = "tcp/127.0.0.1:7447"  # loopback needs nothing: positive control
+    assert HostPlan("r", seed, auth_file=check_remote([seed], None, False)).remote == ()
+    insecure = HostPlan("r", "tcp/10.0.0.5:7447", auth_file=check_remote(["tcp/10.0.0.5:7447"], None, True),
+                        insecure=True)
+    assert insecure.remote == ("--allow-remote", "--insecure")

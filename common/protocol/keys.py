@@ -22,12 +22,12 @@ from __future__ import annotations
 
 import re
 
-_CHUNK_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}")
+CHUNK_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}")  # a run, role or host name: one key chunk
 
 
 def _chunk(what: str, value: str) -> str:
-    if not isinstance(value, str) or not _CHUNK_RE.fullmatch(value):
-        raise ValueError(f"{what}: must match {_CHUNK_RE.pattern}, got {value!r}")
+    if not isinstance(value, str) or not CHUNK_RE.fullmatch(value):
+        raise ValueError(f"{what}: must match {CHUNK_RE.pattern}, got {value!r}")
     return value
 
 
@@ -111,19 +111,11 @@ class keys:  # noqa: N801 (a namespace, read as keys.insert(run, shard))
         return f"{keys.run(run)}/control"
 
     @staticmethod
-    def run_of(key: str) -> str:
-        """The run name of any key of the layout; ``ValueError`` for a key outside it."""
-        parts = str(key).split("/")
-        if len(parts) < 3 or parts[0] != keys.ROOT or not _CHUNK_RE.fullmatch(parts[1]):
-            raise ValueError(f"not a lakefleet key: {key!r}")
-        return parts[1]
-
-    @staticmethod
     def role_and_id(key: str) -> tuple[str, int]:
         """``(role, id)`` from a ``status`` or ``alive`` key; ``ValueError`` for any other key."""
         parts = str(key).split("/")
         if len(parts) != 5 or parts[0] != keys.ROOT or parts[2] not in ("status", "alive"):
             raise ValueError(f"not a status or alive key: {key!r}")
-        if not _CHUNK_RE.fullmatch(parts[3]) or not parts[4].isdigit():
+        if not CHUNK_RE.fullmatch(parts[3]) or not parts[4].isdigit():
             raise ValueError(f"bad role or id in {key!r}")
         return parts[3], int(parts[4])

@@ -47,6 +47,7 @@ import msgpack
 import numpy as np
 
 from common.lake.obs import LakeGeometry
+from common.protocol.keys import CHUNK_RE as _CHUNK_RE  # a run or host name: one key chunk
 from common.protocol.transition import TransitionBatch, unit_f16
 
 FORMAT_VERSION = 2  # 2: transitions carry safe-heading masks and a demonstration flag
@@ -76,7 +77,6 @@ _NAME_RE = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.:\-]{0,127}")  # weight and stat
 _ROLE_RE = re.compile(r"[a-z][a-z0-9_]{0,31}")
 _NETWORK_RE = re.compile(r"[A-Za-z0-9_.:\-]{1,64}")
 _SIGNATURE_RE = re.compile(r"[0-9a-f]{16}")
-_CHUNK_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}")  # a run or host name (one key chunk)
 MAX_JOIN_ROLES = 256  # actors, or shards, one host may ask for in a JoinRequest
 
 log = logging.getLogger(__name__)

@@ -48,10 +48,14 @@ def add_service_arguments(parser: argparse.ArgumentParser) -> None:
                         help="allow endpoints other than 127.0.0.1 without authentication (trusted networks only)")
 
 
-def run_name(run_dir: str | Path) -> str:
-    name = Path(run_dir).resolve().name
-    cleaned = "".join(ch if ch.isalnum() or ch in "_.-" else "-" for ch in name).lstrip("-_.") or "run"
+def chunk_name(text: str, fallback: str) -> str:
+    """``text`` made a key chunk (``common.protocol.keys``): other characters become ``-``, at most 64."""
+    cleaned = "".join(ch if ch.isalnum() or ch in "_.-" else "-" for ch in text).lstrip("-_.") or fallback
     return cleaned[:64]
+
+
+def run_name(run_dir: str | Path) -> str:
+    return chunk_name(Path(run_dir).resolve().name, "run")
 
 
 def read_config(args: argparse.Namespace) -> TrainConfig:
