@@ -314,8 +314,9 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--resume", metavar="RUN", help="continue a stopped run from its directory")
     up.add_argument("--listen", metavar="ENDPOINT",
                     help="learner's host: where other hosts join (tcp/ADDRESS:PORT; not 127.0.0.1 needs "
-                         "--auth-file or --insecure). Joining host: the address its processes listen on (each "
-                         "on a port of its own; default: the address that routes to the learner)")
+                         "--auth-file or --insecure); its processes take the next ports. Joining host: where "
+                         "its processes listen, from PORT up (default: the address that routes to the learner, "
+                         "the learner's port)")
     up.add_argument("--join", metavar="ENDPOINT",
                     help="join the run whose learner listens at ENDPOINT (its `up --listen`): start only this "
                          "host's --actors and --shards, with the run's name and config fetched from the learner")

@@ -13,8 +13,9 @@ one gRPC server (127.0.0.1, port 9876 or a free one, printed) that every process
 at any time; with ``spawn`` the launcher starts a viewer and every process streams to it.
 
 The learner listens on ``tcp/127.0.0.1:<port>``; shards and actors connect to it and find each other by
-gossip (see ``common.runtime.transport``). Actors on other hosts join with ``lakefleet actor --connect`` (see
-``deploy/README.md``).
+gossip (see ``common.runtime.transport``). With ``--listen tcp/ADDRESS:PORT`` (several hosts, ``HostPlan``)
+each process of a host listens on a port of its own counted up from that one and dials the others itself,
+so zenoh re-dials every link after it drops (it does not re-dial peers it learnt of by gossip).
 """
 
 from __future__ import annotations
@@ -89,9 +90,15 @@ class HostPlan:
 
     The learner's host (``lakefleet up``) runs the learner, shards ``0 .. K-1`` and actors ``0 .. N-1``; a
     joining host (``lakefleet up --join``) runs only the actors and shards whose ids the learner handed it.
-    ``seed`` is the endpoint the learner listens on and every other process connects to; ``listen`` what
-    each of those listens on itself (a port of its own on an address the other hosts reach; None: a loopback
-    port); ``auth_file`` (absolute) or ``insecure``: how endpoints other than loopback are allowed."""
+    ``seed`` is the endpoint the learner listens on and every other process connects to; ``auth_file``
+    (absolute) or ``insecure``: how endpoints other than loopback are allowed.
+
+    ``listen`` None: every process listens on a loopback port of its own and finds the others by gossip
+    (one host). ``listen`` ``tcp/ADDRESS:PORT``: this host's ``members()`` listen on consecutive ports from
+    PORT (the learner's host: the learner on the seed itself, then the launcher, the shards, the actors), and
+    each dials the seed, ``peers`` (the other hosts' endpoints) and this host's members before it, so every
+    pair of processes has a link one of them dialled; zenoh re-dials those after a cut, which it does not do
+    for peers it learnt of by gossip. PORT 0: each on any free port, the links within the host by gossip."""
 
     run: str
     seed: str
@@ -101,6 +108,7 @@ class HostPlan:
     actors: tuple[int, ...] = ()
     actors_total: int = 1
     listen: str | None = None
+    peers: tuple[str, ...] = ()
     auth_file: str | None = None
     insecure: bool = False
 
@@ -111,16 +119,75 @@ class HostPlan:
             return ("--allow-remote", "--auth-file", self.auth_file)
         return ("--allow-remote", "--insecure") if self.insecure else ()
 
+    def members(self) -> list[str]:
+        """This host's zenoh sessions in port order: its processes and its launcher."""
+        return ((["learner-0"] if self.learner else []) + ["launcher"] + [f"replay-{k}" for k in self.shards]
+                + [f"actor-{i}" for i in self.actors])
+
+    def endpoints(self) -> list[str]:
+        """What ``members()`` listen on, in order; empty where they take any free port."""
+        if self.listen is None:
+            return []
+        host, port = host_and_port("--listen", self.listen)
+        return [_tcp(host, port + j) for j in range(len(self.members()))] if port else []
+
+    def listen_of(self, name: str) -> str:
+        """The endpoint member ``name`` listens on."""
+        if name == "learner-0":
+            return self.seed
+        if self.listen is None:
+            return transport.endpoint(0)
+        fixed = self.endpoints()
+        return fixed[self.members().index(name)] if fixed else self.listen
+
+    def dials_of(self, name: str) -> list[str]:
+        """The endpoints member ``name`` connects to (see the class docstring)."""
+        fixed = self.endpoints()
+        before = fixed[: self.members().index(name)] if fixed else []
+        own = self.listen_of(name)
+        dials = [self.seed, *self.peers, *before]
+        return [e for j, e in enumerate(dials) if e != own and e not in dials[:j]]
+
+    def reach(self, name: str) -> str:
+        """Member ``name``'s command-line flags for all of the above."""
+        flags = ["--listen", self.listen_of(name), *(f for e in self.dials_of(name) for f in ("--connect", e)),
+                 *self.remote]
+        return " ".join(flags)
+
     def open_session(self):
-        """A zenoh session as this host's processes open theirs: on ``listen``, connected to the seed."""
-        return transport.open_session([self.listen or transport.endpoint(0)], [self.seed],
+        """The launcher's zenoh session, as this host's processes open theirs."""
+        return transport.open_session([self.listen_of("launcher")], self.dials_of("launcher"),
                                       allow_remote=bool(self.remote), auth_file=self.auth_file,
                                       insecure=self.insecure)
 
     def process_names(self) -> list[str]:
         """The names of this host's processes as their status files and reports name them."""
-        return ((["learner-0"] if self.learner else []) + [f"replay-{k}" for k in self.shards]
-                + [f"actor-{i}" for i in self.actors])
+        return [name for name in self.members() if name != "launcher"]
+
+
+def check_ports(plan: HostPlan) -> None:
+    """``ValueError`` naming ``--listen`` if a port ``plan``'s members are to listen on is taken here."""
+    fixed = plan.endpoints()
+    if not fixed:  # loopback or any free port: nothing fixed to check
+        return
+    for name, endpoint in zip(plan.members(), fixed, strict=True):
+        host, port = host_and_port("--listen", endpoint)
+        family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        with socket.socket(family, socket.SOCK_STREAM) as probe:
+            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as zenoh binds: TIME_WAIT is no obstacle
+            try:
+                probe.bind((host, port))
+            except OSError as err:
+                first, last = host_and_port("--listen", fixed[0])[1], host_and_port("--listen", fixed[-1])[1]
+                raise ValueError(f"--listen: port {port} on {host} ({name}) cannot be bound ({err.strerror or err}); "
+                                 f"this host's processes listen on ports {first}-{last}: give --listen another "
+                                 "port") from None
+
+
+def learner_host_endpoints(seed: str, config: TrainConfig) -> tuple[str, ...]:
+    """What the learner's host's members listen on, from its seed and the run's config (``local_plan``'s
+    layout): a joining host dials each of them."""
+    return tuple(local_plan(config, Path("."), seed, insecure=True).endpoints())
 
 
 def check_remote(endpoints: list[str], auth_file: str | None, insecure: bool) -> str | None:
@@ -148,12 +215,6 @@ def host_and_port(what: str, endpoint: str) -> tuple[str, int]:
     return match.group(1).strip("[]"), int(match.group(2))
 
 
-def any_port(endpoint: str) -> str:
-    """The same address with port 0: each process listens on a port of its own there."""
-    host, _ = host_and_port("--listen", endpoint)
-    return _tcp(host, 0)
-
-
 def _tcp(host: str, port: int) -> str:
     return f"tcp/{'[' + host + ']' if ':' in host else host}:{port}"
 
@@ -161,14 +222,13 @@ def _tcp(host: str, port: int) -> str:
 def local_plan(config: TrainConfig, run_dir: Path, listen: str | None = None, auth_file: str | None = None,
                insecure: bool = False) -> HostPlan:
     """The learner's host: every role of the run. ``listen`` (``up --listen``): the endpoint other hosts
-    join at; the learner listens there and this host's other processes on the same address."""
-    if listen is not None:
-        host_and_port("--listen", listen)
+    join at; the learner listens there and this host's other processes on the next ports."""
+    if listen is not None and host_and_port("--listen", listen)[1] == 0:
+        raise ValueError(f"--listen: the learner's host needs a port other hosts can join at, got {listen!r}")
     seed = listen or transport.endpoint(config.distributed.port)
     return HostPlan(run=run_name(run_dir), seed=seed, shards=tuple(range(config.replay.shards)),
                     actors=tuple(range(config.distributed.actors)), actors_total=config.distributed.actors,
-                    listen=any_port(listen) if listen else None,
-                    auth_file=check_remote([seed], auth_file, insecure), insecure=insecure)
+                    listen=listen, auth_file=check_remote([seed], auth_file, insecure), insecure=insecure)
 
 
 def supervisord_conf(config: TrainConfig, run_dir: Path, python: str = sys.executable,
@@ -183,7 +243,6 @@ def supervisord_conf(config: TrainConfig, run_dir: Path, python: str = sys.execu
     logs = run_dir / "logs"
     base = f"{python} -m deploy.cli"
     common = f"--run-dir {run_dir} --run {plan.run}"
-    reach = " ".join([*(["--listen", plan.listen] if plan.listen else []), *plan.remote])
     env = 'OMP_NUM_THREADS="1",OPENBLAS_NUM_THREADS="1",MKL_NUM_THREADS="1",NUMBA_NUM_THREADS="1",PYTHONUNBUFFERED="1"'
     sections = [
         "[supervisord]\nnodaemon=true\n"
@@ -207,15 +266,15 @@ def supervisord_conf(config: TrainConfig, run_dir: Path, python: str = sys.execu
     rerun_flag = f"--rerun {rerun.child_mode}"
     threads = config.distributed.learner_threads
     if plan.learner:
-        sections.append(program("learner", f"{base} learner {common} --listen {plan.seed} {' '.join(plan.remote)} "
+        sections.append(program("learner", f"{base} learner {common} {plan.reach('learner-0')} "
                                            f"--threads {threads} {rerun_flag}", 10))
     joined = "--joined" if plan.joined_shards else ""
     for k in plan.shards:
-        sections.append(program(f"replay-{k}", f"{base} replay {common} --shard {k} {joined} --connect {plan.seed} "
-                                               f"{reach}", 20))
+        sections.append(program(f"replay-{k}", f"{base} replay {common} --shard {k} {joined} "
+                                               f"{plan.reach(f'replay-{k}')}", 20))
     for i in plan.actors:
         sections.append(program(f"actor-{i}", f"{base} actor {common} --id {i} --actors {plan.actors_total} "
-                                              f"--connect {plan.seed} {reach} {rerun_flag} "
+                                              f"{plan.reach(f'actor-{i}')} {rerun_flag} "
                                               f"--rerun-every {rerun_every}", 30))
     return "\n".join(sections)
 
@@ -469,6 +528,7 @@ def up(args: Any) -> int:
         run_dir = Path(args.out or f"runs/up-{time.strftime('%Y%m%d-%H%M%S')}")
     plan = local_plan(config, run_dir, getattr(args, "listen", None), getattr(args, "auth_file", None),
                       getattr(args, "insecure", False))
+    check_ports(plan)  # with --listen: the ports this host's processes take, free before anything starts
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "logs").mkdir(exist_ok=True)
     (run_dir / "config.toml").write_text(dump_toml(config))
@@ -580,14 +640,17 @@ def join(args: Any) -> int:
         raise ValueError(f"--actors/--shards: must be >= 0, got {actors} and {shards}")
     if actors > wire.MAX_JOIN_ROLES or shards > wire.MAX_JOIN_ROLES:
         raise ValueError(f"--actors/--shards: at most {wire.MAX_JOIN_ROLES} each")
-    try:
-        listen = any_port(args.listen or _tcp(_local_address(host, port), 0))
+    try:  # default: the address that routes to the learner, the learner's port number
+        listen = args.listen or _tcp(_local_address(host, port), port)
     except OSError as err:
         why = err.strerror or err
         raise CommandError(f"lakefleet up --join: {endpoint} is unreachable (no route: {why})") from None
-    # how this host reaches the run; what it runs comes with the learner's reply
-    reach = HostPlan(run="", seed=endpoint, learner=False, listen=listen,
+    host_and_port("--listen", listen)
+    # how this host reaches the run; the ids it runs come with the learner's reply (as many as asked for)
+    reach = HostPlan(run="", seed=endpoint, learner=False, listen=listen, shards=tuple(range(shards)),
+                     actors=tuple(range(actors)),
                      auth_file=check_remote([endpoint, listen], args.auth_file, args.insecure), insecure=args.insecure)
+    check_ports(reach)
     rerun = viewer.plan_stack(getattr(args, "rerun", "save"))
     try:  # a plain TCP connection first: "unreachable" is then told apart from "refused our password"
         socket.create_connection((host, port), timeout=JOIN_TIMEOUT_S).close()
@@ -610,12 +673,16 @@ def join(args: Any) -> int:
     plan = dataclasses.replace(reach, run=reply.run, joined_shards=True,
                                shards=tuple(range(reply.first_shard, reply.first_shard + reply.shards)),
                                actors=tuple(range(reply.first_actor, reply.first_actor + reply.actors)),
-                               actors_total=reply.actors_total)
+                               actors_total=reply.actors_total, peers=learner_host_endpoints(endpoint, config))
+    session.close()  # the launcher's own session dials the learner host's processes too (see HostPlan)
+    session = plan.open_session()
     conf = run_dir / "supervisord.conf"
     conf.write_text(supervisord_conf(config, run_dir, rerun=rerun,
                                      rerun_every=getattr(args, "rerun_every", viz.DEFAULT_EVERY), plan=plan))
     print(f"lakefleet up: joined run {reply.run} at {endpoint} as {_host_name()}; run directory {run_dir}")
-    print(f"  this host runs {', '.join(plan.process_names())} (listening on {plan.listen})")
+    ports = plan.endpoints()
+    where = f"{ports[0]} .. {host_and_port('--listen', ports[-1])[1]}" if ports else plan.listen
+    print(f"  this host runs {', '.join(plan.process_names())} (listening on {where})")
     print(f"  {rerun.describe()}")
     # the same progress line as the learner's host, baselines included
     threading.Thread(target=write_baselines, args=(run_dir, dataclasses.asdict(config.env)), daemon=True).start()

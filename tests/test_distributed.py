@@ -370,7 +370,10 @@ def test_rate_limited_stack_with_two_actors_keeps_learning(tmp_path):
     tiny_lake(tmp_path, (10, 9))
     run_dir = tmp_path / "run"
     settings = [f'env.map="{tmp_path / "lake.npy"}"', "env.n_agents=2", "env.distance_budget=20", "lakes=2",
-                "replay.min_fill=200", "replay.samples_per_insert=4.0", "distributed.status_period_s=1.0"]
+                "replay.min_fill=200", "replay.samples_per_insert=4.0", "distributed.status_period_s=1.0",
+                # small messages: a shard's inbox (16 messages) holds ~500 transitions, not the ~2,000 of 64-transition
+                # ones that 30 s of two actors send, so the actors do meet the flow signal
+                "distributed.message_size=16"]
     command = [sys.executable, "-m", "deploy.cli", "up", "--out", str(run_dir), "--duration", "30",
                "--network", "compact", "--actors", "2", "--shards", "2", "--rerun", "off"]
     for s in settings:

@@ -288,12 +288,19 @@ def test_a_second_host_joins_a_running_stack_with_one_command(tmp_path):
         procs.append(joiner)
         # the joined actor (id 1) and shard (id 1): handed out by the learner, running in the other namespace,
         # their transitions stored, and both seen from the learner's host
-        wait_until(lambda: _values(joined_dir).get("actor-1", {}).get("sent", 0) > 0
-                   and _values(run_dir).get("replay-1", {}).get("inserts", 0) > 0
-                   and _values(run_dir).get("actor-1", {}).get("sent", 0) > 0
-                   and _values(run_dir).get("learner-0", {}).get("shards_in_rotation", 0) == 2
-                   and _values(run_dir).get("actor-0", {}).get("shards_in_rotation", 0) == 2, 120,
-                   "the joined actor and shard to take part")
+        try:
+            wait_until(lambda: _values(joined_dir).get("actor-1", {}).get("sent", 0) > 0
+                       and _values(run_dir).get("replay-1", {}).get("inserts", 0) > 0
+                       and _values(run_dir).get("actor-1", {}).get("sent", 0) > 0
+                       and _values(run_dir).get("learner-0", {}).get("shards_in_rotation", 0) == 2
+                       and _values(run_dir).get("actor-0", {}).get("shards_in_rotation", 0) == 2, 120,
+                       "the joined actor and shard to take part")
+        except AssertionError as err:  # say which part did not come, and what the joined host's processes said
+            keys = ("sent", "inserts", "shards_in_rotation", "updates")
+            seen = {where: {name: {k: v[k] for k in keys if k in v} for name, v in _values(d).items()}
+                    for where, d in (("learner host", run_dir), ("joined host", joined_dir))}
+            tails = {log.name: log.read_text(errors="replace")[-1500:] for log in (joined_dir / "logs").glob("*.log")}
+            raise AssertionError(f"{err}; status {seen}; joined host's logs {tails}") from None
         config_here = (run_dir / "config.toml").read_text()
         assert (joined_dir / "config.toml").read_text() == config_here  # fetched, not copied by hand
         assert json.loads((run_dir / "hosts.json").read_text())["hosts"][0]["actors"] == [1]

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import socket
 
 import pytest
 
@@ -13,7 +14,15 @@ from common.config import TrainConfig, load_config, parse_overrides
 from common.protocol import wire
 from common.runtime import transport
 from common.runtime.shards import ShardSet
-from deploy.up import HostPlan, any_port, check_remote, host_and_port, local_plan, supervisord_conf
+from deploy.up import (
+    HostPlan,
+    check_ports,
+    check_remote,
+    host_and_port,
+    learner_host_endpoints,
+    local_plan,
+    supervisord_conf,
+)
 from learner.joins import JoinDesk, host_of, read_hosts
 
 
@@ -84,34 +93,81 @@ def test_the_rotation_holds_the_declared_shards_always_and_joined_ones_while_ali
         ShardSet(None, "r1", 0)
 
 
+def _flags(command: str, flag: str) -> list[str]:
+    words = command.split()
+    return [words[j + 1] for j, w in enumerate(words[:-1]) if w == flag]
+
+
 def test_a_joining_host_runs_only_its_share(tmp_path):
     config = _config(actors=3, shards=2)
     auth = tmp_path / "auth"
     auth.write_text("me:secret\n")
     auth.chmod(0o600)
-    auth_file = check_remote(["tcp/10.0.0.5:7447", "tcp/10.0.0.6:0"], str(auth), False)
-    plan = HostPlan(run="r1", seed="tcp/10.0.0.5:7447", learner=False, shards=(2,), joined_shards=True,
-                    actors=(3, 4), actors_total=5, listen="tcp/10.0.0.6:0", auth_file=auth_file)
+    auth_file = check_remote(["tcp/10.0.0.5:7447", "tcp/10.0.0.6:7447"], str(auth), False)
+    seed = "tcp/10.0.0.5:7447"
+    plan = HostPlan(run="r1", seed=seed, learner=False, shards=(2,), joined_shards=True, actors=(3, 4),
+                    actors_total=5, listen="tcp/10.0.0.6:7447", peers=learner_host_endpoints(seed, config),
+                    auth_file=auth_file)
     conf = supervisord_conf(config, tmp_path / "joined", plan=plan)
     programs = [line.split(":", 1)[1].rstrip("]") for line in conf.splitlines() if line.startswith("[program:")]
     assert programs == ["replay-2", "actor-3", "actor-4"]  # no learner, no declared shard
-    commands = [line for line in conf.splitlines() if line.startswith("command=")]
-    assert all("--run r1" in c and "--connect tcp/10.0.0.5:7447" in c and "--listen tcp/10.0.0.6:0" in c
-               and f"--auth-file {auth}" in c and "secret" not in c for c in commands), commands
-    assert "--shard 2 --joined" in commands[0] and "--actors 5" in commands[1]
+    commands = dict(zip(programs, [line for line in conf.splitlines() if line.startswith("command=")], strict=True))
+    assert all("--run r1" in c and f"--auth-file {auth}" in c and "secret" not in c for c in commands.values())
+    assert "--shard 2 --joined" in commands["replay-2"] and "--actors 5" in commands["actor-3"]
     assert plan.process_names() == ["replay-2", "actor-3", "actor-4"]
 
-    learner_host = local_plan(config, tmp_path / "run", "tcp/10.0.0.5:7447", str(auth))
+    learner_host = local_plan(config, tmp_path / "run", seed, str(auth))
     assert learner_host.process_names() == ["learner-0", "replay-0", "replay-1", "actor-0", "actor-1", "actor-2"]
-    assert learner_host.listen == "tcp/10.0.0.5:0"
+    conf_here = supervisord_conf(config, tmp_path / "run", plan=learner_host)
+    names_here = [line.split(":", 1)[1].rstrip("]") for line in conf_here.splitlines() if line.startswith("[program:")]
+    lines_here = [line for line in conf_here.splitlines() if line.startswith("command=")]
+    commands_here = dict(zip(names_here, lines_here, strict=True))
+    # the layout written out by hand: the learner's host counts up from the seed (learner, launcher, shards,
+    # actors), the joining host from its own --listen (launcher, shards, actors)
+    here = {"learner": 7447, "launcher": 7448, "replay-0": 7449, "replay-1": 7450, "actor-0": 7451,
+            "actor-1": 7452, "actor-2": 7453}
+    there = {"launcher": 7447, "replay-2": 7448, "actor-3": 7449, "actor-4": 7450}
+    listens = {f"tcp/10.0.0.5:{port}": name for name, port in here.items()}
+    listens.update({f"tcp/10.0.0.6:{port}": f"there:{name}" for name, port in there.items()})
+    dials = {name: _flags(c, "--connect") for name, c in commands_here.items()}
+    dials.update({f"there:{name}": _flags(c, "--connect") for name, c in commands.items()})
+    dials["launcher"], dials["there:launcher"] = learner_host.dials_of("launcher"), plan.dials_of("launcher")
+    for name, c in [*commands_here.items(), *((f"there:{n}", c) for n, c in commands.items())]:
+        assert _flags(c, "--listen") == [next(e for e, who in listens.items() if who == name)], (name, c)
+    assert learner_host.listen_of("launcher") == "tcp/10.0.0.5:7448"
+    assert plan.listen_of("launcher") == "tcp/10.0.0.6:7447"
+    # every pair of sessions of the two hosts has one link, dialled by one side only (zenoh re-dials it)
+    links = [frozenset((name, listens[e])) for name, out in dials.items() for e in out]
+    assert len(links) == len(set(links)), dials
+    everyone = sorted(listens.values())
+    assert set(links) == {frozenset((a, b)) for a in everyone for b in everyone if a < b}, dials
+
+    anywhere = dataclasses.replace(plan, listen="tcp/10.0.0.6:0")  # port 0: any free port, links by gossip
+    assert anywhere.endpoints() == [] and anywhere.listen_of("actor-3") == "tcp/10.0.0.6:0"
+    assert anywhere.dials_of("actor-3") == list(learner_host_endpoints(seed, config))
     local = local_plan(dataclasses.replace(config, distributed=dataclasses.replace(config.distributed, port=7000)),
                        tmp_path / "run")
     assert local.seed == "tcp/127.0.0.1:7000" and local.remote == () and local.listen is None
+    assert local.listen_of("actor-0") == "tcp/127.0.0.1:0" and local.dials_of("actor-0") == [local.seed]
+    check_ports(local)  # nothing fixed to check on one host
+    with pytest.raises(ValueError, match="--listen"):
+        local_plan(config, tmp_path / "run", "tcp/10.0.0.5:0", str(auth))  # nowhere to join at
+
+
+def test_a_port_taken_is_refused_naming_listen(tmp_path):
+    config = _config(actors=1, shards=1)
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        plan = local_plan(config, tmp_path / "run", f"tcp/127.0.0.1:{port - 2}", insecure=True)  # replay-0: port
+        with pytest.raises(ValueError, match=f"--listen: port {port} on 127.0.0.1 \\(replay-0\\)"):
+            check_ports(plan)
+    check_ports(plan)  # positive control: free again once the other socket is closed
 
 
 def test_endpoints_and_passwords_are_checked_before_anything_starts(tmp_path):
     assert host_and_port("--join", "tcp/10.0.0.5:7447") == ("10.0.0.5", 7447)
-    assert any_port("tcp/10.0.0.5:7447") == "tcp/10.0.0.5:0"
     for bad in ("10.0.0.5:7447", "udp/10.0.0.5:7447", "tcp/10.0.0.5", "tcp/10.0.0.5:99999"):
         with pytest.raises(ValueError, match="--join"):
             host_and_port("--join", bad)
