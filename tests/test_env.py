@@ -314,6 +314,14 @@ def test_acting_and_learning_observations_come_from_one_builder_and_match_a_plai
     learned = build_observations(state.geometry, state.var[lakes].repeat(3, 0), cells.repeat(3, 0),
                                  np.tile(np.arange(3), 2))
     np.testing.assert_array_equal(learned.reshape(obs.shape), obs)
+    reused = np.full((6, 4, height, width), 7.0, dtype=np.float32)  # a buffer holding an older batch
+    build_observations(state.geometry, state.var[lakes].repeat(3, 0), cells.repeat(3, 0), np.tile(np.arange(3), 2),
+                       out=reused)
+    np.testing.assert_array_equal(reused.reshape(obs.shape), obs)  # every cell written again
+    strided = np.zeros((6, 4, height, 2 * width), dtype=np.float32)[..., ::2]
+    with pytest.raises(ValueError, match="out: expected a C-contiguous"):
+        build_observations(state.geometry, state.var[lakes].repeat(3, 0), cells.repeat(3, 0),
+                           np.tile(np.arange(3), 2), out=strided)
 
 
 def test_ground_truth_is_z_scored_on_water_and_seeded():

@@ -37,7 +37,7 @@ class LakeGeometry:
 
     @classmethod
     def from_map(cls, nav: np.ndarray) -> LakeGeometry:
-        nav = np.asarray(nav, dtype=np.uint8)
+        nav = np.ascontiguousarray(nav, dtype=np.uint8)
         flat = np.flatnonzero(nav.ravel()).astype(np.int64)
         cells = np.stack(np.unravel_index(flat, nav.shape), axis=1).astype(np.int64)
         for a in (nav, flat, cells):
@@ -84,8 +84,10 @@ def build_observations(
         raise ValueError(f"agent: must be a boat index in [0, {n_agents})")
     if out is None:
         out = np.empty((batch, N_CHANNELS, height, width), dtype=np.float32)
-    elif out.shape != (batch, N_CHANNELS, height, width) or out.dtype != np.float32:
-        raise ValueError(f"out: expected float32 {(batch, N_CHANNELS, height, width)}, got {out.dtype} {out.shape}")
+    elif (out.shape != (batch, N_CHANNELS, height, width) or out.dtype != np.float32
+          or not out.flags.c_contiguous):
+        raise ValueError(f"out: expected a C-contiguous float32 {(batch, N_CHANNELS, height, width)}, got "
+                         f"{out.dtype} {out.shape}")
     if uncertainty.dtype not in (np.float32, np.float64):  # float16 from replay: the compiled code reads 32 bits
         uncertainty = uncertainty.astype(np.float32)
     fill_observations(geometry.nav, geometry.water_flat, uncertainty, cells.astype(np.int64, copy=False),
@@ -98,22 +100,24 @@ def fill_observations(nav: np.ndarray, water_flat: np.ndarray, uncertainty: np.n
                       agent: np.ndarray, out: np.ndarray) -> None:
     """The compiled core of ``build_observations``: no checks (a cell off the grid would write out of
     bounds), so callers other than ``build_observations`` pass arrays they made themselves (float32/64
-    uncertainty, int64 cells and boats)."""
+    uncertainty, int64 cells and boats, C-contiguous ``nav`` and ``out``)."""
     height, width = nav.shape
+    cells_per_plane = height * width
+    nav_flat = nav.ravel()
     for b in range(uncertainty.shape[0]):
-        o = out[b]
-        for r in range(height):
-            for c in range(width):
-                o[CH_NAV, r, c] = nav[r, c]
-                o[CH_UNCERTAINTY, r, c] = 0.0
-                o[CH_OWN, r, c] = 0.0
-                o[CH_OTHERS, r, c] = 0.0
+        planes = out[b].reshape(N_CHANNELS, cells_per_plane)  # one plane at a time, contiguous: ~3x faster
+        navigation, unc, own, others = planes[CH_NAV], planes[CH_UNCERTAINTY], planes[CH_OWN], planes[CH_OTHERS]
+        for f in range(cells_per_plane):
+            navigation[f] = nav_flat[f]
+        unc[:] = 0.0
+        own[:] = 0.0
+        others[:] = 0.0
+        row = uncertainty[b]
         for w in range(water_flat.shape[0]):
-            f = water_flat[w]
-            o[CH_UNCERTAINTY, f // width, f % width] = uncertainty[b, w]
+            unc[water_flat[w]] = row[w]
         for j in range(cells.shape[1]):
-            r, c = cells[b, j, 0], cells[b, j, 1]
+            f = cells[b, j, 0] * width + cells[b, j, 1]
             if j == agent[b]:
-                o[CH_OWN, r, c] = 1.0
+                own[f] = 1.0
             else:
-                o[CH_OTHERS, r, c] += 1.0  # boats that share a cell add up
+                others[f] += 1.0  # boats that share a cell add up
