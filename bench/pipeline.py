@@ -38,14 +38,11 @@ import sys, time, numpy as np
 sys.path.insert(0, {repo!r})
 from common.protocol import wire
 from common.runtime import transport
-from bench.pipeline import random_batch
 session = transport.open_session(listen=[transport.endpoint(0)], connect=[transport.endpoint({port})])
 pub = transport.declare_data_publisher(session, {key!r})
 assert transport.wait_matched(pub, 10)
-rng = np.random.default_rng(0)
-# a few distinct messages, encoded before timing: the receiver's work is what is measured
-payloads = [wire.encode(wire.Transitions(0, k, 0, np.ones(64, dtype=np.float32), random_batch(64, rng)))
-            for k in range(8)]
+# a few distinct messages, encoded before timing (by the benchmark): the receiver's work is what is measured
+payloads = [open(path, "rb").read() for path in {paths!r}]
 deadline = time.monotonic() + {seconds}
 n = 0
 while time.monotonic() < deadline:
@@ -74,11 +71,28 @@ def _config(**overrides: Any) -> TrainConfig:
 
 
 def insert_throughput(seconds: float) -> list[dict[str, Any]]:
-    from replay.service import ShardServer
-
     # a capacity that wraps within the run: the steady state of a full shard (no first-touch page faults)
     config = _config(**{"replay.capacity": 16_384, "replay.shards": 1})
     shape = wire.BatchShape(827, 4, (58, 38))
+    rng = np.random.default_rng(0)
+    actor_batch, _ = _an_actors_message()
+    kinds = {"64 unrelated maps": [random_batch(64, rng) for _ in range(8)],
+             "an actor's messages": [actor_batch.take(np.roll(np.arange(64), k)) for k in range(8)]}
+    rows = []
+    with tempfile.TemporaryDirectory() as folder:
+        for kind, batches in kinds.items():
+            paths = []
+            for k, batch in enumerate(batches):
+                paths.append(str(Path(folder) / f"{len(rows)}-{k}.msg"))
+                Path(paths[-1]).write_bytes(wire.encode(wire.Transitions(0, k, 0, np.ones(64, np.float32), batch)))
+            rows += _insert_rates(config, shape, seconds, kind, paths)
+    return rows
+
+
+def _insert_rates(config: TrainConfig, shape: wire.BatchShape, seconds: float, kind: str,
+                  paths: list[str]) -> list[dict[str, Any]]:
+    from replay.service import ShardServer
+
     rows = []
     for raw in (True, False):
         port = transport.free_port()
@@ -103,7 +117,7 @@ def insert_throughput(seconds: float) -> list[dict[str, Any]]:
                 server.on_insert(key_, payload)
 
         sub = transport.subscribe(session, key, on_raw if raw else on_real)
-        code = _SENDER.format(repo=str(REPO), port=port, key=key, raw=raw, seconds=seconds)
+        code = _SENDER.format(repo=str(REPO), port=port, key=key, raw=raw, seconds=seconds, paths=paths)
         sender = subprocess.Popen([sys.executable, "-c", code], cwd=REPO, stdout=subprocess.PIPE, text=True)
         started = None
         while not done.is_set():
@@ -116,7 +130,7 @@ def insert_throughput(seconds: float) -> list[dict[str, Any]]:
         sub.undeclare()
         session.close()
         count = received[0] * 64 if raw else int(server.rates.totals.get("inserts", 0))
-        rows.append({"what": "raw zenoh, same message size" if raw else "lakefleet insert path (decode+store)",
+        rows.append({"what": f"{'raw zenoh' if raw else 'lakefleet insert path (decode+store)'}, {kind}",
                      "transitions_per_s": count / max(elapsed, 1e-9), "messages": count // 64})
     rows[1]["ratio_to_raw"] = rows[1]["transitions_per_s"] / rows[0]["transitions_per_s"]
     return rows
@@ -221,6 +235,28 @@ def actor_scaling(seconds: float, most: int | None = None) -> list[dict[str, Any
     return rows
 
 
+def _an_actors_message():
+    """The first ``distributed.message_size`` transitions an actor of the default config sends (its lakes,
+    its n-step folding, a fresh network), as ``ActorNode.flush`` cuts them."""
+    from actors.actor import FleetActor
+    from common.lake.env import LakeBatch
+    from common.network import build_network
+    from common.protocol.transition import TransitionBatch
+
+    config = load_config(TrainConfig)
+    lakes = LakeBatch(config.lakes, **dataclasses.asdict(config.env))
+    network = build_network(config.network, (4, *lakes.geometry.shape))
+    actor = FleetActor.from_config(lakes, network, config, epsilon=0.5, seed=0)
+    parts, count = [], 0
+    while count < config.distributed.message_size:
+        batch, _priorities, _episodes = actor.step()
+        if batch is not None:
+            parts.append(batch)
+            count += len(batch)
+    batch = TransitionBatch.concatenate(parts)
+    return batch.take(np.arange(config.distributed.message_size)), config
+
+
 def wire_and_weights() -> list[dict[str, Any]]:
     from common.config import NetworkConfig
     from common.network import build_network, state_to_arrays
@@ -231,7 +267,14 @@ def wire_and_weights() -> list[dict[str, Any]]:
     for codec in ("f16", "u8"):
         message = wire.Transitions(0, 0, 0, np.ones(64, dtype=np.float32), batch)
         size = len(wire.encode(message, uncertainty_codec=codec))
-        rows.append({"what": f"bytes per transition on the wire ({codec} uncertainty)", "value": size / 64})
+        rows.append({"what": f"bytes per transition on the wire ({codec}, 64 unrelated maps)", "value": size / 64})
+    actor_batch, config = _an_actors_message()
+    for codec in ("f16", "u8"):
+        message = wire.Transitions(0, 0, 0, np.ones(len(actor_batch), dtype=np.float32), actor_batch)
+        size = len(wire.encode(message, uncertainty_codec=codec))
+        rows.append({"what": f"bytes per transition on the wire ({codec}, an actor's message: {config.lakes} lakes x "
+                             f"{config.env.n_agents} boats, n_step {config.learner.n_step})",
+                     "value": size / len(actor_batch)})
     port = transport.free_port()
     server = transport.open_session(listen=[transport.endpoint(port)])
     client = transport.open_session(listen=[transport.endpoint(0)], connect=[transport.endpoint(port)])

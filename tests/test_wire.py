@@ -223,9 +223,8 @@ def _poison(path: tuple[str, ...], index: int, value: float) -> Callable[[dict],
 def _u8(message: dict) -> None:
     message["batch"]["uncertainty_codec"] = "u8"
     message["batch"]["uncertainty_scale"] = 0.5  # > 1/255: 255 * scale would leave [0, 1]
-    for name in ("uncertainty", "next_uncertainty"):
-        shape = message["batch"][name]["shape"]
-        message["batch"][name] = _array_bytes(np.zeros(shape, dtype=np.uint8))
+    shape = message["batch"]["uncertainty_rows"]["shape"]
+    message["batch"]["uncertainty_rows"] = _array_bytes(np.zeros(shape, dtype=np.uint8))
 
 
 TRANSITION_CASES = {
@@ -253,17 +252,29 @@ TRANSITION_CASES = {
     "array not a map": (_set(("priorities",), [1.0, 2.0]), r"^transitions\.priorities: expected an array"),
     "array map extra key": (_set(("priorities", "order"), "F"), r"^transitions\.priorities: array map keys"),
     "huge declared shape": (_set(("priorities", "shape"), [2**62]), r"^transitions\.priorities: \d+ elem"),
-    "huge 2-d declared shape": (_set(("batch", "uncertainty", "shape"), [2**40, 2**40]),
-                                r"^transitions\.batch\.uncertainty: \d+ elements exceed"),
-    "wrong n_water": (_set(("batch", "uncertainty"), _array_bytes(np.zeros((64, 826), np.float16))),
-                      r"^transitions\.batch\.uncertainty: expected shape"),
+    "huge 2-d declared shape": (_set(("batch", "uncertainty_rows", "shape"), [2**40, 2**40]),
+                                r"^transitions\.batch\.uncertainty_rows: \d+ elements exceed"),
+    "wrong n_water": (_set(("batch", "uncertainty_rows"), _array_bytes(np.zeros((64, 826), np.float16))),
+                      r"^transitions\.batch\.uncertainty_rows: expected shape"),
+    "row index past the rows": (_poison(("batch", "uncertainty_row"), 0, 128),
+                                r"^transitions\.batch\.uncertainty_row: row indices must lie in \[0, 128\)"),
+    "negative row index": (_poison(("batch", "next_uncertainty_row"), 3, -1),
+                           r"^transitions\.batch\.next_uncertainty_row: row indices"),
+    "row indices too few": (_set(("batch", "uncertainty_row"), _array_bytes(np.zeros(63, np.int32))),
+                            r"^transitions\.batch\.uncertainty_row: expected shape \(64,\)"),
+    "row index dtype": (_set(("batch", "uncertainty_row", "dtype"), "<i8"),
+                        r"^transitions\.batch\.uncertainty_row: dtype must be"),
+    "maps sent per transition": (_set(("batch", "uncertainty"), _array_bytes(np.zeros((64, 827), np.float16))),
+                                 r"^transitions\.batch: unknown keys \['uncertainty'\]"),
     "lengths disagree": (_set(("priorities",), _array_bytes(np.ones(63, np.float32))),
                          r"^transitions: fields must have the same length"),
     "NaN priority": (_poison(("priorities",), 3, np.nan), r"^transitions\.priorities: contains NaN"),
     "negative priority": (_poison(("priorities",), 3, -1.0), r"^transitions\.priorities: values must be >="),
     "inf reward": (_poison(("batch", "reward"), 0, np.inf), r"^transitions\.batch\.reward: contains NaN"),
-    "NaN uncertainty": (_poison(("batch", "uncertainty"), 5, np.nan), r"^transitions\.batch\.uncertainty"),
-    "uncertainty above 1": (_poison(("batch", "next_uncertainty"), 5, 2.0), r"^transitions\.batch\.next_unc"),
+    "NaN uncertainty": (_poison(("batch", "uncertainty_rows"), 5, np.nan),
+                        r"^transitions\.batch\.uncertainty_rows: values must be finite"),
+    "uncertainty above 1": (_poison(("batch", "uncertainty_rows"), 64 * N_WATER + 5, 2.0),
+                            r"^transitions\.batch\.uncertainty_rows: values must be finite"),
     "cell off the grid": (_poison(("batch", "cells"), 0, 58), r"^transitions\.batch\.cells: cells must lie"),
     "boat index too big": (_poison(("batch", "agent"), 0, 4), r"^transitions\.batch\.agent"),
     "heading too big": (_poison(("batch", "action"), 0, 8), r"^transitions\.batch\.action"),
@@ -336,9 +347,54 @@ def test_oversized_message_is_rejected(monkeypatch):
 
 def test_too_many_elements_is_rejected(monkeypatch):
     payload = wire.encode(make_transitions(8))
-    monkeypatch.setattr(wire, "MAX_ARRAY_ELEMENTS", 8 * N_WATER - 1)
-    with pytest.raises(wire.WireError, match=r"^transitions\.batch\.uncertainty: 6616 elements exceed"):
+    monkeypatch.setattr(wire, "MAX_ARRAY_ELEMENTS", 16 * N_WATER - 1)  # 8 random maps and 8 next ones
+    with pytest.raises(wire.WireError, match=r"^transitions\.batch\.uncertainty_rows: 13232 elements exceed"):
         wire.decode(payload, wire.Transitions, shape=SHAPE)
+
+
+def test_an_actors_message_sends_each_map_once_and_a_sample_each_one():
+    """Three lakes, four boats, two steps, as an actor folds them: a step's boats share their lake's map and
+    a step's next map is the following step's, so 3 lakes x 3 steps = 9 distinct maps for 24 transitions
+    (48 maps). The oracle of what arrives is the batch that was sent; the count of rows is written out."""
+    rng = np.random.default_rng(5)
+    lakes, boats, steps = 3, N_AGENTS, 2
+    maps = rng.random((lakes, steps + 1, N_WATER)).astype(np.float16)
+    message = make_transitions(lakes * boats * steps)
+    order = [(t, lake, boat) for t in range(steps) for lake in range(lakes) for boat in range(boats)]
+    message.batch.uncertainty[:] = [maps[lake, t] for t, lake, _ in order]
+    message.batch.next_uncertainty[:] = [maps[lake, t + 1] for t, lake, _ in order]
+    for codec in ("f16", "u8"):
+        payload = wire.encode(message, uncertainty_codec=codec)
+        raw = msgpack.unpackb(payload)["batch"]
+        assert raw["uncertainty_rows"]["shape"] == [lakes * (steps + 1), N_WATER], codec
+        back = wire.decode(payload, wire.Transitions, shape=SHAPE).batch
+        tolerance = 0 if codec == "f16" else 1 / 510 + 1e-3
+        for name in ("uncertainty", "next_uncertainty"):
+            np.testing.assert_allclose(getattr(back, name).astype(np.float32),
+                                       getattr(message.batch, name).astype(np.float32), atol=tolerance)
+        assert not back.uncertainty.flags.writeable
+    assert len(payload) < 0.25 * len(wire.encode(make_transitions(lakes * boats * steps), uncertainty_codec="u8"))
+    reply = make_sample_reply(8)
+    reply.batch.uncertainty[:] = reply.batch.uncertainty[0]  # equal maps, but a sample does not look for them
+    raw = msgpack.unpackb(wire.encode(reply))["batch"]
+    assert raw["uncertainty_rows"]["shape"] == [16, N_WATER]
+    assert np.array_equal(wire.decode(wire.encode(reply), wire.SampleReply, shape=SHAPE).batch.uncertainty,
+                          reply.batch.uncertainty)
+
+
+def test_a_few_rows_do_not_unfold_past_the_element_limit(monkeypatch):
+    """Eight transitions sharing one map: every array of the message is small, but the batch it unfolds into
+    is not; the limit holds for what decode would build. Positive control: one element more is allowed."""
+    message = make_transitions(8)
+    message.batch.uncertainty[:] = message.batch.uncertainty[0]
+    message.batch.next_uncertainty[:] = message.batch.uncertainty[0]
+    payload = wire.encode(message)
+    monkeypatch.setattr(wire, "MAX_ARRAY_ELEMENTS", 8 * N_WATER - 1)
+    with pytest.raises(wire.WireError, match=r"^transitions\.batch: 8 transitions of 827 cells exceed"):
+        wire.decode(payload, wire.Transitions, shape=SHAPE)
+    monkeypatch.setattr(wire, "MAX_ARRAY_ELEMENTS", 8 * N_WATER)
+    assert np.array_equal(wire.decode(payload, wire.Transitions, shape=SHAPE).batch.uncertainty,
+                          message.batch.uncertainty)
 
 
 def test_sample_messages_reject_bad_values():

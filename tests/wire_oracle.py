@@ -31,12 +31,14 @@ CHUNK = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}")  # a run or host name: o
 JOIN_MAX = 256  # actor or shard ids one join may ask for
 HEADINGS = 8
 INT_MAX = 2**63 - 1
-ITEMSIZE = {"<f2": 2, "<f4": 4, "<f8": 8, "<i2": 2, "<i8": 8, "|u1": 1}
+ITEMSIZE = {"<f2": 2, "<f4": 4, "<f8": 8, "<i2": 2, "<i4": 4, "<i8": 8, "|u1": 1}
 
-# A batch's arrays, in the order the checksum chains them: (name, dtype, dimensions)
-BATCH = (("uncertainty", "<f2", 2), ("cells", "<i2", 3), ("agent", "<i2", 1), ("action", "|u1", 1),
-         ("reward", "<f4", 1), ("next_uncertainty", "<f2", 2), ("next_cells", "<i2", 3), ("discount", "<f4", 1),
-         ("safe", "|u1", 1), ("next_safe", "|u1", 1), ("demo", "|u1", 1))
+# A batch's arrays on the wire, in the order the checksum chains them: (name, dtype, dimensions). The maps
+# travel once each in uncertainty_rows; each transition names its two rows.
+BATCH = (("uncertainty_rows", "<f2", 2), ("uncertainty_row", "<i4", 1), ("cells", "<i2", 3), ("agent", "<i2", 1),
+         ("action", "|u1", 1), ("reward", "<f4", 1), ("next_uncertainty_row", "<i4", 1), ("next_cells", "<i2", 3),
+         ("discount", "<f4", 1), ("safe", "|u1", 1), ("next_safe", "|u1", 1), ("demo", "|u1", 1))
+ROW_INDICES = ("uncertainty_row", "next_uncertainty_row")
 
 
 class BrokenRuleError(Exception):
@@ -118,21 +120,25 @@ def batch(value: Any, field: str, shape: wire.BatchShape, crc: list[bytes]) -> d
     _need(set(value) == keys, f"{field}: exactly the batch's keys")
     out: dict[str, np.ndarray] = {}
     for name, dtype, ndim in BATCH:
-        quantised = codec == "u8" and name in ("uncertainty", "next_uncertainty")
+        quantised = codec == "u8" and name == "uncertainty_rows"
         out[name] = array(value[name], f"{field}.{name}", "|u1" if quantised else dtype, ndim, crc)
+    rows = out["uncertainty_rows"]
+    _need(rows.shape[1] == shape.n_water, f"{field}.uncertainty_rows: n_water columns")
+    n = len(out["action"])
+    _need(n * shape.n_water <= wire.MAX_ARRAY_ELEMENTS, f"{field}: the unfolded maps at most MAX_ARRAY_ELEMENTS")
     if codec == "u8":
         scale = number(value["uncertainty_scale"], f"{field}.uncertainty_scale", 0.0, 1.0 / 255)
         _need(scale > 0, f"{field}.uncertainty_scale: > 0")
-        for name in ("uncertainty", "next_uncertainty"):  # q * scale, capped at 1: always in [0, 1]
-            out[name] = np.minimum(out[name].astype(np.float64) * scale, 1.0)
-    n = len(out["action"])
+        rows = np.minimum(rows.astype(np.float64) * scale, 1.0)  # q * scale, capped at 1: always in [0, 1]
+    values = rows.astype(np.float64)
+    _need(_finite(values) and bool(np.all((values >= 0) & (values <= 1))), f"{field}.uncertainty_rows: in [0, 1]")
     for name, _, _ in BATCH:
-        want = {"uncertainty": (n, shape.n_water), "next_uncertainty": (n, shape.n_water),
-                "cells": (n, shape.n_agents, 2), "next_cells": (n, shape.n_agents, 2)}.get(name, (n,))
-        _need(out[name].shape == want, f"{field}.{name}: shape {want}")
-    for name in ("uncertainty", "next_uncertainty"):
-        values = out[name].astype(np.float64)
-        _need(_finite(values) and bool(np.all((values >= 0) & (values <= 1))), f"{field}.{name}: in [0, 1]")
+        want = {"cells": (n, shape.n_agents, 2), "next_cells": (n, shape.n_agents, 2)}.get(name, (n,))
+        if name != "uncertainty_rows":
+            _need(out[name].shape == want, f"{field}.{name}: shape {want}")
+    for name in ROW_INDICES:
+        index = out[name].astype(np.int64)
+        _need(bool(np.all((index >= 0) & (index < len(rows)))), f"{field}.{name}: a row that was sent")
     for name in ("reward", "discount"):
         _need(_finite(out[name]), f"{field}.{name}: finite")
     _need(bool(np.all((out["discount"] >= 0) & (out["discount"] <= 1))), f"{field}.discount: in [0, 1]")

@@ -65,8 +65,11 @@ class TransitionBatch:
     def __len__(self) -> int:
         return int(self.action.shape[0])
 
-    def validate(self, n_water: int, n_agents: int, shape: tuple[int, int] | None = None) -> None:
-        """Raise ``ValueError`` naming the first bad field. ``shape`` (H, W) bounds the cells when given."""
+    def validate(self, n_water: int, n_agents: int, shape: tuple[int, int] | None = None, *,
+                 maps_checked: bool = False) -> None:
+        """Raise ``ValueError`` naming the first bad field. ``shape`` (H, W) bounds the cells when given;
+        ``maps_checked``: the uncertainty values were checked already (the wire checks its rows, once per
+        distinct map)."""
         n = self.action.shape[0] if isinstance(self.action, np.ndarray) and self.action.ndim == 1 else None
         if n is None:
             raise ValueError(f"action: expected a 1-D array, got {getattr(self.action, 'shape', type(self.action))}")
@@ -94,7 +97,7 @@ class TransitionBatch:
         for name in ("reward", "discount"):
             if not np.all(np.isfinite(getattr(self, name))):
                 raise ValueError(f"{name}: contains NaN or infinite values")
-        for name in ("uncertainty", "next_uncertainty"):
+        for name in () if maps_checked else ("uncertainty", "next_uncertainty"):
             if not unit_f16(getattr(self, name)):
                 raise ValueError(f"{name}: values must be finite and lie in [0, 1]")
         if n and self.action.max() >= N_HEADINGS:

@@ -8,14 +8,21 @@ Values on the wire:
 
     int, float, str          msgpack scalars (ints never bool; floats finite)
     numpy array              {"dtype": "<f2", "shape": [n, m], "data": <raw little-endian bytes, C order>}
-    TransitionBatch          {"uncertainty_codec": "f16" | "u8", ["uncertainty_scale": float,] <field>: array}
+    TransitionBatch          {"uncertainty_codec": "f16" | "u8", ["uncertainty_scale": float,]
+                              "uncertainty_rows": (R, n_water) array, "uncertainty_row": (N,) int32,
+                              "next_uncertainty_row": (N,) int32, <other field>: array}
     name -> array            a map (the network weights)
     name -> number           a map (the status counters and rates)
 
-The two uncertainty fields of a batch travel as float16 (``"f16"``, the default: exact) or as uint8 with one
-scale per batch (``"u8"``: half the bytes, absolute error <= scale / 2 <= 1/510); ``decode`` always returns
-float16. The navigation map and the position channels are not sent: the map is fixed per run and the
-position one-hots are rebuilt from ``cells`` (``common.lake.obs.build_observations``).
+A batch's uncertainty maps travel once each: ``uncertainty_rows`` holds the distinct maps, and transition
+``i``'s ``uncertainty`` is ``uncertainty_rows[uncertainty_row[i]]`` (its ``next_uncertainty`` likewise). An
+actor's message shares rows (a step's boats see one map, a step's next map is the next step's map: ~4x fewer
+bytes); a sample reply gives each map its own row. ``decode`` unfolds the rows back into a ``TransitionBatch``
+(after checking that ``N * n_water`` stays within ``MAX_ARRAY_ELEMENTS``). The rows travel as float16
+(``"f16"``, the default: exact) or as uint8 with one scale per batch (``"u8"``: half the bytes, absolute
+error <= scale / 2 <= 1/510); ``decode`` always returns float16. The navigation map and the position
+channels are not sent: the map is fixed per run and the position one-hots are rebuilt from ``cells``
+(``common.lake.obs.build_observations``).
 
 ``"crc32"`` (optional, ``encode(..., checksum=True)``) is ``zlib.crc32`` chained over the raw bytes of every
 array of the message, in field order (a batch in ``TransitionBatch`` field order, weights by sorted name).
@@ -50,7 +57,7 @@ from common.lake.obs import LakeGeometry
 from common.protocol.keys import CHUNK_RE as _CHUNK_RE  # a run or host name: one key chunk
 from common.protocol.transition import TransitionBatch, unit_f16
 
-FORMAT_VERSION = 2  # 2: transitions carry safe-heading masks and a demonstration flag
+FORMAT_VERSION = 3  # 2: safe-heading masks and a demonstration flag; 3: a batch sends each distinct map once
 
 # Why a responder refuses a query (``transport.Refusal(code)``; the querier's ``QueryError.code``).
 REFUSAL_NOT_READY = "not-ready"  # a replay table below its share of min_fill
@@ -73,6 +80,7 @@ U8_LEVELS = 255
 
 _ARRAY_KEYS = frozenset(("dtype", "shape", "data"))
 _UNCERTAINTY_FIELDS = ("uncertainty", "next_uncertainty")
+ROWS = "uncertainty_rows"  # a batch's distinct uncertainty maps on the wire
 _NAME_RE = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.:\-]{0,127}")  # weight and status-value names
 _ROLE_RE = re.compile(r"[a-z][a-z0-9_]{0,31}")
 _NETWORK_RE = re.compile(r"[A-Za-z0-9_.:\-]{1,64}")
@@ -182,7 +190,12 @@ class Array:
 
 @dataclass(frozen=True)
 class Batch:
-    """A ``TransitionBatch`` (see the module docstring); checked against the decoder's ``BatchShape``."""
+    """A ``TransitionBatch`` (see the module docstring); checked against the decoder's ``BatchShape``.
+    ``share_rows``: the encoder looks for equal uncertainty maps and sends each once (an actor's message,
+    where a step's boats share their lake's map and a step's next map is the following step's map); without
+    it every map gets a row of its own (a sample, where maps rarely repeat). The layout is the same."""
+
+    share_rows: bool = False
 
 
 @dataclass(frozen=True)
@@ -223,7 +236,7 @@ def _encode_array(array: np.ndarray, crc: _Buffers) -> dict[str, Any]:
     return {"dtype": little.str, "shape": list(array.shape), "data": raw}
 
 
-_ITEMSIZE = {np.dtype(t).str: np.dtype(t).itemsize for t in ("<f2", "<f4", "<f8", "<i8", "<i2", "|u1")}
+_ITEMSIZE = {np.dtype(t).str: np.dtype(t).itemsize for t in ("<f2", "<f4", "<f8", "<i8", "<i4", "<i2", "|u1")}
 
 
 def _decode_array(
@@ -286,7 +299,9 @@ class BatchShape:
         return cls(geometry.n_water, n_agents, geometry.shape)
 
 
-_BATCH_NDIM = {"uncertainty": 2, "cells": 3, "next_uncertainty": 2, "next_cells": 3}
+_BATCH_NDIM = {"cells": 3, "next_cells": 3, ROWS: 2}
+_ROW_INDEX = {"uncertainty": "uncertainty_row", "next_uncertainty": "next_uncertainty_row"}
+_ROW_DTYPE = "<i4"
 
 
 _BATCH_DTYPES = {name: np.dtype(t).newbyteorder("<").str for name, t in TransitionBatch.DTYPES.items()}
@@ -296,7 +311,34 @@ def _batch_dtype(name: str) -> str:
     return _BATCH_DTYPES[name]
 
 
-def _encode_batch(name: str, batch: TransitionBatch, codec: str, crc: _Buffers) -> dict[str, Any]:
+def wire_batch_fields() -> list[str]:
+    """The arrays of a batch on the wire, in checksum order: ``TransitionBatch``'s fields with each
+    uncertainty map replaced by its row index, the rows themselves first."""
+    out = []
+    for f in TransitionBatch.field_names():
+        if f == "uncertainty":
+            out.append(ROWS)
+        out.append(_ROW_INDEX.get(f, f))
+    return out
+
+
+def _distinct_rows(maps: np.ndarray, share: bool) -> tuple[np.ndarray, np.ndarray]:
+    """``(M, n_water)`` float16 -> ``rows (R, n_water)``, ``index (M,)`` int32 with ``rows[index] == maps``;
+    ``share``: maps with equal bits share one row (in first-seen order), else ``R == M``."""
+    if not share:
+        return maps, np.arange(len(maps), dtype=np.int32)
+    seen: dict[bytes, int] = {}
+    first: list[int] = []
+    index = np.empty(len(maps), dtype=np.int32)
+    for i, row in enumerate(np.ascontiguousarray(maps)):
+        j = seen.setdefault(row.tobytes(), len(first))
+        if j == len(first):
+            first.append(i)
+        index[i] = j
+    return maps[first], index
+
+
+def _encode_batch(name: str, batch: TransitionBatch, codec: str, share: bool, crc: _Buffers) -> dict[str, Any]:
     if not isinstance(batch, TransitionBatch):
         raise WireError(name, f"expected a TransitionBatch, got {type(batch).__name__}")
     if codec not in UNCERTAINTY_CODECS:
@@ -308,11 +350,21 @@ def _encode_batch(name: str, batch: TransitionBatch, codec: str, crc: _Buffers) 
             raise WireError(f"{name}.{f}", f"expected a {np.dtype(TransitionBatch.DTYPES[f])} array, "
                             f"got {getattr(array, 'dtype', type(array).__name__)}")
     if codec == "u8":
-        scale, quantized = _quantize({f: arrays[f] for f in _UNCERTAINTY_FIELDS}, name)
+        for f in _UNCERTAINTY_FIELDS:  # quantising would hide bad values from the receiver's checks
+            if not unit_f16(arrays[f]):
+                raise WireError(f"{name}.{f}", "the u8 codec needs finite values in [0, 1]")
+    n = len(arrays["uncertainty"])
+    if arrays["next_uncertainty"].shape[1:] != arrays["uncertainty"].shape[1:]:
+        raise WireError(f"{name}.next_uncertainty", f"expected shape (N, {arrays['uncertainty'].shape[1]}), "
+                        f"got {arrays['next_uncertainty'].shape}")
+    rows, index = _distinct_rows(np.concatenate([arrays["uncertainty"], arrays["next_uncertainty"]]), share)
+    wired: dict[str, np.ndarray] = {ROWS: rows, "uncertainty_row": index[:n], "next_uncertainty_row": index[n:]}
+    if codec == "u8":
+        scale, quantized = _quantize({ROWS: rows}, name)
         out["uncertainty_scale"] = scale
-        arrays.update(quantized)
-    for f, array in arrays.items():
-        out[f] = _encode_array(array, crc)
+        wired[ROWS] = quantized[ROWS]
+    for f in wire_batch_fields():
+        out[f] = _encode_array(wired[f] if f in wired else arrays[f], crc)
     return out
 
 
@@ -353,25 +405,48 @@ def _decode_batch(name: str, value: Any, shape: BatchShape, crc: _Buffers) -> Tr
     codec = value.get("uncertainty_codec")
     if type(codec) is not str or codec not in UNCERTAINTY_CODECS:
         raise WireError(f"{name}.uncertainty_codec", _codec_problem(codec))
-    expected = {"uncertainty_codec", *TransitionBatch.field_names()}
+    expected = {"uncertainty_codec", *wire_batch_fields()}
     if codec == "u8":
         expected.add("uncertainty_scale")
     _check_keys(name, value, expected)
     arrays: dict[str, np.ndarray] = {}
-    for f in TransitionBatch.field_names():
-        dtype = "|u1" if codec == "u8" and f in _UNCERTAINTY_FIELDS else _batch_dtype(f)
+    for f in wire_batch_fields():
+        if f == ROWS:
+            dtype = "|u1" if codec == "u8" else _batch_dtype("uncertainty")
+        elif f in _ROW_INDEX.values():
+            dtype = _ROW_DTYPE
+        else:
+            dtype = _batch_dtype(f)
         arrays[f] = _decode_array(f"{name}.{f}", value[f], (dtype,), _BATCH_NDIM.get(f, 1), crc)
+    rows = arrays.pop(ROWS)
+    if rows.shape[1:] != (shape.n_water,):  # checked before anything is expanded, which allocates
+        raise WireError(f"{name}.{ROWS}", f"expected shape (R, {shape.n_water}), got {rows.shape}")
+    n = len(arrays["action"])
+    if n * shape.n_water > MAX_ARRAY_ELEMENTS:  # a few rows must not unfold into a huge batch
+        raise WireError(name, f"{n} transitions of {shape.n_water} cells exceed MAX_ARRAY_ELEMENTS")
     if codec == "u8":
         scale = _U8_SCALE.decode(f"{name}.uncertainty_scale", value["uncertainty_scale"])
         if scale <= 0.0:
             raise WireError(f"{name}.uncertainty_scale", "must be > 0")
-        for f in _UNCERTAINTY_FIELDS:
-            if arrays[f].shape[1:] != (shape.n_water,):  # check before expanding, which allocates
-                raise WireError(f"{name}.{f}", f"expected shape (N, {shape.n_water}), got {arrays[f].shape}")
-            arrays[f] = _expand(arrays[f], scale)
+        rows = _expand(rows, scale)
+    elif not unit_f16(rows):
+        raise WireError(f"{name}.{ROWS}", "values must be finite and lie in [0, 1]")
+    for f, index_name in _ROW_INDEX.items():
+        index = arrays.pop(index_name)
+        if index.shape != (n,):
+            raise WireError(f"{name}.{index_name}", f"expected shape ({n},), got {index.shape}")
+        if n and (index.min() < 0 or index.max() >= len(rows)):
+            raise WireError(f"{name}.{index_name}", f"row indices must lie in [0, {len(rows)})")
+        first = int(index[0]) if n else 0
+        if n and int(index[-1]) == first + n - 1 and bool(np.all(np.diff(index) == 1)):
+            arrays[f] = rows[first:first + n]  # rows in order (a sample's maps, unshared): a view, no copy
+        else:
+            maps = np.take(rows, index, axis=0)
+            maps.flags.writeable = False  # like every decoded array: copy it to write it
+            arrays[f] = maps
     batch = TransitionBatch(**arrays)
     try:
-        batch.validate(shape.n_water, shape.n_agents, shape.grid_shape)
+        batch.validate(shape.n_water, shape.n_agents, shape.grid_shape, maps_checked=True)  # the rows were
     except ValueError as err:
         bad = str(err).split(":", 1)
         raise WireError(f"{name}.{bad[0]}", bad[1].strip() if len(bad) > 1 else str(err)) from None
@@ -451,7 +526,7 @@ class Transitions:
     seq: int = _spec(Int())
     weights_version: int = _spec(Int())
     priorities: np.ndarray = _spec(Array(_F32, lo=0.0))  # (N,) float32, >= 0
-    batch: TransitionBatch = _spec(Batch())
+    batch: TransitionBatch = _spec(Batch(share_rows=True))
 
 
 @dataclass
@@ -627,7 +702,7 @@ def encode(message: Message, *, uncertainty_codec: str = "f16", checksum: bool =
         if isinstance(spec, Array):
             out[name] = spec.encode(where, value, crc)
         elif isinstance(spec, Batch):
-            out[name] = _encode_batch(where, value, uncertainty_codec, crc)
+            out[name] = _encode_batch(where, value, uncertainty_codec, spec.share_rows, crc)
         elif isinstance(spec, ArrayMap):
             out[name] = _encode_array_map(where, spec, value, crc)
         elif isinstance(spec, NumberMap):
