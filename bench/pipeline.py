@@ -14,6 +14,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import signal
@@ -235,6 +236,7 @@ def actor_scaling(seconds: float, most: int | None = None) -> list[dict[str, Any
     return rows
 
 
+@functools.cache  # one actor run serves the insert and the bytes tables
 def _an_actors_message():
     """The first ``distributed.message_size`` transitions an actor of the default config sends (its lakes,
     its n-step folding, a fresh network), as ``ActorNode.flush`` cuts them."""

@@ -187,7 +187,8 @@ def check_ports(plan: HostPlan) -> None:
 def learner_host_endpoints(seed: str, config: TrainConfig) -> tuple[str, ...]:
     """What the learner's host's members listen on, from its seed and the run's config (``local_plan``'s
     layout): a joining host dials each of them."""
-    return tuple(local_plan(config, Path("."), seed, insecure=True).endpoints())
+    return tuple(HostPlan(run="", seed=seed, listen=seed, shards=tuple(range(config.replay.shards)),
+                          actors=tuple(range(config.distributed.actors))).endpoints())
 
 
 def check_remote(endpoints: list[str], auth_file: str | None, insecure: bool) -> str | None:

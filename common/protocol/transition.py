@@ -97,8 +97,8 @@ class TransitionBatch:
         for name in ("reward", "discount"):
             if not np.all(np.isfinite(getattr(self, name))):
                 raise ValueError(f"{name}: contains NaN or infinite values")
-        for name in () if maps_checked else ("uncertainty", "next_uncertainty"):
-            if not unit_f16(getattr(self, name)):
+        for name in ("uncertainty", "next_uncertainty"):
+            if not maps_checked and not unit_f16(getattr(self, name)):
                 raise ValueError(f"{name}: values must be finite and lie in [0, 1]")
         if n and self.action.max() >= N_HEADINGS:
             raise ValueError(f"action: heading index must be < {N_HEADINGS}, got {int(self.action.max())}")

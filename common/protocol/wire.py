@@ -360,9 +360,7 @@ def _encode_batch(name: str, batch: TransitionBatch, codec: str, share: bool, cr
     rows, index = _distinct_rows(np.concatenate([arrays["uncertainty"], arrays["next_uncertainty"]]), share)
     wired: dict[str, np.ndarray] = {ROWS: rows, "uncertainty_row": index[:n], "next_uncertainty_row": index[n:]}
     if codec == "u8":
-        scale, quantized = _quantize({ROWS: rows}, name)
-        out["uncertainty_scale"] = scale
-        wired[ROWS] = quantized[ROWS]
+        out["uncertainty_scale"], wired[ROWS] = _quantize(rows)
     for f in wire_batch_fields():
         out[f] = _encode_array(wired[f] if f in wired else arrays[f], crc)
     return out
@@ -374,19 +372,14 @@ _F16_ONE_BITS = 0x3C00
 _F16_VALUES = np.arange(_F16_ONE_BITS + 1, dtype=np.uint16).view(np.float16).astype(np.float64)
 
 
-def _quantize(fields: dict[str, np.ndarray], name: str) -> tuple[float, dict[str, np.ndarray]]:
-    """float16 uncertainty in [0, 1] -> (scale, uint8 arrays) with ``value ~= q * scale``, one scale for all
-    ``fields`` (so that ``uncertainty`` and ``next_uncertainty`` compare exactly)."""
-    bits = {}
-    for f, values in fields.items():
-        # quantising would hide bad values from the receiver's checks: refuse them here
-        if not unit_f16(values):
-            raise WireError(f"{name}.{f}", "the u8 codec needs finite values in [0, 1]")
-        bits[f] = values.view(np.uint16) & np.uint16(0x7FFF)
-    peak_bits = max((int(b.max()) for b in bits.values() if b.size), default=0)
+def _quantize(rows: np.ndarray) -> tuple[float, np.ndarray]:
+    """float16 uncertainty rows in [0, 1] (the caller checked them: quantising would hide bad values) ->
+    (scale, uint8 rows) with ``value ~= q * scale``, one scale for all rows."""
+    bits = rows.view(np.uint16) & np.uint16(0x7FFF)
+    peak_bits = int(bits.max()) if bits.size else 0
     scale = float(_F16_VALUES[peak_bits]) / U8_LEVELS if peak_bits else 1.0 / U8_LEVELS
     table = np.minimum(np.rint(_F16_VALUES / scale), U8_LEVELS).astype(np.uint8)
-    return scale, {f: np.take(table, b) for f, b in bits.items()}
+    return scale, np.take(table, bits)
 
 
 def _expand(quantized: np.ndarray, scale: float) -> np.ndarray:
