@@ -52,6 +52,7 @@ from learner.update import DQNLearner
 
 log = logging.getLogger("lakefleet.learner")
 RERUN_EVERY = 10  # updates between two logged losses (a log call costs ~0.1 ms; an update ~10 ms on a CPU)
+PROBE_PERIOD_S = 0.5  # how often the prefetcher asks a not-ready shard again
 
 
 class Prefetcher(threading.Thread):
@@ -73,6 +74,9 @@ class Prefetcher(threading.Thread):
         self.masses = {k: 1.0 for k in shards.current()}  # unknown until the first replies: equal
         self.sizes = {k: 0 for k in shards.current()}
         self.min_priorities: dict[int, float] = {}
+        # a shard that answered not-ready (below its min_fill share) has mass 0, so no batch draws from it;
+        # it is asked again with a one-item probe at this time (monotonic), until it answers with its mass
+        self.probe_at: dict[int, float] = {}
         self.request_id = 0
         self.waiting_s = 0.0
         self.shape = shape  # the transitions' shape, every reply is checked against it
@@ -88,33 +92,57 @@ class Prefetcher(threading.Thread):
             self.sizes.pop(shard, None)
             self.min_priorities.pop(shard, None)
 
+    def _query(self, shard: int, count: int, beta: float) -> wire.SampleReply:
+        self.request_id += 1
+        request = wire.encode(wire.SampleRequest(self.request_id, int(count), beta))
+        raw = transport.query_one(self.session, transport.keys.sample(self.run_name, shard), request, self.timeout)
+        return wire.decode(raw, wire.SampleReply, shape=self.shape)
+
+    def _learn(self, shard: int, reply: wire.SampleReply) -> None:
+        self.masses[shard] = reply.total_priority
+        self.sizes[shard] = reply.size
+        self.min_priorities[shard] = reply.min_priority
+
+    def _probe(self, shards: list[int], beta: float) -> None:
+        """Ask each shard held at mass 0 whose probe time has come for one item: its reply gives the shard's
+        mass and size (the item itself is dropped, so the batches' draws stay in proportion to the masses)."""
+        now = time.monotonic()
+        for shard in shards:
+            if self.masses.get(shard, 1.0) > 0 or now < self.probe_at.get(shard, 0.0):
+                continue
+            try:
+                reply = self._query(shard, 1, beta)
+            except (TimeoutError, transport.QueryError, wire.WireError) as err:
+                self.probe_at[shard] = now + PROBE_PERIOD_S
+                log.debug("shard %d probed: %s", shard, err)
+                continue
+            self.rates.add("shard_probes")
+            self._learn(shard, reply)
+
     def sample_once(self) -> ShardedBatch | None:
         shards = self.shards.current()
+        beta = float(self.beta())
+        self._probe(shards, beta)
         masses = np.array([self.masses.get(k, 1.0) for k in shards])
         if masses.sum() <= 0:
             masses = np.ones(len(shards))
         counts = plan_counts(masses, self.batch_size, self.rng)
-        beta = float(self.beta())
         replies = []
         for shard, count in zip(shards, counts, strict=True):
             if count == 0:
                 continue
-            self.request_id += 1
-            request = wire.encode(wire.SampleRequest(self.request_id, int(count), beta))
             try:
-                key = transport.keys.sample(self.run_name, shard)
-                raw = transport.query_one(self.session, key, request, self.timeout)
-                reply = wire.decode(raw, wire.SampleReply, shape=self.shape)
+                reply = self._query(shard, count, beta)
             except (TimeoutError, transport.QueryError, wire.WireError) as err:
-                if isinstance(err, transport.QueryError) and err.code == wire.REFUSAL_NOT_READY:
-                    self.masses[shard] = 0.0 if sum(self.sizes.values()) else self.masses[shard]
+                if isinstance(err, transport.QueryError) and err.code == wire.REFUSAL_NOT_READY \
+                        and sum(self.sizes.values()):  # others hold data: draw from them until a probe says so
+                    self.masses[shard] = 0.0
+                    self.probe_at[shard] = time.monotonic() + PROBE_PERIOD_S
                 self.rates.add("sample_retries")
                 log.debug("shard %d: %s", shard, err)
                 return None
             replies.append(reply)
-            self.masses[shard] = reply.total_priority
-            self.sizes[shard] = reply.size
-            self.min_priorities[shard] = reply.min_priority
+            self._learn(shard, reply)
         if not replies:
             return None
         self.rates.add("samples", self.batch_size)
@@ -130,10 +158,6 @@ class Prefetcher(threading.Thread):
             if batch is None:
                 time.sleep(0.05)  # replay not ready or rate limited: wait, do not overfit
                 self.waiting_s += time.monotonic() - started
-                # a shard we marked empty may have filled: probe it again now and then
-                for k, m in list(self.masses.items()):
-                    if m == 0.0:
-                        self.masses[k] = 1e-12
                 continue
             while not self.stop.is_set():
                 try:

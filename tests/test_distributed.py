@@ -194,6 +194,46 @@ def test_learner_prefetcher_samples_shards_over_zenoh_and_stale_updates_drop(ses
             e.undeclare()
 
 
+
+def test_a_shard_that_was_not_ready_is_sampled_once_it_fills(sessions):
+    """A shard below its min_fill share answers not-ready and drops out of the draws (mass 0) while the other
+    shard serves; once it holds enough, the prefetcher's probe finds it and batches draw from it again."""
+    server_session, client, _ = sessions
+    import threading
+
+    from common.runtime.service import Rates
+
+    config = small_config(**{"replay.capacity": 400, "replay.min_fill": 40})  # a shard's share: 20
+    shards = [ShardServer(config, k, SHAPE, seed=k) for k in range(2)]
+    entities = [e for s in shards for e in serve(server_session, s, "t5")]
+    rng = np.random.default_rng(4)
+    shards[0].store.insert(transitions(30, rng, 0), np.ones(30))
+    shards[1].store.insert(transitions(5, rng, 500), np.ones(5))  # below its share of min_fill
+    rates = Rates()
+    prefetcher = Prefetcher(client, "t5", 2, 16, lambda: 0.6, 2, threading.Event(), rates, seed=0, shape=SHAPE)
+    try:
+        # the control: while shard 1 is not ready, every batch comes from shard 0 alone
+        drawn = []
+        deadline = time.monotonic() + 30
+        while len(drawn) < 5 and time.monotonic() < deadline:
+            batch = prefetcher.sample_once()
+            if batch is not None:
+                drawn.append(set(batch.shards.tolist()))
+        assert len(drawn) == 5 and all(d == {0} for d in drawn), drawn
+        assert prefetcher.masses[1] == 0.0
+        shards[1].store.insert(transitions(30, rng, 600), np.full(30, 3.0))  # now it holds 35 > 20
+        from_1 = 0
+        deadline = time.monotonic() + 10
+        while from_1 == 0 and time.monotonic() < deadline:
+            batch = prefetcher.sample_once()
+            if batch is not None:
+                from_1 += int((batch.shards == 1).sum())
+        assert from_1 > 0, "the filled shard never came back into the draws"
+        assert rates.totals.get("shard_probes", 0) >= 1 and prefetcher.sizes[1] == 35
+    finally:
+        for e in entities:
+            e.undeclare()
+
 SENDER = r"""
 import sys, numpy as np
 sys.path.insert(0, {repo!r})
@@ -388,6 +428,6 @@ def test_rate_limited_stack_with_two_actors_keeps_learning(tmp_path):
     status = {p.stem: json.loads(p.read_text())["values"] for p in (run_dir / "status").glob("*.json")}
     inserts = sum(status[f"replay-{k}"].get("inserts", 0) for k in range(2))
     samples = sum(status[f"replay-{k}"].get("samples", 0) for k in range(2))
-    assert all(status[f"replay-{k}"].get("samples", 0) > 0 for k in range(2))  # both shards are sampled
+    assert all(status[f"replay-{k}"].get("samples", 0) > 0 for k in range(2)), status  # both shards are sampled
     assert samples / max(inserts - 200, 1) == pytest.approx(4.0, rel=0.5)  # the ratio held
     assert sum(status[f"actor-{i}"].get("flow_wait_s", 0) for i in range(2)) > 0  # the actors were held back
