@@ -17,7 +17,9 @@ them: blocking there deadlocked a rate-limited shard fed by two actors). Instead
 ``replay/<k>/flow`` (``accepting`` = its inbox is below ``queue_messages``) every 20 ms and on every change;
 actors send only to shards that accept and wait when none does (backpressure, nothing dropped). The inbox
 is bounded by that signal plus what is in flight; a peer ignoring it meets a hard bound 8x higher, where the
-callback blocks as a last resort.
+callback refuses and counts as a last resort. A stopping shard first ``settle``s: its flow signal says stop,
+and it goes on inserting what still arrives until nothing has come for 0.5 s (at most 10 s), so the messages
+a sender had in flight, or a flood left in the sockets, are counted rather than lost with the subscription.
 
 Every message is decoded and validated first (``common.protocol.wire``); a bad one is dropped, counted and logged at
 a limited rate, and the shard keeps serving. The store is snapshotted to ``RUN/replay/shard-<k>.npz`` every
@@ -45,6 +47,8 @@ from common.runtime.service import Service, add_service_arguments, digest, read_
 from replay.table import ReplayTable, table_capacity
 
 log = logging.getLogger("lakefleet.replay")
+SETTLE_QUIET_S = 0.5  # a stopping shard lets go of its subscription after this long without a message ...
+SETTLE_MOST_S = 10.0  # ... or after this long in all (supervisord waits 30 s before it kills)
 
 
 def shard_capacity(config: TrainConfig, shard: int) -> int:
@@ -82,6 +86,10 @@ class ShardServer:
         self.refused_by_sender: dict[int, int] = {}
         self._refused_seqs: dict[int, list[int]] = {}
         self._refused_lock = threading.Lock()
+        self.last_arrival = time.monotonic()  # when an on_insert call last ended (any payload, good or bad)
+        self._arriving = 0  # on_insert calls under way (zenoh threads): a stopping shard waits for them
+        self._arrival_lock = threading.Lock()
+        self.closing = False  # set by ``settle``: the flow signal says "not accepting" from then on
 
     def _count(self, name: str, n: float = 1) -> None:
         if self.rates is not None:
@@ -89,6 +97,16 @@ class ShardServer:
 
     # -- zenoh callbacks (zenoh threads) --------------------------------------------------------------
     def on_insert(self, _key: str, payload: bytes) -> None:
+        with self._arrival_lock:
+            self._arriving += 1
+        try:
+            self._take(payload)
+        finally:
+            with self._arrival_lock:
+                self._arriving -= 1
+                self.last_arrival = time.monotonic()
+
+    def _take(self, payload: bytes) -> None:
         try:
             message = wire.decode(payload, wire.Transitions, shape=self.shape)
             if len(message.priorities) and not np.all(message.priorities >= 0):
@@ -182,9 +200,28 @@ class ShardServer:
             if time.monotonic() >= deadline:
                 return inserted
 
+    def settle(self, stop: threading.Event | None = None, quiet_s: float = SETTLE_QUIET_S,
+               most_s: float = SETTLE_MOST_S) -> bool:
+        """Before the shard lets go of its insert subscription: tell the senders to stop (the flow signal says
+        not accepting), then go on taking what still arrives (messages in flight, a backlog in the sockets,
+        which a flood fills: megabytes) until nothing has come for ``quiet_s`` and the inbox is empty, for at
+        most ``most_s`` (a sender that ignores the signal). Returns whether it settled."""
+        self.closing = True
+        self.publish_flow(force=True)
+        began, taken = time.monotonic(), 0
+        while time.monotonic() < began + most_s:
+            taken += self.drain(timeout=0.02, stop=stop)
+            with self._arrival_lock:
+                quiet = not self._arriving and time.monotonic() - max(self.last_arrival, began) >= quiet_s
+            if quiet and self.inbox.empty():
+                log.info("stopping: inserted %d transitions that were queued or still arriving, in %.2f s",
+                         taken, time.monotonic() - began)
+                return True
+        return False
+
     @property
     def accepting(self) -> bool:
-        return self.inbox.qsize() < self.high_water
+        return not self.closing and self.inbox.qsize() < self.high_water
 
     def publish_flow(self, force: bool = False) -> None:
         """Tell the actors whether to send here (every 20 ms, and at once when it changes)."""
@@ -308,6 +345,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         service.loop(step)
     finally:
+        if not server.settle(stop=service.stop):
+            log.warning("insert messages still arriving after %.0f s of stopping: the rest is dropped uncounted",
+                        SETTLE_MOST_S)
         for entity in subscribers:
             entity.undeclare()
         flow, server.flow_publisher = server.flow_publisher, None  # no more flow signals while draining

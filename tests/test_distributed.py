@@ -312,6 +312,44 @@ def test_a_full_inbox_refuses_and_counts_per_sender_and_the_gap_is_not_missing()
     assert shard.status()["refused_from_5"] == 3
 
 
+
+def test_a_stopping_shard_takes_what_still_arrives_before_it_lets_go() -> None:
+    """``settle`` (a shard's shutdown, before it undeclares its insert subscription): the flow signal says
+    stop at once, and messages that still come in (a socket's backlog after a flood) are inserted until none
+    has come for ``quiet_s``; a sender that never stops is given up on after ``most_s``."""
+    import threading
+
+    shard = ShardServer(small_config(**{"replay.capacity": 1000}), 0, SHAPE, seed=0, queue_messages=4)
+    rng = np.random.default_rng(6)
+    messages = [wire.encode(wire.Transitions(5, seq, 0, np.ones(4, dtype=np.float32), transitions(4, rng)))
+                for seq in range(12)]
+    assert shard.accepting  # the control: a running shard accepts
+
+    def late(batch: list[bytes], gap_s: float) -> threading.Thread:
+        def send() -> None:
+            for payload in batch:
+                time.sleep(gap_s)
+                shard.on_insert("k", payload)
+        thread = threading.Thread(target=send)
+        thread.start()
+        return thread
+
+    # nothing arrives: it lets go after quiet_s
+    started = time.monotonic()
+    assert shard.settle(quiet_s=0.3, most_s=10.0)
+    assert 0.3 <= time.monotonic() - started < 5.0 and not shard.accepting
+    # ten messages 0.1 s apart after the stop began: all inserted, and it waited for the last one
+    thread = late(messages[:10], 0.1)
+    started = time.monotonic()
+    assert shard.settle(quiet_s=0.3, most_s=10.0)
+    took = time.monotonic() - started
+    thread.join()
+    assert shard.store.size == 40 and took >= 1.0 + 0.3 - 0.05, took
+    # a sender that keeps going past most_s: settle gives up and says so
+    thread = late(messages[10:], 0.6)
+    assert not shard.settle(quiet_s=1.0, most_s=0.8)
+    thread.join()
+
 def test_shard_drops_bad_messages_and_keeps_serving(sessions):
     server_session, client, _ = sessions
     shard = ShardServer(small_config(), 0, SHAPE, seed=0)

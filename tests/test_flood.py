@@ -57,7 +57,7 @@ rng = np.random.default_rng({index})
 batches = [transitions({message}, rng) for _ in range(8)]
 priorities = np.ones({message}, dtype=np.float32)
 sent, bad, seq, puts, blocked = 0, [0] * {shards}, [0] * {shards}, 0, 0.0
-longest, started = 0.0, time.monotonic()
+longest, started, done_at = 0.0, time.monotonic(), []
 first_second = None
 while not stop:
     shard = puts % {shards}
@@ -72,11 +72,12 @@ while not stop:
     seq[shard] += 1
     sent += {message}
     puts += 1
+    done_at.append(round(time.monotonic(), 3))  # the clock is the machine's: the test reads the same one
     if first_second is None and time.monotonic() - started >= 1.0:
         first_second = sent
 with open({out!r}, "w") as f:
     json.dump({{"sent": sent, "bad": bad, "puts": puts, "longest_put_s": longest, "blocked_s": blocked,
-               "first_second": first_second, "seconds": time.monotonic() - started}}, f)
+               "first_second": first_second, "seconds": time.monotonic() - started, "done_at": done_at}}, f)
 session.close()
 """
 
@@ -144,16 +145,18 @@ def test_flood_with_a_stalled_shard_blocks_the_senders_and_loses_nothing(tmp_pat
             wait_until(lambda: all(stack.value(f"replay-{k}", "inserts") > 20_000 for k in range(SHARDS)), 60,
                        "the flood to reach the shards")
             flood_start = time.monotonic()  # memory is compared from here on, after start-up
-            before_at = stack.value("replay-1", "inserts")
+            before_at, pre_window = stack.value("replay-1", "inserts"), [time.monotonic()]
             time.sleep(PRE_WINDOW_S)
+            pre_window.append(time.monotonic())
             stored_before = stack.value("replay-1", "inserts") - before_at  # the same shard, nothing stalled
             shard = psutil.Process(int(stack.status()["replay-0"]["pid"]))
             shard.suspend()  # a stalled shard: it takes nothing, its queue and socket buffers fill
             try:
                 time.sleep(STALL_S - LATE_STALL_S)  # by now the buffers towards shard 0 are full
-                stalled_at = stack.value("replay-1", "inserts")
+                stalled_at, late_window = stack.value("replay-1", "inserts"), [time.monotonic()]
                 report_at = stack.status()["replay-0"]["time"]
                 time.sleep(LATE_STALL_S)
+                late_window.append(time.monotonic())
                 stored_in_stall = stack.value("replay-1", "inserts") - stalled_at  # the senders wait on shard 0
                 assert stack.status()["replay-0"]["time"] == report_at, "shard 0 went on reporting: not stopped"
             finally:
@@ -194,6 +197,9 @@ def test_flood_with_a_stalled_shard_blocks_the_senders_and_loses_nothing(tmp_pat
           f"{stored_in_stall:.0f} (before it, {stored_before:.0f} in {PRE_WINDOW_S:.0f} s); "
           f"queue after {queues:.0f}; longest puts {[round(f['longest_put_s'], 1) for f in floods]} s, "
           f"blocked {[round(f['blocked_s'], 1) for f in floods]} s")
+    for k in range(SHARDS):  # what each shard still took while it stopped (its settle)
+        log = (stack.run_dir / "logs" / f"replay-{k}.log").read_text()
+        print(f"  replay-{k}:", [line.split("stopping: ")[-1] for line in log.splitlines() if "stopping: " in line])
     for name, (first, peak, grew) in sorted(growth.items()):
         print(f"  {name:>22}: RSS {first:7.1f} MB -> peak {peak:7.1f} MB (+{grew:.1f})")
     print("  final:", {name: {k: v for k, v in values.items() if not k.endswith("_per_s")}
@@ -202,11 +208,18 @@ def test_flood_with_a_stalled_shard_blocks_the_senders_and_loses_nothing(tmp_pat
     # backpressure: the flooders blocked in their puts while a shard was stopped (its queue is bounded by
     # construction; what went past the bound is the refused count below)
     assert all(f["longest_put_s"] > STALL_S / 2 for f in floods)
-    # ... and so the other shard, which they feed in turn, stored far less in the stall than in as long a
-    # window before it (the control: it did store then)
-    rate_before, rate_in_stall = stored_before / PRE_WINDOW_S, stored_in_stall / LATE_STALL_S
-    assert rate_before > 1000, stored_before
-    assert rate_in_stall < 0.25 * rate_before, (rate_in_stall, rate_before)
+    # ... so in the stall's last seconds they put (to either shard: they feed both in turn) far less than in as
+    # long a window before it (the control: they did put then). Counted where the puts return, in the senders:
+    # what the other shard stores meanwhile also drains its sockets' backlog (megabytes on loopback), so
+    # its figures, printed above, say when the flood's buffers emptied, not whether the senders waited.
+    def puts_in(window: list[float]) -> int:
+        return sum(window[0] <= t < window[1] for f in floods for t in f["done_at"])
+
+    puts_before, puts_in_stall = puts_in(pre_window), puts_in(late_window)
+    print(f"  flooders' puts: {puts_before} in the {PRE_WINDOW_S:.0f} s before the stall, {puts_in_stall} in the "
+          f"last {LATE_STALL_S:.0f} s of it")
+    assert puts_before / PRE_WINDOW_S > 1000 / MESSAGE, puts_before
+    assert puts_in_stall / LATE_STALL_S < 0.25 * puts_before / PRE_WINDOW_S, (puts_in_stall, puts_before)
     # memory: no process grew by more than a bounded amount while the flood went on
     assert growth and all(grew < 64 for _, _, grew in growth.values()), growth
     # nothing dropped silently: every transition sent was inserted or refused and counted, every bad message
