@@ -37,7 +37,6 @@ from typing import Any
 import numpy as np
 
 from common.config import CommandError
-from deploy.up import read_status
 
 MEMORY_PERIOD_S = 2.0
 
@@ -158,6 +157,7 @@ def _memory(run_dir: Path, status: dict[str, dict[str, Any]], up_pid: int) -> di
 def run(args) -> dict[str, list[dict[str, Any]]]:
     from bench.learning import _scenarios, evaluate_spec, kept_policies
     from common.runtime import transport
+    from deploy.up import read_status
 
     out = Path(args.out or f"runs/bench/chaos-{time.strftime('%Y%m%d-%H%M%S')}")
     run_dir = out / "run"
@@ -252,6 +252,8 @@ def run(args) -> dict[str, list[dict[str, Any]]]:
 
 
 def _report(out, run_dir, events, memory, spray, scenarios, evaluate_spec, kept_policies, args):
+    from deploy.up import read_status
+
     final = read_status(run_dir)
     values = {name: report.get("values", {}) for name, report in final.items()}
     total = lambda prefix, key: sum(float(v.get(key, 0)) for n, v in values.items() if n.startswith(prefix))  # noqa: E731

@@ -8,7 +8,10 @@
    network, one thread) against N x one actor.
 4. bytes per transition on the wire (f16 and u8 uncertainty), weights broadcast (encode + query) for the
    compact and paper networks.
-5. CPU share of each role in a short ``lakefleet up`` on the default lake.
+5. CPU share of each role in a short ``lakefleet up`` on the default lake (not with ``--quick``: the
+   stack's start-up is most of its ~30 s there, and the test suite starts that same stack in its own tests).
+
+``--quick`` (the test suite's run) also shortens the timing windows: its figures say that each part runs.
 """
 
 from __future__ import annotations
@@ -354,14 +357,15 @@ def cpu_shares(seconds: float, min_fill: int = 500) -> list[dict[str, Any]]:
 
 
 def run(quick: bool = False) -> dict[str, list[dict[str, Any]]]:
-    seconds = 3.0 if quick else 8.0
-    return {
+    seconds = 1.5 if quick else 8.0
+    tables = {
         "insert path vs raw zenoh (64-transition messages, 58x38, 4 boats)": insert_throughput(seconds),
         "learner updates/s: zenoh vs local store (compact network, batch 64)": learner_feed(40 if quick else 150),
-        # --quick (the test suite's run): one actor process only, a short CPU window after a small fill
+        # --quick: one actor process only
         "actor scaling (processes x 4 lakes, compact network, one thread each)": actor_scaling(
             seconds, most=1 if quick else None),
         "wire and weights": wire_and_weights(),
-        "CPU share per role (lakefleet up, default lake, compact, 1 actor)": cpu_shares(
-            2.0 if quick else seconds * 2, min_fill=100 if quick else 500),
     }
+    if not quick:
+        tables["CPU share per role (lakefleet up, default lake, compact, 1 actor)"] = cpu_shares(seconds * 2)
+    return tables

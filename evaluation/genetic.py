@@ -78,6 +78,13 @@ class GASettings:
                "must be an integer in [0, population)")
 
 
+# the product's two GA budgets (``evaluation.policies``; measured costs in ``evaluation/README.md``)
+DEFAULT_OFFLINE_GA = GASettings(population=100, generations=120, cxpb=0.7, mutpb=0.9, gene_mutation=0.5,
+                                swap_mutation=3.0, shuffle_length=4, tournament=3, elite=2)
+DEFAULT_RECEDING_GA = GASettings(population=32, generations=16, cxpb=0.7, mutpb=0.9, gene_mutation=0.5,
+                                 swap_mutation=1.0, shuffle_length=4, tournament=3, elite=2)
+
+
 @dataclasses.dataclass
 class GAResult:
     """The best plan ``(n_agents, H)``, its fitness, and the best fitness after each generation

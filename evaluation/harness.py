@@ -319,7 +319,7 @@ def paper_markdown(rows: list[dict[str, Any]]) -> str:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from evaluation.policies import DEFAULT_OFFLINE_GA, DEFAULT_RECEDING_GA
+    from evaluation.genetic import DEFAULT_OFFLINE_GA, DEFAULT_RECEDING_GA
 
     parser.add_argument("--policies", default=DEFAULT_POLICIES,
                         help=f"comma-separated: rss, rw, ga, rhH (e.g. rh5), greedy, drl:PATH "

@@ -41,7 +41,7 @@ import numpy as np
 
 from common.config import EnvSettings
 from common.lake.env import LakeEnv
-from evaluation.genetic import GASettings, optimise
+from evaluation.genetic import DEFAULT_OFFLINE_GA, DEFAULT_RECEDING_GA, GASettings, optimise
 from evaluation.rollouts import (
     DEATH_PENALTY,
     PlanEvaluator,
@@ -51,10 +51,6 @@ from evaluation.rollouts import (
     random_safe_plans,
 )
 
-DEFAULT_OFFLINE_GA = GASettings(population=100, generations=120, cxpb=0.7, mutpb=0.9, gene_mutation=0.5,
-                                swap_mutation=3.0, shuffle_length=4, tournament=3, elite=2)
-DEFAULT_RECEDING_GA = GASettings(population=32, generations=16, cxpb=0.7, mutpb=0.9, gene_mutation=0.5,
-                                 swap_mutation=1.0, shuffle_length=4, tournament=3, elite=2)
 BASELINES = ("rss", "rw", "ga", "rh5", "rh10", "greedy")
 
 
