@@ -345,10 +345,16 @@ def test_a_stopping_shard_takes_what_still_arrives_before_it_lets_go() -> None:
     took = time.monotonic() - started
     thread.join()
     assert shard.store.size == 40 and took >= 1.0 + 0.3 - 0.05, took
-    # a sender that keeps going past most_s: settle gives up and says so
-    thread = late(messages[10:], 0.6)
-    assert not shard.settle(quiet_s=1.0, most_s=0.8)
+    # a sender that keeps going (a message every 0.2 s) past most_s: settle gives up and says so, where the
+    # same settings let go of a sender that stopped (the two messages before it, the control)
+    thread = late(messages[10:], 0.2)
+    assert shard.settle(quiet_s=0.5, most_s=3.0)
     thread.join()
+    endless = late([messages[0]] * 15, 0.2)  # 3 s of messages (repeats: counted as gaps, stored all the same)
+    started = time.monotonic()
+    assert not shard.settle(quiet_s=0.5, most_s=1.5)
+    assert time.monotonic() - started < 2.5
+    endless.join()
 
 def test_shard_drops_bad_messages_and_keeps_serving(sessions):
     server_session, client, _ = sessions
