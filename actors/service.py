@@ -238,28 +238,34 @@ class ActorNode:
                 return None
             time.sleep(0.002)
 
-    def flush(self) -> None:
+    def flush(self, everything: bool = False) -> None:
+        """Send what is pending as messages of ``message_size`` transitions, round robin over the shards.
+
+        A remainder short of a whole message stays pending for the next step (``everything`` sends it too:
+        on close). Sending it each time made a flush one whole message and one small one: ~60% more
+        messages per transition (6 a step into 5-transition messages: 5, 1, 5, 1, ...), and the round robin
+        gave one shard the whole messages and the other the scraps for as long as that phase held."""
         if not self.pending:
             return
         batch = TransitionBatch.concatenate([b for b, _ in self.pending])
         priorities = np.concatenate([p for _, p in self.pending]).astype(np.float32)
-        self.pending, self.pending_count = [], 0
-        size = self.config.distributed.message_size
-        for start in range(0, len(batch), size):
-            part = slice(start, start + size)
+        parts, rest = message_parts(len(batch), self.config.distributed.message_size, everything)
+        self.pending = [(batch.take(rest), priorities[rest])] if len(rest) else []
+        self.pending_count = len(rest)
+        for part in parts:
             while True:  # until a shard takes it, or stopping
                 shard = self._pick_shard()
                 if shard is None:
-                    self.service.rates.add("unsent", len(priorities[part]))  # stopping while every shard is full
+                    self.service.rates.add("unsent", len(part))  # stopping while every shard is full
                     break
                 if not self._wait_for_shard(shard):
                     if self.service.stop.is_set():
-                        self.service.rates.add("unsent", len(priorities[part]))  # stopping, no shard to take it
+                        self.service.rates.add("unsent", len(part))  # stopping, no shard to take it
                         break
                     continue  # that shard left the run (its host did): another one takes the message
                 seq = self.seq.get(shard, 0)
                 message = wire.Transitions(self.index, seq, self.actor.weights_version, priorities[part],
-                                           batch.take(np.arange(len(batch))[part]))
+                                           batch.take(part))
                 self.publishers[shard].put(wire.encode(message))  # BLOCK: waits when the shard is busy
                 self.seq[shard] = seq + 1
                 self.service.rates.add("sent", len(message.priorities))
@@ -292,11 +298,19 @@ class ActorNode:
                 "epsilon": self.actor.epsilon, "shards_in_rotation": len(self.shards)}
 
     def close(self) -> None:
-        self.flush()
+        self.flush(everything=True)
         self.shards.close()
         for entity in (*self.publishers.values(), self.episode_pub, self.fetcher.subscriber, *self.flow_subs.values()):
             _undeclare(entity)
         self.recorder.close()
+
+
+def message_parts(count: int, size: int, everything: bool) -> tuple[list[np.ndarray], np.ndarray]:
+    """Split ``count`` pending transitions into messages of ``size`` (indices in order) and the remainder
+    that waits for more; with ``everything`` the remainder is a last, shorter message and nothing waits."""
+    whole = count if everything else count - count % size
+    index = np.arange(count)
+    return [index[start:min(start + size, whole)] for start in range(0, whole, size)], index[whole:]
 
 
 def _undeclare(entity: Any) -> None:

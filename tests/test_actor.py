@@ -162,3 +162,20 @@ def test_teacher_actor_takes_the_greedy_headings_and_flags_demonstrations(tmp_pa
         np.testing.assert_array_equal(record["before"]["actions"], twin.greedy_headings())
         twin.step(record["before"]["actions"])
     assert batch.demo.all() and len(batch) > 0
+
+
+def test_pending_transitions_go_out_as_whole_messages_and_the_remainder_waits() -> None:
+    from actors.service import message_parts
+
+    rng = np.random.default_rng(11)
+    for _ in range(300):
+        count, size, everything = int(rng.integers(0, 400)), int(rng.integers(1, 80)), bool(rng.integers(2))
+        parts, rest = message_parts(count, size, everything)
+        sent = [int(i) for part in parts for i in part]
+        assert sent + [int(i) for i in rest] == list(range(count))  # every transition once, in order
+        if everything:
+            assert len(rest) == 0 and all(len(p) == size for p in parts[:-1])
+            assert len(parts) == -(-count // size)  # ceil: the last message carries the short remainder
+        else:
+            assert all(len(p) == size for p in parts)  # only whole messages go out
+            assert len(rest) == count % size and len(parts) == count // size

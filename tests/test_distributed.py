@@ -409,7 +409,10 @@ def test_stack_end_to_end_through_the_launcher(tmp_path):
     run_dir = tmp_path / "run"
     settings = [f'env.map="{tmp_path / "lake.npy"}"', "env.n_agents=2", "env.distance_budget=20",
                 "replay.min_fill=200", "replay.capacity=20000", "distributed.weights_every=20",
-                "distributed.status_period_s=1.0", "lakes=2"]
+                "distributed.status_period_s=1.0", "lakes=2", "distributed.message_size=5", "learner.n_step=1"]
+    # 6 transitions every step (n = 1: 4 from the lakes, 2 from the teacher's lake) do not fill whole 5-transition
+    # messages: the remainder waits for the next step (sent at once, as a 1-transition message, it went to one
+    # shard and the whole messages to the other for as long as that phase held)
     command = [sys.executable, "-m", "deploy.cli", "up", "--out", str(run_dir), "--duration", "30",
                "--network", "compact", "--actors", "1", "--shards", "2"]
     for s in settings:
@@ -419,6 +422,8 @@ def test_stack_end_to_end_through_the_launcher(tmp_path):
     status = {p.stem: json.loads(p.read_text())["values"] for p in (run_dir / "status").glob("*.json")}
     assert {"learner-0", "replay-0", "replay-1", "actor-0"} <= set(status)
     assert status["replay-0"]["size"] > 0 and status["replay-1"]["size"] > 0
+    inserts = [status[f"replay-{k}"]["inserts"] for k in range(2)]
+    assert min(inserts) >= 0.8 * max(inserts), inserts  # the round robin shares the inserts
     assert status["learner-0"]["updates"] > 0
     assert status["actor-0"]["weights_version"] > 0
     rows = list(csv.DictReader((run_dir / "metrics.csv").open()))
