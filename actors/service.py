@@ -269,6 +269,7 @@ class ActorNode:
                 self.publishers[shard].put(wire.encode(message))  # BLOCK: waits when the shard is busy
                 self.seq[shard] = seq + 1
                 self.service.rates.add("sent", len(message.priorities))
+                self.service.rates.add("sent_messages")
                 break
 
     def _wait_for_shard(self, shard: int) -> bool:

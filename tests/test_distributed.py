@@ -424,6 +424,9 @@ def test_stack_end_to_end_through_the_launcher(tmp_path):
     assert status["replay-0"]["size"] > 0 and status["replay-1"]["size"] > 0
     inserts = [status[f"replay-{k}"]["inserts"] for k in range(2)]
     assert min(inserts) >= 0.8 * max(inserts), inserts  # the round robin shares the inserts
+    actor = status["actor-0"]
+    # whole messages only (the last one, on close, may be short): the old flush averaged 3.1 transitions here
+    assert actor["sent"] / actor["sent_messages"] >= 4.9, (actor["sent"], actor["sent_messages"])
     assert status["learner-0"]["updates"] > 0
     assert status["actor-0"]["weights_version"] > 0
     rows = list(csv.DictReader((run_dir / "metrics.csv").open()))
