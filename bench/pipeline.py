@@ -54,7 +54,7 @@ while time.monotonic() < deadline:
     n += 1
 pub.put(b"END")
 print(n)
-session.close()
+transport.close_session(session)  # END leaves the queue before the link closes
 """
 
 

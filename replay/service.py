@@ -89,6 +89,7 @@ class ShardServer:
         self.last_arrival = time.monotonic()  # when an on_insert call last ended (any payload, good or bad)
         self._arriving = 0  # on_insert calls under way (zenoh threads): a stopping shard waits for them
         self._arrival_lock = threading.Lock()
+        self.last_arrived: dict[int, int] = {}  # sender -> the highest message number it sent that came
         self.closing = False  # set by ``settle``: the flow signal says "not accepting" from then on
 
     def _count(self, name: str, n: float = 1) -> None:
@@ -114,6 +115,8 @@ class ShardServer:
         except wire.WireError as err:
             self.bad_input.reject(err)
             return
+        with self._arrival_lock:  # the highest number that came from each sender, inserted or refused
+            self.last_arrived[message.actor_id] = max(message.seq, self.last_arrived.get(message.actor_id, -1))
         try:
             self.inbox.put_nowait(message)
         except queue.Full:  # a sender ignoring the flow signal: refuse, never block zenoh's receive threads
@@ -185,6 +188,11 @@ class ShardServer:
             self._count("blocked_s", time.monotonic() - waited)
             self._count("inserts", n)
             previous = self.last_seq.get(message.actor_id)
+            if previous is None and message.seq > 0 and not self.restored:
+                # a sender numbers its messages to each shard from 0: a fresh shard whose first message from it
+                # is number k never got the k before it (a link that dropped them while it formed); a
+                # restored shard cannot tell those from the ones its previous process took
+                self._count("missing_at_start", message.seq)
             if previous is not None and message.seq != previous + 1:
                 with self._refused_lock:  # the refused messages in between are counted already
                     pending = self._refused_seqs.get(message.actor_id, [])
@@ -216,6 +224,10 @@ class ShardServer:
             if quiet and self.inbox.empty():
                 log.info("stopping: inserted %d transitions that were queued or still arriving, in %.2f s",
                          taken, time.monotonic() - began)
+                with self._arrival_lock:
+                    last = sorted(self.last_arrived.items())
+                log.info("the last message that came from each sender (id: seq): %s",
+                         ", ".join(f"{sender}: {seq}" for sender, seq in last) or "none")
                 return True
         return False
 

@@ -248,7 +248,7 @@ for seq in range({n_messages}):
     batch = transitions(32, rng, 32 * seq)
     message = wire.Transitions(7, seq, 3, np.full(32, 0.5, dtype=np.float32), batch)
     pub.put(wire.encode(message, checksum=True))
-session.close()
+transport.close_session(session)  # the last puts leave zenoh's queue first
 """
 
 
@@ -310,6 +310,19 @@ def test_a_full_inbox_refuses_and_counts_per_sender_and_the_gap_is_not_missing()
     drain_all()
     assert rates.totals["missing_messages"] == 2 and rates.totals["seq_gaps"] == 1
     assert shard.status()["refused_from_5"] == 3
+    # a sender's first message to a fresh shard is number 0 (senders 5 and 9 above: nothing missing at the
+    # start); one whose first arrival is number 3 lost three while its link formed, which no gap between two
+    # arrivals shows
+    assert rates.totals.get("missing_at_start", 0) == 0
+    shard.on_insert("k", message(11, 3))
+    drain_all()
+    assert rates.totals["missing_at_start"] == 3 and rates.totals["missing_messages"] == 2
+    # a restored shard cannot tell those from what its previous process took: it counts none
+    restored = ShardServer(small_config(**{"replay.capacity": 1000}), 0, SHAPE, seed=0, rates=Rates())
+    restored.restored = {"restored_size": 4.0, "restored_digest": 1.0}
+    restored.on_insert("k", message(11, 3))
+    restored.drain(timeout=0.2)
+    assert restored.store.size == 4 and restored.rates.totals.get("missing_at_start", 0) == 0
 
 
 

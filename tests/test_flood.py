@@ -77,8 +77,9 @@ while not stop:
         first_second = sent
 with open({out!r}, "w") as f:
     json.dump({{"sent": sent, "bad": bad, "puts": puts, "longest_put_s": longest, "blocked_s": blocked,
-               "first_second": first_second, "seconds": time.monotonic() - started, "done_at": done_at}}, f)
-session.close()
+               "first_second": first_second, "seconds": time.monotonic() - started, "done_at": done_at,
+               "seq": seq}}, f)
+transport.close_session(session)  # its last puts leave zenoh's queue before the link closes
 """
 
 
@@ -197,9 +198,19 @@ def test_flood_with_a_stalled_shard_blocks_the_senders_and_loses_nothing(tmp_pat
           f"{stored_in_stall:.0f} (before it, {stored_before:.0f} in {PRE_WINDOW_S:.0f} s); "
           f"queue after {queues:.0f}; longest puts {[round(f['longest_put_s'], 1) for f in floods]} s, "
           f"blocked {[round(f['blocked_s'], 1) for f in floods]} s")
-    for k in range(SHARDS):  # what each shard still took while it stopped (its settle)
+    at_start = sum(final[f"replay-{k}"].get("missing_at_start", 0) for k in range(SHARDS))
+    print(f"  missing at the start of a sender's stream: {at_start:.0f}")
+    lost_at_end = []  # (flooder, shard, messages it numbered after the last one the shard got)
+    for k in range(SHARDS):  # what each shard still took while it stopped (its settle), and what it rejected
         log = (stack.run_dir / "logs" / f"replay-{k}.log").read_text()
         print(f"  replay-{k}:", [line.split("stopping: ")[-1] for line in log.splitlines() if "stopping: " in line])
+        print(f"  replay-{k} rejects:", [line.split("WARNING ")[-1][:160] for line in log.splitlines()
+                                         if "bad input" in line and "not valid msgpack" not in line])
+        last = [line.split("(id: seq): ")[-1] for line in log.splitlines() if "(id: seq): " in line]
+        seen = dict(tuple(int(x) for x in item.split(": ")) for item in last[-1].split(", ")) if last else {}
+        lost_at_end += [(i, k, f["seq"][k] - 1 - seen.get(100 + i, -1)) for i, f in enumerate(floods)
+                        if f["seq"][k] - 1 != seen.get(100 + i, -1)]
+    print(f"  messages lost at the end of a flooder's stream (flooder, shard, count): {lost_at_end}")
     for name, (first, peak, grew) in sorted(growth.items()):
         print(f"  {name:>22}: RSS {first:7.1f} MB -> peak {peak:7.1f} MB (+{grew:.1f})")
     print("  final:", {name: {k: v for k, v in values.items() if not k.endswith("_per_s")}
@@ -224,7 +235,7 @@ def test_flood_with_a_stalled_shard_blocks_the_senders_and_loses_nothing(tmp_pat
     assert growth and all(grew < 64 for _, _, grew in growth.values()), growth
     # nothing dropped silently: every transition sent was inserted or refused and counted, every bad message
     # counted
-    assert missing == 0
+    assert missing == 0 and at_start == 0 and lost_at_end == []
     assert inserted + refused == sent, (inserted, refused, sent)
     assert rejected == bad_sent
 

@@ -478,7 +478,7 @@ def test_stack_counts_every_bad_message_and_keeps_training(tmp_path):
                                                            transitions(4, rng))))
             publisher.undeclare()
         finally:
-            session.close()
+            transport.close_session(session)
         wait_until(lambda: stack.value("replay-0", "missing_messages") == 2, 30, "the gap to be counted")
         shown = subprocess.run([sys.executable, "-m", "deploy.cli", "status", str(stack.run_dir)], cwd=REPO,
                                capture_output=True, text=True, timeout=60, env={**os.environ, "COLUMNS": "250"})

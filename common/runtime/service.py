@@ -216,7 +216,7 @@ class Service:
             self.token.undeclare()
         except Exception:  # noqa: BLE001
             pass
-        self.session.close()
+        transport.close_session(self.session)  # the last puts (an actor's final flush) reach the shards
 
 
 _SHOWN = ("size", "weights_version", "updates", "episodes", "rejected")

@@ -225,6 +225,23 @@ def open_session(
     return session
 
 
+CLOSE_LINGER_S = 0.3  # how long ``close_session`` lets zenoh's queues empty before it closes
+
+
+def close_session(session: zenoh.Session, linger_s: float = CLOSE_LINGER_S) -> None:
+    """Close ``session`` after ``linger_s`` seconds without puts of ours.
+
+    A BLOCK put returns once its message is in zenoh's transmit queue, not on the wire. Zenoh 1.10 closes a
+    link by cancelling its writer task and then writing what is still queued: a batch cut off mid-write
+    breaks the stream's framing and what follows it can be lost, or arrive as garbage (one CI run of the
+    flood test ended 2 messages short with 1 reject too many, every message numbered, none missing in
+    between). Waiting a moment first lets the queue empty while the link works normally; the final
+    counters of a role then match what its peers received. Use it wherever the last puts matter."""
+    if linger_s > 0:
+        time.sleep(linger_s)
+    session.close()
+
+
 def wait_for_peers(session: zenoh.Session, count: int = 1, timeout: float = 10.0) -> bool:
     """Wait until ``session`` is connected to at least ``count`` peers; returns whether it is."""
     deadline = time.monotonic() + timeout
