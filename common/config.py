@@ -267,6 +267,12 @@ class ReplayConfig:
     min_fill: int = 1000  # transitions stored before learning starts
     samples_per_insert: float = 0.0  # rate limit (0 = off): sampled transitions per inserted transition
     shards: int = 2  # replay shard processes (distributed runs)
+    # uncertainty-map rows a store keeps per transition slot (replay.store: each fleet step's maps are kept
+    # once, shared by its boats). 0: what the actors' messages need at most, 2 / n_agents + 4 / message_size
+    # (a lake-step's boats share its map and its next map; a message may cut two such groups): 0.5625 for the
+    # defaults. A store whose senders share fewer maps holds fewer transitions than its capacity (its status
+    # says size and rows); 2 never does
+    rows_per_transition: float = 0.0
 
     def __post_init__(self) -> None:
         _check(_is_int(self.capacity) and self.capacity >= 1, "capacity", self.capacity, "must be an integer >= 1")
@@ -279,6 +285,8 @@ class ReplayConfig:
         _check(_is_num(self.samples_per_insert) and self.samples_per_insert >= 0, "samples_per_insert",
                self.samples_per_insert, "must be a number >= 0")
         _check(_is_int(self.shards) and self.shards >= 1, "shards", self.shards, "must be an integer >= 1")
+        _check(_is_num(self.rows_per_transition) and 0 <= self.rows_per_transition <= 2, "rows_per_transition",
+               self.rows_per_transition, "must be in [0, 2] (0: derived)")
 
 
 @dataclasses.dataclass(frozen=True)

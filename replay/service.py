@@ -252,7 +252,8 @@ class ShardServer:
 
     def status(self) -> dict[str, float]:
         with self.lock:
-            values = {"size": self.store.size, "capacity": self.store.capacity,
+            values = {"size": self.store.size, "capacity": self.store.capacity, "rows": self.store.rows,
+                      "row_capacity": self.store.row_capacity,
                       "total_priority": self.store.total_priority, "queue": self.inbox.qsize()}
         with self._refused_lock:
             values.update({f"refused_from_{sender}": float(n) for sender, n in self.refused_by_sender.items()})

@@ -1,15 +1,27 @@
 """Proportional prioritized replay (Schaul et al. 2016): the store one replay shard holds.
 
-Transitions live in preallocated numpy columns with ``TransitionBatch``'s dtypes, written FIFO into
-``capacity`` slots. Slot ``i`` has priority ``p_i = |TD_i| + eps``: actors and the learner give ``|TD|`` and
-the store adds its ``eps`` (the one place it is added), so no transition has priority 0. It is
-sampled with probability ``P(i) = p_i**alpha / sum_j p_j**alpha``; the store keeps ``p_i**alpha`` in a
-sum / min / max tree (``replay.sumtree``). A batch is sampled stratified: the total mass is cut into
-``batch_size`` equal segments and one uniform draw is taken in each. Importance weights are
-``w_i = (N * P(i))**-beta / max_j w_j``, the max coming from the smallest stored probability.
+Each fleet step is stored once. A transition's uncertainty maps (~97% of its bytes) live as **rows** in a
+ring of ``row_capacity`` float16 rows; the transitions (**items**, Reverb's word) hold their few small fields
+and two references into the rows. An insert writes the distinct maps of its batch once (a step's boats share
+their lake's map; a step's next map is a later step's map: an actor's 64-transition message of the
+defaults has ~30 rows), so a transition costs ~1 KB instead of ~3.4 KB. Rows are numbered as written
+(``rows_written`` counts them); row ``q`` sits at ``q % row_capacity`` and lives while
+``q >= rows_written - row_capacity``. Items are written FIFO into ``capacity`` slots, and the items of one
+insert refer only to its own rows, so the items are also in the order of their rows: when new rows push an
+insert's first row out of the ring, its items go too (oldest first), and the store holds fewer than
+``capacity`` items. ``rows_per_transition`` sets the ring against the capacity: 2 (the default here) never
+evicts early, whatever the batches; ``replay.rows_per_transition`` (0.5) fits the actors' messages.
 
-Item ids are ``generation * capacity + slot``; a slot's generation counts its overwrites, so an id names one
-transition and goes stale when its slot is overwritten. Priority updates for stale ids are dropped.
+Slot ``i`` has priority ``p_i = |TD_i| + eps``: actors and the learner give ``|TD|`` and the store adds its
+``eps`` (the one place it is added), so no transition has priority 0. It is sampled with probability
+``P(i) = p_i**alpha / sum_j p_j**alpha``; the store keeps ``p_i**alpha`` in a sum / min / max tree
+(``replay.sumtree``). A batch is sampled stratified: the total mass is cut into ``batch_size`` equal segments
+and one uniform draw is taken in each. Importance weights are ``w_i = (N * P(i))**-beta / max_j w_j``, the max
+coming from the smallest stored probability.
+
+Item ids are ``generation * capacity + slot``; a slot's generation counts its overwrites (and evictions), so
+an id names one transition and goes stale when its slot is overwritten or its rows are. Priority updates for
+stale ids are dropped.
 
 Everything that changes the store validates its whole input first and raises ``ValueError`` naming the field;
 a refused call leaves the store as it was.
@@ -23,11 +35,18 @@ from typing import Any
 
 import numpy as np
 
-from common.protocol.transition import TransitionBatch
+from common.protocol.transition import MAP_FIELDS, MapRows, TransitionBatch, unit_f16
 from replay.sumtree import PriorityTree
 
-STATE_VERSION = 2  # 2: safe-heading masks and the demonstration flag
-_SCALARS = ("version", "capacity", "n_water", "n_agents", "alpha", "eps", "size", "cursor")
+STATE_VERSION = 3  # 2: safe-heading masks and the demonstration flag; 3: the maps as shared rows
+_SCALARS = ("version", "capacity", "row_capacity", "n_water", "n_agents", "alpha", "eps", "size", "cursor",
+            "rows_written")
+ITEM_FIELDS = tuple(f for f in TransitionBatch.field_names() if f not in MAP_FIELDS)
+# an item's references to its rows: its key (the lowest row it or a later item of its insert refers to),
+# and its two maps' offsets from the key
+_REFS = {"row_key": np.int64, "uncertainty_row": np.int32, "next_uncertainty_row": np.int32}
+ROWS = "uncertainty_rows"  # the live rows in a state_dict, oldest first
+_ROW_ITEM = np.dtype(TransitionBatch.DTYPES["uncertainty"]).itemsize  # bytes of one map cell
 
 
 @dataclass
@@ -67,42 +86,43 @@ def td_priorities(td_errors: np.ndarray, eps: float) -> np.ndarray:
     return np.abs(np.asarray(td_errors, dtype=np.float64)) + eps
 
 
-def _row_shapes(n_water: int, n_agents: int) -> dict[str, tuple[int, ...]]:
-    """Shape of one transition in each column."""
-    return {
-        "uncertainty": (n_water,),
-        "cells": (n_agents, 2),
-        "agent": (),
-        "action": (),
-        "reward": (),
-        "next_uncertainty": (n_water,),
-        "next_cells": (n_agents, 2),
-        "discount": (),
-        "safe": (),
-        "next_safe": (),
-        "demo": (),
-    }
+def _item_shapes(n_agents: int) -> dict[str, tuple[int, ...]]:
+    """Shape of one item in each item column (everything but the maps)."""
+    shapes = {"cells": (n_agents, 2), "next_cells": (n_agents, 2)}
+    return {name: shapes.get(name, ()) for name in ITEM_FIELDS}
 
 
-def transition_bytes(n_water: int, n_agents: int) -> int:
-    """Bytes of one stored transition's columns (no tree or bookkeeping)."""
-    return sum(
-        int(np.prod(shape, dtype=np.int64)) * np.dtype(TransitionBatch.DTYPES[name]).itemsize
-        for name, shape in _row_shapes(n_water, n_agents).items()
-    )
+def row_capacity_for(capacity: int, rows_per_transition: float) -> int:
+    """Rows a store of ``capacity`` items keeps for ``rows_per_transition`` (at least the 2 one item needs)."""
+    return max(2, math.ceil(capacity * rows_per_transition))
 
 
-def storage_bytes(capacity: int, n_water: int, n_agents: int) -> int:
-    """Bytes a full ``PrioritizedStore`` of ``capacity`` takes: columns, trees and slot generations."""
+def item_bytes(n_agents: int) -> int:
+    """Bytes of one item's columns and row references."""
+    columns = sum(int(np.prod(shape, dtype=np.int64)) * np.dtype(TransitionBatch.DTYPES[name]).itemsize
+                  for name, shape in _item_shapes(n_agents).items())
+    return columns + sum(np.dtype(t).itemsize for t in _REFS.values())
+
+
+def transition_bytes(n_water: int, n_agents: int, rows_per_transition: float = 2.0) -> int:
+    """Bytes a stored transition takes in the columns, its share of the rows included (no tree or
+    bookkeeping): ``rows_per_transition`` rows of ``n_water`` float16 per transition."""
+    return round(item_bytes(n_agents) + rows_per_transition * n_water * _ROW_ITEM)
+
+
+def storage_bytes(capacity: int, n_water: int, n_agents: int, rows_per_transition: float = 2.0) -> int:
+    """Bytes a ``PrioritizedStore`` of ``capacity`` takes: item columns, rows, trees and slot generations."""
+    rows = row_capacity_for(capacity, rows_per_transition) * n_water * _ROW_ITEM
     generations = capacity * np.dtype(np.int64).itemsize
-    return capacity * transition_bytes(n_water, n_agents) + PriorityTree.bytes_for(capacity) + generations
+    return capacity * item_bytes(n_agents) + rows + PriorityTree.bytes_for(capacity) + generations
 
 
 class PrioritizedStore:
     """A FIFO store of ``capacity`` transitions sampled in proportion to ``priority**alpha``.
 
     n_water: water cells of the lake (length of an uncertainty row); n_agents: boats; grid_shape: (H, W),
-    when given the cells of inserted transitions must lie on it; seed: for the store's own sampling rng.
+    when given the cells of inserted transitions must lie on it; seed: for the store's own sampling rng;
+    rows_per_transition: map rows kept per item slot (see the module docstring; 2 never evicts early).
     """
 
     def __init__(
@@ -115,6 +135,7 @@ class PrioritizedStore:
         eps: float = 1e-6,
         grid_shape: tuple[int, int] | None = None,
         seed: int | None = None,
+        rows_per_transition: float = 2.0,
     ) -> None:
         for name, value in (("capacity", capacity), ("n_water", n_water), ("n_agents", n_agents)):
             if not (isinstance(value, int | np.integer) and not isinstance(value, bool) and value >= 1):
@@ -123,7 +144,10 @@ class PrioritizedStore:
             raise ValueError(f"alpha: must be in [0, 1] (got {alpha!r})")
         if not (isinstance(eps, int | float) and math.isfinite(eps) and eps > 0):
             raise ValueError(f"eps: must be a finite number > 0 (got {eps!r})")
+        if not (isinstance(rows_per_transition, int | float) and 0 < rows_per_transition <= 2):
+            raise ValueError(f"rows_per_transition: must be in (0, 2] (got {rows_per_transition!r})")
         self.capacity = int(capacity)
+        self.row_capacity = row_capacity_for(self.capacity, rows_per_transition)
         self.n_water = int(n_water)
         self.n_agents = int(n_agents)
         self.alpha = float(alpha)
@@ -132,12 +156,15 @@ class PrioritizedStore:
         self._rng = np.random.default_rng(seed)
         self._columns = {
             name: np.zeros((self.capacity, *shape), dtype=TransitionBatch.DTYPES[name])
-            for name, shape in _row_shapes(self.n_water, self.n_agents).items()
+            for name, shape in _item_shapes(self.n_agents).items()
         }
-        # Times each slot has been written; the current occupant has generation writes - 1.
+        self._refs = {name: np.zeros(self.capacity, dtype=dtype) for name, dtype in _REFS.items()}
+        self._rows = np.zeros((self.row_capacity, self.n_water), dtype=TransitionBatch.DTYPES["uncertainty"])
+        self._rows_written = 0  # rows ever written: the next row's number
+        # Times each slot has been written (or its item evicted); the current occupant has generation writes - 1.
         self._writes = np.zeros(self.capacity, dtype=np.int64)
         self._tree = PriorityTree(self.capacity)
-        self._size = 0
+        self._size = 0  # live items: the ``size`` slots before ``cursor`` (ring order), oldest first
         self._cursor = 0  # next slot to write
 
     # ------------------------------------------------------------------------------------------------------
@@ -147,6 +174,13 @@ class PrioritizedStore:
     def size(self) -> int:
         """Transitions stored."""
         return self._size
+
+    @property
+    def rows(self) -> int:
+        """Map rows the stored transitions refer to (from the oldest one's insert on)."""
+        if self._size == 0:
+            return 0
+        return self._rows_written - int(self._refs["row_key"][self._oldest_slot()])
 
     @property
     def total_priority(self) -> float:
@@ -172,8 +206,16 @@ class PrioritizedStore:
 
     @property
     def nbytes(self) -> int:
-        """Bytes held by the columns, trees and slot generations."""
-        return sum(c.nbytes for c in self._columns.values()) + self._tree.nbytes + self._writes.nbytes
+        """Bytes held by the item columns, rows, trees and slot generations."""
+        return (sum(c.nbytes for c in self._columns.values()) + sum(r.nbytes for r in self._refs.values())
+                + self._rows.nbytes + self._tree.nbytes + self._writes.nbytes)
+
+    def _oldest_slot(self) -> int:
+        return (self._cursor - self._size) % self.capacity
+
+    def _live_slots(self) -> np.ndarray:
+        """The stored items' slots, oldest first."""
+        return (self._oldest_slot() + np.arange(self._size, dtype=np.int64)) % self.capacity
 
     # ------------------------------------------------------------------------------------------------------
     # Writing.
@@ -186,8 +228,9 @@ class PrioritizedStore:
         and ``grid_shape`` (a shard, on what ``wire.decode`` returned), so it is not run twice.
 
         priorities: ``(N,)`` finite ``|TD| >= 0`` (the store adds ``eps`` and raises to ``alpha``); None gives
-        every new transition the current max priority. When ``N > capacity`` only the last ``capacity`` are
-        kept (the ids of the others are returned already stale).
+        every new transition the current max priority. The batch's maps are stored once each
+        (``batch.maps()``). When ``N`` exceeds the capacity, or its distinct maps the row capacity, it goes
+        in as consecutive parts, so only the newest stay (the ids of the others are returned already stale).
         """
         if not isinstance(batch, TransitionBatch):
             raise ValueError(f"batch: expected a TransitionBatch, got {type(batch).__name__}")
@@ -200,28 +243,52 @@ class PrioritizedStore:
             scaled = self._scaled_priorities(priorities, n)
         if n == 0:
             return np.zeros(0, dtype=np.int64)
+        maps = batch.maps()
+        if n <= self.capacity and len(maps.rows) <= self.row_capacity:
+            return self._insert(batch, maps, scaled)
+        part = max(1, min(self.capacity, self.row_capacity // 2))  # an item has at most 2 rows of its own
+        return np.concatenate([self._insert(batch.take(np.arange(lo, min(lo + part, n))),
+                                            None, scaled[lo:lo + part]) for lo in range(0, n, part)])
 
-        offsets = np.arange(n, dtype=np.int64)
-        slots = (self._cursor + offsets) % self.capacity
-        # Items of one batch that land on the same slot are a capacity apart: the k-th one is overwrite k.
-        ids = (self._writes[slots] + offsets // self.capacity) * self.capacity + slots
-        if n > self.capacity:
-            np.add.at(self._writes, slots, 1)
-        else:
-            self._writes[slots] += 1
-
-        keep = min(n, self.capacity)
-        first = n - keep
-        start = (self._cursor + first) % self.capacity
-        head = min(keep, self.capacity - start)  # rows up to the end of the arrays, the rest wraps to slot 0
+    def _insert(self, batch: TransitionBatch, maps: MapRows | None, scaled: np.ndarray) -> np.ndarray:
+        """One part: at most ``capacity`` items and ``row_capacity`` rows (``maps`` None: found here)."""
+        maps = batch.maps() if maps is None else maps
+        rows, u, nu = _rows_in_item_order(maps)
+        n, r = len(batch), len(rows)
+        base = self._rows_written
+        self._rows[(base + np.arange(r, dtype=np.int64)) % self.row_capacity] = rows
+        self._rows_written = base + r
+        self._evict_items_before(self._rows_written - self.row_capacity)
+        # an item's key: the lowest row it or any later item of this insert refers to; keys then grow along
+        # the ring, so the items whose rows are gone are always the oldest ones
+        key = np.minimum.accumulate(np.minimum(u, nu)[::-1])[::-1]
+        slots = (self._cursor + np.arange(n, dtype=np.int64)) % self.capacity
+        ids = self._writes[slots] * self.capacity + slots
+        self._writes[slots] += 1
         for name, column in self._columns.items():
-            values = getattr(batch, name)[first:]
-            column[start: start + head] = values[:head]
-            column[: keep - head] = values[head:]
-        self._tree.set(slots[first:], scaled[first:])
+            column[slots] = getattr(batch, name)
+        self._refs["row_key"][slots] = base + key
+        self._refs["uncertainty_row"][slots] = u - key
+        self._refs["next_uncertainty_row"][slots] = nu - key
+        self._tree.set(slots, scaled)
         self._cursor = int((self._cursor + n) % self.capacity)
         self._size = min(self.capacity, self._size + n)
         return ids
+
+    def _evict_items_before(self, first_live_row: int) -> None:
+        """Drop the stored items whose key is older than ``first_live_row`` (the oldest ones)."""
+        key = self._refs["row_key"]
+        if self._size == 0 or key[self._oldest_slot()] >= first_live_row:
+            return  # the common case, in O(1)
+        oldest = self._oldest_slot()
+        head = min(self._size, self.capacity - oldest)  # the live slots up to the end of the arrays ...
+        dead = int(np.searchsorted(key[oldest:oldest + head], first_live_row))
+        if dead == head:  # ... and the ones that wrap to slot 0
+            dead += int(np.searchsorted(key[:self._size - head], first_live_row))
+        slots = (oldest + np.arange(dead, dtype=np.int64)) % self.capacity
+        self._tree.set(slots, np.zeros(dead))
+        self._writes[slots] += 1  # their ids go stale: an update must not bring them back
+        self._size -= dead
 
     def update_priorities(self, ids: np.ndarray, priorities: np.ndarray) -> int:
         """Set new priorities (``(K,)`` finite ``|TD| >= 0``; the store adds ``eps``) for ``(K,)`` item ids.
@@ -302,9 +369,8 @@ class PrioritizedStore:
             raise ValueError(f"beta: must be a finite number >= 0 (got {beta!r})")
         ids, probabilities = self.sample_indices(batch_size, rng)
         weights = importance_weights(probabilities, self._size, self.min_probability, beta)
-        slots = ids % self.capacity
-        transitions = TransitionBatch(**{name: column[slots] for name, column in self._columns.items()})
-        return SampledBatch(ids=ids, probabilities=probabilities, weights=weights, transitions=transitions)
+        return SampledBatch(ids=ids, probabilities=probabilities, weights=weights,
+                            transitions=self._gather(ids % self.capacity))
 
     def get(self, ids: np.ndarray) -> TransitionBatch:
         """Copies of the transitions of ``(K,)`` item ids; ``ValueError`` if an id is stale or unissued."""
@@ -312,7 +378,13 @@ class PrioritizedStore:
         slots = ids % self.capacity
         if np.any(ids // self.capacity != self._writes[slots] - 1):
             raise ValueError("ids: stale (the slot has been overwritten)")
-        return TransitionBatch(**{name: column[slots] for name, column in self._columns.items()})
+        return self._gather(slots)
+
+    def _gather(self, slots: np.ndarray) -> TransitionBatch:
+        base = self._refs["row_key"][slots]
+        maps = {name: self._rows[(base + self._refs[f"{name}_row"][slots]) % self.row_capacity]
+                for name in MAP_FIELDS}
+        return TransitionBatch(**{name: column[slots] for name, column in self._columns.items()}, **maps)
 
     def priorities(self, ids: np.ndarray) -> np.ndarray:
         """Stored ``p**alpha`` of ``(K,)`` item ids (a stale id gives the newcomer's): ``(K,)`` float64."""
@@ -325,80 +397,129 @@ class PrioritizedStore:
     def state_dict(self) -> dict[str, np.ndarray | int | float]:
         """The store's contents as plain numpy arrays and scalars (copies), for snapshots.
 
-        Holds the stored rows only (``size`` of them), their ``p**alpha`` (``priorities_alpha``) and slot
-        generations (``writes``). The sampling rng is not included.
+        Holds the stored items only (``size`` of them, oldest first), their ``p**alpha``
+        (``priorities_alpha``), the rows they refer to (``uncertainty_rows``, oldest first, the last one
+        numbered ``rows_written - 1``) and every slot's generation (``writes``). The sampling rng is not
+        included.
         """
-        n = self._size
+        live = self._live_slots()
+        rows = self.rows
         state: dict[str, np.ndarray | int | float] = {
             "version": STATE_VERSION,
             "capacity": self.capacity,
+            "row_capacity": self.row_capacity,
             "n_water": self.n_water,
             "n_agents": self.n_agents,
             "alpha": self.alpha,
             "eps": self.eps,
-            "size": n,
+            "size": self._size,
             "cursor": self._cursor,
-            "writes": self._writes[:n].copy(),
-            "priorities_alpha": self._tree.values(np.arange(n)),
+            "rows_written": self._rows_written,
+            "writes": self._writes.copy(),
+            "priorities_alpha": self._tree.values(live),
+            ROWS: self._rows[(self._rows_written - rows + np.arange(rows, dtype=np.int64)) % self.row_capacity],
         }
-        for name, column in self._columns.items():
-            state[name] = column[:n].copy()
+        for name, column in {**self._columns, **self._refs}.items():
+            state[name] = column[live]
         return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Replace the contents with a ``state_dict()``; ``ValueError`` (store untouched) if it is unfit."""
         self._check_state(state)
-        n = int(state["size"])
-        columns = {name: np.asarray(state[name]) for name in self._columns}
-        TransitionBatch(**columns).validate(self.n_water, self.n_agents, self.grid_shape)
+        n, cursor, written = int(state["size"]), int(state["cursor"]), int(state["rows_written"])
+        rows = np.asarray(state[ROWS])
         # Everything is checked: from here on nothing can fail halfway.
-        for name, column in self._columns.items():
-            column[:n] = columns[name]
-            column[n:] = 0
-        self._writes[:n] = state["writes"]
-        self._writes[n:] = 0
-        self._tree.set_all(np.asarray(state["priorities_alpha"], dtype=np.float64))
-        self._size = n
-        self._cursor = int(state["cursor"])
+        live = (cursor - n + np.arange(n, dtype=np.int64)) % self.capacity
+        for name, column in {**self._columns, **self._refs}.items():
+            column[:] = 0
+            column[live] = state[name]
+        self._rows[:] = 0
+        self._rows[(written - len(rows) + np.arange(len(rows), dtype=np.int64)) % self.row_capacity] = rows
+        self._rows_written = written
+        self._writes[:] = state["writes"]
+        leaves = np.zeros(self.capacity, dtype=np.float64)
+        leaves[live] = np.asarray(state["priorities_alpha"], dtype=np.float64)
+        self._tree.set_all(leaves)
+        self._size, self._cursor = n, cursor
 
     def _check_state(self, state: Any) -> None:
         if not isinstance(state, dict):
             raise ValueError(f"state: expected a dict, got {type(state).__name__}")
-        expected = set(_SCALARS) | {"writes", "priorities_alpha"} | set(self._columns)
+        if "version" in state and _number(state["version"]) and int(state["version"]) != STATE_VERSION:
+            raise ValueError(f"version: expected {STATE_VERSION}, got {state['version']!r} (a store state of "
+                             "another format: it cannot be loaded)")
+        expected = set(_SCALARS) | {"writes", "priorities_alpha", ROWS} | set(self._columns) | set(self._refs)
         missing, unknown = sorted(expected - set(state)), sorted(set(state) - expected)
         if missing:
             raise ValueError(f"{missing[0]}: missing from the state")
         if unknown:
             raise ValueError(f"{unknown[0]}: unknown field in the state")
         for name in _SCALARS:
-            value = state[name]
-            if isinstance(value, np.ndarray) and value.ndim == 0:
-                value = value.item()
-            if not isinstance(value, int | float | np.number) or isinstance(value, bool):
-                raise ValueError(f"{name}: expected a number, got {type(value).__name__}")
-        if int(state["version"]) != STATE_VERSION:
-            raise ValueError(f"version: expected {STATE_VERSION}, got {state['version']!r}")
-        for name in ("capacity", "n_water", "n_agents", "alpha"):
+            if not _number(state[name]):
+                raise ValueError(f"{name}: expected a number, got {type(state[name]).__name__}")
+        for name in ("capacity", "row_capacity", "n_water", "n_agents", "alpha"):
             if float(state[name]) != float(getattr(self, name)):
                 raise ValueError(f"{name}: the state has {state[name]!r}, this store {getattr(self, name)!r}")
-        size, cursor = state["size"], state["cursor"]
+        size, cursor, written = state["size"], state["cursor"], state["rows_written"]
         if int(size) != size or not 0 <= size <= self.capacity:
             raise ValueError(f"size: must be an integer in [0, {self.capacity}] (got {size!r})")
-        n = int(size)
-        if int(cursor) != cursor or not 0 <= cursor < self.capacity or (n < self.capacity and cursor != n):
-            raise ValueError(f"cursor: inconsistent with size {n} (got {cursor!r})")
-        shapes = {"writes": (), "priorities_alpha": (), **_row_shapes(self.n_water, self.n_agents)}
-        dtypes = {"writes": np.int64, "priorities_alpha": np.float64, **TransitionBatch.DTYPES}
+        if int(cursor) != cursor or not 0 <= cursor < self.capacity:
+            raise ValueError(f"cursor: must be an integer in [0, {self.capacity}) (got {cursor!r})")
+        if int(written) != written or written < 0:
+            raise ValueError(f"rows_written: must be an integer >= 0 (got {written!r})")
+        n, written = int(size), int(written)
+        shapes = {"priorities_alpha": (n,), **{k: (n,) for k in self._refs},
+                  **{k: (n, *shape) for k, shape in _item_shapes(self.n_agents).items()},
+                  "writes": (self.capacity,), ROWS: (None, self.n_water)}
+        dtypes = {"writes": np.int64, "priorities_alpha": np.float64, ROWS: TransitionBatch.DTYPES["uncertainty"],
+                  **_REFS, **TransitionBatch.DTYPES}
         for name, shape in shapes.items():
             value = state[name]
             if not isinstance(value, np.ndarray):
                 raise ValueError(f"{name}: expected a numpy array, got {type(value).__name__}")
             if value.dtype != dtypes[name]:
                 raise ValueError(f"{name}: expected dtype {np.dtype(dtypes[name])}, got {value.dtype}")
-            if value.shape != (n, *shape):
-                raise ValueError(f"{name}: expected shape {(n, *shape)}, got {value.shape}")
-        if n and state["writes"].min() < 1:
-            raise ValueError("writes: every stored slot must have been written at least once")
+            if value.ndim != len(shape) or any(w not in (None, g) for w, g in zip(shape, value.shape, strict=True)):
+                raise ValueError(f"{name}: expected shape {shape}, got {value.shape}")
+        rows = state[ROWS]
+        if len(rows) > min(self.row_capacity, written):
+            raise ValueError(f"{ROWS}: {len(rows)} rows, more than the ring holds or were written")
+        if not unit_f16(rows):
+            raise ValueError(f"{ROWS}: values must be finite and lie in [0, 1]")
+        live = (int(cursor) - n + np.arange(n, dtype=np.int64)) % self.capacity
+        if n and state["writes"][live].min() < 1:
+            raise ValueError(f"cursor: with size {n} it puts stored items in slots never written (writes)")
+        base = state["row_key"]
+        if n and (base[0] != written - len(rows) or np.any(np.diff(base) < 0)):
+            raise ValueError("row_key: must start at the first stored row and never decrease")
+        for name in ("uncertainty_row", "next_uncertainty_row"):
+            if n and (state[name].min() < 0 or np.any(base + state[name] >= written)):
+                raise ValueError(f"{name}: refers to rows that are not stored")
+        # the small fields, checked as a batch would be (the maps, checked above, stand in as zero rows)
+        blank = np.broadcast_to(np.zeros(self.n_water, dtype=TransitionBatch.DTYPES["uncertainty"]),
+                                (n, self.n_water))
+        items = TransitionBatch(**{name: state[name] for name in ITEM_FIELDS}, uncertainty=blank,
+                                next_uncertainty=blank)
+        items.validate(self.n_water, self.n_agents, self.grid_shape, maps_checked=True)
         scaled = state["priorities_alpha"]
         if n and not (np.all(np.isfinite(scaled)) and scaled.min() > 0):
             raise ValueError("priorities_alpha: must be finite and > 0")
+
+
+def _rows_in_item_order(maps: MapRows) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The rows ``maps`` refers to, renumbered in the order the items first refer to them (item 0's map,
+    its next map, item 1's, ...; a row nobody refers to is left out): ``(rows (R, n_water), uncertainty_row
+    (N,), next_uncertainty_row (N,))``. Without shared maps an item's rows then come right after the previous
+    item's, so a ring of twice the capacity holds every item's rows for as long as the item stays."""
+    refs = np.stack([maps.uncertainty_row, maps.next_uncertainty_row], axis=1).reshape(-1).astype(np.int64)
+    used, first = np.unique(refs, return_index=True)
+    in_order = used[np.argsort(first, kind="stable")]
+    rank = np.empty(len(maps.rows), dtype=np.int64)
+    rank[in_order] = np.arange(len(in_order))
+    return maps.rows[in_order], rank[maps.uncertainty_row], rank[maps.next_uncertainty_row]
+
+
+def _number(value: Any) -> bool:
+    if isinstance(value, np.ndarray) and value.ndim == 0:
+        value = value.item()
+    return isinstance(value, int | float | np.number) and not isinstance(value, bool)

@@ -5,7 +5,8 @@ and built here, for a shard process (``replay.service``) and the in-process trai
                   first ones); the in-process trainer has one table holding all of it
     sampler       proportional: item ``i`` with probability ``(|TD_i| + eps)**alpha / M`` (``replay.alpha``,
                   ``replay.eps``; the store adds eps, nowhere else does), stratified over the mass ``M``
-    remover       FIFO (the oldest slot is overwritten)
+    remover       FIFO (the oldest slot is overwritten); each step's maps are stored once as rows in a ring of
+                  ``replay.rows_per_transition`` rows per slot, and an item whose rows left it goes too
     rate limiter  ``replay.samples_per_insert`` sampled per inserted transition (0: off), after this table's
                   share of ``replay.min_fill``, with a tolerance of a few batches or messages
     weights       importance weights ``(N P(i))**-beta``, normalised over all tables together
@@ -51,6 +52,14 @@ class RateLimiter:
         return self.samples_per_insert <= 0 or self._diff() - n >= -self.buffer
 
 
+def rows_per_transition(replay: ReplayConfig, n_agents: int, message_size: int) -> float:
+    """Map rows a table keeps per slot: ``replay.rows_per_transition``, or when 0 the most an actor's
+    messages need, ``2 / n_agents + 4 / message_size`` (see ``ReplayConfig``), at most 2."""
+    if replay.rows_per_transition > 0:
+        return float(replay.rows_per_transition)
+    return min(2.0, 2.0 / n_agents + 4.0 / message_size)
+
+
 def table_capacity(replay: ReplayConfig, index: int, tables: int) -> int:
     """Table ``index``'s slice of ``replay.capacity`` over ``tables`` tables (the remainder to the first ones)."""
     return replay.capacity // tables + (1 if index < replay.capacity % tables else 0)
@@ -70,7 +79,8 @@ class ReplayTable:
             raise ValueError(f"index: must be in [0, {tables}), got {index}")
         self.index = index
         self.store = PrioritizedStore(table_capacity(replay, index, tables), shape.n_water, shape.n_agents,
-                                      alpha=replay.alpha, eps=replay.eps, grid_shape=shape.grid_shape, seed=seed)
+                                      alpha=replay.alpha, eps=replay.eps, grid_shape=shape.grid_shape, seed=seed,
+                                      rows_per_transition=rows_per_transition(replay, shape.n_agents, message_size))
         spi = replay.samples_per_insert
         buffer = max(4.0 * batch_size, 8.0 * spi * message_size)
         self.limiter = RateLimiter(spi, -(-replay.min_fill // tables), buffer)

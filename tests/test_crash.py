@@ -174,7 +174,7 @@ def test_up_resume_continues_a_stopped_run(tmp_path):
     assert resumed["resumed_weights_digest"] != fingerprint(changed)  # positive control: the digest can differ
     for k in range(2):  # each shard's contents as loaded equal its snapshot file
         shard = after[f"replay-{k}"]["values"]
-        assert shard["restored_size"] == len(snapshots[k]["writes"]) > 0
+        assert shard["restored_size"] == len(snapshots[k]["reward"]) > 0  # one reward per stored item
         assert shard["restored_digest"] == fingerprint(snapshots[k])
     assert value(after, "learner-0", "updates") > updates
     assert value(after, "learner-0", "weights_version") >= value(before, "learner-0", "weights_version")

@@ -3,8 +3,10 @@ Zenoh sessions on 127.0.0.1, a second process sending transitions, and the whole
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
+import logging
 import os
 import subprocess
 import sys
@@ -406,10 +408,36 @@ def test_shard_snapshot_round_trip_and_corrupt_snapshot_is_skipped(tmp_path):
     assert other.status()["restored_digest"] == fingerprint(saved)
     saved["reward"] = saved["reward"] + 1.0  # positive control: the digest tells a changed row apart
     assert other.status()["restored_digest"] != fingerprint(saved)
+    # a snapshot of the previous format (version 2: every transition with its own two maps) is refused with
+    # a message naming the version, and the shard starts empty
+    with np.load(path) as data:
+        old = {name: data[name] for name in data.files}
+    old["version"] = np.array(2)
+    old_path = tmp_path / "shard-old.npz"
+    np.savez(old_path, **old)
+    refused = ShardServer(small_config(), 0, SHAPE, seed=0)
+    with caplog_records() as records:
+        assert not refused.restore(old_path) and refused.store.size == 0
+    assert any("version: expected 3, got 2" in r.getMessage() for r in records)
+    assert refused.status()["restore_failures"] == 1
     path.write_bytes(path.read_bytes()[:200])
     third = ShardServer(small_config(), 0, SHAPE, seed=0)
     assert not third.restore(path) and third.store.size == 0
     assert third.status()["restore_failures"] == 1 and "restored_digest" not in third.status()
+
+
+@contextlib.contextmanager
+def caplog_records():
+    """The log records of the replay shard (``replay.service``) written inside the block."""
+    records: list[logging.LogRecord] = []
+    handler = logging.Handler()
+    handler.emit = records.append
+    logger = logging.getLogger("lakefleet.replay")
+    logger.addHandler(handler)
+    try:
+        yield records
+    finally:
+        logger.removeHandler(handler)
 
 
 # ----------------------------------------------------------------------------------------------------------

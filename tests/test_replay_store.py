@@ -401,8 +401,12 @@ def test_load_state_dict_refuses_a_bad_state_without_half_loading():
         state.update(changes)
         return state
 
-    bad_uncertainty = good["uncertainty"].copy()
+    bad_uncertainty = good["uncertainty_rows"].copy()
     bad_uncertainty[-1, 0] = np.float16(np.nan)
+    falling_key = good["row_key"].copy()
+    falling_key[5] = falling_key[4] - 1
+    beyond = good["next_uncertainty_row"].copy()
+    beyond[-1] = good["rows_written"] - good["row_key"][-1]  # the row after the last one written
     cases = {
         "capacity": broken(capacity=64),
         "alpha": broken(alpha=0.6),
@@ -412,7 +416,12 @@ def test_load_state_dict_refuses_a_bad_state_without_half_loading():
         "writes": broken(writes=good["writes"].astype(np.int32)),
         "priorities_alpha": broken(priorities_alpha=-good["priorities_alpha"]),
         "reward": broken(reward=good["reward"][:-1]),
-        "uncertainty": broken(uncertainty=bad_uncertainty),
+        "uncertainty_rows": broken(uncertainty_rows=bad_uncertainty),
+        "row_key": broken(row_key=falling_key),
+        "next_uncertainty_row": broken(next_uncertainty_row=beyond),
+        "rows_written": broken(rows_written=-1),
+        "row_capacity": broken(row_capacity=good["row_capacity"] + 1),
+        "version": broken(version=2),
         "discount": {k: v for k, v in good.items() if k != "discount"},
         "extra": broken(extra=np.zeros(1)),
     }
@@ -422,13 +431,139 @@ def test_load_state_dict_refuses_a_bad_state_without_half_loading():
     assert_states_equal(before, target.state_dict())
 
 
+# ----------------------------------------------------------------------------------------------------------
+# Each fleet step stored once: the maps as shared rows
+
+
+def actor_batch(rng: np.random.Generator, lakes: int, steps: int, n_step: int, n_water: int = N_WATER,
+                n_agents: int = N_AGENTS) -> TransitionBatch:
+    """What an actor sends: ``steps`` fleet steps of ``lakes`` lakes, each boat's transition from its lake's
+    map at step t to the map at t + n_step (so a step's boats share a map, and a map is a later step's next
+    map)."""
+    maps = rng.random((lakes, steps + n_step, n_water)).astype(np.float16)
+    n = lakes * steps * n_agents
+    batch = random_batch(n, rng, n_water, n_agents)
+    lake, step = np.divmod(np.arange(n) // n_agents, steps)
+    batch.uncertainty, batch.next_uncertainty = maps[lake, step], maps[lake, step + n_step]
+    return batch
+
+
+class ReferenceRowStore:
+    """The shared-row store's contract, kept the slow way: every item with its own copy of its maps, and the
+    rule spelled out. An insert writes its distinct maps (equal bits: one row) in the order its items first
+    refer to them; the ring keeps the newest ``row_capacity`` rows; an item lives while it is among the newest
+    ``capacity`` items and neither it nor a later item of its insert refers to a row that has left the ring.
+    An insert of more items than the capacity or more distinct maps than the ring goes in as consecutive
+    inserts of ``min(capacity, row_capacity // 2)`` items."""
+
+    def __init__(self, capacity: int, row_capacity: int) -> None:
+        self.capacity, self.row_capacity = capacity, row_capacity
+        self.items: list[tuple[TransitionBatch, int, list[int]]] = []  # (one transition, its id, the row
+        self.written = 0  # numbers it and the later items of its insert refer to)
+
+    def insert(self, batch: TransitionBatch, ids: np.ndarray) -> None:
+        distinct = {row.tobytes() for row in np.concatenate([batch.uncertainty, batch.next_uncertainty])}
+        if len(batch) > self.capacity or len(distinct) > self.row_capacity:
+            part = max(1, min(self.capacity, self.row_capacity // 2))
+            for lo in range(0, len(batch), part):
+                index = np.arange(lo, min(lo + part, len(batch)))
+                self._insert(batch.take(index), ids[index])
+        else:
+            self._insert(batch, ids)
+
+    def _insert(self, batch: TransitionBatch, ids: np.ndarray) -> None:
+        number: dict[bytes, int] = {}
+        refs = []
+        for k in range(len(batch)):
+            mine = []
+            for row in (batch.uncertainty[k], batch.next_uncertainty[k]):
+                if row.tobytes() not in number:
+                    number[row.tobytes()] = self.written + len(number)
+                mine.append(number[row.tobytes()])
+            refs.append(mine)
+        self.written += len(number)
+        for k in range(len(batch)):
+            later = [r for j in range(k, len(batch)) for r in refs[j]]
+            self.items.append((batch.take(np.array([k])), int(ids[k]), later))
+
+    def live(self) -> list[tuple[TransitionBatch, int]]:
+        newest = self.items[-self.capacity:]
+        return [(t, i) for t, i, refs in newest if min(refs) >= self.written - self.row_capacity]
+
+    def dead_ids(self) -> list[int]:
+        alive = {i for _, i in self.live()}
+        return [i for _, i, _ in self.items if i not in alive]
+
+
+@pytest.mark.parametrize("rows_per_transition, seed", [(2.0, 0), (0.5, 1), (0.3, 2), (0.1, 3), (0.05, 4)])
+def test_shared_rows_keep_what_the_reference_keeps(rows_per_transition, seed):
+    rng = np.random.default_rng(seed)
+    store = make_store(40, rows_per_transition=rows_per_transition)
+    reference = ReferenceRowStore(store.capacity, store.row_capacity)
+    for _ in range(30):
+        if rng.random() < 0.7:
+            batch = actor_batch(rng, lakes=int(rng.integers(1, 4)), steps=int(rng.integers(1, 4)), n_step=2)
+        else:  # maps nobody shares (a sample's, a flooder's), now and then one repeated
+            batch = random_batch(int(rng.integers(1, 12)), rng)
+            batch.next_uncertainty[0] = batch.uncertainty[-1]
+        priorities = rng.random(len(batch)) + 0.1
+        ids = store.insert(batch, priorities)
+        reference.insert(batch, ids)
+        live = reference.live()
+        assert store.size == len(live)
+        if live:
+            got = store.get(np.array([i for _, i in live]))
+            want = TransitionBatch.concatenate([t for t, _ in live])
+            for name in TransitionBatch.field_names():
+                assert getattr(got, name).tobytes() == getattr(want, name).tobytes(), name
+        dead = np.array(reference.dead_ids(), dtype=np.int64)
+        assert store.update_priorities(dead, np.ones(len(dead))) == 0  # gone, and not brought back
+        assert store.rows <= store.row_capacity
+        if live:  # sampling only ever finds live items
+            sampled, _ = store.sample_indices(64, rng)
+            assert set(sampled.tolist()) <= {i for _, i in live}
+    if rows_per_transition == 2.0:  # a ring of twice the capacity: plain FIFO, nothing evicted early
+        assert store.size == store.capacity
+
+
+def test_a_decoded_message_is_stored_as_the_rows_it_carried():
+    from common.protocol import wire
+
+    rng = np.random.default_rng(5)
+    batch = actor_batch(rng, lakes=5, steps=3, n_step=3)  # 45 transitions (3 boats), 5 x 6 distinct maps
+    shape = wire.BatchShape(N_WATER, N_AGENTS, GRID)
+    message = wire.decode(wire.encode(wire.Transitions(1, 0, 0, np.ones(len(batch), np.float32), batch)),
+                          wire.Transitions, shape=shape)
+    assert message.batch.map_rows is not None and len(message.batch.map_rows.rows) == 30
+    store = make_store(100, rows_per_transition=0.5)
+    ids = store.insert(message.batch, message.priorities, validated=True)
+    assert store.rows == 30 and store.size == 45
+    got = store.get(ids)
+    for name in TransitionBatch.field_names():
+        assert getattr(got, name).tobytes() == getattr(batch, name).tobytes(), name
+
+
 def test_storage_cost_of_the_lake():
-    # 58x38 Ypacarai map: 827 water cells, 4 boats -> about 3.4 KB per transition, 3.2 GiB for a million.
-    per_transition = storage_bytes(1_000_000, 827, 4) / 1_000_000
-    assert per_transition <= 5000
-    assert storage_bytes(1_000_000, 827, 4) < 8 * 2**30
-    store = PrioritizedStore(1000, 827, 4)
-    assert store.nbytes == storage_bytes(1000, 827, 4)
+    # 58x38 Ypacarai map: 827 water cells, 4 boats. An actor's message of the defaults (5 lakes x ~3 steps,
+    # 3-step returns) has at most 2 / 4 + 4 / 64 distinct maps a transition, the rows a table keeps: under
+    # 1,100 bytes a transition, 1e6 transitions in under 1.1 GiB (3.4 KB and 3.2 GiB when every transition
+    # kept its own two maps).
+    from common.config import TrainConfig
+    from replay.table import rows_per_transition
+
+    config = TrainConfig()
+    rows = rows_per_transition(config.replay, config.env.n_agents, config.distributed.message_size)
+    assert rows == 2 / 4 + 4 / 64
+    assert storage_bytes(1_000_000, 827, 4, rows) / 1_000_000 <= 1100
+    assert storage_bytes(1_000_000, 827, 4, rows) < 1.1 * 2**30
+    store = PrioritizedStore(1000, 827, 4, rows_per_transition=rows)
+    assert store.nbytes == storage_bytes(1000, 827, 4, rows)
+    rng = np.random.default_rng(0)
+    while store.size < store.capacity and store.rows < store.row_capacity - 40:  # actors' messages fill it
+        store.insert(actor_batch(rng, lakes=5, steps=3, n_step=3, n_water=827, n_agents=4))
+    for _ in range(40):  # ... and go on: it stays full, the old items going FIFO
+        store.insert(actor_batch(rng, lakes=5, steps=3, n_step=3, n_water=827, n_agents=4))
+        assert store.size >= 0.95 * store.capacity
 
 
 def test_the_store_adds_eps_once_to_the_td_it_is_given():

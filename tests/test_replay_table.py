@@ -35,7 +35,7 @@ def test_a_table_refuses_with_codes_until_filled_and_when_the_actors_lag() -> No
 
 
 def test_one_sampling_path_gives_the_single_store_weights() -> None:
-    replay = ReplayConfig(capacity=500, shards=1, alpha=0.6, eps=1e-3)
+    replay = ReplayConfig(capacity=500, shards=1, alpha=0.6, eps=1e-3, rows_per_transition=2.0)  # random maps
     table = ReplayTable(replay, SHAPE, tables=1, batch_size=32)
     rng = np.random.default_rng(3)
     td = rng.exponential(size=300)

@@ -17,7 +17,7 @@ from a teacher (the greedy planner) rather than the policy.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 from numba import njit
@@ -26,6 +26,37 @@ from common.lake.fleet import N_HEADINGS
 
 UNCERTAINTY_DTYPE = np.float16
 CELL_DTYPE = np.int16
+
+
+MAP_FIELDS = ("uncertainty", "next_uncertainty")  # the per-transition maps; the rest is a few bytes each
+
+
+@dataclass(frozen=True)
+class MapRows:
+    """A batch's uncertainty maps as distinct rows: ``rows[uncertainty_row] == batch.uncertainty`` and
+    ``rows[next_uncertainty_row] == batch.next_uncertainty``. A fleet step's boats share their lake's map and a
+    step's next map is a later step's map, so an actor's message of 64 transitions has ~30 distinct maps.
+    The wire sends a batch this way and the replay store keeps it this way (``replay.store``)."""
+
+    rows: np.ndarray  # (R, n_water) float16
+    uncertainty_row: np.ndarray  # (N,) int32 into rows
+    next_uncertainty_row: np.ndarray  # (N,) int32 into rows
+
+
+def distinct_rows(maps: np.ndarray, share: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """``(M, n_water)`` float16 -> ``rows (R, n_water)``, ``index (M,)`` int32 with ``rows[index] == maps``;
+    ``share``: maps with equal bits share one row (in first-seen order), else ``R == M``."""
+    if not share:
+        return maps, np.arange(len(maps), dtype=np.int32)
+    seen: dict[bytes, int] = {}
+    first: list[int] = []
+    index = np.empty(len(maps), dtype=np.int32)
+    for i, row in enumerate(np.ascontiguousarray(maps)):
+        j = seen.setdefault(row.tobytes(), len(first))
+        if j == len(first):
+            first.append(i)
+        index[i] = j
+    return maps[first], index
 
 
 @dataclass
@@ -43,6 +74,9 @@ class TransitionBatch:
     safe: np.ndarray  # (N,) uint8, safe headings at the first state (bitmask)
     next_safe: np.ndarray  # (N,) uint8, safe headings at the bootstrap state (bitmask)
     demo: np.ndarray  # (N,) uint8, 1: the heading is a teacher's demonstration
+    # the maps' distinct rows when known (the wire decoder sets them: the rows it received); not a field of
+    # the transitions, so ``take`` and ``concatenate`` drop it and ``maps()`` finds the rows again
+    map_rows: MapRows | None = field(default=None, repr=False, compare=False)
 
     DTYPES = {
         "uncertainty": UNCERTAINTY_DTYPE,
@@ -115,6 +149,14 @@ class TransitionBatch:
                 if not cells_on_grid(getattr(self, name), shape):
                     raise ValueError(f"{name}: cells must lie on the {shape[0]}x{shape[1]} grid")
 
+    def maps(self) -> MapRows:
+        """The uncertainty maps as distinct rows (``map_rows`` when set, else found by comparing bits)."""
+        if self.map_rows is not None:
+            return self.map_rows
+        n = len(self)
+        rows, index = distinct_rows(np.concatenate([self.uncertainty, self.next_uncertainty]))
+        return MapRows(rows, index[:n], index[n:])
+
     def take(self, index: np.ndarray) -> TransitionBatch:
         return TransitionBatch(**{name: getattr(self, name)[index] for name in self.field_names()})
 
@@ -127,7 +169,7 @@ class TransitionBatch:
         return sum(getattr(self, name).nbytes for name in self.field_names())
 
 
-_FIELD_NAMES = tuple(f.name for f in fields(TransitionBatch))
+_FIELD_NAMES = tuple(f.name for f in fields(TransitionBatch) if f.name != "map_rows")
 
 
 # The two element-wise checks of ``validate`` as one-pass kernels (every shard runs them on every message:

@@ -55,7 +55,7 @@ import numpy as np
 
 from common.lake.obs import LakeGeometry
 from common.protocol.keys import CHUNK_RE as _CHUNK_RE  # a run or host name: one key chunk
-from common.protocol.transition import TransitionBatch, unit_f16
+from common.protocol.transition import MapRows, TransitionBatch, distinct_rows, unit_f16
 
 FORMAT_VERSION = 3  # 2: safe-heading masks and a demonstration flag; 3: a batch sends each distinct map once
 
@@ -322,22 +322,6 @@ def wire_batch_fields() -> list[str]:
     return out
 
 
-def _distinct_rows(maps: np.ndarray, share: bool) -> tuple[np.ndarray, np.ndarray]:
-    """``(M, n_water)`` float16 -> ``rows (R, n_water)``, ``index (M,)`` int32 with ``rows[index] == maps``;
-    ``share``: maps with equal bits share one row (in first-seen order), else ``R == M``."""
-    if not share:
-        return maps, np.arange(len(maps), dtype=np.int32)
-    seen: dict[bytes, int] = {}
-    first: list[int] = []
-    index = np.empty(len(maps), dtype=np.int32)
-    for i, row in enumerate(np.ascontiguousarray(maps)):
-        j = seen.setdefault(row.tobytes(), len(first))
-        if j == len(first):
-            first.append(i)
-        index[i] = j
-    return maps[first], index
-
-
 def _encode_batch(name: str, batch: TransitionBatch, codec: str, share: bool, crc: _Buffers) -> dict[str, Any]:
     if not isinstance(batch, TransitionBatch):
         raise WireError(name, f"expected a TransitionBatch, got {type(batch).__name__}")
@@ -357,7 +341,7 @@ def _encode_batch(name: str, batch: TransitionBatch, codec: str, share: bool, cr
     if arrays["next_uncertainty"].shape[1:] != arrays["uncertainty"].shape[1:]:
         raise WireError(f"{name}.next_uncertainty", f"expected shape (N, {arrays['uncertainty'].shape[1]}), "
                         f"got {arrays['next_uncertainty'].shape}")
-    rows, index = _distinct_rows(np.concatenate([arrays["uncertainty"], arrays["next_uncertainty"]]), share)
+    rows, index = distinct_rows(np.concatenate([arrays["uncertainty"], arrays["next_uncertainty"]]), share)
     wired: dict[str, np.ndarray] = {ROWS: rows, "uncertainty_row": index[:n], "next_uncertainty_row": index[n:]}
     if codec == "u8":
         out["uncertainty_scale"], wired[ROWS] = _quantize(rows)
@@ -424,8 +408,9 @@ def _decode_batch(name: str, value: Any, shape: BatchShape, crc: _Buffers) -> Tr
         rows = _expand(rows, scale)
     elif not unit_f16(rows):
         raise WireError(f"{name}.{ROWS}", "values must be finite and lie in [0, 1]")
+    indices = {}
     for f, index_name in _ROW_INDEX.items():
-        index = arrays.pop(index_name)
+        index = indices[f] = arrays.pop(index_name)
         if index.shape != (n,):
             raise WireError(f"{name}.{index_name}", f"expected shape ({n},), got {index.shape}")
         if n and (index.min() < 0 or index.max() >= len(rows)):
@@ -437,7 +422,8 @@ def _decode_batch(name: str, value: Any, shape: BatchShape, crc: _Buffers) -> Tr
             maps = np.take(rows, index, axis=0)
             maps.flags.writeable = False  # like every decoded array: copy it to write it
             arrays[f] = maps
-    batch = TransitionBatch(**arrays)
+    # the rows as received go with the batch: a replay store keeps them as they are, once each
+    batch = TransitionBatch(**arrays, map_rows=MapRows(rows, indices["uncertainty"], indices["next_uncertainty"]))
     try:
         batch.validate(shape.n_water, shape.n_agents, shape.grid_shape, maps_checked=True)  # the rows were
     except ValueError as err:
