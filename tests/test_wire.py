@@ -525,3 +525,23 @@ def test_batch_check_kernels_match_their_numpy_twins():
         if rng.random() < 0.6:
             cells[rng.integers(3), rng.integers(4), rng.integers(2)] = rng.choice([-1, shape[0], shape[1], -32768])
         assert cells_on_grid(cells, shape) == cells_on_grid_reference(cells, shape)
+
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_distinct_rows_keeps_each_bit_pattern_once_in_first_seen_order(seed: int) -> None:
+    from common.protocol.transition import distinct_rows
+
+    rng = np.random.default_rng(seed)
+    pool = rng.random((int(rng.integers(2, 9)), 11)).astype(np.float16)
+    pool[0, 0] = np.float16(-0.0)  # bits, not values: -0.0 and 0.0 are different rows
+    pool[1] = pool[0]
+    pool[1, 0] = np.float16(0.0)
+    maps = pool[rng.integers(0, len(pool), int(rng.integers(1, 40)))]
+    rows, index = distinct_rows(maps)
+    assert index.dtype == np.int32 and rows[index].tobytes() == maps.tobytes()  # it gives the maps back
+    assert len({row.tobytes() for row in rows}) == len(rows) == len({row.tobytes() for row in maps})
+    firsts = [int(index[k]) for k in range(len(index)) if index[k] not in index[:k]]
+    assert firsts == list(range(len(rows)))  # rows numbered as the maps first show them
+    unshared, identity = distinct_rows(maps, share=False)
+    assert unshared is maps and np.array_equal(identity, np.arange(len(maps)))

@@ -192,6 +192,14 @@ class LakeState:
         self._alone = np.zeros(A)
         self._rewards = np.zeros((B, A))
         self._saved_var = np.zeros(n)
+        # the compiled kernels' bundles, over the arrays above (which they update in place)
+        self._lakes = fleet.Lakes(self.pos, self.moves, self.collisions, self.var, self.gp_L, self.gp_W, self.gp_pos,
+                                  self.gp_m)
+        self._rules = fleet.Rules(self.model, self.nav, self.cell_index, HEADINGS, float(s.step_length))
+        self._kernel = fleet.Kernel(float(s.nu), float(s.lengthscale), float(s.noise), float(self.radius))
+        self._payoff = fleet.Payoff(s.reward == "coupled", float(self.normaliser), float(s.distance_weight),
+                                    float(s.d_min), float(s.d_max), float(s.collision_reward))
+        self._scratch = fleet.Scratch(self._win_idx, self._win_k, self._n_win, self._cov, self._near, self._v)
 
     # -- checks ------------------------------------------------------------------------------------------
     def check_start(self, start: Any) -> np.ndarray:
@@ -257,10 +265,7 @@ class LakeState:
         self.gp_m[b] = 0
         self.steps[b] = 0
         self.done[b] = False
-        fleet.sample_fleet(self.model, b, self.pos, self.var, self.gp_L, self.gp_W, self.gp_pos, self.gp_m,
-                           self.cell_index, self.settings.nu, self.settings.lengthscale, self.settings.noise,
-                           self.radius, self._alone, self._win_idx, self._win_k, self._n_win, self._cov, self._near,
-                           self._v)
+        fleet.sample_fleet(b, self._lakes, self._rules, self._kernel, self._alone, self._scratch)
         if self.settings.track_rmse:
             reg = _Regression(self.geometry.water_cells, self.truth[b].ravel()[self.geometry.water_flat],
                               self.max_samples, self.settings)
@@ -274,11 +279,8 @@ class LakeState:
     def step(self, actions: np.ndarray, lakes: np.ndarray) -> np.ndarray:
         """Advance ``lakes``; return per-boat rewards ``(B, n_agents)`` (rows of other lakes untouched)."""
         s = self.settings
-        fleet.fleet_step(lakes, actions, self.model, s.reward == "coupled", HEADINGS, s.step_length, self.nav,
-                         self.pos, self.moves, self.collisions, self.var, self.gp_L, self.gp_W, self.gp_pos,
-                         self.gp_m, self.cell_index, s.nu, s.lengthscale, s.noise, self.radius, self.normaliser,
-                         s.distance_weight, s.d_min, s.d_max, s.collision_reward, self._rewards, self.collided,
-                         self._win_idx, self._win_k, self._n_win, self._cov, self._near, self._v)
+        fleet.fleet_step(lakes, actions, self._lakes, self._rules, self._kernel, self._payoff, self._rewards,
+                         self.collided, self._scratch)
         self.steps[lakes] += 1
         if s.track_rmse:
             for b in lakes:
@@ -315,12 +317,8 @@ class LakeState:
 
     def greedy(self, b: int) -> np.ndarray:
         """The greedy rule's headings ``(n_agents,)`` int64 for lake ``b`` (``fleet.greedy_headings``)."""
-        s = self.settings
         out = np.zeros(self.n_agents, dtype=np.int64)
-        fleet.greedy_headings(int(b), self.model, HEADINGS, s.step_length, self.nav, self.pos, self.var,
-                              self.gp_L, self.gp_W, self.gp_pos, self.gp_m, self.cell_index, s.nu, s.lengthscale,
-                              s.noise, self.radius, self._win_idx[0], self._win_k[0], self._cov[0],
-                              self._near[0], self._v[0], self._saved_var, out)
+        fleet.greedy_headings(int(b), self._lakes, self._rules, self._kernel, self._scratch, self._saved_var, out)
         return out
 
     def safe_headings(self) -> np.ndarray:

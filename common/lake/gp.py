@@ -35,11 +35,22 @@ The map starts at 1 on water; each sample subtracts ``0.75 * k(x, a)`` from ever
 from __future__ import annotations
 
 import math
+from collections import namedtuple
 
 import numpy as np
 from numba import njit
 
 LEGACY_FACTOR = 0.75  # (1 - 0.25) in the public code
+
+# The kernels' arguments, in named bundles (numba passes a namedtuple's fields as its own arguments).
+Kernel = namedtuple("Kernel", "nu lengthscale noise radius")
+"""The Matern kernel (``nu``, ``lengthscale``), the sample noise and the radius of a sample's window."""
+Samples = namedtuple("Samples", "L W pos")
+"""One lake's GP samples: the Cholesky factor ``L (M, M)``, ``W = L^-1 k(D, X)`` ``(M, n_water)`` and the
+positions ``pos (M, 2)``; the first ``m`` rows are in use."""
+Window = namedtuple("Window", "idx k cov near v")
+"""One sample's work space: the water cells of its window ``idx``, their kernel values ``k`` and
+covariances ``cov`` (``n_water`` long each), the nearby samples ``near`` and their solve ``v`` (``M`` each)."""
 
 
 @njit(cache=True, inline="always")
@@ -107,10 +118,10 @@ def legacy_normaliser(nu: float, lengthscale: float, cutoff: float) -> float:
 
 
 @njit(cache=True)
-def window(x0: float, x1: float, cell_index: np.ndarray, radius: float, nu: float, lengthscale: float,
-           win_idx: np.ndarray, win_k: np.ndarray) -> int:
-    """Fill ``win_idx`` with the water-cell indices within ``radius`` of ``(x0, x1)`` and ``win_k`` with their
-    kernel values; return how many."""
+def window(x0: float, x1: float, cell_index: np.ndarray, kernel: Kernel, win: Window) -> int:
+    """Fill ``win.idx`` with the water-cell indices within ``kernel.radius`` of ``(x0, x1)`` and ``win.k`` with
+    their kernel values; return how many."""
+    radius = kernel.radius
     height, width = cell_index.shape
     r_lo = max(0, int(math.floor(x0 - radius)))
     r_hi = min(height - 1, int(math.ceil(x0 + radius)))
@@ -123,8 +134,8 @@ def window(x0: float, x1: float, cell_index: np.ndarray, radius: float, nu: floa
             if idx >= 0:
                 d = math.sqrt((r - x0) ** 2 + (c - x1) ** 2)
                 if d <= radius:
-                    win_idx[n] = idx
-                    win_k[n] = matern(d, nu, lengthscale)
+                    win.idx[n] = idx
+                    win.k[n] = matern(d, kernel.nu, kernel.lengthscale)
                     n += 1
     return n
 
@@ -134,22 +145,24 @@ def window(x0: float, x1: float, cell_index: np.ndarray, radius: float, nu: floa
 
 
 @njit(cache=True)
-def gp_conditional(L: np.ndarray, W: np.ndarray, spos: np.ndarray, m: int, x0: float, x1: float, nu: float,
-                   lengthscale: float, noise: float, radius: float, win_idx: np.ndarray, win_k: np.ndarray,
-                   n_win: int, cov: np.ndarray, near: np.ndarray, v: np.ndarray) -> tuple[int, float]:
-    """Posterior covariance of a new sample at ``(x0, x1)`` with the water cells of its window (``win_idx``,
-    kernel values ``win_k``, from ``window``), given the ``m`` samples in ``spos[:m]``.
+def gp_conditional(gp: Samples, m: int, x0: float, x1: float, kernel: Kernel, win: Window,
+                   n_win: int) -> tuple[int, float]:
+    """Posterior covariance of a new sample at ``(x0, x1)`` with the ``n_win`` water cells of its window
+    (``win.idx``, kernel values ``win.k``, from ``window``), given the ``m`` samples in ``gp.pos[:m]``.
 
-    Writes the covariances into ``cov[:n_win]`` and the solve into ``near`` (indices of the samples within
-    ``radius``) and ``v``; returns ``(n_near, s)`` with ``s = posterior variance at x + noise``. The variance
-    reduction this sample makes at window cell ``w`` is ``cov[w]^2 / s``."""
+    Writes the covariances into ``win.cov[:n_win]`` and the solve into ``win.near`` (indices of the samples
+    within the radius) and ``win.v``; returns ``(n_near, s)`` with ``s = posterior variance at x + noise``.
+    The variance reduction this sample makes at window cell ``w`` is ``cov[w]^2 / s``."""
+    L, W, spos = gp.L, gp.W, gp.pos
+    win_idx, win_k, cov, near, v = win.idx, win.k, win.cov, win.near, win.v
+    noise = kernel.noise
     n_near = 0
-    r2 = radius * radius
+    r2 = kernel.radius * kernel.radius
     for j in range(m):
         d2 = (spos[j, 0] - x0) ** 2 + (spos[j, 1] - x1) ** 2
         if d2 <= r2:
             near[n_near] = j
-            v[n_near] = matern(math.sqrt(d2), nu, lengthscale)
+            v[n_near] = matern(math.sqrt(d2), kernel.nu, kernel.lengthscale)
             n_near += 1
     # forward substitution restricted to the nearby samples (the others' terms vanish)
     s = 1.0 + noise
@@ -174,51 +187,51 @@ def gp_conditional(L: np.ndarray, W: np.ndarray, spos: np.ndarray, m: int, x0: f
 
 
 @njit(cache=True)
-def gp_extend(L: np.ndarray, W: np.ndarray, spos: np.ndarray, row: int, x0: float, x1: float, nu: float,
-              lengthscale: float, win_idx: np.ndarray, n_win: int, cov: np.ndarray, near: np.ndarray,
-              v: np.ndarray, n_near: int, s: float, noise: float) -> tuple[int, float]:
+def gp_extend(gp: Samples, row: int, x0: float, x1: float, kernel: Kernel, win: Window, n_win: int, n_near: int,
+              s: float) -> tuple[int, float]:
     """Update a conditional from ``gp_conditional`` for one more sample, number ``row`` (committed after it
-    was computed): one more step of the forward substitution and a rank-one correction of ``cov``.
+    was computed): one more step of the forward substitution and a rank-one correction of ``win.cov``.
     Returns the new ``(n_near, s)``."""
-    d = math.sqrt((spos[row, 0] - x0) ** 2 + (spos[row, 1] - x1) ** 2)
-    acc = matern(d, nu, lengthscale)
+    L, near, v, cov = gp.L, win.near, win.v, win.cov
+    d = math.sqrt((gp.pos[row, 0] - x0) ** 2 + (gp.pos[row, 1] - x1) ** 2)
+    acc = matern(d, kernel.nu, kernel.lengthscale)
     for u in range(n_near):
         acc -= L[row, near[u]] * v[u]
     acc /= L[row, row]
     near[n_near] = row
     v[n_near] = acc
     s -= acc * acc
-    w_row = W[row]
+    w_row = gp.W[row]
     for w in range(n_win):
-        cov[w] -= w_row[win_idx[w]] * acc
-    if s < noise:
-        s = noise
+        cov[w] -= w_row[win.idx[w]] * acc
+    if s < kernel.noise:
+        s = kernel.noise
     return n_near + 1, s
 
 
 @njit(cache=True)
-def gp_commit(var: np.ndarray, L: np.ndarray, W: np.ndarray, spos: np.ndarray, m: int, x0: float, x1: float,
-              n_win: int, n_near: int, s: float, win_idx: np.ndarray, cov: np.ndarray, near: np.ndarray,
-              v: np.ndarray) -> float:
+def gp_commit(var: np.ndarray, gp: Samples, m: int, x0: float, x1: float, win: Window, n_win: int, n_near: int,
+              s: float) -> float:
     """Add the sample prepared by ``gp_conditional`` as number ``m``; return the variance reduction."""
+    L, W = gp.L, gp.W
     l_mm = math.sqrt(s)
     L[m, : m + 1] = 0.0
     for t in range(n_near):
-        L[m, near[t]] = v[t]
+        L[m, win.near[t]] = win.v[t]
     L[m, m] = l_mm
     W[m, :] = 0.0
     reduction = 0.0
     for w in range(n_win):
-        a = win_idx[w]
-        value = cov[w] / l_mm
+        a = win.idx[w]
+        value = win.cov[w] / l_mm
         W[m, a] = value
         new = var[a] - value * value
         if new < 0.0:
             new = 0.0
         reduction += var[a] - new
         var[a] = new
-    spos[m, 0] = x0
-    spos[m, 1] = x1
+    gp.pos[m, 0] = x0
+    gp.pos[m, 1] = x1
     return reduction
 
 
@@ -227,19 +240,19 @@ def gp_commit(var: np.ndarray, L: np.ndarray, W: np.ndarray, spos: np.ndarray, m
 
 
 @njit(cache=True)
-def legacy_reduction(var: np.ndarray, win_idx: np.ndarray, win_k: np.ndarray, n_win: int) -> float:
+def legacy_reduction(var: np.ndarray, win: Window, n_win: int) -> float:
     total = 0.0
     for w in range(n_win):
-        total += min(var[win_idx[w]], LEGACY_FACTOR * win_k[w])
+        total += min(var[win.idx[w]], LEGACY_FACTOR * win.k[w])
     return total
 
 
 @njit(cache=True)
-def legacy_commit(var: np.ndarray, win_idx: np.ndarray, win_k: np.ndarray, n_win: int) -> float:
+def legacy_commit(var: np.ndarray, win: Window, n_win: int) -> float:
     total = 0.0
     for w in range(n_win):
-        a = win_idx[w]
-        new = max(0.0, var[a] - LEGACY_FACTOR * win_k[w])
+        a = win.idx[w]
+        new = max(0.0, var[a] - LEGACY_FACTOR * win.k[w])
         total += var[a] - new
         var[a] = new
     return total
