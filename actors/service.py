@@ -118,7 +118,7 @@ class ActorNode:
         self.recorder = viz.open_recording(rerun, service.run_dir, "actor", index)
         self.lakes = viz.record_episodes(LakeBatch(config.lakes, **dataclasses.asdict(config.env)), self.recorder,
                                          actor=index, every=rerun_every)
-        obs_shape = (4, *self.lakes.geometry.shape)
+        obs_shape = self.lakes.geometry.obs_shape
         self.network = build_network(config.network, obs_shape)
         epsilon = 0.0 if config.network.noisy else ape_x_epsilon(index, n_actors, config.distributed.ape_x_epsilon)
         seed = config.seed * 1000 + 17 * index + 1

@@ -30,10 +30,11 @@ import numpy as np
 import torch
 
 from common.config import LearnerConfig, NetworkConfig
+from common.lake.obs import N_CHANNELS
 from common.network import flops_per_forward, parameter_count
 from learner.update import DQNLearner
 
-OBS_SHAPE = (4, 58, 38)
+OBS_SHAPE = (N_CHANNELS, 58, 38)  # the paper's 58x38 lake
 FLEET = 4
 BATCH = 64
 

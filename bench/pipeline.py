@@ -154,7 +154,7 @@ def learner_feed(updates: int) -> list[dict[str, Any]]:
     geometry = lake_geometry()
     rng = np.random.default_rng(0)
     fill = [random_batch(512, rng) for _ in range(8)]
-    learner = DQNLearner(config.network, config.learner, (4, *geometry.shape), seed=0)
+    learner = DQNLearner(config.network, config.learner, geometry.obs_shape, seed=0)
     store = PrioritizedStore(10_000, 827, 4, seed=0)
     for b in fill:
         store.insert(b, np.ones(len(b)))
@@ -214,8 +214,8 @@ from common.lake.env import LakeBatch
 from common.network import build_network
 from actors.actor import FleetActor
 lakes = LakeBatch(4)
-actor = FleetActor.from_config(lakes, build_network(NetworkConfig(kind="compact"), (4, 58, 38)), TrainConfig(),
-                               seed={seed})
+network = build_network(NetworkConfig(kind="compact"), lakes.geometry.obs_shape)
+actor = FleetActor.from_config(lakes, network, TrainConfig(), seed={seed})
 for _ in range(20): actor.step()
 start = time.perf_counter(); n = 0
 while time.perf_counter() - start < {seconds}:
@@ -250,7 +250,7 @@ def _an_actors_message():
 
     config = load_config(TrainConfig)
     lakes = LakeBatch(config.lakes, **dataclasses.asdict(config.env))
-    network = build_network(config.network, (4, *lakes.geometry.shape))
+    network = build_network(config.network, lakes.geometry.obs_shape)
     actor = FleetActor.from_config(lakes, network, config, epsilon=0.5, seed=0)
     parts, count = [], 0
     while count < config.distributed.message_size:
@@ -264,6 +264,7 @@ def _an_actors_message():
 
 def wire_and_weights() -> list[dict[str, Any]]:
     from common.config import NetworkConfig
+    from common.lake.env import lake_geometry
     from common.network import build_network, state_to_arrays
 
     rng = np.random.default_rng(0)
@@ -288,7 +289,7 @@ def wire_and_weights() -> list[dict[str, Any]]:
     responder = transport.declare_responder(server, "lakefleet/bench/weights/latest", lambda _p: latest["payload"])
     try:
         for kind in ("compact", "paper"):
-            network = build_network(NetworkConfig(kind=kind), (4, 58, 38))
+            network = build_network(NetworkConfig(kind=kind), lake_geometry().obs_shape)
             start = time.perf_counter()
             latest["payload"] = wire.encode(wire.Weights.build(1, kind, state_to_arrays(network, np.float16)))
             encode_s = time.perf_counter() - start

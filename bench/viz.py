@@ -34,7 +34,7 @@ N_LAKES = 4
 
 def _actor(lakes: Any) -> FleetActor:
     torch.manual_seed(0)
-    network = build_network(NetworkConfig(kind="compact"), (4, 58, 38))
+    network = build_network(NetworkConfig(kind="compact"), lakes.geometry.obs_shape)
     return FleetActor.from_config(lakes, network, TrainConfig(), seed=0)
 
 

@@ -54,7 +54,7 @@ class LocalTrainer:
                                          every=rerun_every)
         geometry = self.lakes.geometry
         self.geometry = geometry
-        obs_shape = (4, *geometry.shape)
+        obs_shape = geometry.obs_shape
         self.learner = DQNLearner(config.network, config.learner, obs_shape, seed=config.seed)
         self.actor = FleetActor.from_config(self.lakes, self.learner.online, config, seed=config.seed,
                                             epsilon=0.0 if config.network.noisy else config.learner.epsilon_start)

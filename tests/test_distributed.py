@@ -64,7 +64,9 @@ def fingerprint(arrays: dict) -> float:
 
 
 def small_config(**overrides) -> TrainConfig:
-    flat = {"replay.capacity": 400, "replay.shards": 2, "replay.min_fill": 1, **overrides}
+    # ``transitions`` gives every transition maps of its own, so the shards keep two rows a slot (plain FIFO)
+    flat = {"replay.capacity": 400, "replay.shards": 2, "replay.min_fill": 1, "replay.rows_per_transition": 2.0,
+            **overrides}
     return load_config(TrainConfig, overrides=flat)
 
 

@@ -49,6 +49,11 @@ class LakeGeometry:
         return self.nav.shape  # type: ignore[return-value]
 
     @property
+    def obs_shape(self) -> tuple[int, int, int]:
+        """One boat's observation: ``(N_CHANNELS, H, W)``, what the network takes."""
+        return (N_CHANNELS, *self.shape)  # type: ignore[return-value]
+
+    @property
     def n_water(self) -> int:
         return int(self.water_flat.shape[0])
 
