@@ -188,12 +188,15 @@ class ShardServer:
             self._count("blocked_s", time.monotonic() - waited)
             self._count("inserts", n)
             previous = self.last_seq.get(message.actor_id)
-            if previous is None and message.seq > 0 and not self.restored:
-                # a sender numbers its messages to each shard from 0: a fresh shard whose first message from it
-                # is number k never got the k before it (a link that dropped them while it formed); a
-                # restored shard cannot tell those from the ones its previous process took
-                self._count("missing_at_start", message.seq)
-            if previous is not None and message.seq != previous + 1:
+            # a sender numbers its messages to each shard from 0, so a fresh shard's first message from it
+            # comes after number -1; a restored shard cannot tell what came before it from the ones its
+            # previous process took, so its first message from a sender starts the count
+            start = previous is None
+            if start and self.restored:
+                previous = message.seq - 1
+            elif start:
+                previous = -1
+            if message.seq != previous + 1:
                 with self._refused_lock:  # the refused messages in between are counted already
                     pending = self._refused_seqs.get(message.actor_id, [])
                     refused = sum(previous < q < message.seq for q in pending)
@@ -201,8 +204,9 @@ class ShardServer:
                 unexplained = message.seq - previous - 1 - refused
                 if unexplained:
                     self._count("seq_gaps")
-                if unexplained > 0:  # messages sent but never received (a link that died with them)
-                    self._count("missing_messages", unexplained)
+                if unexplained > 0:  # sent but never received: a link that died with them, or (at the start)
+                    # dropped them while it formed
+                    self._count("missing_at_start" if start else "missing_messages", unexplained)
             self.last_seq[message.actor_id] = message.seq
             inserted += n
             if time.monotonic() >= deadline:

@@ -303,6 +303,7 @@ def test_a_full_inbox_refuses_and_counts_per_sender_and_the_gap_is_not_missing()
     for seq in range(bound + 3):  # nobody drains: the last three of sender 5 find the inbox full
         shard.on_insert("k", message(5, seq))
     assert shard.refused_by_sender == {5: 3} and rates.totals["refused_inserts"] == 12
+    shard.on_insert("k", message(13, 0))  # a sender whose first message is refused too
     drain_all()
     assert shard.store.size == 4 * bound
     shard.on_insert("k", message(5, bound + 3))  # the next one: the refused three are the only gap
@@ -317,6 +318,8 @@ def test_a_full_inbox_refuses_and_counts_per_sender_and_the_gap_is_not_missing()
     # a sender's first message to a fresh shard is number 0 (senders 5 and 9 above: nothing missing at the
     # start); one whose first arrival is number 3 lost three while its link formed, which no gap between two
     # arrivals shows
+    shard.on_insert("k", message(13, 1))  # its refused message 0 is counted already: not missing at the start
+    drain_all()
     assert rates.totals.get("missing_at_start", 0) == 0
     shard.on_insert("k", message(11, 3))
     drain_all()
