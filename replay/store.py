@@ -34,8 +34,9 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from numba import njit
 
-from common.protocol.transition import MAP_FIELDS, MapRows, TransitionBatch, unit_f16
+from common.protocol.transition import MAP_FIELDS, MapRows, TransitionBatch, finite_within, unit_f16
 from replay.sumtree import PriorityTree
 
 STATE_VERSION = 3  # 2: safe-heading masks and the demonstration flag; 3: the maps as shared rows
@@ -256,20 +257,27 @@ class PrioritizedStore:
         rows, u, nu = _rows_in_item_order(maps)
         n, r = len(batch), len(rows)
         base = self._rows_written
-        self._rows[(base + np.arange(r, dtype=np.int64)) % self.row_capacity] = rows
+        start = base % self.row_capacity
+        if start + r <= self.row_capacity:  # the common case: no wrap, a slice
+            self._rows[start:start + r] = rows
+        else:
+            self._rows[(base + np.arange(r, dtype=np.int64)) % self.row_capacity] = rows
         self._rows_written = base + r
         self._evict_items_before(self._rows_written - self.row_capacity)
         # an item's key: the lowest row it or any later item of this insert refers to; keys then grow along
         # the ring, so the items whose rows are gone are always the oldest ones
-        key = np.minimum.accumulate(np.minimum(u, nu)[::-1])[::-1]
+        key = _suffix_min_of_pairs(u, nu)
         slots = (self._cursor + np.arange(n, dtype=np.int64)) % self.capacity
-        ids = self._writes[slots] * self.capacity + slots
-        self._writes[slots] += 1
+        # the items' slots: a slice where they do not wrap (the common case; numpy writes a slice faster)
+        where = slice(self._cursor, self._cursor + n) if self._cursor + n <= self.capacity else slots
+        ids = self._writes[where] * self.capacity + slots
+        self._writes[where] += 1
         for name, column in self._columns.items():
-            column[slots] = getattr(batch, name)
-        self._refs["row_key"][slots] = base + key
-        self._refs["uncertainty_row"][slots] = u - key
-        self._refs["next_uncertainty_row"][slots] = nu - key
+            column[where] = getattr(batch, name)
+        refs = self._refs
+        refs["row_key"][where] = base + key
+        refs["uncertainty_row"][where] = u - key
+        refs["next_uncertainty_row"][where] = nu - key
         self._tree.set(slots, scaled)
         self._cursor = int((self._cursor + n) % self.capacity)
         self._size = min(self.capacity, self._size + n)
@@ -315,9 +323,9 @@ class PrioritizedStore:
             raise ValueError("priorities: expected an array of numbers") from None
         if priorities.shape != (n,):
             raise ValueError(f"priorities: expected shape ({n},), got {priorities.shape}")
-        if not np.all(np.isfinite(priorities)):
-            raise ValueError("priorities: contains NaN or infinite values")
-        if n and priorities.min() < 0:
+        if not finite_within(priorities, 0.0):  # one pass; then name the problem
+            if not np.all(np.isfinite(priorities)):
+                raise ValueError("priorities: contains NaN or infinite values")
             raise ValueError(f"priorities: must be >= 0 (|TD|), got min {priorities.min()!r}")
         return np.power(priorities + self.eps, self.alpha)
 
@@ -510,13 +518,61 @@ def _rows_in_item_order(maps: MapRows) -> tuple[np.ndarray, np.ndarray, np.ndarr
     """The rows ``maps`` refers to, renumbered in the order the items first refer to them (item 0's map,
     its next map, item 1's, ...; a row nobody refers to is left out): ``(rows (R, n_water), uncertainty_row
     (N,), next_uncertainty_row (N,))``. Without shared maps an item's rows then come right after the previous
-    item's, so a ring of twice the capacity holds every item's rows for as long as the item stays."""
+    item's, so a ring of twice the capacity holds every item's rows for as long as the item stays.
+    One pass (``_first_reference_order``); ``_rows_in_item_order_reference`` is its numpy twin."""
+    order, u, nu, in_place = _first_reference_order(maps.uncertainty_row, maps.next_uncertainty_row,
+                                                    len(maps.rows))
+    return (maps.rows if in_place else maps.rows[order]), u, nu
+
+
+def _rows_in_item_order_reference(maps: MapRows) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     refs = np.stack([maps.uncertainty_row, maps.next_uncertainty_row], axis=1).reshape(-1).astype(np.int64)
     used, first = np.unique(refs, return_index=True)
     in_order = used[np.argsort(first, kind="stable")]
     rank = np.empty(len(maps.rows), dtype=np.int64)
     rank[in_order] = np.arange(len(in_order))
     return maps.rows[in_order], rank[maps.uncertainty_row], rank[maps.next_uncertainty_row]
+
+
+def _suffix_min_of_pairs_reference(u: np.ndarray, nu: np.ndarray) -> np.ndarray:
+    return np.minimum.accumulate(np.minimum(u, nu)[::-1])[::-1]
+
+
+@njit(cache=True, nogil=True)
+def _suffix_min_of_pairs(u, nu):  # pragma: no cover - compiled
+    # key[k] = min(u[k:], nu[k:]): the lowest row item k or a later item of the insert refers to
+    key = np.empty(u.shape[0], np.int64)
+    low = np.iinfo(np.int64).max
+    for k in range(u.shape[0] - 1, -1, -1):
+        low = min(low, u[k], nu[k])
+        key[k] = low
+    return key
+
+
+@njit(cache=True, nogil=True)
+def _first_reference_order(u, nu, n_rows):  # pragma: no cover - compiled
+    # the rows (indices in [0, n_rows), checked by the caller's decoder) in the order items first name
+    # them, each item's references renumbered; in_place: that order is 0..n_rows-1 (the rows as they are)
+    rank = np.full(n_rows, -1, np.int64)
+    order = np.empty(n_rows, np.int64)
+    new_u = np.empty(u.shape[0], np.int64)
+    new_nu = np.empty(u.shape[0], np.int64)
+    seen = 0
+    for k in range(u.shape[0]):
+        for which in range(2):
+            row = u[k] if which == 0 else nu[k]
+            if rank[row] < 0:
+                rank[row] = seen
+                order[seen] = row
+                seen += 1
+            if which == 0:
+                new_u[k] = rank[row]
+            else:
+                new_nu[k] = rank[row]
+    in_place = seen == n_rows
+    for j in range(seen):
+        in_place = in_place and order[j] == j
+    return order[:seen], new_u, new_nu, in_place
 
 
 def _number(value: Any) -> bool:

@@ -578,3 +578,34 @@ def test_the_store_adds_eps_once_to_the_td_it_is_given():
 
 def test_td_priorities_add_eps():
     np.testing.assert_allclose(td_priorities(np.array([-2.0, 0.0, 0.5]), 1e-6), [2.000001, 1e-6, 0.500001])
+
+
+def test_the_insert_kernels_match_their_numpy_twins():
+    """The one-pass renumbering of an insert's rows (item order of first reference) and its suffix minimum
+    against their numpy twins, on random references with shared, repeated and unused rows."""
+    from common.protocol.transition import MapRows
+    from replay.store import (
+        _rows_in_item_order,
+        _rows_in_item_order_reference,
+        _suffix_min_of_pairs,
+        _suffix_min_of_pairs_reference,
+    )
+
+    rng = np.random.default_rng(8)
+    in_place = 0
+    for _ in range(300):
+        n_rows, n = int(rng.integers(1, 20)), int(rng.integers(1, 30))
+        rows = rng.random((n_rows, 5)).astype(np.float16)
+        if rng.random() < 0.3:  # an unshared sample's layout: item k's maps are rows 2k and 2k+1
+            n_rows = 2 * n
+            rows = rng.random((n_rows, 5)).astype(np.float16)
+            u, nu = np.arange(0, n_rows, 2, dtype=np.int32), np.arange(1, n_rows, 2, dtype=np.int32)
+        else:
+            u, nu = (rng.integers(0, n_rows, n).astype(np.int32) for _ in range(2))
+        maps = MapRows(rows, u, nu)
+        fast, slow = _rows_in_item_order(maps), _rows_in_item_order_reference(maps)
+        assert fast[0].tobytes() == slow[0].tobytes() and fast[0].shape == slow[0].shape
+        assert np.array_equal(fast[1], slow[1]) and np.array_equal(fast[2], slow[2])
+        in_place += fast[0] is rows
+        assert np.array_equal(_suffix_min_of_pairs(fast[1], fast[2]), _suffix_min_of_pairs_reference(fast[1], fast[2]))
+    assert in_place  # the no-copy case was met

@@ -545,3 +545,107 @@ def test_distinct_rows_keeps_each_bit_pattern_once_in_first_seen_order(seed: int
     assert firsts == list(range(len(rows)))  # rows numbered as the maps first show them
     unshared, identity = distinct_rows(maps, share=False)
     assert unshared is maps and np.array_equal(identity, np.arange(len(maps)))
+
+
+def _faulty(batch: TransitionBatch, rng: np.random.Generator) -> TransitionBatch:
+    """``batch`` with, now and then, one value just outside what ``validate`` allows."""
+    faults = {
+        "reward": [np.nan, np.inf, -np.inf],
+        "discount": [np.nan, -0.01, 1.01, np.inf],
+        "action": [8, 255],
+        "agent": [-1, N_AGENTS, 32767],
+        "demo": [2, 255],
+        "cells": [-1, GRID[0], GRID[1], -32768],
+        "next_cells": [-1, GRID[0], GRID[1]],
+    }
+    if rng.random() < 0.25:
+        return batch
+    name = list(faults)[int(rng.integers(len(faults)))]
+    value = getattr(batch, name).copy()
+    flat = value.reshape(-1)
+    flat[rng.integers(flat.size)] = rng.choice(faults[name])
+    setattr(batch, name, value)
+    return batch
+
+
+def test_the_value_kernels_match_their_numpy_twins():
+    """``validate``'s one-pass value kernel says "bad" exactly when its numpy twin names a field, on random
+    batches with one value just off its range (or none); and ``finite_within`` against numpy."""
+    from common.protocol.transition import finite_within, finite_within_reference
+
+    rng = np.random.default_rng(3)
+    verdicts = set()
+    for k in range(300):
+        batch = _faulty(make_batch(int(rng.integers(1, 9)), seed=k), rng)
+        shape = GRID if rng.random() < 0.8 else None
+        try:
+            batch.validate_values_reference(N_AGENTS, shape)
+            expected = None
+        except ValueError as err:
+            expected = str(err).split(":")[0]
+        try:
+            batch.validate(N_WATER, N_AGENTS, shape)
+            got = None
+        except ValueError as err:
+            got = str(err).split(":")[0]
+        assert got == expected
+        verdicts.add(got)
+    assert None in verdicts and len(verdicts) >= 6  # both verdicts, and most fields, were met
+    for _ in range(300):
+        values = rng.normal(size=int(rng.integers(0, 6))).astype(rng.choice([np.float32, np.float64]))
+        if values.size and rng.random() < 0.5:
+            values[rng.integers(values.size)] = rng.choice([np.nan, np.inf, -np.inf, -0.0, 5.0])
+        lo, hi = rng.choice([None, 0.0, -1.0]), rng.choice([None, 1.0, 4.0])
+        assert finite_within(values, lo, hi) == finite_within_reference(values, lo, hi)
+
+
+def test_row_run_matches_numpy():
+    rng = np.random.default_rng(4)
+    for _ in range(400):
+        n_rows = int(rng.integers(1, 12))
+        start = int(rng.integers(0, n_rows))
+        index = (start + np.arange(int(rng.integers(1, n_rows - start + 1)))).astype(np.int32)
+        if rng.random() < 0.6:
+            index[rng.integers(len(index))] = rng.integers(-2, n_rows + 2)
+        if np.any(index < 0) or np.any(index >= n_rows):
+            expected = -1
+        elif np.all(np.diff(index) == 1):
+            expected = int(index[0])
+        else:
+            expected = -2
+        assert wire._row_run(index, n_rows) == expected
+
+
+def test_a_decoded_batch_gathers_its_maps_only_when_read():
+    """The decoder hands a shard the rows as they came: validating and storing them gathers no map, and a
+    map read later is the one that was sent (read-only, like every decoded array)."""
+    from bench.pipeline import _an_actors_message
+
+    batch, _config = _an_actors_message()  # shared maps: not a run of rows, so gathered on first read
+    message = wire.decode(wire.encode(wire.Transitions(0, 0, 0, np.ones(len(batch), np.float32), batch)),
+                          wire.Transitions, shape=SHAPE)
+    got = message.batch
+    got.validate(N_WATER, N_AGENTS, GRID, maps_checked=True)
+    assert "uncertainty" not in vars(got) and "next_uncertainty" not in vars(got)  # nothing gathered yet
+    assert len(got.map_rows.rows) < len(batch)  # the rows are shared: the positive control of the laziness
+    assert_same_batch(got, batch)
+    assert not got.uncertainty.flags.writeable
+    with pytest.raises(AttributeError):
+        got.no_such_field  # noqa: B018 - the attribute lookup is the test
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_peek_reads_the_header_decode_reads(seed: int) -> None:
+    """``peek_transitions`` (what a full shard reads of a message it refuses) gives the sender, number and
+    size that ``decode`` gives, and None for what does not start like a Transitions message."""
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(0, 70))
+    message = wire.Transitions(int(rng.integers(0, 1000)), int(rng.integers(0, 10**9)), 5,
+                               np.ones(n, np.float32), make_batch(n, seed))
+    payload = wire.encode(message, uncertainty_codec=str(rng.choice(["f16", "u8"])))
+    decoded = wire.decode(payload, wire.Transitions, shape=SHAPE)
+    assert wire.peek_transitions(payload) == (decoded.actor_id, decoded.seq, len(decoded.batch))
+    other = wire.encode(wire.PriorityUpdate(np.arange(3), np.ones(3)))
+    for bad in (b"", b"\x93not a message", payload[:5], other, tamper(payload, _set(("v",), 1)),
+                tamper(payload, _set(("seq",), -1)), tamper(payload, _set(("actor_id",), "3"))):
+        assert wire.peek_transitions(bad) is None

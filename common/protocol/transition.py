@@ -96,6 +96,40 @@ class TransitionBatch:
     def field_names(cls) -> tuple[str, ...]:
         return _FIELD_NAMES
 
+    @classmethod
+    def from_rows(cls, map_rows: MapRows, **arrays: np.ndarray) -> TransitionBatch:
+        """A batch whose uncertainty maps are ``map_rows``' rows, gathered (read-only) when first read; every
+        other field in ``arrays`` (a map given there is used as it is). What the wire decoder returns: a
+        replay shard stores the rows and never reads the maps, which would cost two (N, n_water) copies."""
+        batch = cls.__new__(cls)
+        batch.__dict__.update(arrays, map_rows=map_rows)
+        missing = set(_FIELD_NAMES) - set(arrays) - set(MAP_FIELDS)
+        if missing:
+            raise TypeError(f"from_rows: missing fields {sorted(missing)}")
+        return batch
+
+    def __getattr__(self, name: str) -> np.ndarray:
+        # only called when ``name`` is not set: a map of ``from_rows`` not read yet
+        rows = self.__dict__.get("map_rows")
+        if name not in MAP_FIELDS or rows is None:
+            raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+        maps = np.take(rows.rows, rows.uncertainty_row if name == "uncertainty" else rows.next_uncertainty_row,
+                       axis=0)
+        maps.flags.writeable = False  # like every decoded array: copy it to write it
+        self.__dict__[name] = maps
+        return maps
+
+    def _declared(self, name: str) -> tuple[object, object, tuple[int, ...] | None]:
+        """(value or rows, dtype, shape) of a field without gathering a map that is not read yet."""
+        if name in MAP_FIELDS and name not in self.__dict__:
+            rows = self.map_rows
+            index = rows.uncertainty_row if name == "uncertainty" else rows.next_uncertainty_row
+            if isinstance(rows.rows, np.ndarray) and rows.rows.ndim == 2 and isinstance(index, np.ndarray):
+                return rows.rows, rows.rows.dtype, (len(index), rows.rows.shape[1])
+            return rows.rows, getattr(rows.rows, "dtype", None), getattr(rows.rows, "shape", None)
+        value = getattr(self, name)
+        return value, getattr(value, "dtype", None), getattr(value, "shape", None)
+
     def __len__(self) -> int:
         return int(self.action.shape[0])
 
@@ -121,19 +155,31 @@ class TransitionBatch:
             "demo": (n,),
         }
         for name, want in expected.items():
-            value = getattr(self, name)
+            value, dtype, shape_ = self._declared(name)
             if not isinstance(value, np.ndarray):
                 raise ValueError(f"{name}: expected a numpy array, got {type(value).__name__}")
-            if value.dtype != self.DTYPES[name]:
-                raise ValueError(f"{name}: expected dtype {np.dtype(self.DTYPES[name])}, got {value.dtype}")
-            if value.shape != want:
-                raise ValueError(f"{name}: expected shape {want}, got {value.shape}")
+            if dtype != self.DTYPES[name]:
+                raise ValueError(f"{name}: expected dtype {np.dtype(self.DTYPES[name])}, got {dtype}")
+            if shape_ != want:
+                raise ValueError(f"{name}: expected shape {want}, got {shape_}")
+        rows, cols = (int(shape[0]), int(shape[1])) if shape is not None else (-1, -1)
+        if n and _value_problem(self.reward, self.discount, self.action, self.agent, self.demo,
+                                self.cells.reshape(-1, 2), self.next_cells.reshape(-1, 2), N_HEADINGS,
+                                n_agents, rows, cols):
+            self.validate_values_reference(n_agents, shape)  # raises naming the field (the kernel only knows
+            # that something is wrong); it and the kernel are held to agree in the tests
+            raise AssertionError("the value kernel and its numpy twin disagree")  # pragma: no cover
+        for name in ("uncertainty", "next_uncertainty"):
+            if not maps_checked and not unit_f16(self._declared(name)[0]):  # a lazy map: all its rows
+                raise ValueError(f"{name}: values must be finite and lie in [0, 1]")
+
+    def validate_values_reference(self, n_agents: int, shape: tuple[int, int] | None = None) -> None:
+        """The value checks of ``validate`` (all but the maps) in numpy: the twin of the one-pass kernel it
+        runs, and what names the field once that kernel has found a problem."""
+        n = len(self)
         for name in ("reward", "discount"):
             if not np.all(np.isfinite(getattr(self, name))):
                 raise ValueError(f"{name}: contains NaN or infinite values")
-        for name in ("uncertainty", "next_uncertainty"):
-            if not maps_checked and not unit_f16(getattr(self, name)):
-                raise ValueError(f"{name}: values must be finite and lie in [0, 1]")
         if n and self.action.max() >= N_HEADINGS:
             raise ValueError(f"action: heading index must be < {N_HEADINGS}, got {int(self.action.max())}")
         if n and (self.agent.min() < 0 or self.agent.max() >= n_agents):
@@ -146,7 +192,7 @@ class TransitionBatch:
             raise ValueError(f"demo: must be 0 or 1, got {int(self.demo.max())}")
         if shape is not None and n:
             for name in ("cells", "next_cells"):
-                if not cells_on_grid(getattr(self, name), shape):
+                if not cells_on_grid_reference(getattr(self, name), shape):
                     raise ValueError(f"{name}: cells must lie on the {shape[0]}x{shape[1]} grid")
 
     def maps(self) -> MapRows:
@@ -189,6 +235,18 @@ def unit_f16_reference(values: np.ndarray) -> bool:
     return not (bits.size and (bits.max() > 0x8000 or (bits & 0x7FFF).max() > 0x3C00))
 
 
+def finite_within(values: np.ndarray, lo: float | None = None, hi: float | None = None) -> bool:
+    """Whether every value of the float32 / float64 array ``values`` is finite and in ``[lo, hi]`` (None: no
+    bound), in one pass."""
+    return not _outside(np.ascontiguousarray(values).reshape(-1), -np.inf if lo is None else float(lo),
+                        np.inf if hi is None else float(hi))
+
+
+def finite_within_reference(values: np.ndarray, lo: float | None = None, hi: float | None = None) -> bool:
+    return bool(np.all(np.isfinite(values)) and (lo is None or not values.size or values.min() >= lo)
+                and (hi is None or not values.size or values.max() <= hi))
+
+
 def cells_on_grid(cells: np.ndarray, shape: tuple[int, int]) -> bool:
     """Whether every ``(row, col)`` of the ``(..., 2)`` int16 ``cells`` lies on the ``shape`` grid."""
     return bool(_cells_in(np.ascontiguousarray(cells).reshape(-1, 2), int(shape[0]), int(shape[1])))
@@ -210,8 +268,37 @@ def _unit_f16_bits(bits):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
+def _outside(values, lo, hi):  # pragma: no cover - compiled
+    for k in range(values.shape[0]):
+        v = values[k]
+        if not (np.isfinite(v) and v >= lo and v <= hi):  # NaN fails every comparison
+            return True
+    return False
+
+
+@njit(cache=True, nogil=True)
 def _cells_in(cells, rows, cols):  # pragma: no cover - compiled
     for k in range(cells.shape[0]):
         if cells[k, 0] < 0 or cells[k, 0] >= rows or cells[k, 1] < 0 or cells[k, 1] >= cols:
             return False
     return True
+
+
+@njit(cache=True, nogil=True)
+def _value_problem(reward, discount, action, agent, demo, cells, next_cells, n_headings, n_agents, rows,
+                   cols):  # pragma: no cover - compiled
+    # every value check of ``validate`` but the maps' in one pass (numpy's passes and temporaries cost
+    # ~40 µs a 64-transition message); rows < 0: no grid to check the cells against
+    for k in range(reward.shape[0]):
+        r, d = reward[k], discount[k]
+        if not (np.isfinite(r) and d >= 0 and d <= 1):  # NaN fails the comparisons
+            return True
+        if action[k] >= n_headings or agent[k] < 0 or agent[k] >= n_agents or demo[k] > 1:
+            return True
+    if rows >= 0:
+        for k in range(cells.shape[0]):
+            if cells[k, 0] < 0 or cells[k, 0] >= rows or cells[k, 1] < 0 or cells[k, 1] >= cols:
+                return True
+            if next_cells[k, 0] < 0 or next_cells[k, 0] >= rows or next_cells[k, 1] < 0 or next_cells[k, 1] >= cols:
+                return True
+    return False

@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import io
 import json
 import logging
 import math
@@ -52,10 +53,11 @@ from typing import Any, ClassVar, TypeVar
 
 import msgpack
 import numpy as np
+from numba import njit
 
 from common.lake.obs import LakeGeometry
 from common.protocol.keys import CHUNK_RE as _CHUNK_RE  # a run or host name: one key chunk
-from common.protocol.transition import MapRows, TransitionBatch, distinct_rows, unit_f16
+from common.protocol.transition import MapRows, TransitionBatch, distinct_rows, finite_within, unit_f16
 
 FORMAT_VERSION = 3  # 2: safe-heading masks and a demonstration flag; 3: a batch sends each distinct map once
 
@@ -253,8 +255,11 @@ def _decode_array(
     dtype, shape, data = value["dtype"], value["shape"], value["data"]
     if type(dtype) is not str or dtype not in dtypes:
         raise WireError(name, f"dtype must be one of {list(dtypes)}, got {_short(dtype)}")
-    if type(shape) is not list or not all(type(d) is int and d >= 0 for d in shape):
+    if type(shape) is not list:
         raise WireError(name, f"shape must be a list of integers >= 0, got {_short(shape)}")
+    for d in shape:  # a loop, not all(<generator>): this runs for every array of every message
+        if type(d) is not int or d < 0:
+            raise WireError(name, f"shape must be a list of integers >= 0, got {_short(shape)}")
     if (ndim is not None and len(shape) != ndim) or len(shape) > MAX_NDIM:
         raise WireError(name, f"expected {ndim if ndim is not None else f'<= {MAX_NDIM}'} dimensions, "
                         f"got shape {shape}")
@@ -273,6 +278,8 @@ def _decode_array(
 def _check_values(name: str, array: np.ndarray, lo: float | None, hi: float | None) -> None:
     if not array.size:
         return
+    if array.dtype.kind == "f" and array.dtype.itemsize >= 4 and finite_within(array, lo, hi):
+        return  # the common case in one pass; a problem is named by the numpy checks below
     if array.dtype.kind == "f" and not np.all(np.isfinite(array)):
         raise WireError(name, "contains NaN or infinite values")
     if lo is not None and array.min() < lo:
@@ -376,17 +383,9 @@ def _codec_problem(codec: Any) -> str:
     return f"must be one of {UNCERTAINTY_CODECS}, got {_short(codec)}"
 
 
-def _decode_batch(name: str, value: Any, shape: BatchShape, crc: _Buffers) -> TransitionBatch:
-    if type(value) is not dict:
-        raise WireError(name, f"expected a batch map, got {type(value).__name__}")
-    codec = value.get("uncertainty_codec")
-    if type(codec) is not str or codec not in UNCERTAINTY_CODECS:
-        raise WireError(f"{name}.uncertainty_codec", _codec_problem(codec))
-    expected = {"uncertainty_codec", *wire_batch_fields()}
-    if codec == "u8":
-        expected.add("uncertainty_scale")
-    _check_keys(name, value, expected)
-    arrays: dict[str, np.ndarray] = {}
+def _batch_arrays(codec: str) -> tuple[tuple[str, tuple[str, ...], int], ...]:
+    """(wire field, accepted dtypes, ndim) of a batch's arrays under ``codec``, in checksum order."""
+    out = []
     for f in wire_batch_fields():
         if f == ROWS:
             dtype = "|u1" if codec == "u8" else _batch_dtype("uncertainty")
@@ -394,7 +393,40 @@ def _decode_batch(name: str, value: Any, shape: BatchShape, crc: _Buffers) -> Tr
             dtype = _ROW_DTYPE
         else:
             dtype = _batch_dtype(f)
-        arrays[f] = _decode_array(f"{name}.{f}", value[f], (dtype,), _BATCH_NDIM.get(f, 1), crc)
+        out.append((f, (dtype,), _BATCH_NDIM.get(f, 1)))
+    return tuple(out)
+
+
+# worked out once: a shard decodes every message against them
+_BATCH_ARRAYS = {codec: _batch_arrays(codec) for codec in UNCERTAINTY_CODECS}
+_BATCH_KEYS = {codec: {"uncertainty_codec", *wire_batch_fields(), *(("uncertainty_scale",) if codec == "u8" else ())}
+               for codec in UNCERTAINTY_CODECS}
+
+
+@njit(cache=True, nogil=True)
+def _row_run(index, n_rows):  # pragma: no cover - compiled
+    # -1 when an index lies outside [0, n_rows); index[0] when the indices run index[0], index[0] + 1, ...;
+    # else -2 (one pass instead of numpy's min, max and diff)
+    start = index[0]
+    run = True
+    for k in range(index.shape[0]):
+        i = index[k]
+        if i < 0 or i >= n_rows:
+            return -1
+        run = run and i == start + k
+    return start if run else -2
+
+
+def _decode_batch(name: str, value: Any, shape: BatchShape, crc: _Buffers) -> TransitionBatch:
+    if type(value) is not dict:
+        raise WireError(name, f"expected a batch map, got {type(value).__name__}")
+    codec = value.get("uncertainty_codec")
+    if type(codec) is not str or codec not in UNCERTAINTY_CODECS:
+        raise WireError(f"{name}.uncertainty_codec", _codec_problem(codec))
+    _check_keys(name, value, _BATCH_KEYS[codec])
+    arrays: dict[str, np.ndarray] = {}
+    for f, dtypes, ndim in _BATCH_ARRAYS[codec]:
+        arrays[f] = _decode_array(f"{name}.{f}", value[f], dtypes, ndim, crc)
     rows = arrays.pop(ROWS)
     if rows.shape[1:] != (shape.n_water,):  # checked before anything is expanded, which allocates
         raise WireError(f"{name}.{ROWS}", f"expected shape (R, {shape.n_water}), got {rows.shape}")
@@ -413,17 +445,14 @@ def _decode_batch(name: str, value: Any, shape: BatchShape, crc: _Buffers) -> Tr
         index = indices[f] = arrays.pop(index_name)
         if index.shape != (n,):
             raise WireError(f"{name}.{index_name}", f"expected shape ({n},), got {index.shape}")
-        if n and (index.min() < 0 or index.max() >= len(rows)):
+        run = _row_run(index, len(rows)) if n else 0  # -1: out of range; else where a run 0, 1, ... starts
+        if run == -1:
             raise WireError(f"{name}.{index_name}", f"row indices must lie in [0, {len(rows)})")
-        first = int(index[0]) if n else 0
-        if n and int(index[-1]) == first + n - 1 and bool(np.all(np.diff(index) == 1)):
-            arrays[f] = rows[first:first + n]  # rows in order (a sample's maps, unshared): a view, no copy
-        else:
-            maps = np.take(rows, index, axis=0)
-            maps.flags.writeable = False  # like every decoded array: copy it to write it
-            arrays[f] = maps
-    # the rows as received go with the batch: a replay store keeps them as they are, once each
-    batch = TransitionBatch(**arrays, map_rows=MapRows(rows, indices["uncertainty"], indices["next_uncertainty"]))
+        if run >= 0:
+            arrays[f] = rows[run:run + n]  # rows in order (a sample's maps, unshared): a view, no copy
+    # the rows as received go with the batch: a replay store keeps them as they are, once each; a map that
+    # is not a view of them is gathered when first read (a shard never reads it)
+    batch = TransitionBatch.from_rows(MapRows(rows, indices["uncertainty"], indices["next_uncertainty"]), **arrays)
     try:
         batch.validate(shape.n_water, shape.n_agents, shape.grid_shape, maps_checked=True)  # the rows were
     except ValueError as err:
@@ -657,6 +686,10 @@ M = TypeVar("M", Transitions, SampleRequest, SampleReply, PriorityUpdate, Weight
 _FIELDS = {cls: tuple((f.name, f.metadata["wire"]) for f in dataclasses.fields(cls)) for cls in MESSAGE_TYPES.values()}
 
 
+_HAS_BATCH = {cls: any(isinstance(spec, Batch) for _, spec in specs) for cls, specs in _FIELDS.items()}
+_MESSAGE_KEYS = {cls: {"v", "kind", *(name for name, _ in specs)} for cls, specs in _FIELDS.items()}
+
+
 def _fields(cls: type) -> tuple[tuple[str, Spec], ...]:
     return _FIELDS[cls]
 
@@ -731,20 +764,49 @@ def unpack(payload: bytes | bytearray | memoryview) -> dict[str, Any]:
     return value
 
 
+def peek_transitions(payload: bytes | bytearray | memoryview) -> tuple[int, int, int] | None:
+    """``(actor_id, seq, transitions)`` of a ``Transitions`` payload, read from the fields ``encode`` writes
+    before the batch; the batch is not read. What a shard that refuses a message (its inbox full) counts, at a
+    few µs instead of a full decode: a flood then costs the shard little more than zenoh's receiving it.
+    None when the payload does not start that way (it is then decoded in full, and rejected if bad)."""
+    if not isinstance(payload, bytes | bytearray | memoryview) or len(payload) > MAX_MESSAGE_BYTES:
+        return None
+    unpacker = msgpack.Unpacker(io.BytesIO(payload), read_size=256, raw=False, strict_map_key=True,
+                                max_bin_len=4 * MAX_BATCH, max_str_len=MAX_STR_LEN, max_array_len=MAX_NDIM,
+                                max_map_len=MAX_MAP_LEN, max_ext_len=0)
+    header: dict[str, Any] = {}
+    try:
+        for _ in range(min(unpacker.read_map_header(), 6)):
+            key = unpacker.unpack()
+            if key == "batch":
+                break
+            header[key] = unpacker.unpack()
+    except (ValueError, TypeError, msgpack.UnpackException):
+        return None
+    priorities, actor_id, seq = header.get("priorities"), header.get("actor_id"), header.get("seq")
+    if header.get("v") != FORMAT_VERSION or header.get("kind") != Transitions.KIND or type(actor_id) is not int \
+            or type(seq) is not int or actor_id < 0 or seq < 0 or type(priorities) is not dict:
+        return None
+    shape = priorities.get("shape")
+    if type(shape) is not list or len(shape) != 1 or type(shape[0]) is not int or not 0 <= shape[0] <= MAX_BATCH:
+        return None
+    return actor_id, seq, shape[0]
+
+
 def decode(payload: bytes | bytearray | memoryview, expect: type[M], *, shape: BatchShape | None = None) -> M:
     """Check ``payload`` in full and return it as an ``expect`` message (see the module docstring).
 
     ``shape`` is required for the kinds that carry a batch (``Transitions``, ``SampleReply``).
     Raises ``WireError`` naming the field on any problem.
     """
-    if any(isinstance(spec, Batch) for _, spec in _fields(expect)) and shape is None:
+    if shape is None and _HAS_BATCH[expect]:
         raise TypeError(f"decode: shape=BatchShape(...) is required to decode {expect.KIND}")
     value = unpack(payload)
     kind = value["kind"]
     if kind != expect.KIND:
         raise WireError("kind", f"expected {expect.KIND}, got {kind}")
     specs = _fields(expect)
-    _check_keys(kind, value, {"v", "kind", *(name for name, _ in specs)}, optional=("crc32",))
+    _check_keys(kind, value, _MESSAGE_KEYS[expect], optional=("crc32",))
     crc: _Buffers = []
     fields: dict[str, Any] = {}
     for name, spec in specs:
