@@ -1,7 +1,9 @@
 """The distributed pipeline, measured in one run (ratios are what to quote):
 
 1. insert path vs raw Zenoh: a second process puts messages of one encoded 64-transition size; raw =
-   a subscriber that only counts them, lakefleet = the shard's decode + validate + store insert.
+   a subscriber that only counts them, lakefleet = the shard's decode + validate + store insert. The sender
+   floods (it ignores the shard's flow signal: the shard refuses what its inbox cannot hold, reading only
+   the refused message's header); a last row has it wait on the flow signal as actors do.
 2. learner fed over Zenoh vs from a local store: the same compact learner on the 58x38 lake, batches from a
    shard process through the prefetcher vs sampled in-process.
 3. actor scaling: env-steps/s of 1..cores actor processes (each a ``FleetActor`` on 4 lakes, compact
@@ -47,9 +49,16 @@ pub = transport.declare_data_publisher(session, {key!r})
 assert transport.wait_matched(pub, 10)
 # a few distinct messages, encoded before timing (by the benchmark): the receiver's work is what is measured
 payloads = [open(path, "rb").read() for path in {paths!r}]
+accepting = [True]
+def on_flow(_key, payload):  # the shard's flow signal, as an actor follows it (--flow only)
+    accepting[0] = bool(wire.decode(payload, wire.Status).values.get("accepting", 1.0))
+flow = transport.subscribe(session, {flow_key!r}, on_flow) if {flow_key!r} else None
 deadline = time.monotonic() + {seconds}
 n = 0
 while time.monotonic() < deadline:
+    if not accepting[0]:
+        time.sleep(0.0005)
+        continue
     pub.put(payloads[n % 8])
     n += 1
 pub.put(b"END")
@@ -90,11 +99,15 @@ def insert_throughput(seconds: float) -> list[dict[str, Any]]:
                 paths.append(str(Path(folder) / f"{len(rows)}-{k}.msg"))
                 Path(paths[-1]).write_bytes(wire.encode(wire.Transitions(0, k, 0, np.ones(64, np.float32), batch)))
             rows += _insert_rates(config, shape, seconds, kind, paths)
+        # the same messages from a sender that waits on the shard's flow signal, as actors do: the shard
+        # then spends nothing on messages it has to refuse
+        rows += _insert_rates(config, shape, seconds, "an actor's messages", paths, flow=True)[1:]
+        rows[-1]["ratio_to_raw"] = rows[-1]["transitions_per_s"] / rows[-3]["transitions_per_s"]
     return rows
 
 
 def _insert_rates(config: TrainConfig, shape: wire.BatchShape, seconds: float, kind: str,
-                  paths: list[str]) -> list[dict[str, Any]]:
+                  paths: list[str], flow: bool = False) -> list[dict[str, Any]]:
     from replay.service import ShardServer
 
     rows = []
@@ -102,11 +115,14 @@ def _insert_rates(config: TrainConfig, shape: wire.BatchShape, seconds: float, k
         port = transport.free_port()
         session = transport.open_session(listen=[transport.endpoint(port)])
         key = transport.keys.insert("bench", 0)
+        flow_key = transport.keys.flow("bench", 0) if flow and not raw else ""
         done = threading.Event()
         received = [0]
         from common.runtime.service import Rates
 
         server = ShardServer(config, 0, shape, queue_messages=16, rates=Rates())
+        if flow_key:
+            server.flow_publisher = transport.declare_data_publisher(session, flow_key)
 
         def on_raw(_key: str, payload: bytes, done=done, received=received) -> None:
             if payload == b"END":
@@ -121,7 +137,8 @@ def _insert_rates(config: TrainConfig, shape: wire.BatchShape, seconds: float, k
                 server.on_insert(key_, payload)
 
         sub = transport.subscribe(session, key, on_raw if raw else on_real)
-        code = _SENDER.format(repo=str(REPO), port=port, key=key, raw=raw, seconds=seconds, paths=paths)
+        code = _SENDER.format(repo=str(REPO), port=port, key=key, raw=raw, seconds=seconds, paths=paths,
+                              flow_key=flow_key)
         sender = subprocess.Popen([sys.executable, "-c", code], cwd=REPO, stdout=subprocess.PIPE, text=True)
         started = None
         while not done.is_set():
@@ -134,7 +151,8 @@ def _insert_rates(config: TrainConfig, shape: wire.BatchShape, seconds: float, k
         sub.undeclare()
         session.close()
         count = received[0] * 64 if raw else int(server.rates.totals.get("inserts", 0))
-        rows.append({"what": f"{'raw zenoh' if raw else 'lakefleet insert path (decode+store)'}, {kind}",
+        path = "lakefleet insert path (decode+store)" + (", sender follows the flow signal" if flow else "")
+        rows.append({"what": f"{'raw zenoh' if raw else path}, {kind}",
                      "transitions_per_s": count / max(elapsed, 1e-9), "messages": count // 64})
     rows[1]["ratio_to_raw"] = rows[1]["transitions_per_s"] / rows[0]["transitions_per_s"]
     return rows
@@ -249,7 +267,7 @@ def _an_actors_message():
     from common.protocol.transition import TransitionBatch
 
     config = load_config(TrainConfig)
-    lakes = LakeBatch(config.lakes, **dataclasses.asdict(config.env))
+    lakes = LakeBatch(config.lakes, config.env)
     network = build_network(config.network, lakes.geometry.obs_shape)
     actor = FleetActor.from_config(lakes, network, config, epsilon=0.5, seed=0)
     parts, count = [], 0

@@ -21,10 +21,14 @@ callback refuses and counts as a last resort. A stopping shard first ``settle``s
 and it goes on inserting what still arrives until nothing has come for 0.5 s (at most 10 s), so the messages
 a sender had in flight, or a flood left in the sockets, are counted rather than lost with the subscription.
 
-Every message is decoded and validated first (``common.protocol.wire``); a bad one is dropped, counted and logged at
-a limited rate, and the shard keeps serving. The store is snapshotted to ``RUN/replay/shard-<k>.npz`` every
-``distributed.shard_snapshot_s`` seconds and on shutdown, atomically; on start the latest is restored (a
-corrupt or mismatched snapshot is reported and skipped, never half-loaded).
+Every message is decoded and validated before it is stored (``common.protocol.wire``); a bad one is dropped,
+counted and logged at a limited rate, and the shard keeps serving. While the inbox has room the insert callback
+reads a message's header only (``wire.peek_transitions``: sender, number, size) and queues the payload; the main
+thread decodes and inserts, so one thread holds the GIL for a message's whole work.
+
+The store is snapshotted to ``RUN/replay/shard-<k>.npz`` every ``distributed.shard_snapshot_s`` seconds and on
+shutdown, atomically; on start the latest is restored (a corrupt or mismatched snapshot is reported and
+skipped, never half-loaded).
 """
 
 from __future__ import annotations
@@ -73,7 +77,7 @@ class ShardServer:
         self.store, self.limiter = self.table.store, self.table.limiter
         self.lock = threading.Lock()
         self.high_water = queue_messages
-        self.inbox: queue.Queue[wire.Transitions] = queue.Queue(maxsize=8 * queue_messages)
+        self.inbox: queue.Queue[bytes] = queue.Queue(maxsize=8 * queue_messages)  # payloads, header read
         self.flow_publisher = None  # set by the process: where ``publish_flow`` puts the signal
         self._flow_sent = (None, 0.0)
         self.rates = rates
@@ -108,29 +112,41 @@ class ShardServer:
                 self.last_arrival = time.monotonic()
 
     def _take(self, payload: bytes) -> None:
-        try:
-            message = wire.decode(payload, wire.Transitions, shape=self.shape)
-            if len(message.priorities) and not np.all(message.priorities >= 0):
-                raise wire.WireError("transitions.priorities", "must be >= 0 (|TD|)")
-        except wire.WireError as err:
-            self.bad_input.reject(err)
-            return
+        # While the inbox has room only the header is read here (sender, number, size: a few µs) and the main
+        # thread decodes the rest as it inserts. Decoding here too had two threads taking the GIL from each
+        # other for every message (each waiting for the other's next release), which cost 2-3x the work
+        # itself (bench pipeline). A message that must be refused, or whose header is not the one ``encode``
+        # writes, is decoded here in full, so that a bad one is counted as bad input, never as refused.
+        header = None if self.inbox.full() else wire.peek_transitions(payload)
+        if header is None:
+            try:
+                message = self._decode(payload)
+            except wire.WireError as err:
+                self.bad_input.reject(err)
+                return
+            header = (message.actor_id, message.seq, len(message.batch))
+        sender, seq, transitions = header
         with self._arrival_lock:  # the highest number that came from each sender, inserted or refused
-            self.last_arrived[message.actor_id] = max(message.seq, self.last_arrived.get(message.actor_id, -1))
+            self.last_arrived[sender] = max(seq, self.last_arrived.get(sender, -1))
         try:
-            self.inbox.put_nowait(message)
+            self.inbox.put_nowait(payload)
         except queue.Full:  # a sender ignoring the flow signal: refuse, never block zenoh's receive threads
-            with self._refused_lock:
-                sender = message.actor_id
-                self.refused_by_sender[sender] = self.refused_by_sender.get(sender, 0) + 1
-                self._refused_seqs.setdefault(sender, []).append(message.seq)
-            self._count("refused_inserts", len(message.batch))
-            self._count("refused_messages")
-            if sum(self.refused_by_sender.values()) in (1, 10, 100, 1000) or \
-                    self.refused_by_sender[sender] % 10_000 == 0:
-                log.warning("inbox full (%d messages): refused transitions from sender %d (%d messages so far); "
-                            "it does not wait on the flow signal replay/<k>/flow", self.inbox.maxsize, sender,
-                            self.refused_by_sender[sender])
+            self._refuse(sender, seq, transitions)  # (a racing put filled it: counted as refused unread)
+
+    def _decode(self, payload: bytes) -> wire.Transitions:
+        return wire.decode(payload, wire.Transitions, shape=self.shape)  # priorities: finite and >= 0
+
+    def _refuse(self, sender: int, seq: int, transitions: int) -> None:
+        """Count a message refused at the inbox's bound."""
+        with self._refused_lock:
+            self.refused_by_sender[sender] = self.refused_by_sender.get(sender, 0) + 1
+            self._refused_seqs.setdefault(sender, []).append(seq)
+        self._count("refused_inserts", transitions)
+        self._count("refused_messages")
+        if sum(self.refused_by_sender.values()) in (1, 10, 100, 1000) or self.refused_by_sender[sender] % 10_000 == 0:
+            log.warning("inbox full (%d messages): refused transitions from sender %d (%d messages so far); "
+                        "it does not wait on the flow signal replay/<k>/flow", self.inbox.maxsize, sender,
+                        self.refused_by_sender[sender])
 
     def on_priorities(self, _key: str, payload: bytes) -> None:
         try:
@@ -170,11 +186,18 @@ class ShardServer:
         deadline = time.monotonic() + timeout
         while True:
             try:
-                message = self.inbox.get(timeout=max(0.0, deadline - time.monotonic()))
+                payload = self.inbox.get(timeout=max(0.0, deadline - time.monotonic()))
             except queue.Empty:
                 self.publish_flow()
                 return inserted
             self.publish_flow()
+            try:
+                message = self._decode(payload)
+            except wire.WireError as err:  # a well-formed header on a bad body: the callback let it in
+                self.bad_input.reject(err)
+                if time.monotonic() >= deadline:
+                    return inserted
+                continue
             n = len(message.batch)
             waited = time.monotonic()
             while True:
