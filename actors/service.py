@@ -116,7 +116,7 @@ class ActorNode:
         self.index = index
         config = self.config = service.config
         self.recorder = viz.open_recording(rerun, service.run_dir, "actor", index)
-        self.lakes = viz.record_episodes(LakeBatch(config.lakes, **dataclasses.asdict(config.env)), self.recorder,
+        self.lakes = viz.record_episodes(LakeBatch(config.lakes, config.env), self.recorder,
                                          actor=index, every=rerun_every)
         obs_shape = self.lakes.geometry.obs_shape
         self.network = build_network(config.network, obs_shape)
@@ -125,7 +125,7 @@ class ActorNode:
         self.actor = FleetActor.from_config(self.lakes, self.network, config, epsilon=epsilon, seed=seed)
         self.teacher = None  # the greedy planner on lakes of its own: demonstrations (``teacher_lakes``)
         if config.teacher_lakes:
-            self.teacher = FleetActor.from_config(LakeBatch(config.teacher_lakes, **dataclasses.asdict(config.env)),
+            self.teacher = FleetActor.from_config(LakeBatch(config.teacher_lakes, config.env),
                                                   self.network, config, seed=seed + 7_777_777, teacher=True)
         run, session = service.run, service.session
         # the run's shards: the declared ones, and those a joining host added while they are up

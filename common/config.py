@@ -1,6 +1,7 @@
 """Configuration: every setting is a field of a frozen dataclass, defined once here and imported everywhere.
 
-``EnvSettings`` holds the lake's settings (what ``LakeEnv(**settings)`` accepts). Other parts of the system
+``EnvSettings`` holds the lake's settings (``LakeEnv(settings=...)``, ``LakeBatch(n, settings)``; their
+keyword form takes the same fields). Other parts of the system
 add their own dataclasses in this module. Values are checked in ``__post_init__``; a bad value raises
 ``ValueError`` naming the field and the value.
 
@@ -105,13 +106,19 @@ def _is_int(x: Any) -> bool:
     return isinstance(x, int) and not isinstance(x, bool)
 
 
-def env_settings(**settings: Any) -> EnvSettings:
-    """Build ``EnvSettings``, refusing unknown keys with a message naming them."""
+def env_settings(base: EnvSettings | None = None, /, **settings: Any) -> EnvSettings:
+    """``base`` (default: ``EnvSettings()``) with ``settings`` changed, refusing unknown keys with a message
+    naming them: what ``LakeEnv`` and ``LakeBatch`` take (``LakeBatch(4, config.env)``, or keywords as
+    Gymnasium's ``make`` passes them)."""
+    if base is not None and not isinstance(base, EnvSettings):
+        raise ValueError(f"settings: expected EnvSettings, got {type(base).__name__}")
     known = {f.name for f in dataclasses.fields(EnvSettings)}
     unknown = sorted(set(settings) - known)
     if unknown:
         raise ValueError(f"{unknown[0]}: unknown environment setting (known: {', '.join(sorted(known))})")
-    return EnvSettings(**settings)
+    if base is None:
+        return EnvSettings(**settings)
+    return dataclasses.replace(base, **settings) if settings else base
 
 
 # ----------------------------------------------------------------------------------------------------------

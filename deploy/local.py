@@ -45,12 +45,11 @@ class LocalTrainer:
         self.out = Path(out_dir)
         self.out.mkdir(parents=True, exist_ok=True)
         (self.out / "config.toml").write_text(dump_toml(config))
-        settings = dataclasses.asdict(config.env)
         self.recorder = viz.open_recording(rerun, self.out, "local", 0)
         self.recorder.send_layout(viz.layout(actors=[0], distributed=False))
         viz.log_colour_bars(self.recorder)
         self.training = viz.TrainingLogger(self.recorder)
-        self.lakes = viz.record_episodes(LakeBatch(config.lakes, **settings), self.recorder, actor=0,
+        self.lakes = viz.record_episodes(LakeBatch(config.lakes, config.env), self.recorder, actor=0,
                                          every=rerun_every)
         geometry = self.lakes.geometry
         self.geometry = geometry
@@ -60,7 +59,7 @@ class LocalTrainer:
                                             epsilon=0.0 if config.network.noisy else config.learner.epsilon_start)
         self.teacher = None  # the greedy planner on lakes of its own: demonstrations (``teacher_lakes``)
         if config.teacher_lakes:
-            self.teacher = FleetActor.from_config(LakeBatch(config.teacher_lakes, **settings), self.learner.online,
+            self.teacher = FleetActor.from_config(LakeBatch(config.teacher_lakes, config.env), self.learner.online,
                                                   config, seed=config.seed + 7_777_777, teacher=True)
         # the shards' replay table, holding all of the capacity (one table), sampled the way the learner samples
         self.table = ReplayTable(config.replay, wire.BatchShape.of(geometry, config.env.n_agents), tables=1,

@@ -36,7 +36,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from common.config import CommandError, TrainConfig, dump_toml, load_config, parse_overrides
+from common.config import CommandError, EnvSettings, TrainConfig, dump_toml, load_config, parse_overrides
 from common.protocol import wire
 from common.runtime import recording as viz
 from common.runtime import transport
@@ -354,7 +354,7 @@ class WaitHistory:
                                sum(s[2] for s in self.samples) / len(self.samples), window)
 
 
-def write_baselines(run_dir: Path, env: dict[str, Any]) -> None:
+def write_baselines(run_dir: Path, env: EnvSettings) -> None:
     """Compute what greedy and random safe search reach on the run's lake and write ``baselines.json``
     (``lakefleet up`` runs it in a thread at start; a failure is one log line, the run goes on)."""
     try:
@@ -546,7 +546,7 @@ def up(args: Any) -> int:
     if getattr(args, "listen", None):
         print(f"  other hosts join with: lakefleet up --join {plan.seed} --auth-file F [--actors N] [--shards K]")
     print(f"  {rerun.describe()}")
-    threading.Thread(target=write_baselines, args=(run_dir, dataclasses.asdict(config.env)), daemon=True).start()
+    threading.Thread(target=write_baselines, args=(run_dir, config.env), daemon=True).start()
     return _supervise(run_dir, conf, config, plan, getattr(args, "duration", None))
 
 
@@ -686,7 +686,7 @@ def join(args: Any) -> int:
     print(f"  this host runs {', '.join(plan.process_names())} (listening on {where})")
     print(f"  {rerun.describe()}")
     # the same progress line as the learner's host, baselines included
-    threading.Thread(target=write_baselines, args=(run_dir, dataclasses.asdict(config.env)), daemon=True).start()
+    threading.Thread(target=write_baselines, args=(run_dir, config.env), daemon=True).start()
     return _supervise(run_dir, conf, config, plan, getattr(args, "duration", None), session=session)
 
 

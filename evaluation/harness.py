@@ -47,6 +47,7 @@ from typing import Any
 
 import numpy as np
 
+from common.config import EnvSettings
 from common.runtime import recording as viz
 
 STEP_COLUMNS = ("Algorithm", "Run", "Step", "Mean Reward", "Uncertainty", "Distance", "Collisions", "RMSE")
@@ -83,7 +84,7 @@ def run_mission(task: dict[str, Any]) -> dict[str, Any]:
     label = policy_label(spec)
     seed = mission_seed(label, index)
     rng = np.random.default_rng(seed)
-    env = LakeEnv(**dataclasses.asdict(settings))
+    env = LakeEnv(settings=settings)
     obs, info = env.reset(seed=seed, options={"start": scenario["start"],
                                               "ground_truth_seed": scenario["ground_truth_seed"]})
     # the policy's compute: CPU seconds of this process (robust to other processes sharing the cores)
@@ -424,16 +425,15 @@ if __name__ == "__main__":
     sys.exit(main())
 
 
-def baseline_levels(settings: dict[str, Any], missions: int = 3, policies: tuple[str, ...] = ("greedy", "rss"),
+def baseline_levels(settings: EnvSettings, missions: int = 3, policies: tuple[str, ...] = ("greedy", "rss"),
                     seed: int = 0) -> dict[str, Any]:
     """What the cheap planners reach on the run's own lake: ``policy -> mean final uncertainty`` over
-    ``missions`` random open-water starts of ``settings`` (a dict of ``EnvSettings``), without the RMSE
+    ``missions`` random open-water starts of ``settings``, without the RMSE
     regression. The default lake and fleet use the first missions of the shipped default scenarios, so the
     numbers match ``lakefleet evaluate``'s. ``lakefleet up`` computes them once at start, for its progress line."""
-    from common.config import EnvSettings
     from evaluation.scenarios import default_scenarios, load_scenarios
 
-    values = {**settings, "track_rmse": False}
+    values = {**dataclasses.asdict(settings), "track_rmse": False}  # a mission task: a plain dict
     if values.get("map") == EnvSettings.map and values.get("n_agents") == EnvSettings.n_agents:
         starts = [s.to_dict() for s in load_scenarios(None).scenarios[:missions]]
     else:

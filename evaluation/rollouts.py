@@ -130,13 +130,11 @@ def copy_lake_state(env: LakeEnv, batch: LakeBatch, lakes: np.ndarray | None = N
     batch.state.restore(np.arange(batch.n_lakes) if lakes is None else lakes, env.state.snapshot(0))
 
 
-def rollout_settings(settings: EnvSettings, kernel_cutoff: float | None = ROLLOUT_KERNEL_CUTOFF) -> dict:
+def rollout_settings(settings: EnvSettings, kernel_cutoff: float | None = ROLLOUT_KERNEL_CUTOFF) -> EnvSettings:
     """The settings of a rollout batch: the mission's, without the RMSE regression, and with the GP's
     locality cutoff raised to ``kernel_cutoff`` (``None``: the mission's own, exact rollouts)."""
-    values = {**dataclasses.asdict(settings), "track_rmse": False}
-    if kernel_cutoff is not None:
-        values["kernel_cutoff"] = max(settings.kernel_cutoff, kernel_cutoff)
-    return values
+    cutoff = settings.kernel_cutoff if kernel_cutoff is None else max(settings.kernel_cutoff, kernel_cutoff)
+    return dataclasses.replace(settings, track_rmse=False, kernel_cutoff=cutoff)
 
 
 class PlanEvaluator:
@@ -150,7 +148,7 @@ class PlanEvaluator:
                  kernel_cutoff: float | None = ROLLOUT_KERNEL_CUTOFF) -> None:
         self.settings = settings
         self.capacity = int(capacity)
-        self.batch = LakeBatch(self.capacity, **rollout_settings(settings, kernel_cutoff))
+        self.batch = LakeBatch(self.capacity, rollout_settings(settings, kernel_cutoff))
         self.rollouts = 0
         self.fleet_steps = 0
 

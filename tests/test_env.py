@@ -645,3 +645,24 @@ def test_gymnasium_make_and_make_vec_build_the_lake() -> None:
     assert obs.shape[:2] == (2, 3)
     single, _ = LakeEnv(n_agents=3).reset(seed=1)  # lake 0 of the batch is the single env with the same seed
     np.testing.assert_array_equal(obs[0], single)
+
+
+def test_the_lake_takes_a_settings_object_and_keywords_alike():
+    """``LakeBatch(n, settings)`` / ``LakeEnv(settings=...)`` (what the roles pass: their config's ``env``) step
+    exactly as the keyword form (Gymnasium's ``make``) does; keywords beside an object change those fields;
+    anything but ``EnvSettings`` is refused naming the argument."""
+    settings = EnvSettings(n_agents=2, distance_budget=12, model="legacy")
+    by_object, by_keywords = LakeBatch(2, settings), LakeBatch(2, n_agents=2, distance_budget=12, model="legacy")
+    assert by_object.settings == by_keywords.settings == settings
+    a, _ = by_object.reset(seed=4)
+    b, _ = by_keywords.reset(seed=4)
+    actions = np.zeros((2, 2), dtype=np.int64)
+    for _ in range(3):
+        a = by_object.step(actions)[0]
+        b = by_keywords.step(actions)[0]
+    assert np.array_equal(a, b)
+    assert LakeEnv(settings=settings, distance_budget=30).settings.distance_budget == 30
+    assert LakeEnv(settings=settings, distance_budget=30).settings.model == "legacy"
+    for bad in ({"n_agents": 2}, "legacy"):
+        with pytest.raises(ValueError, match="settings: expected EnvSettings"):
+            LakeBatch(1, bad)

@@ -55,7 +55,7 @@ def test_baseline_levels_on_a_small_lake_rank_greedy_below_random_safe_search(tm
     lake = tiny_lake(tmp_path, (12, 11))
     from common.config import EnvSettings
 
-    settings = {**EnvSettings(map=str(lake), n_agents=2, distance_budget=20).__dict__}
+    settings = EnvSettings(map=str(lake), n_agents=2, distance_budget=20)
     levels = baseline_levels(settings, missions=3)
     assert levels["missions"] == 3
     assert 0 < levels["greedy"] < levels["rss"] <= 1, levels

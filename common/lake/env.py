@@ -428,8 +428,8 @@ class LakeEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
-    def __init__(self, render_mode: str | None = None, **settings: Any) -> None:
-        self.settings = env_settings(**settings)
+    def __init__(self, render_mode: str | None = None, settings: EnvSettings | None = None, **overrides: Any) -> None:
+        self.settings = env_settings(settings, **overrides)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode: must be None or 'rgb_array', got {render_mode!r}")
         self.render_mode = render_mode
@@ -549,10 +549,10 @@ class LakeBatch(VectorEnv):
 
     metadata = {"autoreset_mode": AutoresetMode.SAME_STEP}
 
-    def __init__(self, n_lakes: int, **settings: Any) -> None:
+    def __init__(self, n_lakes: int, settings: EnvSettings | None = None, **overrides: Any) -> None:
         if not isinstance(n_lakes, int | np.integer) or isinstance(n_lakes, bool) or n_lakes < 1:
             raise ValueError(f"n_lakes: must be an integer >= 1, got {n_lakes!r}")
-        self.settings = env_settings(**settings)
+        self.settings = env_settings(settings, **overrides)
         self.num_envs = self.n_lakes = int(n_lakes)
         self.state = LakeState(self.n_lakes, self.settings)
         self._all = np.arange(self.n_lakes, dtype=np.int64)
