@@ -600,6 +600,8 @@ def test_the_value_kernels_match_their_numpy_twins():
 
 
 def test_row_run_matches_numpy():
+    from common.protocol.transition import row_run
+
     rng = np.random.default_rng(4)
     for _ in range(400):
         n_rows = int(rng.integers(1, 12))
@@ -613,7 +615,7 @@ def test_row_run_matches_numpy():
             expected = int(index[0])
         else:
             expected = -2
-        assert wire._row_run(index, n_rows) == expected
+        assert row_run(index, n_rows) == expected
 
 
 def test_a_decoded_batch_gathers_its_maps_only_when_read():
@@ -649,3 +651,21 @@ def test_peek_reads_the_header_decode_reads(seed: int) -> None:
     for bad in (b"", b"\x93not a message", payload[:5], other, tamper(payload, _set(("v",), 1)),
                 tamper(payload, _set(("seq",), -1)), tamper(payload, _set(("actor_id",), "3"))):
         assert wire.peek_transitions(bad) is None
+
+
+def test_a_batch_of_rows_checks_its_indices():
+    """``validate`` on a ``from_rows`` batch refuses an index past the rows (what gathering it would read)
+    without gathering; the same batch with its indices in range passes (the positive control)."""
+    from common.protocol.transition import MapRows
+
+    batch = make_batch(4)
+    maps = ("uncertainty", "next_uncertainty")
+    fields = {f: getattr(batch, f) for f in TransitionBatch.field_names() if f not in maps}
+    rows = np.concatenate([batch.uncertainty, batch.next_uncertainty])
+    good = MapRows(rows, np.arange(4, dtype=np.int32), np.arange(4, 8, dtype=np.int32))
+    TransitionBatch.from_rows(good, **fields).validate(N_WATER, N_AGENTS, GRID)
+    bad = MapRows(rows, np.arange(4, dtype=np.int32), np.array([4, 5, 6, 8], np.int32))
+    lazy = TransitionBatch.from_rows(bad, **fields)
+    with pytest.raises(ValueError, match="next_uncertainty: row indices"):
+        lazy.validate(N_WATER, N_AGENTS, GRID)
+    assert "next_uncertainty" not in vars(lazy)

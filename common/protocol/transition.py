@@ -124,9 +124,12 @@ class TransitionBatch:
         if name in MAP_FIELDS and name not in self.__dict__:
             rows = self.map_rows
             index = rows.uncertainty_row if name == "uncertainty" else rows.next_uncertainty_row
-            if isinstance(rows.rows, np.ndarray) and rows.rows.ndim == 2 and isinstance(index, np.ndarray):
-                return rows.rows, rows.rows.dtype, (len(index), rows.rows.shape[1])
-            return rows.rows, getattr(rows.rows, "dtype", None), getattr(rows.rows, "shape", None)
+            if not (isinstance(rows.rows, np.ndarray) and rows.rows.ndim == 2 and isinstance(index, np.ndarray)
+                    and index.ndim == 1 and index.dtype.kind in "iu"):
+                return rows.rows, getattr(rows.rows, "dtype", None), getattr(rows.rows, "shape", None)
+            if len(index) and row_run(index, len(rows.rows)) == -1:  # what gathering it would index
+                raise ValueError(f"{name}: row indices must lie in [0, {len(rows.rows)})")
+            return rows.rows, rows.rows.dtype, (len(index), rows.rows.shape[1])
         value = getattr(self, name)
         return value, getattr(value, "dtype", None), getattr(value, "shape", None)
 
@@ -247,6 +250,12 @@ def finite_within_reference(values: np.ndarray, lo: float | None = None, hi: flo
                 and (hi is None or not values.size or values.max() <= hi))
 
 
+def row_run(index: np.ndarray, n_rows: int) -> int:
+    """For the non-empty row indices ``index``: -1 when one lies outside ``[0, n_rows)``, ``index[0]`` when
+    they run ``index[0], index[0] + 1, ...`` (the maps are a slice of the rows: a view, no gather), else -2."""
+    return int(_row_run(index, n_rows))
+
+
 def cells_on_grid(cells: np.ndarray, shape: tuple[int, int]) -> bool:
     """Whether every ``(row, col)`` of the ``(..., 2)`` int16 ``cells`` lies on the ``shape`` grid."""
     return bool(_cells_in(np.ascontiguousarray(cells).reshape(-1, 2), int(shape[0]), int(shape[1])))
@@ -274,6 +283,19 @@ def _outside(values, lo, hi):  # pragma: no cover - compiled
         if not (np.isfinite(v) and v >= lo and v <= hi):  # NaN fails every comparison
             return True
     return False
+
+
+@njit(cache=True, nogil=True)
+def _row_run(index, n_rows):  # pragma: no cover - compiled
+    # one pass instead of numpy's min, max and diff
+    start = index[0]
+    run = True
+    for k in range(index.shape[0]):
+        i = index[k]
+        if i < 0 or i >= n_rows:
+            return -1
+        run = run and i == start + k
+    return start if run else -2
 
 
 @njit(cache=True, nogil=True)

@@ -53,11 +53,10 @@ from typing import Any, ClassVar, TypeVar
 
 import msgpack
 import numpy as np
-from numba import njit
 
 from common.lake.obs import LakeGeometry
 from common.protocol.keys import CHUNK_RE as _CHUNK_RE  # a run or host name: one key chunk
-from common.protocol.transition import MapRows, TransitionBatch, distinct_rows, finite_within, unit_f16
+from common.protocol.transition import MapRows, TransitionBatch, distinct_rows, finite_within, row_run, unit_f16
 
 FORMAT_VERSION = 3  # 2: safe-heading masks and a demonstration flag; 3: a batch sends each distinct map once
 
@@ -403,20 +402,6 @@ _BATCH_KEYS = {codec: {"uncertainty_codec", *wire_batch_fields(), *(("uncertaint
                for codec in UNCERTAINTY_CODECS}
 
 
-@njit(cache=True, nogil=True)
-def _row_run(index, n_rows):  # pragma: no cover - compiled
-    # -1 when an index lies outside [0, n_rows); index[0] when the indices run index[0], index[0] + 1, ...;
-    # else -2 (one pass instead of numpy's min, max and diff)
-    start = index[0]
-    run = True
-    for k in range(index.shape[0]):
-        i = index[k]
-        if i < 0 or i >= n_rows:
-            return -1
-        run = run and i == start + k
-    return start if run else -2
-
-
 def _decode_batch(name: str, value: Any, shape: BatchShape, crc: _Buffers) -> TransitionBatch:
     if type(value) is not dict:
         raise WireError(name, f"expected a batch map, got {type(value).__name__}")
@@ -445,7 +430,7 @@ def _decode_batch(name: str, value: Any, shape: BatchShape, crc: _Buffers) -> Tr
         index = indices[f] = arrays.pop(index_name)
         if index.shape != (n,):
             raise WireError(f"{name}.{index_name}", f"expected shape ({n},), got {index.shape}")
-        run = _row_run(index, len(rows)) if n else 0  # -1: out of range; else where a run 0, 1, ... starts
+        run = row_run(index, len(rows)) if n else 0  # -1: out of range; else where a run 0, 1, ... starts
         if run == -1:
             raise WireError(f"{name}.{index_name}", f"row indices must lie in [0, {len(rows)})")
         if run >= 0:
