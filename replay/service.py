@@ -118,26 +118,37 @@ class ShardServer:
         # itself (bench pipeline). A message that must be refused, or whose header is not the one ``encode``
         # writes, is decoded here in full, so that a bad one is counted as bad input, never as refused.
         header = None if self.inbox.full() else wire.peek_transitions(payload)
-        if header is None:
-            try:
-                message = self._decode(payload)
-            except wire.WireError as err:
-                self.bad_input.reject(err)
-                return
-            header = (message.actor_id, message.seq, len(message.batch))
-        sender, seq, transitions = header
-        with self._arrival_lock:  # the highest number that came from each sender, inserted or refused
-            self.last_arrived[sender] = max(seq, self.last_arrived.get(sender, -1))
+        checked = header is None
+        if checked and (header := self._checked_header(payload)) is None:
+            return
         try:
             self.inbox.put_nowait(payload)
         except queue.Full:  # a sender ignoring the flow signal: refuse, never block zenoh's receive threads
-            self._refuse(sender, seq, transitions)  # (a racing put filled it: counted as refused unread)
+            if not checked:  # another callback filled it since the look: the body is still to be checked
+                header = self._checked_header(payload)
+            if header is not None:
+                self._refuse(*header)
+            return
+        sender, seq, _ = header
+        with self._arrival_lock:  # the highest number that came from each sender, inserted or refused
+            self.last_arrived[sender] = max(seq, self.last_arrived.get(sender, -1))
+
+    def _checked_header(self, payload: bytes) -> tuple[int, int, int] | None:
+        """Decode ``payload`` in full: its header when good; None (rejected and counted) when bad."""
+        try:
+            message = self._decode(payload)
+        except wire.WireError as err:
+            self.bad_input.reject(err)
+            return None
+        return message.actor_id, message.seq, len(message.batch)
 
     def _decode(self, payload: bytes) -> wire.Transitions:
         return wire.decode(payload, wire.Transitions, shape=self.shape)  # priorities: finite and >= 0
 
     def _refuse(self, sender: int, seq: int, transitions: int) -> None:
         """Count a message refused at the inbox's bound."""
+        with self._arrival_lock:  # the highest number that came from each sender, inserted or refused
+            self.last_arrived[sender] = max(seq, self.last_arrived.get(sender, -1))
         with self._refused_lock:
             self.refused_by_sender[sender] = self.refused_by_sender.get(sender, 0) + 1
             self._refused_seqs.setdefault(sender, []).append(seq)

@@ -529,3 +529,36 @@ def test_rate_limited_stack_with_two_actors_keeps_learning(tmp_path):
     assert all(status[f"replay-{k}"].get("samples", 0) > 0 for k in range(2)), status  # both shards are sampled
     assert samples / max(inserts - 200, 1) == pytest.approx(4.0, rel=0.5)  # the ratio held
     assert sum(status[f"actor-{i}"].get("flow_wait_s", 0) for i in range(2)) > 0  # the actors were held back
+
+
+def test_a_bad_message_is_counted_as_bad_whether_the_inbox_has_room_or_not() -> None:
+    """The insert callback reads only the header of a message it queues and the main thread decodes the
+    rest: a bad body behind a good header is rejected there. A message met by a full inbox is decoded in
+    the callback, so a bad one counts as bad input and only a good one as refused."""
+    from common.runtime.service import Rates
+
+    rates = Rates()
+    shard = ShardServer(small_config(**{"replay.capacity": 1000}), 0, SHAPE, seed=0, rates=rates, queue_messages=1)
+    rng = np.random.default_rng(6)
+
+    def message(seq: int, reward: float = 0.0) -> bytes:
+        batch = transitions(4, rng)
+        batch.reward[:] = reward
+        return wire.encode(wire.Transitions(2, seq, 0, np.ones(4, dtype=np.float32), batch))
+
+    bad_body = message(0, np.inf)  # an infinite reward: the header is fine
+    assert wire.peek_transitions(bad_body) == (2, 0, 4)
+    shard.on_insert("k", bad_body)
+    assert shard.inbox.qsize() == 1 and shard.bad_input.total == 0  # queued on its header alone ...
+    shard.drain(timeout=0.2)
+    assert shard.bad_input.counts == {"transitions.batch.reward": 1} and shard.store.size == 0  # ... then rejected
+    for seq in range(1, shard.inbox.maxsize + 1):  # fill the inbox with good messages
+        shard.on_insert("k", message(seq))
+    assert shard.inbox.full()
+    shard.on_insert("k", message(99, np.nan))  # a bad one at a full inbox: bad input, not refused
+    assert shard.bad_input.counts["transitions.batch.reward"] == 2 and not shard.refused_by_sender
+    shard.on_insert("k", message(shard.inbox.maxsize + 1))  # a good one: refused (the positive control)
+    assert shard.refused_by_sender == {2: 1} and rates.totals["refused_inserts"] == 4
+    while shard.inbox.qsize():
+        shard.drain(timeout=0.2)
+    assert shard.store.size == 4 * shard.inbox.maxsize
