@@ -271,7 +271,8 @@ def _decode_array(
     if len(data) != count * itemsize:
         raise WireError(name, f"shape {shape} of {dtype} needs {count * itemsize} bytes, got {len(data)}")
     crc.append(data)
-    return np.frombuffer(data, dtype=dtype).reshape(shape)
+    array = np.frombuffer(data, dtype=dtype)
+    return array if len(shape) == 1 else array.reshape(shape)  # 1-D: frombuffer's shape is the one checked
 
 
 def _check_values(name: str, array: np.ndarray, lo: float | None, hi: float | None) -> None:
