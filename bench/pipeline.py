@@ -100,9 +100,8 @@ def insert_throughput(seconds: float) -> list[dict[str, Any]]:
                 Path(paths[-1]).write_bytes(wire.encode(wire.Transitions(0, k, 0, np.ones(64, np.float32), batch)))
             rows += _insert_rates(config, shape, seconds, kind, paths)
         # the same messages from a sender that waits on the shard's flow signal, as actors do: the shard
-        # then spends nothing on messages it has to refuse
+        # then spends nothing on messages it has to refuse (its ratio: to the raw run just before it)
         rows += _insert_rates(config, shape, seconds, "an actor's messages", paths, flow=True)[1:]
-        rows[-1]["ratio_to_raw"] = rows[-1]["transitions_per_s"] / rows[-3]["transitions_per_s"]
     return rows
 
 

@@ -317,10 +317,4 @@ def _value_problem(reward, discount, action, agent, demo, cells, next_cells, n_h
             return True
         if action[k] >= n_headings or agent[k] < 0 or agent[k] >= n_agents or demo[k] > 1:
             return True
-    if rows >= 0:
-        for k in range(cells.shape[0]):
-            if cells[k, 0] < 0 or cells[k, 0] >= rows or cells[k, 1] < 0 or cells[k, 1] >= cols:
-                return True
-            if next_cells[k, 0] < 0 or next_cells[k, 0] >= rows or next_cells[k, 1] < 0 or next_cells[k, 1] >= cols:
-                return True
-    return False
+    return rows >= 0 and not (_cells_in(cells, rows, cols) and _cells_in(next_cells, rows, cols))

@@ -752,9 +752,9 @@ def unpack(payload: bytes | bytearray | memoryview) -> dict[str, Any]:
 
 def peek_transitions(payload: bytes | bytearray | memoryview) -> tuple[int, int, int] | None:
     """``(actor_id, seq, transitions)`` of a ``Transitions`` payload, read from the fields ``encode`` writes
-    before the batch; the batch is not read. What a shard that refuses a message (its inbox full) counts, at a
-    few µs instead of a full decode: a flood then costs the shard little more than zenoh's receiving it.
-    None when the payload does not start that way (it is then decoded in full, and rejected if bad)."""
+    before the batch; the batch is not read (a few µs). What a shard's insert callback reads of a message it
+    queues: the thread that inserts decodes the rest. None when the payload does not start that way (the
+    shard then decodes it in full at once, and rejects it if bad)."""
     if not isinstance(payload, bytes | bytearray | memoryview) or len(payload) > MAX_MESSAGE_BYTES:
         return None
     unpacker = msgpack.Unpacker(io.BytesIO(payload), read_size=256, raw=False, strict_map_key=True,
