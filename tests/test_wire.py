@@ -669,3 +669,124 @@ def test_a_batch_of_rows_checks_its_indices():
     with pytest.raises(ValueError, match="next_uncertainty: row indices"):
         lazy.validate(N_WATER, N_AGENTS, GRID)
     assert "next_uncertainty" not in vars(lazy)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# The layout reader (``common.protocol.layout``) against the general decoder
+
+
+def _outcome(payload: bytes, expect: type, layout: bool) -> tuple[str, Any]:
+    """What ``decode`` makes of ``payload``: ("error", field) or ("ok", every field's bytes)."""
+    try:
+        message = wire.decode(payload, expect, shape=SHAPE, layout=layout)
+    except wire.WireError as err:
+        return "error", err.field
+    got: dict[str, Any] = {}
+    for name in message.__dataclass_fields__:
+        value = getattr(message, name)
+        if isinstance(value, TransitionBatch):
+            for f in TransitionBatch.field_names():
+                array = getattr(value, f)
+                got[f"{name}.{f}"] = (array.dtype.str, array.shape, array.tobytes(), array.flags.writeable)
+        elif isinstance(value, np.ndarray):
+            got[name] = (value.dtype.str, value.shape, value.tobytes(), value.flags.writeable)
+        else:
+            got[name] = (type(value).__name__, value)
+    return "ok", got
+
+
+def test_the_layout_reader_reads_every_integer_and_length_format_msgpack_writes():
+    """A hand-made program against msgpack's own encoder (the oracle): every unsigned integer width, each
+    string and bin header width; a signed-format or too-large integer, a longer map and a trailing byte
+    are not the layout (the general decoder then reads them)."""
+    from common.protocol import layout
+
+    program = layout.Program()
+    program.map(3)
+    program.str("n")
+    number = program.uint()
+    program.str("k" * 40)  # str8: longer than a fixstr
+    program.str("x")
+    program.str("a")
+    array = program.array("<i2", 2, 2)
+    compiled = program.compile()
+
+    def read(value: dict) -> tuple[bool, np.ndarray]:
+        out = np.full(program.slots, -1, dtype=np.int64)
+        payload = msgpack.packb(value, use_bin_type=True)
+        return layout.read(np.frombuffer(payload, np.uint8), compiled, out, 2**20), out
+
+    data = np.arange(6, dtype="<i2").reshape(2, 3)
+    for n in (0, 5, 127, 128, 255, 256, 65535, 65536, 2**32 - 1, 2**32, 2**63 - 1):
+        for rows in (2, 300, 70_000):  # bin8, bin16, bin32
+            block = np.zeros((rows, 3), "<i2")
+            ok, out = read({"n": n, "k" * 40: "x", "a": {"dtype": "<i2", "shape": [rows, 3], "data": block.tobytes()}})
+            assert ok and out[number] == n and list(out[array + 1:array + 3]) == [rows, 3], (n, rows)
+    good = {"n": 7, "k" * 40: "x", "a": {"dtype": "<i2", "shape": [2, 3], "data": data.tobytes()}}
+    ok, out = read(good)
+    assert ok
+    payload = msgpack.packb(good, use_bin_type=True)
+    assert payload[out[array]:out[array] + data.nbytes] == data.tobytes()  # the offset is the data's
+    assert read({**good, "n": 2**63})[0] is False  # above int64
+    assert read({**good, "extra": 1})[0] is False
+    assert read({**good, "a": {**good["a"], "dtype": "<i4"}})[0] is False
+    assert read({**good, "a": {**good["a"], "shape": [3, 2, 1]}})[0] is False
+    assert read({**good, "a": {**good["a"], "data": data.tobytes()[:-1]}})[0] is False
+    assert read({**good, "a": {**good["a"], "data": data.tobytes().decode("latin-1")}})[0] is False  # a str
+    signed = msgpack.packb(good, use_bin_type=True).replace(b"\xa1n\x07", b"\xa1n\xd0\x07")  # int8 7
+    out = np.zeros(program.slots, np.int64)
+    assert layout.read(np.frombuffer(signed, np.uint8), compiled, out, 2**20) is False
+    assert msgpack.unpackb(signed)["n"] == 7  # the same value to msgpack: only the format differs
+    assert layout.read(np.frombuffer(payload + b"\x00", np.uint8), compiled, out, 2**20) is False
+    assert layout.read(np.frombuffer(payload[:-1], np.uint8), compiled, out, 2**20) is False
+
+
+@pytest.mark.parametrize("n", [0, 1, 7, 64])
+def test_the_layout_reader_decodes_what_the_general_decoder_decodes(n: int) -> None:
+    """Every message ``encode`` writes of the two laid-out kinds is read by the layout reader and comes out
+    as the general decoder gives it; a checksum or the u8 codec goes the general way."""
+    from bench.pipeline import _an_actors_message
+
+    actors, _config = _an_actors_message()
+    for batch in (make_batch(n, n), actors.take(np.arange(min(n, len(actors))))):
+        message = wire.Transitions(3, 2**40, n, np.random.default_rng(n).random(len(batch)).astype(np.float32),
+                                   batch)
+        payload = wire.encode(message)
+        assert wire.read_by_layout(payload, wire.Transitions)
+        assert _outcome(payload, wire.Transitions, True) == _outcome(payload, wire.Transitions, False)
+        assert _outcome(payload, wire.Transitions, True)[0] == "ok"
+        for other in (wire.encode(message, checksum=True), wire.encode(message, uncertainty_codec="u8")):
+            assert not wire.read_by_layout(other, wire.Transitions)
+            assert wire.decode(other, wire.Transitions, shape=SHAPE).seq == 2**40
+    update = wire.encode(wire.PriorityUpdate(np.arange(n, dtype=np.int64), np.linspace(0, 1, n)))
+    assert wire.read_by_layout(update, wire.PriorityUpdate)
+    assert _outcome(update, wire.PriorityUpdate, True) == _outcome(update, wire.PriorityUpdate, False)
+    assert not wire.read_by_layout(wire.encode(make_sample_reply(4)), wire.SampleReply)  # floats: not laid out
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_layout_reader_agrees_with_the_general_decoder_on_broken_messages(seed: int) -> None:
+    """Bit flips, overwritten bytes, cuts and the tampered cases above: ``decode`` gives the same message or
+    refuses naming the same field whether or not the layout reader reads the payload. Both kinds of broken
+    message occur (the positive controls): ones the layout reader takes and the value checks refuse, and ones
+    it leaves to the general decoder."""
+    rng = np.random.default_rng(seed)
+    payload = wire.encode(make_transitions(int(rng.integers(1, 40)), seed))
+    broken = [tamper(wire.encode(make_transitions()), change) for change, _ in TRANSITION_CASES.values()]
+    for _ in range(150):
+        bad = bytearray(payload)
+        where = int(rng.integers(0, len(bad)))
+        if rng.random() < 0.5:
+            bad[where] ^= 1 << int(rng.integers(0, 8))
+        else:
+            bad[where] = int(rng.integers(0, 256))
+        broken.append(bytes(bad))
+    broken += [payload[:int(cut)] for cut in rng.integers(0, len(payload), 20)]
+    taken = refused_taken = 0
+    for bad in broken:
+        fast, slow = _outcome(bad, wire.Transitions, True), _outcome(bad, wire.Transitions, False)
+        assert fast == slow, (fast[1] if fast[0] == "error" else "ok", slow[1] if slow[0] == "error" else "ok")
+        if wire.read_by_layout(bad, wire.Transitions):
+            taken += 1
+            refused_taken += fast[0] == "error"
+    assert refused_taken > 0 and taken < len(broken)

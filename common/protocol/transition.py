@@ -144,27 +144,20 @@ class TransitionBatch:
         n = self.action.shape[0] if isinstance(self.action, np.ndarray) and self.action.ndim == 1 else None
         if n is None:
             raise ValueError(f"action: expected a 1-D array, got {getattr(self.action, 'shape', type(self.action))}")
-        expected = {
-            "uncertainty": (n, n_water),
-            "cells": (n, n_agents, 2),
-            "agent": (n,),
-            "action": (n,),
-            "reward": (n,),
-            "next_uncertainty": (n, n_water),
-            "next_cells": (n, n_agents, 2),
-            "discount": (n,),
-            "safe": (n,),
-            "next_safe": (n,),
-            "demo": (n,),
-        }
-        for name, want in expected.items():
-            value, dtype, shape_ = self._declared(name)
+        shapes = {"map": (n, n_water), "cells": (n, n_agents, 2), "one": (n,)}
+        given = self.__dict__
+        for name, kind, want_dtype in _CHECKED:
+            if name in given:  # every field but a map of ``from_rows`` not read yet
+                value = given[name]
+                dtype, shape_ = getattr(value, "dtype", None), getattr(value, "shape", None)
+            else:
+                value, dtype, shape_ = self._declared(name)
             if not isinstance(value, np.ndarray):
                 raise ValueError(f"{name}: expected a numpy array, got {type(value).__name__}")
-            if dtype != self.DTYPES[name]:
-                raise ValueError(f"{name}: expected dtype {np.dtype(self.DTYPES[name])}, got {dtype}")
-            if shape_ != want:
-                raise ValueError(f"{name}: expected shape {want}, got {shape_}")
+            if dtype != want_dtype:
+                raise ValueError(f"{name}: expected dtype {want_dtype}, got {dtype}")
+            if shape_ != shapes[kind]:
+                raise ValueError(f"{name}: expected shape {shapes[kind]}, got {shape_}")
         rows, cols = (int(shape[0]), int(shape[1])) if shape is not None else (-1, -1)
         if n and _value_problem(self.reward, self.discount, self.action, self.agent, self.demo,
                                 self.cells.reshape(-1, 2), self.next_cells.reshape(-1, 2), N_HEADINGS,
@@ -211,7 +204,17 @@ class TransitionBatch:
 
     @classmethod
     def concatenate(cls, batches: list[TransitionBatch]) -> TransitionBatch:
-        return cls(**{name: np.concatenate([getattr(b, name) for b in batches]) for name in cls.field_names()})
+        """The batches one after the other. When every one has its ``map_rows`` (decoded batches) the result
+        keeps them, concatenated, so the maps are still gathered only when read."""
+        if not batches or any(b.map_rows is None for b in batches):
+            return cls(**{name: np.concatenate([getattr(b, name) for b in batches]) for name in cls.field_names()})
+        parts = [b.map_rows for b in batches]
+        offsets = np.cumsum([0] + [len(p.rows) for p in parts[:-1]]).astype(parts[0].uncertainty_row.dtype)
+        rows = MapRows(np.concatenate([p.rows for p in parts]),
+                       np.concatenate([p.uncertainty_row + o for p, o in zip(parts, offsets, strict=True)]),
+                       np.concatenate([p.next_uncertainty_row + o for p, o in zip(parts, offsets, strict=True)]))
+        return cls.from_rows(rows, **{name: np.concatenate([getattr(b, name) for b in batches])
+                                      for name in _FIELD_NAMES if name not in MAP_FIELDS})
 
     @property
     def nbytes(self) -> int:
@@ -219,6 +222,10 @@ class TransitionBatch:
 
 
 _FIELD_NAMES = tuple(f.name for f in fields(TransitionBatch) if f.name != "map_rows")
+# what ``validate`` checks each field against: its dtype and its shape's kind, (N, n_water), (N, n_agents, 2)
+# or (N,)
+_CHECKED = tuple((name, "map" if name in MAP_FIELDS else "cells" if name.endswith("cells") else "one",
+                  np.dtype(TransitionBatch.DTYPES[name])) for name in _FIELD_NAMES)
 
 
 # The two element-wise checks of ``validate`` as one-pass kernels (every shard runs them on every message:

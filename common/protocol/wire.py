@@ -33,6 +33,11 @@ allow-list, every declared shape against the data length and ``MAX_ARRAY_ELEMENT
 finiteness and ranges, the cross-field lengths, and ``TransitionBatch.validate``. Any problem raises
 ``WireError`` naming the field. Decoded arrays are read-only views into the payload; copy one to write it.
 
+A payload laid out exactly as ``encode`` writes it (no checksum; f16 maps; the kinds whose fields are all
+integers, arrays and a batch: ``Transitions``, ``PriorityUpdate``) is read by a compiled layout reader
+(``common.protocol.layout``) instead of msgpack's unpacker and the per-array checks of the structure; the
+value checks after that are the same functions. Any other payload goes to the general decoder.
+
 The limits are module constants, read at each call, so a process (or a test) may change them.
 """
 
@@ -55,6 +60,7 @@ import msgpack
 import numpy as np
 
 from common.lake.obs import LakeGeometry
+from common.protocol import layout as layout_reader
 from common.protocol.keys import CHUNK_RE as _CHUNK_RE  # a run or host name: one key chunk
 from common.protocol.transition import MapRows, TransitionBatch, distinct_rows, finite_within, row_run, unit_f16
 
@@ -413,6 +419,13 @@ def _decode_batch(name: str, value: Any, shape: BatchShape, crc: _Buffers) -> Tr
     arrays: dict[str, np.ndarray] = {}
     for f, dtypes, ndim in _BATCH_ARRAYS[codec]:
         arrays[f] = _decode_array(f"{name}.{f}", value[f], dtypes, ndim, crc)
+    return _batch_of(name, arrays, codec, value.get("uncertainty_scale"), shape)
+
+
+def _batch_of(name: str, arrays: dict[str, np.ndarray], codec: str, scale: Any, shape: BatchShape) -> TransitionBatch:
+    """The checks of a batch once its arrays are read (dtypes, ndims and byte lengths checked): the rows'
+    shape and values, the u8 codec's ``scale`` as sent, the row indices, ``TransitionBatch.validate``.
+    Both readers of a message end here (the general decoder and the layout reader, ``_read_layout``)."""
     rows = arrays.pop(ROWS)
     if rows.shape[1:] != (shape.n_water,):  # checked before anything is expanded, which allocates
         raise WireError(f"{name}.{ROWS}", f"expected shape (R, {shape.n_water}), got {rows.shape}")
@@ -420,7 +433,7 @@ def _decode_batch(name: str, value: Any, shape: BatchShape, crc: _Buffers) -> Tr
     if n * shape.n_water > MAX_ARRAY_ELEMENTS:  # a few rows must not unfold into a huge batch
         raise WireError(name, f"{n} transitions of {shape.n_water} cells exceed MAX_ARRAY_ELEMENTS")
     if codec == "u8":
-        scale = _U8_SCALE.decode(f"{name}.uncertainty_scale", value["uncertainty_scale"])
+        scale = _U8_SCALE.decode(f"{name}.uncertainty_scale", scale)
         if scale <= 0.0:
             raise WireError(f"{name}.uncertainty_scale", "must be > 0")
         rows = _expand(rows, scale)
@@ -779,14 +792,28 @@ def peek_transitions(payload: bytes | bytearray | memoryview) -> tuple[int, int,
     return actor_id, seq, shape[0]
 
 
-def decode(payload: bytes | bytearray | memoryview, expect: type[M], *, shape: BatchShape | None = None) -> M:
+def decode(payload: bytes | bytearray | memoryview, expect: type[M], *, shape: BatchShape | None = None,
+           layout: bool = True) -> M:
     """Check ``payload`` in full and return it as an ``expect`` message (see the module docstring).
 
     ``shape`` is required for the kinds that carry a batch (``Transitions``, ``SampleReply``).
     Raises ``WireError`` naming the field on any problem.
+
+    A payload laid out exactly as ``encode`` writes it (the insert messages of every actor: a shard's whole
+    load) is read by the compiled layout reader (``common.protocol.layout``) instead of msgpack's unpacker and
+    the per-field Python checks of the structure; the value checks are the same code either way. ``layout``
+    False: always the general decoder (the twin the tests hold the layout reader to).
     """
     if shape is None and _HAS_BATCH[expect]:
         raise TypeError(f"decode: shape=BatchShape(...) is required to decode {expect.KIND}")
+    fields = _read_layout(payload, expect, shape) if layout else None
+    if fields is None:
+        fields = _decode_fields(payload, expect, shape)
+    return _message_of(expect, fields)
+
+
+def _decode_fields(payload: bytes | bytearray | memoryview, expect: type, shape: BatchShape | None) -> dict[str, Any]:
+    """The general decoder: msgpack's unpacker, then every field checked as its specification says."""
     value = unpack(payload)
     kind = value["kind"]
     if kind != expect.KIND:
@@ -812,6 +839,12 @@ def decode(payload: bytes | bytearray | memoryview, expect: type[M], *, shape: B
         sent = Int(hi=2**32 - 1).decode(f"{kind}.crc32", value["crc32"])
         if sent != _crc32(crc):
             raise WireError(f"{kind}.crc32", "checksum mismatch: the arrays were corrupted")
+    return fields
+
+
+def _message_of(expect: type[M], fields: dict[str, Any]) -> M:
+    """The checks across fields, then the message."""
+    kind = expect.KIND
     lengths = {name: len(fields[name]) for name in expect.SAME_LENGTH}
     if len(set(lengths.values())) > 1:
         raise WireError(kind, f"fields must have the same length, got {lengths}")
@@ -822,6 +855,108 @@ def decode(payload: bytes | bytearray | memoryview, expect: type[M], *, shape: B
         if message.signature != weights_signature(message.network, message.arrays):
             raise WireError(f"{kind}.signature", "does not match the network and the arrays' shapes")
     return message
+
+
+# ----------------------------------------------------------------------------------------------------------
+# The layout reader's side: a kind's layout as ``encode`` writes it, and the fields read through it.
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """A kind's layout program and, per field, where the reader leaves it: an ``Int``'s slot, an ``Array``'s
+    ``(slot, dtype, ndim)``, a ``Batch``'s ``((wire field, (slot, dtype, ndim)), ...)`` (f16 maps)."""
+
+    program: tuple[np.ndarray, np.ndarray, np.ndarray]
+    slots: int
+    version: int  # the slot of "v"
+    fields: tuple[tuple[str, Spec, Any], ...]
+
+
+def _layout_of(cls: type) -> _Layout | None:
+    """The layout ``encode`` writes for ``cls`` without a checksum (f16 maps for a batch); None for the kinds
+    with a string, a float or a map field, which the general decoder reads (none of them is frequent)."""
+    specs = _fields(cls)
+    if not all(isinstance(spec, Int) or (isinstance(spec, Array) and spec.ndim is not None)
+               or isinstance(spec, Batch) for _, spec in specs):
+        return None
+    program = layout_reader.Program()
+    program.map(2 + len(specs))
+    program.str("v")
+    version = program.uint()
+    program.str("kind")
+    program.str(cls.KIND)
+    fields = []
+    for name, spec in specs:
+        program.str(name)
+        if isinstance(spec, Int):
+            fields.append((name, spec, program.uint()))
+        elif isinstance(spec, Array):
+            dtype = spec.dtypes[0]
+            fields.append((name, spec, (program.array(dtype, spec.ndim, np.dtype(dtype).itemsize), np.dtype(dtype),
+                                        spec.ndim)))
+        else:
+            arrays = _BATCH_ARRAYS["f16"]
+            program.map(1 + len(arrays))
+            program.str("uncertainty_codec")
+            program.str("f16")
+            where = []
+            for f, (dtype,), ndim in arrays:
+                program.str(f)
+                where.append((f, (program.array(dtype, ndim, np.dtype(dtype).itemsize), np.dtype(dtype), ndim)))
+            fields.append((name, spec, tuple(where)))
+    return _Layout(program.compile(), program.slots, version, tuple(fields))
+
+
+_LAYOUTS = {cls: _layout_of(cls) for cls in MESSAGE_TYPES.values()}
+
+
+def _view(buf: np.ndarray, out: list[int], slot: int, dtype: np.dtype, ndim: int) -> np.ndarray:
+    """The read-only array the layout reader found at ``slot`` of the payload's bytes ``buf`` (its byte length
+    was checked): a slice viewed as ``dtype``, half the cost of ``frombuffer`` with an offset."""
+    start = out[slot]
+    if ndim == 1:
+        return buf[start:start + out[slot + 1] * dtype.itemsize].view(dtype)
+    shape = out[slot + 1:slot + 1 + ndim]
+    return buf[start:start + math.prod(shape) * dtype.itemsize].view(dtype).reshape(shape)
+
+
+def read_by_layout(payload: Any, expect: type) -> bool:
+    """Whether ``decode`` reads ``payload`` through the layout reader (else the general decoder reads it):
+    its layout is the one ``encode`` writes for ``expect``, whatever its values. For tests and benchmarks."""
+    layout = _LAYOUTS[expect]
+    if layout is None or type(payload) is not bytes or len(payload) > MAX_MESSAGE_BYTES:
+        return False
+    found = np.empty(layout.slots, dtype=np.int64)
+    return layout_reader.read(np.frombuffer(payload, dtype=np.uint8), layout.program, found, MAX_ARRAY_ELEMENTS) \
+        and found[layout.version] == FORMAT_VERSION
+
+
+def _read_layout(payload: Any, expect: type, shape: BatchShape | None) -> dict[str, Any] | None:
+    """``expect``'s fields read through the layout reader, checked as the general decoder checks them; None
+    when ``payload`` is not laid out as ``encode`` writes it (then the general decoder reads it)."""
+    layout = _LAYOUTS[expect]
+    if layout is None or type(payload) is not bytes or len(payload) > MAX_MESSAGE_BYTES:
+        return None
+    found = np.empty(layout.slots, dtype=np.int64)
+    buf = np.frombuffer(payload, dtype=np.uint8)
+    if not layout_reader.read(buf, layout.program, found, MAX_ARRAY_ELEMENTS):
+        return None
+    out = found.tolist()
+    if out[layout.version] != FORMAT_VERSION:
+        return None  # the general decoder names it
+    kind = expect.KIND
+    fields: dict[str, Any] = {}
+    for name, spec, where in layout.fields:
+        if isinstance(spec, Int):
+            fields[name] = spec.decode(f"{kind}.{name}", out[where])
+        elif isinstance(spec, Array):
+            fields[name] = array = _view(buf, out, *where)
+            _check_values(f"{kind}.{name}", array, spec.lo, spec.hi)
+        else:
+            assert shape is not None
+            arrays = {f: _view(buf, out, *at) for f, at in where}
+            fields[name] = _batch_of(f"{kind}.{name}", arrays, "f16", None, shape)
+    return fields
 
 
 # ----------------------------------------------------------------------------------------------------------
