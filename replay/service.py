@@ -46,11 +46,13 @@ import numpy as np
 from common.config import TrainConfig
 from common.lake.env import lake_geometry
 from common.protocol import wire
+from common.protocol.transition import TransitionBatch
 from common.runtime import transport
 from common.runtime.service import Service, add_service_arguments, digest, read_config, refuse_usage
 from replay.table import ReplayTable, table_capacity
 
 log = logging.getLogger("lakefleet.replay")
+GROUP_MESSAGES = 8  # queued messages inserted as one batch (``ShardServer.drain``)
 SETTLE_QUIET_S = 0.5  # a stopping shard lets go of its subscription after this long without a message ...
 SETTLE_MOST_S = 10.0  # ... or after this long in all (supervisord waits 30 s before it kills)
 
@@ -192,7 +194,12 @@ class ShardServer:
 
     # -- main thread ----------------------------------------------------------------------------------
     def drain(self, timeout: float = 0.05, stop: threading.Event | None = None) -> int:
-        """Insert queued messages (waiting on the rate limiter); returns transitions inserted."""
+        """Insert queued messages (waiting on the rate limiter); returns transitions inserted.
+
+        What is queued when a message is taken goes in with it, up to ``GROUP_MESSAGES``: decoded one by one
+        (a bad one is rejected alone), inserted as one batch (a store insert costs ~45 µs a call whatever its
+        size up to a few hundred transitions, and under load the inbox holds several). The store ends up as
+        it would have after inserting them one at a time (the tests compare the two)."""
         inserted = 0
         deadline = time.monotonic() + timeout
         while True:
@@ -201,50 +208,80 @@ class ShardServer:
             except queue.Empty:
                 self.publish_flow()
                 return inserted
+            payloads = [payload]
+            while len(payloads) < GROUP_MESSAGES:
+                try:
+                    payloads.append(self.inbox.get_nowait())
+                except queue.Empty:
+                    break
             self.publish_flow()
-            try:
-                message = self._decode(payload)
-            except wire.WireError as err:  # a well-formed header on a bad body: the callback let it in
-                self.bad_input.reject(err)
-                if time.monotonic() >= deadline:
-                    return inserted
-                continue
-            n = len(message.batch)
-            waited = time.monotonic()
-            while True:
-                with self.lock:
-                    # shutting down, it goes in regardless: the final snapshot keeps it
-                    if self.table.can_insert(n) or (stop is not None and stop.is_set()):
-                        self.table.insert(message.batch, message.priorities.astype(np.float64), validated=True)
-                        break
-                self.publish_flow()
-                time.sleep(0.002)  # the learner lags: hold this message (and, through the flow signal, the actors)
-            self._count("blocked_s", time.monotonic() - waited)
-            self._count("inserts", n)
-            previous = self.last_seq.get(message.actor_id)
-            # a sender numbers its messages to each shard from 0, so a fresh shard's first message from it
-            # comes after number -1; a restored shard cannot tell what came before it from the ones its
-            # previous process took, so its first message from a sender starts the count
-            start = previous is None
-            if start and self.restored:
-                previous = message.seq - 1
-            elif start:
-                previous = -1
-            if message.seq != previous + 1:
-                with self._refused_lock:  # the refused messages in between are counted already
-                    pending = self._refused_seqs.get(message.actor_id, [])
-                    refused = sum(previous < q < message.seq for q in pending)
-                    self._refused_seqs[message.actor_id] = [q for q in pending if q > message.seq]
-                unexplained = message.seq - previous - 1 - refused
-                if unexplained:
-                    self._count("seq_gaps")
-                if unexplained > 0:  # sent but never received: a link that died with them, or (at the start)
-                    # dropped them while it formed
-                    self._count("missing_at_start" if start else "missing_messages", unexplained)
-            self.last_seq[message.actor_id] = message.seq
-            inserted += n
+            messages = []
+            for payload in payloads:
+                try:
+                    messages.append(self._decode(payload))
+                except wire.WireError as err:  # a well-formed header on a bad body: the callback let it in
+                    self.bad_input.reject(err)
+            if messages:
+                inserted += self._insert(messages, stop)
             if time.monotonic() >= deadline:
                 return inserted
+
+    def _insert(self, messages: list[wire.Transitions], stop: threading.Event | None) -> int:
+        """Insert decoded messages in their order, as one batch when the rate limiter takes them all at once
+        (else one at a time, each waiting for its turn); count them and their senders' numbering."""
+        n = sum(len(m.batch) for m in messages)
+        rows = sum(len(m.batch.maps().rows) for m in messages)
+        waited = time.monotonic()
+        with self.lock:
+            # as one batch only when the store takes it in one part (a larger one goes in as parts of another
+            # size than the messages', which would keep other items than inserting them one by one)
+            whole = len(messages) > 1 and n <= self.store.capacity and rows <= self.store.row_capacity \
+                and self.table.can_insert(n)
+            if whole:
+                self.table.insert(TransitionBatch.concatenate([m.batch for m in messages]),
+                                  np.concatenate([m.priorities for m in messages]).astype(np.float64), validated=True)
+        for message in messages:
+            if not whole:
+                self._insert_one(message, stop)
+            self._count("inserts", len(message.batch))
+            self._follow_numbering(message)
+        self._count("blocked_s", time.monotonic() - waited)
+        return n
+
+    def _insert_one(self, message: wire.Transitions, stop: threading.Event | None) -> None:
+        n = len(message.batch)
+        while True:
+            with self.lock:
+                # shutting down, it goes in regardless: the final snapshot keeps it
+                if self.table.can_insert(n) or (stop is not None and stop.is_set()):
+                    self.table.insert(message.batch, message.priorities.astype(np.float64), validated=True)
+                    return
+            self.publish_flow()
+            time.sleep(0.002)  # the learner lags: hold this message (and, through the flow signal, the actors)
+
+    def _follow_numbering(self, message: wire.Transitions) -> None:
+        """Count the gaps in a sender's message numbers that no refusal explains."""
+        previous = self.last_seq.get(message.actor_id)
+        # a sender numbers its messages to each shard from 0, so a fresh shard's first message from it
+        # comes after number -1; a restored shard cannot tell what came before it from the ones its
+        # previous process took, so its first message from a sender starts the count
+        start = previous is None
+        if start and self.restored:
+            previous = message.seq - 1
+        elif start:
+            previous = -1
+        if message.seq != previous + 1:
+            with self._refused_lock:  # the refused messages in between are counted already
+                pending = self._refused_seqs.get(message.actor_id, [])
+                refused = sum(previous < q < message.seq for q in pending)
+                self._refused_seqs[message.actor_id] = [q for q in pending if q > message.seq]
+            unexplained = message.seq - previous - 1 - refused
+            if unexplained:
+                self._count("seq_gaps")
+            if unexplained > 0:  # sent but never received: a link that died with them, or (at the start)
+                # dropped them while it formed
+                self._count("missing_at_start" if start else "missing_messages", unexplained)
+        self.last_seq[message.actor_id] = message.seq
 
     def settle(self, stop: threading.Event | None = None, quiet_s: float = SETTLE_QUIET_S,
                most_s: float = SETTLE_MOST_S) -> bool:

@@ -562,3 +562,47 @@ def test_a_bad_message_is_counted_as_bad_whether_the_inbox_has_room_or_not() -> 
     while shard.inbox.qsize():
         shard.drain(timeout=0.2)
     assert shard.store.size == 4 * shard.inbox.maxsize
+
+
+def test_a_shard_inserts_the_queued_messages_together_and_a_bad_one_alone_is_rejected() -> None:
+    """Messages queued when the shard takes one go into the store as one batch: the store ends as a shard fed
+    one message at a time leaves it, with the same counts and numbering; a bad message among them is
+    rejected on its own and the others go in."""
+    from common.runtime.service import Rates
+
+    rng = np.random.default_rng(8)
+    payloads = []
+    for seq in range(6):
+        batch = transitions(5, rng)
+        if seq == 3:
+            batch.action[0] = 9  # not a heading
+        payloads.append(wire.encode(wire.Transitions(1, seq, 0, rng.random(5).astype(np.float32), batch)))
+    shards = []
+    for together in (True, False):
+        rates = Rates()
+        shard = ShardServer(small_config(**{"replay.capacity": 1000}), 0, SHAPE, seed=0, rates=rates,
+                            queue_messages=8)
+        for payload in payloads:
+            shard.on_insert("k", payload)
+            if not together:
+                shard.drain(timeout=0.05)
+        inserts: list[int] = []
+
+        def counted(batch, *args, inserts=inserts, original=shard.table.insert, **kwargs):
+            inserts.append(len(batch))
+            return original(batch, *args, **kwargs)
+
+        shard.table.insert = counted
+        if together:
+            shard.drain(timeout=0.05)
+        shards.append((shard, rates, inserts))
+    (grouped, grouped_rates, calls), (single, single_rates, _) = shards
+    assert calls == [25]  # the five good messages in one insert
+    assert grouped.bad_input.counts == single.bad_input.counts == {"transitions.batch.action": 1}
+    for key in ("inserts", "seq_gaps", "missing_messages"):
+        assert grouped_rates.totals.get(key) == single_rates.totals.get(key), key
+    assert grouped_rates.totals["inserts"] == 25 and grouped_rates.totals["seq_gaps"] == 1  # seq 3 is missing
+    a, b = grouped.table.state_dict(), single.table.state_dict()
+    assert a.keys() == b.keys()
+    for key in a:
+        assert np.array_equal(a[key], b[key]), key

@@ -609,3 +609,35 @@ def test_the_insert_kernels_match_their_numpy_twins():
         in_place += fast[0] is rows
         assert np.array_equal(_suffix_min_of_pairs(fast[1], fast[2]), _suffix_min_of_pairs_reference(fast[1], fast[2]))
     assert in_place  # the no-copy case was met
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_decoded_messages_stored_as_one_batch_leave_the_store_as_one_at_a_time(seed: int) -> None:
+    """A shard inserts the messages queued together as their concatenation. That concatenation keeps the
+    rows they carried (nothing gathered), reads back as the messages' transitions one after the other, and
+    leaves the store in the state (items, rows, keys, trees, generations) that inserting them one at a time
+    leaves, through many wraps of the items and the rows."""
+    from common.protocol import wire
+
+    rng = np.random.default_rng(seed)
+    shape = wire.BatchShape(N_WATER, N_AGENTS, GRID)
+    one_by_one, grouped = make_store(96, rows_per_transition=0.5), make_store(96, rows_per_transition=0.5)
+    for _ in range(12):
+        messages = []
+        for _ in range(int(rng.integers(1, 4))):
+            batch = actor_batch(rng, lakes=int(rng.integers(1, 3)), steps=int(rng.integers(1, 4)), n_step=2)
+            payload = wire.encode(wire.Transitions(0, 0, 0, rng.random(len(batch)).astype(np.float32), batch))
+            messages.append(wire.decode(payload, wire.Transitions, shape=shape))
+        for m in messages:
+            one_by_one.insert(m.batch, m.priorities.astype(np.float64), validated=True)
+        joined = TransitionBatch.concatenate([m.batch for m in messages])
+        assert joined.map_rows is not None and "uncertainty" not in vars(joined)
+        assert len(joined.map_rows.rows) == sum(len(m.batch.map_rows.rows) for m in messages)
+        eager = TransitionBatch.concatenate([TransitionBatch(**{f: getattr(m.batch, f) for f in
+                                                                TransitionBatch.field_names()}) for m in messages])
+        assert eager.map_rows is None  # the positive control: plain batches concatenate field by field
+        for name in TransitionBatch.field_names():
+            assert getattr(joined, name).tobytes() == getattr(eager, name).tobytes(), name
+        grouped.insert(joined, np.concatenate([m.priorities for m in messages]).astype(np.float64))
+        assert_states_equal(one_by_one.state_dict(), grouped.state_dict())
+    assert one_by_one.state_dict()["rows_written"] > one_by_one.row_capacity  # the rows wrapped
