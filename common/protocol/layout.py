@@ -86,9 +86,10 @@ def read(buf: np.ndarray, program: tuple[np.ndarray, np.ndarray, np.ndarray], ou
 # ----------------------------------------------------------------------------------------------------------
 # The compiled reader. Each helper returns the position after what it read, or -1 when the bytes there are
 # not what it reads (numba has no exceptions worth raising here: a mismatch is an ordinary outcome).
+# Like the batch checks (``common.protocol.transition``) it keeps the GIL: a few µs are too short to share.
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _big_endian(buf, pos, size):  # pragma: no cover - compiled
     value = np.uint64(0)
     for k in range(size):
@@ -96,7 +97,7 @@ def _big_endian(buf, pos, size):  # pragma: no cover - compiled
     return value
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _length(buf, pos, fix_base, fix_count, code8, code16, code32):  # pragma: no cover - compiled
     """(length, position after the header) of a msgpack map / str / array / bin header, or (0, -1)."""
     n = buf.shape[0]
@@ -113,22 +114,22 @@ def _length(buf, pos, fix_base, fix_count, code8, code16, code32):  # pragma: no
     return np.int64(0), np.int64(-1)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _map(buf, pos):  # pragma: no cover - compiled
     return _length(buf, pos, 0x80, 16, -1, 0xDE, 0xDF)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _array_header(buf, pos):  # pragma: no cover - compiled
     return _length(buf, pos, 0x90, 16, -1, 0xDC, 0xDD)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _bin(buf, pos):  # pragma: no cover - compiled
     return _length(buf, pos, 0, 0, 0xC4, 0xC5, 0xC6)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _str_equal(buf, pos, text, start, length):  # pragma: no cover - compiled
     size, pos = _length(buf, pos, 0xA0, 32, 0xD9, 0xDA, 0xDB)
     if pos < 0 or size != length or pos + size > buf.shape[0]:
@@ -139,7 +140,7 @@ def _str_equal(buf, pos, text, start, length):  # pragma: no cover - compiled
     return pos + size
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _uint(buf, pos):  # pragma: no cover - compiled
     """(value, position after) of a non-negative msgpack integer <= 2**63 - 1 in an unsigned format."""
     n = buf.shape[0]
@@ -159,7 +160,7 @@ def _uint(buf, pos):  # pragma: no cover - compiled
     return np.int64(0), np.int64(-1)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _read(buf, steps, text, table, out, max_elements):  # pragma: no cover - compiled
     pos = 0
     for k in range(steps.shape[0]):

@@ -101,11 +101,10 @@ class TransitionBatch:
         """A batch whose uncertainty maps are ``map_rows``' rows, gathered (read-only) when first read; every
         other field in ``arrays`` (a map given there is used as it is). What the wire decoder returns: a
         replay shard stores the rows and never reads the maps, which would cost two (N, n_water) copies."""
+        if not arrays.keys() >= _SMALL_FIELDS:
+            raise TypeError(f"from_rows: missing fields {sorted(_SMALL_FIELDS - arrays.keys())}")
         batch = cls.__new__(cls)
         batch.__dict__.update(arrays, map_rows=map_rows)
-        missing = set(_FIELD_NAMES) - set(arrays) - set(MAP_FIELDS)
-        if missing:
-            raise TypeError(f"from_rows: missing fields {sorted(missing)}")
         return batch
 
     def __getattr__(self, name: str) -> np.ndarray:
@@ -192,12 +191,14 @@ class TransitionBatch:
                     raise ValueError(f"{name}: cells must lie on the {shape[0]}x{shape[1]} grid")
 
     def maps(self) -> MapRows:
-        """The uncertainty maps as distinct rows (``map_rows`` when set, else found by comparing bits)."""
+        """The uncertainty maps as distinct rows (``map_rows`` when set, else found by comparing bits), in the
+        order the transitions first refer to them (transition 0's map, its next map, transition 1's, ...):
+        the order a replay store keeps them in, so it writes them without reordering."""
         if self.map_rows is not None:
             return self.map_rows
-        n = len(self)
-        rows, index = distinct_rows(np.concatenate([self.uncertainty, self.next_uncertainty]))
-        return MapRows(rows, index[:n], index[n:])
+        both = np.stack([self.uncertainty, self.next_uncertainty], axis=1)
+        rows, index = distinct_rows(both.reshape(2 * len(self), both.shape[2]))
+        return MapRows(rows, index[0::2], index[1::2])
 
     def take(self, index: np.ndarray) -> TransitionBatch:
         return TransitionBatch(**{name: getattr(self, name)[index] for name in self.field_names()})
@@ -222,6 +223,7 @@ class TransitionBatch:
 
 
 _FIELD_NAMES = tuple(f.name for f in fields(TransitionBatch) if f.name != "map_rows")
+_SMALL_FIELDS = frozenset(_FIELD_NAMES) - frozenset(MAP_FIELDS)  # a transition's few bytes: all but its maps
 # what ``validate`` checks each field against: its dtype and its shape's kind, (N, n_water), (N, n_agents, 2)
 # or (N,)
 _CHECKED = tuple((name, "map" if name in MAP_FIELDS else "cells" if name.endswith("cells") else "one",
@@ -230,7 +232,9 @@ _CHECKED = tuple((name, "map" if name in MAP_FIELDS else "cells" if name.endswit
 
 # The two element-wise checks of ``validate`` as one-pass kernels (every shard runs them on every message:
 # numpy's several passes and temporaries cost ~80 µs a 64-transition batch). Each has its numpy twin below,
-# which the tests hold it to.
+# which the tests hold it to. They keep the GIL (no ``nogil``): each runs for a few µs, too short for another
+# thread to use the time, and each release lets a waiting thread (a shard's zenoh callback) take the GIL,
+# which the caller then waits to get back (``bench pipeline``: ~10% of a shard's insert rate).
 
 
 def unit_f16(values: np.ndarray) -> bool:
@@ -273,7 +277,7 @@ def cells_on_grid_reference(cells: np.ndarray, shape: tuple[int, int]) -> bool:
                                 or np.any(cells[..., 1] >= shape[1])))
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _unit_f16_bits(bits):  # pragma: no cover - compiled
     # branch-free (a select and a max per element), so LLVM vectorises it; -0.0 (0x8000) counts as 0
     peak = np.uint16(0)
@@ -283,7 +287,7 @@ def _unit_f16_bits(bits):  # pragma: no cover - compiled
     return peak <= 0x3C00
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _outside(values, lo, hi):  # pragma: no cover - compiled
     for k in range(values.shape[0]):
         v = values[k]
@@ -292,7 +296,7 @@ def _outside(values, lo, hi):  # pragma: no cover - compiled
     return False
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _row_run(index, n_rows):  # pragma: no cover - compiled
     # one pass instead of numpy's min, max and diff
     start = index[0]
@@ -305,7 +309,7 @@ def _row_run(index, n_rows):  # pragma: no cover - compiled
     return start if run else -2
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _cells_in(cells, rows, cols):  # pragma: no cover - compiled
     for k in range(cells.shape[0]):
         if cells[k, 0] < 0 or cells[k, 0] >= rows or cells[k, 1] < 0 or cells[k, 1] >= cols:
@@ -313,7 +317,7 @@ def _cells_in(cells, rows, cols):  # pragma: no cover - compiled
     return True
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _value_problem(reward, discount, action, agent, demo, cells, next_cells, n_headings, n_agents, rows,
                    cols):  # pragma: no cover - compiled
     # every value check of ``validate`` but the maps' in one pass (numpy's passes and temporaries cost

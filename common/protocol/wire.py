@@ -62,7 +62,7 @@ import numpy as np
 from common.lake.obs import LakeGeometry
 from common.protocol import layout as layout_reader
 from common.protocol.keys import CHUNK_RE as _CHUNK_RE  # a run or host name: one key chunk
-from common.protocol.transition import MapRows, TransitionBatch, distinct_rows, finite_within, row_run, unit_f16
+from common.protocol.transition import MapRows, TransitionBatch, finite_within, row_run, unit_f16
 
 FORMAT_VERSION = 3  # 2: safe-heading masks and a demonstration flag; 3: a batch sends each distinct map once
 
@@ -354,8 +354,13 @@ def _encode_batch(name: str, batch: TransitionBatch, codec: str, share: bool, cr
     if arrays["next_uncertainty"].shape[1:] != arrays["uncertainty"].shape[1:]:
         raise WireError(f"{name}.next_uncertainty", f"expected shape (N, {arrays['uncertainty'].shape[1]}), "
                         f"got {arrays['next_uncertainty'].shape}")
-    rows, index = distinct_rows(np.concatenate([arrays["uncertainty"], arrays["next_uncertainty"]]), share)
-    wired: dict[str, np.ndarray] = {ROWS: rows, "uncertainty_row": index[:n], "next_uncertainty_row": index[n:]}
+    if share:  # equal maps once each, in the order a replay store keeps them (``TransitionBatch.maps``)
+        maps = TransitionBatch(**arrays).maps()
+        rows, u, nu = maps.rows, maps.uncertainty_row, maps.next_uncertainty_row
+    else:  # every map its own row, the maps then the next maps: each a run of rows, so decoded as a view
+        rows = np.concatenate([arrays["uncertainty"], arrays["next_uncertainty"]])
+        u, nu = np.arange(n, dtype=np.int32), np.arange(n, 2 * n, dtype=np.int32)
+    wired: dict[str, np.ndarray] = {ROWS: rows, "uncertainty_row": u, "next_uncertainty_row": nu}
     if codec == "u8":
         out["uncertainty_scale"], wired[ROWS] = _quantize(rows)
     for f in wire_batch_fields():
@@ -863,13 +868,14 @@ def _message_of(expect: type[M], fields: dict[str, Any]) -> M:
 
 @dataclass(frozen=True)
 class _Layout:
-    """A kind's layout program and, per field, where the reader leaves it: an ``Int``'s slot, an ``Array``'s
-    ``(slot, dtype, ndim)``, a ``Batch``'s ``((wire field, (slot, dtype, ndim)), ...)`` (f16 maps)."""
+    """A kind's layout program and, per field, its name in errors (``kind.field``) and where the reader leaves
+    it: an ``Int``'s slot, an ``Array``'s ``(slot, dtype, ndim)``, a ``Batch``'s ``((wire field, (slot, dtype,
+    ndim)), ...)`` (f16 maps)."""
 
     program: tuple[np.ndarray, np.ndarray, np.ndarray]
     slots: int
     version: int  # the slot of "v"
-    fields: tuple[tuple[str, Spec, Any], ...]
+    fields: tuple[tuple[str, str, Spec, Any], ...]
 
 
 def _layout_of(cls: type) -> _Layout | None:
@@ -888,12 +894,13 @@ def _layout_of(cls: type) -> _Layout | None:
     fields = []
     for name, spec in specs:
         program.str(name)
+        label = f"{cls.KIND}.{name}"
         if isinstance(spec, Int):
-            fields.append((name, spec, program.uint()))
+            fields.append((name, label, spec, program.uint()))
         elif isinstance(spec, Array):
             dtype = spec.dtypes[0]
-            fields.append((name, spec, (program.array(dtype, spec.ndim, np.dtype(dtype).itemsize), np.dtype(dtype),
-                                        spec.ndim)))
+            fields.append((name, label, spec, (program.array(dtype, spec.ndim, np.dtype(dtype).itemsize),
+                                               np.dtype(dtype), spec.ndim)))
         else:
             arrays = _BATCH_ARRAYS["f16"]
             program.map(1 + len(arrays))
@@ -903,7 +910,7 @@ def _layout_of(cls: type) -> _Layout | None:
             for f, (dtype,), ndim in arrays:
                 program.str(f)
                 where.append((f, (program.array(dtype, ndim, np.dtype(dtype).itemsize), np.dtype(dtype), ndim)))
-            fields.append((name, spec, tuple(where)))
+            fields.append((name, label, spec, tuple(where)))
     return _Layout(program.compile(), program.slots, version, tuple(fields))
 
 
@@ -944,18 +951,17 @@ def _read_layout(payload: Any, expect: type, shape: BatchShape | None) -> dict[s
     out = found.tolist()
     if out[layout.version] != FORMAT_VERSION:
         return None  # the general decoder names it
-    kind = expect.KIND
     fields: dict[str, Any] = {}
-    for name, spec, where in layout.fields:
+    for name, label, spec, where in layout.fields:
         if isinstance(spec, Int):
-            fields[name] = spec.decode(f"{kind}.{name}", out[where])
+            fields[name] = spec.decode(label, out[where])
         elif isinstance(spec, Array):
             fields[name] = array = _view(buf, out, *where)
-            _check_values(f"{kind}.{name}", array, spec.lo, spec.hi)
+            _check_values(label, array, spec.lo, spec.hi)
         else:
             assert shape is not None
             arrays = {f: _view(buf, out, *at) for f, at in where}
-            fields[name] = _batch_of(f"{kind}.{name}", arrays, "f16", None, shape)
+            fields[name] = _batch_of(label, arrays, "f16", None, shape)
     return fields
 
 
