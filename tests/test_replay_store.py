@@ -641,3 +641,25 @@ def test_decoded_messages_stored_as_one_batch_leave_the_store_as_one_at_a_time(s
         grouped.insert(joined, np.concatenate([m.priorities for m in messages]).astype(np.float64))
         assert_states_equal(one_by_one.state_dict(), grouped.state_dict())
     assert one_by_one.state_dict()["rows_written"] > one_by_one.row_capacity  # the rows wrapped
+
+
+def test_an_actors_message_carries_its_rows_in_the_order_the_store_keeps_them() -> None:
+    """The encoder writes a message's shared rows in the order its transitions first refer to them, which is
+    the store's order: the store writes them as they came (no reordering gather). A batch whose rows come
+    in another order is reordered (the positive control)."""
+    from common.protocol import wire
+    from common.protocol.transition import MapRows
+    from replay.store import _rows_in_item_order
+
+    rng = np.random.default_rng(9)
+    batch = actor_batch(rng, lakes=3, steps=4, n_step=2)
+    shape = wire.BatchShape(N_WATER, N_AGENTS, GRID)
+    message = wire.decode(wire.encode(wire.Transitions(1, 0, 0, np.ones(len(batch), np.float32), batch)),
+                          wire.Transitions, shape=shape)
+    maps = message.batch.map_rows
+    rows, u, nu = _rows_in_item_order(maps)
+    assert rows is maps.rows and np.array_equal(u, maps.uncertainty_row)
+    flipped = MapRows(maps.rows[::-1], len(maps.rows) - 1 - maps.uncertainty_row,
+                      len(maps.rows) - 1 - maps.next_uncertainty_row)
+    rows, u, nu = _rows_in_item_order(flipped)
+    assert rows is not flipped.rows and np.array_equal(rows, maps.rows) and np.array_equal(u, maps.uncertainty_row)
