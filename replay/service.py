@@ -17,7 +17,9 @@ them: blocking there deadlocked a rate-limited shard fed by two actors). Instead
 ``replay/<k>/flow`` (``accepting`` = its inbox is below ``queue_messages``) every 20 ms and on every change;
 actors send only to shards that accept and wait when none does (backpressure, nothing dropped). The inbox
 is bounded by that signal plus what is in flight; a peer ignoring it meets a hard bound 8x higher, where the
-callback refuses and counts as a last resort. A stopping shard first ``settle``s: its flow signal says stop,
+callback refuses and counts as a last resort. The bound refuses only a sender that holds its share of the
+inbox (``queue_messages``) already, so a flooder does not get a sender that follows the signal refused; past
+twice the bound everyone is refused. A stopping shard first ``settle``s: its flow signal says stop,
 and it goes on inserting what still arrives until nothing has come for 0.5 s (at most 10 s), so the messages
 a sender had in flight, or a flood left in the sockets, are counted rather than lost with the subscription.
 
@@ -79,7 +81,10 @@ class ShardServer:
         self.store, self.limiter = self.table.store, self.table.limiter
         self.lock = threading.Lock()
         self.high_water = queue_messages
-        self.inbox: queue.Queue[bytes] = queue.Queue(maxsize=8 * queue_messages)  # payloads, header read
+        self.hard_bound = 8 * queue_messages  # past it a sender holding high_water queued messages is refused
+        # (sender, payload), header read; past twice the bound anyone is refused
+        self.inbox: queue.Queue[tuple[int, bytes]] = queue.Queue(maxsize=2 * self.hard_bound)
+        self._queued_by: dict[int, int] = {}  # sender -> its messages in the inbox (under _arrival_lock)
         self.flow_publisher = None  # set by the process: where ``publish_flow`` puts the signal
         self._flow_sent = (None, 0.0)
         self.rates = rates
@@ -119,21 +124,28 @@ class ShardServer:
         # other for every message (each waiting for the other's next release), which cost 2-3x the work
         # itself (bench pipeline). A message that must be refused, or whose header is not the one ``encode``
         # writes, is decoded here in full, so that a bad one is counted as bad input, never as refused.
-        header = None if self.inbox.full() else wire.peek_transitions(payload)
+        header = wire.peek_transitions(payload)
         checked = header is None
         if checked and (header := self._checked_header(payload)) is None:
             return
-        try:
-            self.inbox.put_nowait(payload)
-        except queue.Full:  # a sender ignoring the flow signal: refuse, never block zenoh's receive threads
-            if not checked:  # another callback filled it since the look: the body is still to be checked
+        sender, seq, _ = header
+        with self._arrival_lock:
+            mine = self._queued_by.get(sender, 0)
+            # a sender ignoring the flow signal: refuse, never block zenoh's receive threads
+            admit = self.inbox.qsize() < self.hard_bound or mine < self.high_water
+            if admit:
+                try:
+                    self.inbox.put_nowait((sender, payload))
+                    self._queued_by[sender] = mine + 1
+                except queue.Full:  # twice the bound: anyone
+                    admit = False
+            if admit:  # the highest number that came from each sender, inserted or refused
+                self.last_arrived[sender] = max(seq, self.last_arrived.get(sender, -1))
+        if not admit:
+            if not checked:  # the body is still to be checked: a bad one counts as bad input, not refused
                 header = self._checked_header(payload)
             if header is not None:
                 self._refuse(*header)
-            return
-        sender, seq, _ = header
-        with self._arrival_lock:  # the highest number that came from each sender, inserted or refused
-            self.last_arrived[sender] = max(seq, self.last_arrived.get(sender, -1))
 
     def _checked_header(self, payload: bytes) -> tuple[int, int, int] | None:
         """Decode ``payload`` in full: its header when good; None (rejected and counted) when bad."""
@@ -158,7 +170,7 @@ class ShardServer:
         self._count("refused_messages")
         if sum(self.refused_by_sender.values()) in (1, 10, 100, 1000) or self.refused_by_sender[sender] % 10_000 == 0:
             log.warning("inbox full (%d messages): refused transitions from sender %d (%d messages so far); "
-                        "it does not wait on the flow signal replay/<k>/flow", self.inbox.maxsize, sender,
+                        "it does not wait on the flow signal replay/<k>/flow", self.hard_bound, sender,
                         self.refused_by_sender[sender])
 
     def on_priorities(self, _key: str, payload: bytes) -> None:
@@ -204,16 +216,21 @@ class ShardServer:
         deadline = time.monotonic() + timeout
         while True:
             try:
-                payload = self.inbox.get(timeout=max(0.0, deadline - time.monotonic()))
+                taken = [self.inbox.get(timeout=max(0.0, deadline - time.monotonic()))]
             except queue.Empty:
                 self.publish_flow()
                 return inserted
-            payloads = [payload]
-            while len(payloads) < GROUP_MESSAGES:
+            while len(taken) < GROUP_MESSAGES:
                 try:
-                    payloads.append(self.inbox.get_nowait())
+                    taken.append(self.inbox.get_nowait())
                 except queue.Empty:
                     break
+            with self._arrival_lock:
+                for sender, _ in taken:
+                    self._queued_by[sender] -= 1
+                    if not self._queued_by[sender]:
+                        del self._queued_by[sender]
+            payloads = [payload for _, payload in taken]
             self.publish_flow()
             messages = []
             for payload in payloads:

@@ -290,7 +290,7 @@ def test_a_full_inbox_refuses_and_counts_per_sender_and_the_gap_is_not_missing()
 
     rates = Rates()
     shard = ShardServer(small_config(**{"replay.capacity": 1000}), 0, SHAPE, seed=0, rates=rates, queue_messages=1)
-    bound = shard.inbox.maxsize  # 8 messages
+    bound = shard.hard_bound  # 8 messages; the inbox holds twice as many
     rng = np.random.default_rng(4)
 
     def message(sender: int, seq: int) -> bytes:
@@ -300,16 +300,22 @@ def test_a_full_inbox_refuses_and_counts_per_sender_and_the_gap_is_not_missing()
         while shard.inbox.qsize():
             shard.drain(timeout=0.2)
 
-    for seq in range(bound + 3):  # nobody drains: the last three of sender 5 find the inbox full
+    for seq in range(bound + 3):  # nobody drains: the last three of sender 5 find the inbox at its bound
         shard.on_insert("k", message(5, seq))
     assert shard.refused_by_sender == {5: 3} and rates.totals["refused_inserts"] == 12
-    shard.on_insert("k", message(13, 0))  # a sender whose first message is refused too
+    # past the bound a sender holding less than its share (queue_messages) is let in, so one that follows
+    # the flow signal is not refused because another floods; at twice the bound everyone is refused
+    for sender in range(20, 20 + bound):
+        shard.on_insert("k", message(sender, 0))
+    assert shard.refused_by_sender == {5: 3} and shard.inbox.full()
+    shard.on_insert("k", message(13, 0))  # a sender whose first message is refused
+    assert shard.refused_by_sender == {5: 3, 13: 1}
     drain_all()
-    assert shard.store.size == 4 * bound
+    assert shard.store.size == 4 * 2 * bound
     shard.on_insert("k", message(5, bound + 3))  # the next one: the refused three are the only gap
     shard.on_insert("k", message(9, 0))
     drain_all()
-    assert shard.store.size == 4 * (bound + 2)
+    assert shard.store.size == 4 * (2 * bound + 2)
     assert rates.totals.get("missing_messages", 0) == 0 and rates.totals.get("seq_gaps", 0) == 0
     shard.on_insert("k", message(9, 3))  # positive control: two messages of sender 9 never arrived
     drain_all()
@@ -552,16 +558,16 @@ def test_a_bad_message_is_counted_as_bad_whether_the_inbox_has_room_or_not() -> 
     assert shard.inbox.qsize() == 1 and shard.bad_input.total == 0  # queued on its header alone ...
     shard.drain(timeout=0.2)
     assert shard.bad_input.counts == {"transitions.batch.reward": 1} and shard.store.size == 0  # ... then rejected
-    for seq in range(1, shard.inbox.maxsize + 1):  # fill the inbox with good messages
+    for seq in range(1, shard.hard_bound + 1):  # fill the inbox to its bound with good messages
         shard.on_insert("k", message(seq))
-    assert shard.inbox.full()
+    assert shard.inbox.qsize() == shard.hard_bound
     shard.on_insert("k", message(99, np.nan))  # a bad one at a full inbox: bad input, not refused
     assert shard.bad_input.counts["transitions.batch.reward"] == 2 and not shard.refused_by_sender
-    shard.on_insert("k", message(shard.inbox.maxsize + 1))  # a good one: refused (the positive control)
+    shard.on_insert("k", message(shard.hard_bound + 1))  # a good one: refused (the positive control)
     assert shard.refused_by_sender == {2: 1} and rates.totals["refused_inserts"] == 4
     while shard.inbox.qsize():
         shard.drain(timeout=0.2)
-    assert shard.store.size == 4 * shard.inbox.maxsize
+    assert shard.store.size == 4 * shard.hard_bound
 
 
 def test_a_shard_inserts_the_queued_messages_together_and_a_bad_one_alone_is_rejected() -> None:

@@ -493,7 +493,8 @@ def test_stack_counts_every_bad_message_and_keeps_training(tmp_path):
     assert code == 0
     assert stack.problems() == []
     inserted = final["replay-0"]["inserts"] + final["replay-1"]["inserts"]
-    assert inserted == final["actor-0"]["sent"] + 8, (inserted, final["actor-0"]["sent"])  # + the gap sender's
+    refused = {name: final[name].get("refused_inserts", 0) for name in ("replay-0", "replay-1")}
+    assert inserted == final["actor-0"]["sent"] + 8, (inserted, final["actor-0"]["sent"], refused)  # + the gap's
     assert final["replay-0"].get("seq_gaps", 0) == 1 and final["replay-1"].get("seq_gaps", 0) == 0
 
 
