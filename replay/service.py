@@ -124,7 +124,8 @@ class ShardServer:
         # other for every message (each waiting for the other's next release), which cost 2-3x the work
         # itself (bench pipeline). A message that must be refused, or whose header is not the one ``encode``
         # writes, is decoded here in full, so that a bad one is counted as bad input, never as refused.
-        header = wire.peek_transitions(payload)
+        # at the bound most messages are refused, and a refused one is decoded anyway: decode it at once
+        header = wire.peek_transitions(payload) if self.inbox.qsize() < self.hard_bound else None
         checked = header is None
         if checked and (header := self._checked_header(payload)) is None:
             return
