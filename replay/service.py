@@ -82,8 +82,9 @@ class ShardServer:
         self.lock = threading.Lock()
         self.high_water = queue_messages
         self.hard_bound = 8 * queue_messages  # past it a sender holding high_water queued messages is refused
-        # (sender, payload), header read; past twice the bound anyone is refused
-        self.inbox: queue.Queue[tuple[int, bytes]] = queue.Queue(maxsize=2 * self.hard_bound)
+        # (sender, payload, the message when the callback decoded it already); past twice the bound anyone is
+        # refused
+        self.inbox: queue.Queue[tuple[int, bytes, wire.Transitions | None]] = queue.Queue(maxsize=2 * self.hard_bound)
         self._queued_by: dict[int, int] = {}  # sender -> its messages in the inbox (under _arrival_lock)
         self.flow_publisher = None  # set by the process: where ``publish_flow`` puts the signal
         self._flow_sent = (None, 0.0)
@@ -123,12 +124,14 @@ class ShardServer:
         # thread decodes the rest as it inserts. Decoding here too had two threads taking the GIL from each
         # other for every message (each waiting for the other's next release), which cost 2-3x the work
         # itself (bench pipeline). A message that must be refused, or whose header is not the one ``encode``
-        # writes, is decoded here in full, so that a bad one is counted as bad input, never as refused.
-        # at the bound most messages are refused, and a refused one is decoded anyway: decode it at once
+        # writes, is decoded here in full, so that a bad one is counted as bad input, never as refused; at the
+        # bound, where most are refused, at once. One decoded here is queued decoded (not decoded twice).
         header = wire.peek_transitions(payload) if self.inbox.qsize() < self.hard_bound else None
-        checked = header is None
-        if checked and (header := self._checked_header(payload)) is None:
-            return
+        decoded = None
+        if header is None:
+            if (decoded := self._checked(payload)) is None:
+                return
+            header = decoded.actor_id, decoded.seq, len(decoded.batch)
         sender, seq, _ = header
         with self._arrival_lock:
             mine = self._queued_by.get(sender, 0)
@@ -136,26 +139,23 @@ class ShardServer:
             admit = self.inbox.qsize() < self.hard_bound or mine < self.high_water
             if admit:
                 try:
-                    self.inbox.put_nowait((sender, payload))
+                    self.inbox.put_nowait((sender, payload, decoded))
                     self._queued_by[sender] = mine + 1
                 except queue.Full:  # twice the bound: anyone
                     admit = False
             if admit:  # the highest number that came from each sender, inserted or refused
                 self.last_arrived[sender] = max(seq, self.last_arrived.get(sender, -1))
-        if not admit:
-            if not checked:  # the body is still to be checked: a bad one counts as bad input, not refused
-                header = self._checked_header(payload)
-            if header is not None:
-                self._refuse(*header)
+        # a refused body is checked first, so that a bad one counts as bad input, not as refused
+        if not admit and (decoded is not None or self._checked(payload) is not None):
+            self._refuse(*header)
 
-    def _checked_header(self, payload: bytes) -> tuple[int, int, int] | None:
-        """Decode ``payload`` in full: its header when good; None (rejected and counted) when bad."""
+    def _checked(self, payload: bytes) -> wire.Transitions | None:
+        """``payload`` decoded in full; None (rejected and counted) when bad."""
         try:
-            message = self._decode(payload)
+            return self._decode(payload)
         except wire.WireError as err:
             self.bad_input.reject(err)
             return None
-        return message.actor_id, message.seq, len(message.batch)
 
     def _decode(self, payload: bytes) -> wire.Transitions:
         return wire.decode(payload, wire.Transitions, shape=self.shape)  # priorities: finite and >= 0
@@ -227,18 +227,16 @@ class ShardServer:
                 except queue.Empty:
                     break
             with self._arrival_lock:
-                for sender, _ in taken:
+                for sender, _, _ in taken:
                     self._queued_by[sender] -= 1
                     if not self._queued_by[sender]:
                         del self._queued_by[sender]
-            payloads = [payload for _, payload in taken]
             self.publish_flow()
             messages = []
-            for payload in payloads:
-                try:
-                    messages.append(self._decode(payload))
-                except wire.WireError as err:  # a well-formed header on a bad body: the callback let it in
-                    self.bad_input.reject(err)
+            for _, payload, decoded in taken:
+                # a well-formed header on a bad body: the callback queued it on its header, rejected here
+                if (message := decoded or self._checked(payload)) is not None:
+                    messages.append(message)
             if messages:
                 inserted += self._insert(messages, stop)
             if time.monotonic() >= deadline:
@@ -253,8 +251,7 @@ class ShardServer:
         with self.lock:
             # as one batch only when the store takes it in one part (a larger one goes in as parts of another
             # size than the messages', which would keep other items than inserting them one by one)
-            whole = len(messages) > 1 and n <= self.store.capacity and rows <= self.store.row_capacity \
-                and self.table.can_insert(n)
+            whole = len(messages) > 1 and self.store.takes_whole(n, rows) and self.table.can_insert(n)
             if whole:
                 self.table.insert(TransitionBatch.concatenate([m.batch for m in messages]),
                                   np.concatenate([m.priorities for m in messages]).astype(np.float64), validated=True)

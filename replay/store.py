@@ -245,11 +245,16 @@ class PrioritizedStore:
         if n == 0:
             return np.zeros(0, dtype=np.int64)
         maps = batch.maps()
-        if n <= self.capacity and len(maps.rows) <= self.row_capacity:
+        if self.takes_whole(n, len(maps.rows)):
             return self._insert(batch, maps, scaled)
         part = max(1, min(self.capacity, self.row_capacity // 2))  # an item has at most 2 rows of its own
         return np.concatenate([self._insert(batch.take(np.arange(lo, min(lo + part, n))),
                                             None, scaled[lo:lo + part]) for lo in range(0, n, part)])
+
+    def takes_whole(self, n: int, rows: int) -> bool:
+        """Whether ``insert`` writes ``n`` transitions carrying ``rows`` map rows in one part; a larger insert
+        goes in as consecutive parts, so only its newest items stay."""
+        return n <= self.capacity and rows <= self.row_capacity
 
     def _insert(self, batch: TransitionBatch, maps: MapRows | None, scaled: np.ndarray) -> np.ndarray:
         """One part: at most ``capacity`` items and ``row_capacity`` rows (``maps`` None: found here)."""

@@ -310,8 +310,14 @@ def test_a_full_inbox_refuses_and_counts_per_sender_and_the_gap_is_not_missing()
     assert shard.refused_by_sender == {5: 3} and shard.inbox.full()
     shard.on_insert("k", message(13, 0))  # a sender whose first message is refused
     assert shard.refused_by_sender == {5: 3, 13: 1}
+    decodes: list[int] = []
+    original_decode = shard._decode
+    shard._decode = lambda payload: decodes.append(1) or original_decode(payload)
     drain_all()
     assert shard.store.size == 4 * 2 * bound
+    # the messages let in past the bound were decoded there (to be counted right if refused): not again
+    assert len(decodes) == bound  # sender 5's, queued on their headers
+    shard._decode = original_decode
     shard.on_insert("k", message(5, bound + 3))  # the next one: the refused three are the only gap
     shard.on_insert("k", message(9, 0))
     drain_all()

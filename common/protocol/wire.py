@@ -927,20 +927,9 @@ def _view(buf: np.ndarray, out: list[int], slot: int, dtype: np.dtype, ndim: int
     return buf[start:start + math.prod(shape) * dtype.itemsize].view(dtype).reshape(shape)
 
 
-def read_by_layout(payload: Any, expect: type) -> bool:
-    """Whether ``decode`` reads ``payload`` through the layout reader (else the general decoder reads it):
-    its layout is the one ``encode`` writes for ``expect``, whatever its values. For tests and benchmarks."""
-    layout = _LAYOUTS[expect]
-    if layout is None or type(payload) is not bytes or len(payload) > MAX_MESSAGE_BYTES:
-        return False
-    found = np.empty(layout.slots, dtype=np.int64)
-    return layout_reader.read(np.frombuffer(payload, dtype=np.uint8), layout.program, found, MAX_ARRAY_ELEMENTS) \
-        and found[layout.version] == FORMAT_VERSION
-
-
-def _read_layout(payload: Any, expect: type, shape: BatchShape | None) -> dict[str, Any] | None:
-    """``expect``'s fields read through the layout reader, checked as the general decoder checks them; None
-    when ``payload`` is not laid out as ``encode`` writes it (then the general decoder reads it)."""
+def _locate(payload: Any, expect: type) -> tuple[_Layout, np.ndarray, list[int]] | None:
+    """(the layout, the payload's bytes, where its values lie) when ``payload`` is laid out as ``encode``
+    writes ``expect`` (its version included), else None."""
     layout = _LAYOUTS[expect]
     if layout is None or type(payload) is not bytes or len(payload) > MAX_MESSAGE_BYTES:
         return None
@@ -949,8 +938,22 @@ def _read_layout(payload: Any, expect: type, shape: BatchShape | None) -> dict[s
     if not layout_reader.read(buf, layout.program, found, MAX_ARRAY_ELEMENTS):
         return None
     out = found.tolist()
-    if out[layout.version] != FORMAT_VERSION:
-        return None  # the general decoder names it
+    return (layout, buf, out) if out[layout.version] == FORMAT_VERSION else None  # else the general decoder
+    # names the version
+
+
+def read_by_layout(payload: Any, expect: type) -> bool:
+    """Whether ``decode`` reads ``payload`` through the layout reader (else the general decoder reads it):
+    its layout is the one ``encode`` writes for ``expect``, whatever its values. For tests and benchmarks."""
+    return _locate(payload, expect) is not None
+
+
+def _read_layout(payload: Any, expect: type, shape: BatchShape | None) -> dict[str, Any] | None:
+    """``expect``'s fields read through the layout reader, checked as the general decoder checks them; None
+    when ``payload`` is not laid out as ``encode`` writes it (then the general decoder reads it)."""
+    if (located := _locate(payload, expect)) is None:
+        return None
+    layout, buf, out = located
     fields: dict[str, Any] = {}
     for name, label, spec, where in layout.fields:
         if isinstance(spec, Int):
