@@ -1,9 +1,10 @@
 """The distributed pipeline, measured in one run (ratios are what to quote):
 
 1. insert path vs raw Zenoh: a second process puts messages of one encoded 64-transition size; raw =
-   a subscriber that only counts them, lakefleet = the shard's decode + validate + store insert. The sender
-   floods (it ignores the shard's flow signal: the shard refuses what its inbox cannot hold, reading only
-   the refused message's header); a last row has it wait on the flow signal as actors do.
+   a subscriber that only counts them, lakefleet = the shard as its process serves it (``ShardServer.serve``:
+   zenoh's queue taken by the shard's thread, decode + validate + store insert). The sender floods (it
+   ignores the shard's flow signal: the shard refuses what its inbox cannot hold, decoding each refused
+   message so that a bad one counts as bad input); a last row has it wait on the flow signal as actors do.
 2. learner fed over Zenoh vs from a local store: the same compact learner on the 58x38 lake, batches from a
    shard process through the prefetcher vs sampled in-process.
 3. actor scaling: env-steps/s of 1..cores actor processes (each a ``FleetActor`` on 4 lakes, compact
@@ -61,7 +62,7 @@ while time.monotonic() < deadline:
         continue
     pub.put(payloads[n % 8])
     n += 1
-pub.put(b"END")
+session.put({key!r} + "/end", b"END")  # after the messages, on the same link
 print(n)
 transport.close_session(session)  # END leaves the queue before the link closes
 """
@@ -120,22 +121,13 @@ def _insert_rates(config: TrainConfig, shape: wire.BatchShape, seconds: float, k
         from common.runtime.service import Rates
 
         server = ShardServer(config, 0, shape, queue_messages=16, rates=Rates())
-        if flow_key:
-            server.flow_publisher = transport.declare_data_publisher(session, flow_key)
 
-        def on_raw(_key: str, payload: bytes, done=done, received=received) -> None:
-            if payload == b"END":
-                done.set()
-            else:
-                received[0] += 1
+        def on_raw(_key: str, _payload: bytes, received=received) -> None:
+            received[0] += 1
 
-        def on_real(key_: str, payload: bytes, done=done, server=server) -> None:
-            if payload == b"END":
-                done.set()
-            else:
-                server.on_insert(key_, payload)
-
-        sub = transport.subscribe(session, key, on_raw if raw else on_real)
+        # the shard as its process serves it (insert messages from zenoh's queue, taken by this thread)
+        entities = [transport.subscribe(session, key, on_raw)] if raw else server.serve(session, "bench")
+        entities.append(transport.subscribe(session, key + "/end", lambda _k, _p, done=done: done.set()))
         code = _SENDER.format(repo=str(REPO), port=port, key=key, raw=raw, seconds=seconds, paths=paths,
                               flow_key=flow_key)
         sender = subprocess.Popen([sys.executable, "-c", code], cwd=REPO, stdout=subprocess.PIPE, text=True)
@@ -147,7 +139,8 @@ def _insert_rates(config: TrainConfig, shape: wire.BatchShape, seconds: float, k
         server.drain(timeout=0.2)
         elapsed = time.monotonic() - (started or time.monotonic())
         sender.wait(timeout=30)
-        sub.undeclare()
+        for entity in entities:
+            entity.undeclare()
         session.close()
         count = received[0] * 64 if raw else int(server.rates.totals.get("inserts", 0))
         path = "lakefleet insert path (decode+store)" + (", sender follows the flow signal" if flow else "")

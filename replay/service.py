@@ -12,21 +12,27 @@ limiter), declared by ``ReplayConfig``. Rate control (Reverb's sample-to-insert 
 the actors lag (the learner waits rather than overfit). Below ``min_fill`` (this shard's share) it inserts
 freely and refuses samples.
 
-Flow control: the insert callback never blocks zenoh's receive threads (the learner's sample queries need
-them: blocking there deadlocked a rate-limited shard fed by two actors). Instead the shard publishes
-``replay/<k>/flow`` (``accepting`` = its inbox is below ``queue_messages``) every 20 ms and on every change;
-actors send only to shards that accept and wait when none does (backpressure, nothing dropped). The inbox
-is bounded by that signal plus what is in flight; a peer ignoring it meets a hard bound 8x higher, where the
-callback refuses and counts as a last resort. The bound refuses only a sender that holds its share of the
-inbox (``queue_messages``) already, so a flooder does not get a sender that follows the signal refused; past
-twice the bound everyone is refused. A stopping shard first ``settle``s: its flow signal says stop,
-and it goes on inserting what still arrives until nothing has come for 0.5 s (at most 10 s), so the messages
-a sender had in flight, or a flood left in the sockets, are counted rather than lost with the subscription.
+Flow control: insert messages are not handed to a callback on zenoh's threads; zenoh queues them
+(``transport.Inbound``, a FIFO as long as the inbox's hard bound) and the shard's own thread takes them into
+its inbox between inserts and while it waits. So one thread holds the GIL for a message's whole work (a
+callback thread taking it for every message, and the shard's thread waiting to get it back, cost ~20% of
+the insert path's rate: ``bench pipeline``). The shard publishes ``replay/<k>/flow`` (``accepting`` = its
+inbox is below ``queue_messages``) every 20 ms and on every change; actors send only to shards that accept
+and wait when none does (backpressure, nothing dropped). The inbox is bounded by that signal plus what is
+in flight; a peer ignoring it meets a hard bound 8x higher: past it the messages stay in zenoh's queue, and
+once that is full the peer's puts block (while a snapshot is written, too). A shard held by its rate limiter
+must not leave zenoh's receiving threads held, since the learner's sample queries that would free it need
+them (a rate-limited shard fed by two actors deadlocked that way once): while it waits it takes all that
+arrives, and past the bound it refuses and counts as a last resort. It refuses only a sender that holds its
+share of the inbox (``queue_messages``) already, so a flooder does not get a sender that follows the signal
+refused; past twice the bound everyone is refused. A stopping shard first ``settle``s: its flow signal says
+stop, and it goes on inserting what still arrives until nothing has come for 0.5 s (at most 10 s), so the
+messages a sender had in flight, or a flood left in the sockets, are counted rather than lost with the
+subscription.
 
-Every message is decoded and validated before it is stored (``common.protocol.wire``); a bad one is dropped,
-counted and logged at a limited rate, and the shard keeps serving. While the inbox has room the insert callback
-reads a message's header only (``wire.peek_transitions``: sender, number, size) and queues the payload; the main
-thread decodes and inserts, so one thread holds the GIL for a message's whole work.
+Every message is decoded and validated as it is taken, before it is queued or refused
+(``common.protocol.wire``); a bad one is dropped, counted (as bad input, never as refused) and logged at a
+limited rate, and the shard keeps serving.
 
 The store is snapshotted to ``RUN/replay/shard-<k>.npz`` every ``distributed.shard_snapshot_s`` seconds and on
 shutdown, atomically; on start the latest is restored (a corrupt or mismatched snapshot is reported and
@@ -82,11 +88,11 @@ class ShardServer:
         self.lock = threading.Lock()
         self.high_water = queue_messages
         self.hard_bound = 8 * queue_messages  # past it a sender holding high_water queued messages is refused
-        # (sender, payload, the message when the callback decoded it already); past twice the bound anyone is
-        # refused
-        self.inbox: queue.Queue[tuple[int, bytes, wire.Transitions | None]] = queue.Queue(maxsize=2 * self.hard_bound)
+        # (sender, its decoded message); past twice the bound anyone is refused
+        self.inbox: queue.Queue[tuple[int, wire.Transitions]] = queue.Queue(maxsize=2 * self.hard_bound)
         self._queued_by: dict[int, int] = {}  # sender -> its messages in the inbox (under _arrival_lock)
-        self.flow_publisher = None  # set by the process: where ``publish_flow`` puts the signal
+        self.flow_publisher = None  # set by ``serve``: where ``publish_flow`` puts the signal
+        self.inbound: transport.Inbound | None = None  # set by ``serve``: zenoh's queue of insert messages
         self._flow_sent = (None, 0.0)
         self.rates = rates
         self.bad_input = bad_input or wire.BadInputCounter(f"replay-{shard}", logger=log)
@@ -108,7 +114,40 @@ class ShardServer:
         if self.rates is not None:
             self.rates.add(name, n)
 
-    # -- zenoh callbacks (zenoh threads) --------------------------------------------------------------
+    def serve(self, session, run: str) -> list:
+        """Declare the shard's keys on ``session`` (see the module docstring); returns the entities, to
+        undeclare. Insert messages queue in zenoh's FIFO (as long as the inbox's hard bound) for ``drain``."""
+        k = self.shard
+        self.flow_publisher = transport.declare_data_publisher(session, transport.keys.flow(run, k))
+        self.inbound = transport.Inbound(session, transport.keys.insert(run, k), self.hard_bound)
+        return [self.inbound, self.flow_publisher,
+                transport.subscribe(session, transport.keys.priorities(run, k), self.on_priorities),
+                transport.declare_responder(session, transport.keys.sample(run, k), self.on_sample)]
+
+    def stop_serving(self, entities: list) -> None:
+        """Undeclare what ``serve`` declared, after taking what zenoh still queued into the inbox (``drain``
+        inserts it from there); no flow signals from then on."""
+        self._pull()
+        self.inbound = self.flow_publisher = None
+        for entity in entities:
+            entity.undeclare()
+
+    def _pull(self, everything: bool = False) -> int:
+        """Move what zenoh queued into the inbox, as much as fits below its hard bound: past it the messages
+        stay in zenoh's queue, and once that is full its receiving thread waits (the senders' puts block:
+        backpressure, nothing refused). ``everything``: all that is queued, refusing past the bound
+        (``_take``): while the shard waits on its rate limiter, which only the learner's sample queries
+        free, and those need zenoh's receiving threads. Returns how many it took."""
+        if self.inbound is None:
+            return 0
+        payloads = self.inbound.take(2 * self.hard_bound if everything else self.hard_bound - self.inbox.qsize())
+        for payload in payloads:
+            self._take(payload)
+        if payloads:
+            self.last_arrival = time.monotonic()
+        return len(payloads)
+
+    # -- arrivals: from zenoh's queue (``_pull``) or a callback on a zenoh thread ----------------------
     def on_insert(self, _key: str, payload: bytes) -> None:
         with self._arrival_lock:
             self._arriving += 1
@@ -120,34 +159,25 @@ class ShardServer:
                 self.last_arrival = time.monotonic()
 
     def _take(self, payload: bytes) -> None:
-        # While the inbox has room only the header is read here (sender, number, size: a few µs) and the main
-        # thread decodes the rest as it inserts. Decoding here too had two threads taking the GIL from each
-        # other for every message (each waiting for the other's next release), which cost 2-3x the work
-        # itself (bench pipeline). A message that must be refused, or whose header is not the one ``encode``
-        # writes, is decoded here in full, so that a bad one is counted as bad input, never as refused; at the
-        # bound, where most are refused, at once. One decoded here is queued decoded (not decoded twice).
-        header = wire.peek_transitions(payload) if self.inbox.qsize() < self.hard_bound else None
-        decoded = None
-        if header is None:
-            if (decoded := self._checked(payload)) is None:
-                return
-            header = decoded.actor_id, decoded.seq, len(decoded.batch)
-        sender, seq, _ = header
+        """A message arrived: decoded and checked at once (a bad one is rejected and counted, never queued or
+        refused), then queued, or refused past the inbox's bound."""
+        if (message := self._checked(payload)) is None:
+            return
+        sender, seq = message.actor_id, message.seq
         with self._arrival_lock:
             mine = self._queued_by.get(sender, 0)
-            # a sender ignoring the flow signal: refuse, never block zenoh's receive threads
+            # past the bound (a sender ignoring the flow signal, while the rate limiter holds the shard)
             admit = self.inbox.qsize() < self.hard_bound or mine < self.high_water
             if admit:
                 try:
-                    self.inbox.put_nowait((sender, payload, decoded))
+                    self.inbox.put_nowait((sender, message))
                     self._queued_by[sender] = mine + 1
                 except queue.Full:  # twice the bound: anyone
                     admit = False
             if admit:  # the highest number that came from each sender, inserted or refused
                 self.last_arrived[sender] = max(seq, self.last_arrived.get(sender, -1))
-        # a refused body is checked first, so that a bad one counts as bad input, not as refused
-        if not admit and (decoded is not None or self._checked(payload) is not None):
-            self._refuse(*header)
+        if not admit:
+            self._refuse(sender, seq, len(message.batch))
 
     def _checked(self, payload: bytes) -> wire.Transitions | None:
         """``payload`` decoded in full; None (rejected and counted) when bad."""
@@ -209,38 +239,50 @@ class ShardServer:
     def drain(self, timeout: float = 0.05, stop: threading.Event | None = None) -> int:
         """Insert queued messages (waiting on the rate limiter); returns transitions inserted.
 
-        What is queued when a message is taken goes in with it, up to ``GROUP_MESSAGES``: decoded one by one
-        (a bad one is rejected alone), inserted as one batch (a store insert costs ~45 µs a call whatever its
-        size up to a few hundred transitions, and under load the inbox holds several). The store ends up as
-        it would have after inserting them one at a time (the tests compare the two)."""
+        What is queued when a message is taken goes in with it, up to ``GROUP_MESSAGES`` (each was decoded
+        and checked as it arrived: a bad one was rejected alone), inserted as one batch (a store insert costs
+        ~45 µs a call whatever its size up to a few hundred transitions, and under load the inbox holds
+        several). The store ends up as it would have after inserting them one at a time (the tests compare
+        the two)."""
         inserted = 0
         deadline = time.monotonic() + timeout
         while True:
-            try:
-                taken = [self.inbox.get(timeout=max(0.0, deadline - time.monotonic()))]
-            except queue.Empty:
+            if (first := self._next(deadline)) is None:
                 self.publish_flow()
                 return inserted
+            taken = [first]
             while len(taken) < GROUP_MESSAGES:
                 try:
                     taken.append(self.inbox.get_nowait())
                 except queue.Empty:
                     break
             with self._arrival_lock:
-                for sender, _, _ in taken:
+                for sender, _ in taken:
                     self._queued_by[sender] -= 1
                     if not self._queued_by[sender]:
                         del self._queued_by[sender]
             self.publish_flow()
-            messages = []
-            for _, payload, decoded in taken:
-                # a well-formed header on a bad body: the callback queued it on its header, rejected here
-                if (message := decoded or self._checked(payload)) is not None:
-                    messages.append(message)
-            if messages:
-                inserted += self._insert(messages, stop)
+            inserted += self._insert([message for _, message in taken], stop)
             if time.monotonic() >= deadline:
                 return inserted
+
+    def _next(self, deadline: float) -> tuple[int, wire.Transitions] | None:
+        """The oldest message in the inbox, waiting for one until ``deadline``; None when none came. With
+        zenoh's queue (``serve``) it is looked at every 0.2 ms at first, then less often while nothing comes
+        (every 5 ms at most: an idle shard costs next to nothing)."""
+        nap = 0.0002
+        while True:
+            self._pull()
+            remaining = deadline - time.monotonic()
+            try:
+                if self.inbound is None:  # messages arrive by ``on_insert`` calls
+                    return self.inbox.get(timeout=max(0.0, remaining))
+                return self.inbox.get_nowait()
+            except queue.Empty:
+                if self.inbound is None or remaining <= 0:
+                    return None
+            time.sleep(min(nap, remaining))
+            nap = min(2 * nap, 0.005)
 
     def _insert(self, messages: list[wire.Transitions], stop: threading.Event | None) -> int:
         """Insert decoded messages in their order, as one batch when the rate limiter takes them all at once
@@ -273,6 +315,8 @@ class ShardServer:
                     return
             self.publish_flow()
             time.sleep(0.002)  # the learner lags: hold this message (and, through the flow signal, the actors)
+            self._pull(everything=True)  # what arrives meanwhile goes to the inbox (refused past its bound),
+            # not left in zenoh's queue, whose receiving threads the learner's sample queries need
 
     def _follow_numbering(self, message: wire.Transitions) -> None:
         """Count the gaps in a sender's message numbers that no refusal explains."""
@@ -429,13 +473,7 @@ def main(argv: list[str] | None = None) -> int:
     path = snapshot_path(service.run_dir, args.shard)
     server.restore(path)
     service.extra_status = server.status
-    run, k, session = service.run, args.shard, service.session
-    server.flow_publisher = transport.declare_data_publisher(session, transport.keys.flow(run, k))
-    subscribers = [
-        transport.subscribe(session, transport.keys.insert(run, k), server.on_insert),
-        transport.subscribe(session, transport.keys.priorities(run, k), server.on_priorities),
-        transport.declare_responder(session, transport.keys.sample(run, k), server.on_sample),
-    ]
+    entities = server.serve(service.session, service.run)
     period = config.distributed.shard_snapshot_s
     next_snapshot = [time.monotonic() + period]
 
@@ -451,10 +489,7 @@ def main(argv: list[str] | None = None) -> int:
         if not server.settle(stop=service.stop):
             log.warning("insert messages still arriving after %.0f s of stopping: the rest is dropped uncounted",
                         SETTLE_MOST_S)
-        for entity in subscribers:
-            entity.undeclare()
-        flow, server.flow_publisher = server.flow_publisher, None  # no more flow signals while draining
-        flow.undeclare()
+        server.stop_serving(entities)
         while server.drain(timeout=0.01, stop=service.stop):
             pass
         server.snapshot(path)

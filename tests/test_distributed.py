@@ -137,10 +137,7 @@ def sessions():
 
 
 def serve(session, server: ShardServer, run: str):
-    k = server.shard
-    return [transport.subscribe(session, transport.keys.insert(run, k), server.on_insert),
-            transport.subscribe(session, transport.keys.priorities(run, k), server.on_priorities),
-            transport.declare_responder(session, transport.keys.sample(run, k), server.on_sample)]
+    return server.serve(session, run)  # as the shard's process serves it
 
 
 def test_learner_prefetcher_samples_shards_over_zenoh_and_stale_updates_drop(sessions):
@@ -300,6 +297,9 @@ def test_a_full_inbox_refuses_and_counts_per_sender_and_the_gap_is_not_missing()
         while shard.inbox.qsize():
             shard.drain(timeout=0.2)
 
+    decodes: list[int] = []
+    original_decode = shard._decode
+    shard._decode = lambda payload: decodes.append(1) or original_decode(payload)
     for seq in range(bound + 3):  # nobody drains: the last three of sender 5 find the inbox at its bound
         shard.on_insert("k", message(5, seq))
     assert shard.refused_by_sender == {5: 3} and rates.totals["refused_inserts"] == 12
@@ -310,13 +310,10 @@ def test_a_full_inbox_refuses_and_counts_per_sender_and_the_gap_is_not_missing()
     assert shard.refused_by_sender == {5: 3} and shard.inbox.full()
     shard.on_insert("k", message(13, 0))  # a sender whose first message is refused
     assert shard.refused_by_sender == {5: 3, 13: 1}
-    decodes: list[int] = []
-    original_decode = shard._decode
-    shard._decode = lambda payload: decodes.append(1) or original_decode(payload)
     drain_all()
     assert shard.store.size == 4 * 2 * bound
-    # the messages let in past the bound were decoded there (to be counted right if refused): not again
-    assert len(decodes) == bound  # sender 5's, queued on their headers
+    # every message was decoded once, as it arrived (a refused one too: to count a bad one as bad input)
+    assert len(decodes) == (bound + 3) + bound + 1
     shard._decode = original_decode
     shard.on_insert("k", message(5, bound + 3))  # the next one: the refused three are the only gap
     shard.on_insert("k", message(9, 0))
@@ -544,9 +541,8 @@ def test_rate_limited_stack_with_two_actors_keeps_learning(tmp_path):
 
 
 def test_a_bad_message_is_counted_as_bad_whether_the_inbox_has_room_or_not() -> None:
-    """The insert callback reads only the header of a message it queues and the main thread decodes the
-    rest: a bad body behind a good header is rejected there. A message met by a full inbox is decoded in
-    the callback, so a bad one counts as bad input and only a good one as refused."""
+    """A message is decoded as it arrives: a bad body behind a good header is rejected then, never queued; met
+    by a full inbox, a bad one counts as bad input and only a good one as refused."""
     from common.runtime.service import Rates
 
     rates = Rates()
@@ -558,12 +554,8 @@ def test_a_bad_message_is_counted_as_bad_whether_the_inbox_has_room_or_not() -> 
         batch.reward[:] = reward
         return wire.encode(wire.Transitions(2, seq, 0, np.ones(4, dtype=np.float32), batch))
 
-    bad_body = message(0, np.inf)  # an infinite reward: the header is fine
-    assert wire.peek_transitions(bad_body) == (2, 0, 4)
-    shard.on_insert("k", bad_body)
-    assert shard.inbox.qsize() == 1 and shard.bad_input.total == 0  # queued on its header alone ...
-    shard.drain(timeout=0.2)
-    assert shard.bad_input.counts == {"transitions.batch.reward": 1} and shard.store.size == 0  # ... then rejected
+    shard.on_insert("k", message(0, np.inf))  # an infinite reward: the header is fine
+    assert shard.inbox.qsize() == 0 and shard.bad_input.counts == {"transitions.batch.reward": 1}
     for seq in range(1, shard.hard_bound + 1):  # fill the inbox to its bound with good messages
         shard.on_insert("k", message(seq))
     assert shard.inbox.qsize() == shard.hard_bound

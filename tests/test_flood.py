@@ -8,12 +8,15 @@ bounded, so the backpressure must reach the senders (their puts block) instead o
 memory, and in the end the counters must balance exactly: transitions sent = transitions inserted, bad
 messages sent = rejects counted, no message missing from any sender's sequence.
 
-Past its inbox's hard bound a shard refuses a message and counts it (per sender) rather than block zenoh's
-receive threads, so the balance is: transitions sent = inserted + refused. Real actors never meet the bound
-(they wait on the shard's flow signal); these raw senders can. A rate-limited shard
-(``replay.samples_per_insert > 0``: a slow learner holds the inserts) under three such senders keeps
-answering the learner's sample queries (``test_rate_limited_shard_keeps_serving_many_senders``): before the
-refusal, its receive threads all blocked in the insert callback and the queries starved.
+Past its inbox's hard bound a shard leaves the messages in zenoh's queue, and once that is full the senders'
+puts block: a shard the rate limiter does not hold refuses nothing. A rate-limited shard
+(``replay.samples_per_insert > 0``: a slow learner holds the inserts) must not leave zenoh's receiving
+threads held, since the learner's sample queries need them: while it waits it takes everything, refuses past
+the bound and counts it (per sender), so the balance is: transitions sent = inserted + refused. Under three
+such senders it keeps answering the learner's sample queries
+(``test_rate_limited_shard_keeps_serving_many_senders``): before the refusal, its receive threads all
+blocked in the insert callback and the queries starved. Real actors never meet the bound (they wait on the
+shard's flow signal); these raw senders can.
 """
 
 from __future__ import annotations
@@ -237,6 +240,7 @@ def test_flood_with_a_stalled_shard_blocks_the_senders_and_loses_nothing(tmp_pat
     # counted
     assert missing == 0 and at_start == 0 and lost_at_end == []
     assert inserted + refused == sent, (inserted, refused, sent)
+    assert refused == 0  # not rate-limited: the senders waited instead (the rate-limited test below refuses)
     assert rejected == bad_sent
 
 
@@ -260,8 +264,7 @@ config = load_config(TrainConfig, overrides={{"replay.shards": 1, "replay.capaci
 rates = Rates()
 server = ShardServer(config, 0, SHAPE, rates=rates)
 session = transport.open_session(listen=[transport.endpoint({port})])
-entities = [transport.subscribe(session, transport.keys.insert({run!r}, 0), server.on_insert),
-            transport.declare_responder(session, transport.keys.sample({run!r}, 0), server.on_sample)]
+entities = server.serve(session, {run!r})  # as the shard's process serves it
 
 def report():  # from its own thread: drain() does not return while the rate limiter holds a message
     while True:

@@ -112,6 +112,41 @@ def test_blocking_puts_between_two_sessions_all_arrive_in_order(pair):
     subscriber.undeclare()
 
 
+def test_an_inbound_queue_keeps_what_arrives_until_taken_and_when_full_holds_the_sender(pair):
+    """``transport.Inbound`` (a shard's insert key): samples wait in zenoh's FIFO for ``take``, oldest first,
+    ``most`` at a time, and ``take`` never waits. While nobody takes, a full FIFO holds the sender's puts
+    (backpressure); once taken, every message arrives, in order: nothing was dropped."""
+    listener, connector = pair
+    with pytest.raises(ValueError, match="capacity"):
+        transport.Inbound(listener, keys.insert(RUN, 1), 0)
+    inbound = transport.Inbound(listener, keys.insert(RUN, 0), 8)
+    assert inbound.take(5) == []  # nothing queued: at once
+    publisher = transport.declare_data_publisher(connector, keys.insert(RUN, 0))
+    assert transport.wait_matched(publisher)
+    sent = [i.to_bytes(4, "little") * 8750 for i in range(1500)]  # 35 KB each: 52 MB, more than the sockets hold
+    done = threading.Event()
+
+    def send() -> None:
+        for payload in sent:
+            publisher.put(payload)
+        done.set()
+
+    sender = threading.Thread(target=send, daemon=True)
+    sender.start()
+    time.sleep(1.5)
+    assert not done.is_set(), "the sender finished while nobody took: the FIFO did not hold it"
+    received = inbound.take(3)
+    assert received == sent[:3]  # oldest first, at most ``most``
+    deadline = time.monotonic() + 60
+    while len(received) < len(sent) and time.monotonic() < deadline:
+        taken = inbound.take(100)
+        received += taken
+        if not taken:
+            time.sleep(0.001)
+    assert done.wait(10) and received == sent  # the positive control: taking let the sender finish
+    inbound.undeclare()
+
+
 def test_a_refusal_reaches_the_querier_with_its_code(pair):
     listener, connector = pair
 

@@ -636,23 +636,6 @@ def test_a_decoded_batch_gathers_its_maps_only_when_read():
         got.no_such_field  # noqa: B018 - the attribute lookup is the test
 
 
-@pytest.mark.parametrize("seed", range(4))
-def test_peek_reads_the_header_decode_reads(seed: int) -> None:
-    """``peek_transitions`` (what a full shard reads of a message it refuses) gives the sender, number and
-    size that ``decode`` gives, and None for what does not start like a Transitions message."""
-    rng = np.random.default_rng(seed)
-    n = int(rng.integers(0, 70))
-    message = wire.Transitions(int(rng.integers(0, 1000)), int(rng.integers(0, 10**9)), 5,
-                               np.ones(n, np.float32), make_batch(n, seed))
-    payload = wire.encode(message, uncertainty_codec=str(rng.choice(["f16", "u8"])))
-    decoded = wire.decode(payload, wire.Transitions, shape=SHAPE)
-    assert wire.peek_transitions(payload) == (decoded.actor_id, decoded.seq, len(decoded.batch))
-    other = wire.encode(wire.PriorityUpdate(np.arange(3), np.ones(3)))
-    for bad in (b"", b"\x93not a message", payload[:5], other, tamper(payload, _set(("v",), 1)),
-                tamper(payload, _set(("seq",), -1)), tamper(payload, _set(("actor_id",), "3"))):
-        assert wire.peek_transitions(bad) is None
-
-
 def test_a_batch_of_rows_checks_its_indices():
     """``validate`` on a ``from_rows`` batch refuses an index past the rows (what gathering it would read)
     without gathering; the same batch with its indices in range passes (the positive control)."""

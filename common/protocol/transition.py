@@ -118,16 +118,17 @@ class TransitionBatch:
         self.__dict__[name] = maps
         return maps
 
-    def _declared(self, name: str) -> tuple[object, object, tuple[int, ...] | None]:
-        """(value or rows, dtype, shape) of a field without gathering a map that is not read yet."""
+    def _declared(self, name: str, indices_checked: bool = False) -> tuple[object, object, tuple[int, ...] | None]:
+        """(value or rows, dtype, shape) of a field without gathering a map that is not read yet (its row
+        indices range-checked unless ``indices_checked``)."""
         if name in MAP_FIELDS and name not in self.__dict__:
             rows = self.map_rows
             index = rows.uncertainty_row if name == "uncertainty" else rows.next_uncertainty_row
             if not (isinstance(rows.rows, np.ndarray) and rows.rows.ndim == 2 and isinstance(index, np.ndarray)
                     and index.ndim == 1 and index.dtype.kind in "iu"):
                 return rows.rows, getattr(rows.rows, "dtype", None), getattr(rows.rows, "shape", None)
-            if len(index) and row_run(index, len(rows.rows)) == -1:  # what gathering it would index
-                raise ValueError(f"{name}: row indices must lie in [0, {len(rows.rows)})")
+            if not indices_checked and len(index) and row_run(index, len(rows.rows)) == -1:  # what gathering
+                raise ValueError(f"{name}: row indices must lie in [0, {len(rows.rows)})")  # it would index
             return rows.rows, rows.rows.dtype, (len(index), rows.rows.shape[1])
         value = getattr(self, name)
         return value, getattr(value, "dtype", None), getattr(value, "shape", None)
@@ -138,8 +139,8 @@ class TransitionBatch:
     def validate(self, n_water: int, n_agents: int, shape: tuple[int, int] | None = None, *,
                  maps_checked: bool = False) -> None:
         """Raise ``ValueError`` naming the first bad field. ``shape`` (H, W) bounds the cells when given;
-        ``maps_checked``: the uncertainty values were checked already (the wire checks its rows, once per
-        distinct map)."""
+        ``maps_checked``: the uncertainty values were checked already, and a ``from_rows`` batch's row indices
+        (the wire checks its rows once per distinct map, and the indices into them)."""
         n = self.action.shape[0] if isinstance(self.action, np.ndarray) and self.action.ndim == 1 else None
         if n is None:
             raise ValueError(f"action: expected a 1-D array, got {getattr(self.action, 'shape', type(self.action))}")
@@ -150,7 +151,7 @@ class TransitionBatch:
                 value = given[name]
                 dtype, shape_ = getattr(value, "dtype", None), getattr(value, "shape", None)
             else:
-                value, dtype, shape_ = self._declared(name)
+                value, dtype, shape_ = self._declared(name, indices_checked=maps_checked)
             if not isinstance(value, np.ndarray):
                 raise ValueError(f"{name}: expected a numpy array, got {type(value).__name__}")
             if dtype != want_dtype:

@@ -45,7 +45,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import io
 import json
 import logging
 import math
@@ -768,35 +767,6 @@ def unpack(payload: bytes | bytearray | memoryview) -> dict[str, Any]:
     return value
 
 
-def peek_transitions(payload: bytes | bytearray | memoryview) -> tuple[int, int, int] | None:
-    """``(actor_id, seq, transitions)`` of a ``Transitions`` payload, read from the fields ``encode`` writes
-    before the batch; the batch is not read (a few µs). What a shard's insert callback reads of a message it
-    queues: the thread that inserts decodes the rest. None when the payload does not start that way (the
-    shard then decodes it in full at once, and rejects it if bad)."""
-    if not isinstance(payload, bytes | bytearray | memoryview) or len(payload) > MAX_MESSAGE_BYTES:
-        return None
-    unpacker = msgpack.Unpacker(io.BytesIO(payload), read_size=256, raw=False, strict_map_key=True,
-                                max_bin_len=4 * MAX_BATCH, max_str_len=MAX_STR_LEN, max_array_len=MAX_NDIM,
-                                max_map_len=MAX_MAP_LEN, max_ext_len=0)
-    header: dict[str, Any] = {}
-    try:
-        for _ in range(min(unpacker.read_map_header(), 6)):
-            key = unpacker.unpack()
-            if key == "batch":
-                break
-            header[key] = unpacker.unpack()
-    except (ValueError, TypeError, msgpack.UnpackException):
-        return None
-    priorities, actor_id, seq = header.get("priorities"), header.get("actor_id"), header.get("seq")
-    if header.get("v") != FORMAT_VERSION or header.get("kind") != Transitions.KIND or type(actor_id) is not int \
-            or type(seq) is not int or actor_id < 0 or seq < 0 or type(priorities) is not dict:
-        return None
-    shape = priorities.get("shape")
-    if type(shape) is not list or len(shape) != 1 or type(shape[0]) is not int or not 0 <= shape[0] <= MAX_BATCH:
-        return None
-    return actor_id, seq, shape[0]
-
-
 def decode(payload: bytes | bytearray | memoryview, expect: type[M], *, shape: BatchShape | None = None,
            layout: bool = True) -> M:
     """Check ``payload`` in full and return it as an ``expect`` message (see the module docstring).
@@ -917,14 +887,12 @@ def _layout_of(cls: type) -> _Layout | None:
 _LAYOUTS = {cls: _layout_of(cls) for cls in MESSAGE_TYPES.values()}
 
 
-def _view(buf: np.ndarray, out: list[int], slot: int, dtype: np.dtype, ndim: int) -> np.ndarray:
-    """The read-only array the layout reader found at ``slot`` of the payload's bytes ``buf`` (its byte length
-    was checked): a slice viewed as ``dtype``, half the cost of ``frombuffer`` with an offset."""
-    start = out[slot]
+def _view(payload: bytes, out: list[int], slot: int, dtype: np.dtype, ndim: int) -> np.ndarray:
+    """The read-only array the layout reader found at ``slot`` of ``payload`` (its byte length was checked)."""
     if ndim == 1:
-        return buf[start:start + out[slot + 1] * dtype.itemsize].view(dtype)
+        return np.frombuffer(payload, dtype, out[slot + 1], out[slot])
     shape = out[slot + 1:slot + 1 + ndim]
-    return buf[start:start + math.prod(shape) * dtype.itemsize].view(dtype).reshape(shape)
+    return np.frombuffer(payload, dtype, math.prod(shape), out[slot]).reshape(shape)
 
 
 def _locate(payload: Any, expect: type) -> tuple[_Layout, np.ndarray, list[int]] | None:
@@ -959,11 +927,11 @@ def _read_layout(payload: Any, expect: type, shape: BatchShape | None) -> dict[s
         if isinstance(spec, Int):
             fields[name] = spec.decode(label, out[where])
         elif isinstance(spec, Array):
-            fields[name] = array = _view(buf, out, *where)
+            fields[name] = array = _view(payload, out, *where)
             _check_values(label, array, spec.lo, spec.hi)
         else:
             assert shape is not None
-            arrays = {f: _view(buf, out, *at) for f, at in where}
+            arrays = {f: _view(payload, out, *at) for f, at in where}
             fields[name] = _batch_of(label, arrays, "f16", None, shape)
     return fields
 

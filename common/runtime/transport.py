@@ -304,6 +304,30 @@ def subscribe(
     return session.declare_subscriber(key, on_sample)
 
 
+class Inbound:
+    """The samples on a key, queued by zenoh in a FIFO of ``capacity`` for the process's own thread to
+    ``take``: no Python callback runs on zenoh's threads, so the taking thread never waits for the GIL to
+    come back from one (a shard's whole insert load: ~8,000 messages a second on two cores). A full FIFO
+    holds zenoh's receiving thread for that link (backpressure to its senders, nothing dropped), so the
+    process must take often, above all while it waits for something else."""
+
+    def __init__(self, session: zenoh.Session, key: str, capacity: int) -> None:
+        if not (isinstance(capacity, int) and capacity >= 1):
+            raise ValueError(f"capacity: must be an integer >= 1, got {capacity!r}")
+        self.key = key
+        self._subscriber = session.declare_subscriber(key, zenoh.handlers.FifoChannel(capacity))
+
+    def take(self, most: int) -> list[bytes]:
+        """Up to ``most`` payloads queued now, oldest first (never waits)."""
+        taken: list[bytes] = []
+        while len(taken) < most and (sample := self._subscriber.try_recv()) is not None:
+            taken.append(payload_bytes(sample.payload))
+        return taken
+
+    def undeclare(self) -> None:
+        self._subscriber.undeclare()
+
+
 class QueryError(RuntimeError):
     """The queryable answered with an error reply; ``code`` is the responder's refusal code
     (``wire.REFUSALS``) when it refused, else None (it failed)."""
