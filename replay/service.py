@@ -61,6 +61,7 @@ from replay.table import ReplayTable, table_capacity
 
 log = logging.getLogger("lakefleet.replay")
 GROUP_MESSAGES = 8  # queued messages inserted as one batch (``ShardServer.drain``)
+NAP_FIRST_S, NAP_MOST_S = 0.0002, 0.02  # an idle shard looks at zenoh's queue after these (``ShardServer._next``)
 SETTLE_QUIET_S = 0.5  # a stopping shard lets go of its subscription after this long without a message ...
 SETTLE_MOST_S = 10.0  # ... or after this long in all (supervisord waits 30 s before it kills)
 
@@ -93,6 +94,7 @@ class ShardServer:
         self._queued_by: dict[int, int] = {}  # sender -> its messages in the inbox (under _arrival_lock)
         self.flow_publisher = None  # set by ``serve``: where ``publish_flow`` puts the signal
         self.inbound: transport.Inbound | None = None  # set by ``serve``: zenoh's queue of insert messages
+        self._nap = NAP_FIRST_S  # how long ``_next`` sleeps before it looks at zenoh's queue again
         self._flow_sent = (None, 0.0)
         self.rates = rates
         self.bad_input = bad_input or wire.BadInputCounter(f"replay-{shard}", logger=log)
@@ -268,21 +270,23 @@ class ShardServer:
 
     def _next(self, deadline: float) -> tuple[int, wire.Transitions] | None:
         """The oldest message in the inbox, waiting for one until ``deadline``; None when none came. With
-        zenoh's queue (``serve``) it is looked at every 0.2 ms at first, then less often while nothing comes
-        (every 5 ms at most: an idle shard costs next to nothing)."""
-        nap = 0.0002
+        zenoh's queue (``serve``) it is looked at again after 0.2 ms, then, while nothing comes, twice as
+        long each time up to 20 ms (``_nap``, kept across calls: a wake-up costs ~20-50 µs of CPU on a VM,
+        so an idle shard wakes ~50 times a second); a message resets it."""
         while True:
             self._pull()
             remaining = deadline - time.monotonic()
             try:
                 if self.inbound is None:  # messages arrive by ``on_insert`` calls
                     return self.inbox.get(timeout=max(0.0, remaining))
-                return self.inbox.get_nowait()
+                message = self.inbox.get_nowait()
+                self._nap = NAP_FIRST_S
+                return message
             except queue.Empty:
                 if self.inbound is None or remaining <= 0:
                     return None
-            time.sleep(min(nap, remaining))
-            nap = min(2 * nap, 0.005)
+            time.sleep(min(self._nap, remaining))
+            self._nap = min(2 * self._nap, NAP_MOST_S)
 
     def _insert(self, messages: list[wire.Transitions], stop: threading.Event | None) -> int:
         """Insert decoded messages in their order, as one batch when the rate limiter takes them all at once
