@@ -42,9 +42,9 @@ skipped, never half-loaded).
 from __future__ import annotations
 
 import argparse
+import collections
 import logging
 import os
-import queue
 import threading
 import time
 from pathlib import Path
@@ -72,7 +72,10 @@ def shard_capacity(config: TrainConfig, shard: int) -> int:
 
 
 class ShardServer:
-    """The shard's logic, independent of the process: callbacks for the three keys and a drain loop."""
+    """The shard's logic, independent of the process: ``serve`` declares its keys, ``drain`` (the shard's own
+    thread) takes the insert messages and inserts them, and zenoh's threads call ``on_priorities`` and
+    ``on_sample``. Arrivals are handled on the draining thread only, so their state takes no lock; the table
+    is under ``lock``, shared with the sample queries."""
 
     def __init__(self, config: TrainConfig, shard: int, shape: wire.BatchShape, *, seed: int = 0,
                  rates=None, bad_input: wire.BadInputCounter | None = None, queue_messages: int = 16) -> None:
@@ -89,9 +92,9 @@ class ShardServer:
         self.lock = threading.Lock()
         self.high_water = queue_messages
         self.hard_bound = 8 * queue_messages  # past it a sender holding high_water queued messages is refused
-        # (sender, its decoded message); past twice the bound anyone is refused
-        self.inbox: queue.Queue[tuple[int, wire.Transitions]] = queue.Queue(maxsize=2 * self.hard_bound)
-        self._queued_by: dict[int, int] = {}  # sender -> its messages in the inbox (under _arrival_lock)
+        # (sender, its decoded message), oldest first; past twice the bound anyone is refused
+        self.inbox: collections.deque[tuple[int, wire.Transitions]] = collections.deque()
+        self._queued_by: dict[int, int] = {}  # sender -> its messages in the inbox
         self.flow_publisher = None  # set by ``serve``: where ``publish_flow`` puts the signal
         self.inbound: transport.Inbound | None = None  # set by ``serve``: zenoh's queue of insert messages
         self._nap = NAP_FIRST_S  # how long ``_next`` sleeps before it looks at zenoh's queue again
@@ -105,10 +108,7 @@ class ShardServer:
         # that the gap they leave is not also counted as missing
         self.refused_by_sender: dict[int, int] = {}
         self._refused_seqs: dict[int, list[int]] = {}
-        self._refused_lock = threading.Lock()
-        self.last_arrival = time.monotonic()  # when an on_insert call last ended (any payload, good or bad)
-        self._arriving = 0  # on_insert calls under way (zenoh threads): a stopping shard waits for them
-        self._arrival_lock = threading.Lock()
+        self.last_arrival = time.monotonic()  # when a message last arrived (any payload, good or bad)
         self.last_arrived: dict[int, int] = {}  # sender -> the highest message number it sent that came
         self.closing = False  # set by ``settle``: the flow signal says "not accepting" from then on
 
@@ -138,48 +138,34 @@ class ShardServer:
         """Move what zenoh queued into the inbox, as much as fits below its hard bound: past it the messages
         stay in zenoh's queue, and once that is full its receiving thread waits (the senders' puts block:
         backpressure, nothing refused). ``everything``: all that is queued, refusing past the bound
-        (``_take``): while the shard waits on its rate limiter, which only the learner's sample queries
+        (``receive``): while the shard waits on its rate limiter, which only the learner's sample queries
         free, and those need zenoh's receiving threads. Returns how many it took."""
         if self.inbound is None:
             return 0
-        payloads = self.inbound.take(2 * self.hard_bound if everything else self.hard_bound - self.inbox.qsize())
+        payloads = self.inbound.take(2 * self.hard_bound if everything else self.hard_bound - len(self.inbox))
         for payload in payloads:
-            self._take(payload)
-        if payloads:
-            self.last_arrival = time.monotonic()
+            self.receive(payload)
         return len(payloads)
 
-    # -- arrivals: from zenoh's queue (``_pull``) or a callback on a zenoh thread ----------------------
-    def on_insert(self, _key: str, payload: bytes) -> None:
-        with self._arrival_lock:
-            self._arriving += 1
-        try:
-            self._take(payload)
-        finally:
-            with self._arrival_lock:
-                self._arriving -= 1
-                self.last_arrival = time.monotonic()
-
-    def _take(self, payload: bytes) -> None:
-        """A message arrived: decoded and checked at once (a bad one is rejected and counted, never queued or
-        refused), then queued, or refused past the inbox's bound."""
+    # -- arrivals (the draining thread) ----------------------------------------------------------------
+    def receive(self, payload: bytes) -> None:
+        """A message arrived (``_pull`` hands in each it takes from zenoh's queue; tests hand them in
+        directly): decoded and checked at once (a bad one is rejected and counted, never queued or refused),
+        then queued, or refused past the inbox's bound."""
+        self.last_arrival = time.monotonic()
         if (message := self._checked(payload)) is None:
             return
         sender, seq = message.actor_id, message.seq
-        with self._arrival_lock:
-            mine = self._queued_by.get(sender, 0)
-            # past the bound (a sender ignoring the flow signal, while the rate limiter holds the shard)
-            admit = self.inbox.qsize() < self.hard_bound or mine < self.high_water
-            if admit:
-                try:
-                    self.inbox.put_nowait((sender, message))
-                    self._queued_by[sender] = mine + 1
-                except queue.Full:  # twice the bound: anyone
-                    admit = False
-            if admit:  # the highest number that came from each sender, inserted or refused
-                self.last_arrived[sender] = max(seq, self.last_arrived.get(sender, -1))
-        if not admit:
+        self.last_arrived[sender] = max(seq, self.last_arrived.get(sender, -1))  # inserted or refused
+        mine = self._queued_by.get(sender, 0)
+        # past the bound (a sender ignoring the flow signal, while the rate limiter holds the shard) a sender
+        # holding its share is refused; past twice the bound, anyone
+        queued = len(self.inbox)
+        if queued >= 2 * self.hard_bound or (queued >= self.hard_bound and mine >= self.high_water):
             self._refuse(sender, seq, len(message.batch))
+            return
+        self.inbox.append((sender, message))
+        self._queued_by[sender] = mine + 1
 
     def _checked(self, payload: bytes) -> wire.Transitions | None:
         """``payload`` decoded in full; None (rejected and counted) when bad."""
@@ -194,11 +180,8 @@ class ShardServer:
 
     def _refuse(self, sender: int, seq: int, transitions: int) -> None:
         """Count a message refused at the inbox's bound."""
-        with self._arrival_lock:  # the highest number that came from each sender, inserted or refused
-            self.last_arrived[sender] = max(seq, self.last_arrived.get(sender, -1))
-        with self._refused_lock:
-            self.refused_by_sender[sender] = self.refused_by_sender.get(sender, 0) + 1
-            self._refused_seqs.setdefault(sender, []).append(seq)
+        self.refused_by_sender[sender] = self.refused_by_sender.get(sender, 0) + 1
+        self._refused_seqs.setdefault(sender, []).append(seq)
         self._count("refused_inserts", transitions)
         self._count("refused_messages")
         if sum(self.refused_by_sender.values()) in (1, 10, 100, 1000) or self.refused_by_sender[sender] % 10_000 == 0:
@@ -253,16 +236,12 @@ class ShardServer:
                 self.publish_flow()
                 return inserted
             taken = [first]
-            while len(taken) < GROUP_MESSAGES:
-                try:
-                    taken.append(self.inbox.get_nowait())
-                except queue.Empty:
-                    break
-            with self._arrival_lock:
-                for sender, _ in taken:
-                    self._queued_by[sender] -= 1
-                    if not self._queued_by[sender]:
-                        del self._queued_by[sender]
+            while len(taken) < GROUP_MESSAGES and self.inbox:
+                taken.append(self.inbox.popleft())
+            for sender, _ in taken:
+                self._queued_by[sender] -= 1
+                if not self._queued_by[sender]:
+                    del self._queued_by[sender]
             self.publish_flow()
             inserted += self._insert([message for _, message in taken], stop)
             if time.monotonic() >= deadline:
@@ -272,19 +251,16 @@ class ShardServer:
         """The oldest message in the inbox, waiting for one until ``deadline``; None when none came. With
         zenoh's queue (``serve``) it is looked at again after 0.2 ms, then, while nothing comes, twice as
         long each time up to 20 ms (``_nap``, kept across calls: a wake-up costs ~20-50 µs of CPU on a VM,
-        so an idle shard wakes ~50 times a second); a message resets it."""
+        so an idle shard wakes ~50 times a second); a message resets it. Without it (a shard fed by
+        ``receive`` calls) nothing can come while it waits: None at once."""
         while True:
             self._pull()
-            remaining = deadline - time.monotonic()
-            try:
-                if self.inbound is None:  # messages arrive by ``on_insert`` calls
-                    return self.inbox.get(timeout=max(0.0, remaining))
-                message = self.inbox.get_nowait()
+            if self.inbox:
                 self._nap = NAP_FIRST_S
-                return message
-            except queue.Empty:
-                if self.inbound is None or remaining <= 0:
-                    return None
+                return self.inbox.popleft()
+            remaining = deadline - time.monotonic()
+            if self.inbound is None or remaining <= 0:
+                return None
             time.sleep(min(self._nap, remaining))
             self._nap = min(2 * self._nap, NAP_MOST_S)
 
@@ -334,10 +310,9 @@ class ShardServer:
         elif start:
             previous = -1
         if message.seq != previous + 1:
-            with self._refused_lock:  # the refused messages in between are counted already
-                pending = self._refused_seqs.get(message.actor_id, [])
-                refused = sum(previous < q < message.seq for q in pending)
-                self._refused_seqs[message.actor_id] = [q for q in pending if q > message.seq]
+            pending = self._refused_seqs.get(message.actor_id, [])  # the refused messages in between are
+            refused = sum(previous < q < message.seq for q in pending)  # counted already
+            self._refused_seqs[message.actor_id] = [q for q in pending if q > message.seq]
             unexplained = message.seq - previous - 1 - refused
             if unexplained:
                 self._count("seq_gaps")
@@ -357,13 +332,11 @@ class ShardServer:
         began, taken = time.monotonic(), 0
         while time.monotonic() < began + most_s:
             taken += self.drain(timeout=0.02, stop=stop)
-            with self._arrival_lock:
-                quiet = not self._arriving and time.monotonic() - max(self.last_arrival, began) >= quiet_s
-            if quiet and self.inbox.empty():
+            quiet = time.monotonic() - max(self.last_arrival, began) >= quiet_s
+            if quiet and not self.inbox:
                 log.info("stopping: inserted %d transitions that were queued or still arriving, in %.2f s",
                          taken, time.monotonic() - began)
-                with self._arrival_lock:
-                    last = sorted(self.last_arrived.items())
+                last = sorted(self.last_arrived.items())
                 log.info("the last message that came from each sender (id: seq): %s",
                          ", ".join(f"{sender}: {seq}" for sender, seq in last) or "none")
                 return True
@@ -371,7 +344,7 @@ class ShardServer:
 
     @property
     def accepting(self) -> bool:
-        return not self.closing and self.inbox.qsize() < self.high_water
+        return not self.closing and len(self.inbox) < self.high_water
 
     def publish_flow(self, force: bool = False) -> None:
         """Tell the actors whether to send here (every 20 ms, and at once when it changes)."""
@@ -381,7 +354,7 @@ class ShardServer:
         now = time.monotonic()
         last, when = self._flow_sent
         if force or accepting != last or now - when >= 0.02:
-            values = {"accepting": float(accepting), "queue": float(self.inbox.qsize())}
+            values = {"accepting": float(accepting), "queue": float(len(self.inbox))}
             try:
                 self.flow_publisher.put(wire.encode(wire.Status("replay", self.shard, values)))
             except Exception as err:  # noqa: BLE001 - a lost signal must not stop the shard (actors time out)
@@ -392,9 +365,8 @@ class ShardServer:
         with self.lock:
             values = {"size": self.store.size, "capacity": self.store.capacity, "rows": self.store.rows,
                       "row_capacity": self.store.row_capacity,
-                      "total_priority": self.store.total_priority, "queue": self.inbox.qsize()}
-        with self._refused_lock:
-            values.update({f"refused_from_{sender}": float(n) for sender, n in self.refused_by_sender.items()})
+                      "total_priority": self.store.total_priority, "queue": len(self.inbox)}
+        values.update({f"refused_from_{sender}": float(n) for sender, n in self.refused_by_sender.items()})
         values.update(self.restored)
         return values
 

@@ -294,61 +294,66 @@ def test_a_full_inbox_refuses_and_counts_per_sender_and_the_gap_is_not_missing()
         return wire.encode(wire.Transitions(sender, seq, 0, np.ones(4, dtype=np.float32), transitions(4, rng)))
 
     def drain_all() -> None:
-        while shard.inbox.qsize():
+        while len(shard.inbox):
             shard.drain(timeout=0.2)
 
     decodes: list[int] = []
     original_decode = shard._decode
     shard._decode = lambda payload: decodes.append(1) or original_decode(payload)
     for seq in range(bound + 3):  # nobody drains: the last three of sender 5 find the inbox at its bound
-        shard.on_insert("k", message(5, seq))
+        shard.receive(message(5, seq))
     assert shard.refused_by_sender == {5: 3} and rates.totals["refused_inserts"] == 12
     # past the bound a sender holding less than its share (queue_messages) is let in, so one that follows
     # the flow signal is not refused because another floods; at twice the bound everyone is refused
     for sender in range(20, 20 + bound):
-        shard.on_insert("k", message(sender, 0))
-    assert shard.refused_by_sender == {5: 3} and shard.inbox.full()
-    shard.on_insert("k", message(13, 0))  # a sender whose first message is refused
+        shard.receive(message(sender, 0))
+    assert shard.refused_by_sender == {5: 3} and len(shard.inbox) == 2 * shard.hard_bound
+    shard.receive(message(13, 0))  # a sender whose first message is refused
     assert shard.refused_by_sender == {5: 3, 13: 1}
     drain_all()
     assert shard.store.size == 4 * 2 * bound
     # every message was decoded once, as it arrived (a refused one too: to count a bad one as bad input)
     assert len(decodes) == (bound + 3) + bound + 1
     shard._decode = original_decode
-    shard.on_insert("k", message(5, bound + 3))  # the next one: the refused three are the only gap
-    shard.on_insert("k", message(9, 0))
+    shard.receive(message(5, bound + 3))  # the next one: the refused three are the only gap
+    shard.receive(message(9, 0))
     drain_all()
     assert shard.store.size == 4 * (2 * bound + 2)
     assert rates.totals.get("missing_messages", 0) == 0 and rates.totals.get("seq_gaps", 0) == 0
-    shard.on_insert("k", message(9, 3))  # positive control: two messages of sender 9 never arrived
+    shard.receive(message(9, 3))  # positive control: two messages of sender 9 never arrived
     drain_all()
     assert rates.totals["missing_messages"] == 2 and rates.totals["seq_gaps"] == 1
     assert shard.status()["refused_from_5"] == 3
     # a sender's first message to a fresh shard is number 0 (senders 5 and 9 above: nothing missing at the
     # start); one whose first arrival is number 3 lost three while its link formed, which no gap between two
     # arrivals shows
-    shard.on_insert("k", message(13, 1))  # its refused message 0 is counted already: not missing at the start
+    shard.receive(message(13, 1))  # its refused message 0 is counted already: not missing at the start
     drain_all()
     assert rates.totals.get("missing_at_start", 0) == 0
-    shard.on_insert("k", message(11, 3))
+    shard.receive(message(11, 3))
     drain_all()
     assert rates.totals["missing_at_start"] == 3 and rates.totals["missing_messages"] == 2
     # a restored shard cannot tell those from what its previous process took: it counts none
     restored = ShardServer(small_config(**{"replay.capacity": 1000}), 0, SHAPE, seed=0, rates=Rates())
     restored.restored = {"restored_size": 4.0, "restored_digest": 1.0}
-    restored.on_insert("k", message(11, 3))
+    restored.receive(message(11, 3))
     restored.drain(timeout=0.2)
     assert restored.store.size == 4 and restored.rates.totals.get("missing_at_start", 0) == 0
 
 
 
-def test_a_stopping_shard_takes_what_still_arrives_before_it_lets_go() -> None:
+def test_a_stopping_shard_takes_what_still_arrives_before_it_lets_go(sessions) -> None:
     """``settle`` (a shard's shutdown, before it undeclares its insert subscription): the flow signal says
     stop at once, and messages that still come in (a socket's backlog after a flood) are inserted until none
-    has come for ``quiet_s``; a sender that never stops is given up on after ``most_s``."""
+    has come for ``quiet_s``; a sender that never stops is given up on after ``most_s``. The messages come
+    over zenoh, into the shard as its process serves it."""
     import threading
 
+    server_session, client, _ = sessions
     shard = ShardServer(small_config(**{"replay.capacity": 1000}), 0, SHAPE, seed=0, queue_messages=4)
+    entities = serve(server_session, shard, "t6")
+    publisher = transport.declare_data_publisher(client, transport.keys.insert("t6", 0))
+    assert transport.wait_matched(publisher)
     rng = np.random.default_rng(6)
     messages = [wire.encode(wire.Transitions(5, seq, 0, np.ones(4, dtype=np.float32), transitions(4, rng)))
                 for seq in range(12)]
@@ -358,32 +363,37 @@ def test_a_stopping_shard_takes_what_still_arrives_before_it_lets_go() -> None:
         def send() -> None:
             for payload in batch:
                 time.sleep(gap_s)
-                shard.on_insert("k", payload)
+                publisher.put(payload)
         thread = threading.Thread(target=send)
         thread.start()
         return thread
 
-    # nothing arrives: it lets go after quiet_s
-    started = time.monotonic()
-    assert shard.settle(quiet_s=0.3, most_s=10.0)
-    assert 0.3 <= time.monotonic() - started < 5.0 and not shard.accepting
-    # ten messages 0.1 s apart after the stop began: all inserted, and it waited for the last one
-    thread = late(messages[:10], 0.1)
-    started = time.monotonic()
-    assert shard.settle(quiet_s=0.3, most_s=10.0)
-    took = time.monotonic() - started
-    thread.join()
-    assert shard.store.size == 40 and took >= 1.0 + 0.3 - 0.05, took
-    # a sender that keeps going (a message every 0.2 s) past most_s: settle gives up and says so, where the
-    # same settings let go of a sender that stopped (the two messages before it, the control)
-    thread = late(messages[10:], 0.2)
-    assert shard.settle(quiet_s=0.5, most_s=3.0)
-    thread.join()
-    endless = late([messages[0]] * 15, 0.2)  # 3 s of messages (repeats: counted as gaps, stored all the same)
-    started = time.monotonic()
-    assert not shard.settle(quiet_s=0.5, most_s=1.5)
-    assert time.monotonic() - started < 2.5
-    endless.join()
+    try:
+        # nothing arrives: it lets go after quiet_s
+        started = time.monotonic()
+        assert shard.settle(quiet_s=0.3, most_s=10.0)
+        assert 0.3 <= time.monotonic() - started < 5.0 and not shard.accepting
+        # ten messages 0.1 s apart after the stop began: all inserted, and it waited for the last one
+        thread = late(messages[:10], 0.1)
+        started = time.monotonic()
+        assert shard.settle(quiet_s=0.3, most_s=10.0)
+        took = time.monotonic() - started
+        thread.join()
+        assert shard.store.size == 40 and took >= 1.0 + 0.3 - 0.05, took
+        # a sender that keeps going (a message every 0.2 s) past most_s: settle gives up and says so, where the
+        # same settings let go of a sender that stopped (the two messages before it, the control)
+        thread = late(messages[10:], 0.2)
+        assert shard.settle(quiet_s=0.5, most_s=3.0)
+        thread.join()
+        endless = late([messages[0]] * 15, 0.2)  # 3 s of messages (repeats: counted as gaps, stored all the same)
+        started = time.monotonic()
+        assert not shard.settle(quiet_s=0.5, most_s=1.5)
+        assert time.monotonic() - started < 2.5
+        endless.join()
+    finally:
+        shard.stop_serving(entities)
+        publisher.undeclare()
+
 
 def test_shard_drops_bad_messages_and_keeps_serving(sessions):
     server_session, client, _ = sessions
@@ -554,16 +564,16 @@ def test_a_bad_message_is_counted_as_bad_whether_the_inbox_has_room_or_not() -> 
         batch.reward[:] = reward
         return wire.encode(wire.Transitions(2, seq, 0, np.ones(4, dtype=np.float32), batch))
 
-    shard.on_insert("k", message(0, np.inf))  # an infinite reward: the header is fine
-    assert shard.inbox.qsize() == 0 and shard.bad_input.counts == {"transitions.batch.reward": 1}
+    shard.receive(message(0, np.inf))  # an infinite reward: the header is fine
+    assert len(shard.inbox) == 0 and shard.bad_input.counts == {"transitions.batch.reward": 1}
     for seq in range(1, shard.hard_bound + 1):  # fill the inbox to its bound with good messages
-        shard.on_insert("k", message(seq))
-    assert shard.inbox.qsize() == shard.hard_bound
-    shard.on_insert("k", message(99, np.nan))  # a bad one at a full inbox: bad input, not refused
+        shard.receive(message(seq))
+    assert len(shard.inbox) == shard.hard_bound
+    shard.receive(message(99, np.nan))  # a bad one at a full inbox: bad input, not refused
     assert shard.bad_input.counts["transitions.batch.reward"] == 2 and not shard.refused_by_sender
-    shard.on_insert("k", message(shard.hard_bound + 1))  # a good one: refused (the positive control)
+    shard.receive(message(shard.hard_bound + 1))  # a good one: refused (the positive control)
     assert shard.refused_by_sender == {2: 1} and rates.totals["refused_inserts"] == 4
-    while shard.inbox.qsize():
+    while len(shard.inbox):
         shard.drain(timeout=0.2)
     assert shard.store.size == 4 * shard.hard_bound
 
@@ -587,7 +597,7 @@ def test_a_shard_inserts_the_queued_messages_together_and_a_bad_one_alone_is_rej
         shard = ShardServer(small_config(**{"replay.capacity": 1000}), 0, SHAPE, seed=0, rates=rates,
                             queue_messages=8)
         for payload in payloads:
-            shard.on_insert("k", payload)
+            shard.receive(payload)
             if not together:
                 shard.drain(timeout=0.05)
         inserts: list[int] = []
