@@ -3,8 +3,8 @@
 1. insert path vs raw Zenoh: a second process puts messages of one encoded 64-transition size; raw =
    a subscriber that only counts them, lakefleet = the shard as its process serves it (``ShardServer.serve``:
    zenoh's queue taken by the shard's thread, decode + validate + store insert). The sender floods (it
-   ignores the shard's flow signal: the shard refuses what its inbox cannot hold, decoding each refused
-   message so that a bad one counts as bad input); a last row has it wait on the flow signal as actors do.
+   ignores the shard's flow signal: past the inbox's bound its puts block until the shard takes more); a
+   last row has it wait on the flow signal as actors do.
 2. learner fed over Zenoh vs from a local store: the same compact learner on the 58x38 lake, batches from a
    shard process through the prefetcher vs sampled in-process.
 3. actor scaling: env-steps/s of 1..cores actor processes (each a ``FleetActor`` on 4 lakes, compact
@@ -100,8 +100,8 @@ def insert_throughput(seconds: float) -> list[dict[str, Any]]:
                 paths.append(str(Path(folder) / f"{len(rows)}-{k}.msg"))
                 Path(paths[-1]).write_bytes(wire.encode(wire.Transitions(0, k, 0, np.ones(64, np.float32), batch)))
             rows += _insert_rates(config, shape, seconds, kind, paths)
-        # the same messages from a sender that waits on the shard's flow signal, as actors do: the shard
-        # then spends nothing on messages it has to refuse (its ratio: to the raw run just before it)
+        # the same messages from a sender that waits on the shard's flow signal, as actors do (its ratio: to
+        # the raw run just before it)
         rows += _insert_rates(config, shape, seconds, "an actor's messages", paths, flow=True)[1:]
     return rows
 

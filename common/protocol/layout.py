@@ -7,7 +7,7 @@ compiled loop over its bytes and returns where each value lies; ``wire`` then bu
 the payload and runs the same value checks as its general decoder.
 
 The reader knows msgpack's byte formats and nothing of the messages: it runs a *program*, a list of steps
-built from a message's field declarations (``wire._layout_program``):
+built from a message's field declarations (``wire._layout_of``):
 
     MAP n                     a map header of exactly n entries
     STR s                     a string equal to string s of the table (a key, the kind, a codec)

@@ -234,8 +234,9 @@ _CHECKED = tuple((name, "map" if name in MAP_FIELDS else "cells" if name.endswit
 # The two element-wise checks of ``validate`` as one-pass kernels (every shard runs them on every message:
 # numpy's several passes and temporaries cost ~80 µs a 64-transition batch). Each has its numpy twin below,
 # which the tests hold it to. They keep the GIL (no ``nogil``): each runs for a few µs, too short for another
-# thread to use the time, and each release lets a waiting thread (a shard's zenoh callback) take the GIL,
-# which the caller then waits to get back (``bench pipeline``: ~10% of a shard's insert rate).
+# thread to use the time, and each release lets a waiting thread (a zenoh callback) take the GIL, which the
+# caller then waits to get back (``bench pipeline``, measured while a shard still took its inserts in a
+# callback: ~10% of its insert rate).
 
 
 def unit_f16(values: np.ndarray) -> bool:

@@ -895,18 +895,17 @@ def _view(payload: bytes, out: list[int], slot: int, dtype: np.dtype, ndim: int)
     return np.frombuffer(payload, dtype, math.prod(shape), out[slot]).reshape(shape)
 
 
-def _locate(payload: Any, expect: type) -> tuple[_Layout, np.ndarray, list[int]] | None:
-    """(the layout, the payload's bytes, where its values lie) when ``payload`` is laid out as ``encode``
-    writes ``expect`` (its version included), else None."""
+def _locate(payload: Any, expect: type) -> tuple[_Layout, list[int]] | None:
+    """(the layout, where the payload's values lie) when ``payload`` is laid out as ``encode`` writes
+    ``expect`` (its version included), else None."""
     layout = _LAYOUTS[expect]
     if layout is None or type(payload) is not bytes or len(payload) > MAX_MESSAGE_BYTES:
         return None
     found = np.empty(layout.slots, dtype=np.int64)
-    buf = np.frombuffer(payload, dtype=np.uint8)
-    if not layout_reader.read(buf, layout.program, found, MAX_ARRAY_ELEMENTS):
+    if not layout_reader.read(np.frombuffer(payload, dtype=np.uint8), layout.program, found, MAX_ARRAY_ELEMENTS):
         return None
     out = found.tolist()
-    return (layout, buf, out) if out[layout.version] == FORMAT_VERSION else None  # else the general decoder
+    return (layout, out) if out[layout.version] == FORMAT_VERSION else None  # else the general decoder
     # names the version
 
 
@@ -921,7 +920,7 @@ def _read_layout(payload: Any, expect: type, shape: BatchShape | None) -> dict[s
     when ``payload`` is not laid out as ``encode`` writes it (then the general decoder reads it)."""
     if (located := _locate(payload, expect)) is None:
         return None
-    layout, buf, out = located
+    layout, out = located
     fields: dict[str, Any] = {}
     for name, label, spec, where in layout.fields:
         if isinstance(spec, Int):
