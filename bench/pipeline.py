@@ -62,7 +62,8 @@ while time.monotonic() < deadline:
         continue
     pub.put(payloads[n % 8])
     n += 1
-session.put({key!r} + "/end", b"END")  # after the messages, on the same link
+# after the messages, on the same link; a blocking put (a dropping one is lost when the queue is full)
+transport.put(session, {key!r} + "/end", b"END")
 print(n)
 transport.close_session(session)  # END leaves the queue before the link closes
 """
@@ -106,6 +107,9 @@ def insert_throughput(seconds: float) -> list[dict[str, Any]]:
     return rows
 
 
+END_GRACE_S = 10.0  # how long after the sender exits its END message may take to arrive
+
+
 def _insert_rates(config: TrainConfig, shape: wire.BatchShape, seconds: float, kind: str,
                   paths: list[str], flow: bool = False) -> list[dict[str, Any]]:
     from replay.service import ShardServer
@@ -131,11 +135,16 @@ def _insert_rates(config: TrainConfig, shape: wire.BatchShape, seconds: float, k
         code = _SENDER.format(repo=str(REPO), port=port, key=key, raw=raw, seconds=seconds, paths=paths,
                               flow_key=flow_key)
         sender = subprocess.Popen([sys.executable, "-c", code], cwd=REPO, stdout=subprocess.PIPE, text=True)
-        started = None
+        started, gone = None, None
         while not done.is_set():
             inserted = server.drain(timeout=0.05)
             if started is None and (received[0] or inserted):
                 started = time.monotonic()
+            if gone is None and sender.poll() is not None:
+                gone = time.monotonic()  # its END is on the way, or it failed
+            if gone is not None and (sender.returncode or time.monotonic() - gone > END_GRACE_S):
+                raise RuntimeError(f"the benchmark's sender exited ({sender.returncode}) and its END "
+                                   f"did not arrive within {END_GRACE_S} s")
         server.drain(timeout=0.2)
         elapsed = time.monotonic() - (started or time.monotonic())
         sender.wait(timeout=30)
