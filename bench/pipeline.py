@@ -23,6 +23,7 @@ import dataclasses
 import functools
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -159,8 +160,14 @@ def _insert_rates(config: TrainConfig, shape: wire.BatchShape, seconds: float, k
     return rows
 
 
-def learner_feed(updates: int) -> list[dict[str, Any]]:
-    """Compact learner on 58x38: batches from a local store vs from a shard process over Zenoh."""
+FEED_ROUNDS = 3  # local and zenoh-fed updates alternate in this many rounds: drift hits both alike
+
+
+def learner_feed(updates: int, rounds: int = FEED_ROUNDS) -> list[dict[str, Any]]:
+    """Compact learner on 58x38: batches from a local store vs from a shard process over Zenoh, ``updates``
+    of each, taken in ``rounds`` alternating rounds (local, zenoh, local, ...) so that the machine's drift
+    over the run (another tenant, turbo, the allocator's state) falls on both sides; each rate is the
+    updates over the summed time of its rounds."""
     import torch
 
     from common.lake.env import lake_geometry
@@ -178,16 +185,19 @@ def learner_feed(updates: int) -> list[dict[str, Any]]:
     for b in fill:
         store.insert(b, np.ones(len(b)))
     learner.update_from_batch(geometry, store.sample(64, 0.6).transitions, np.ones(64))
-    start = time.perf_counter()
-    for _ in range(updates):
-        sample = store.sample(64, 0.6, rng)
-        result = learner.update_from_batch(geometry, sample.transitions, sample.weights)
-        store.update_priorities(sample.ids, result.abs_td + 1e-6)
-    local = updates / (time.perf_counter() - start)
+
+    def local_round(n: int) -> float:
+        start = time.perf_counter()
+        for _ in range(n):
+            sample = store.sample(64, 0.6, rng)
+            result = learner.update_from_batch(geometry, sample.transitions, sample.weights)
+            store.update_priorities(sample.ids, result.abs_td + 1e-6)
+        return time.perf_counter() - start
+
     # the same over Zenoh: a shard process answering sample queries
-    run_dir = Path(tempfile.mkdtemp(prefix="lakefleet-bench-"))
     from common.config import dump_toml
 
+    run_dir = Path(tempfile.mkdtemp(prefix="lakefleet-bench-"))
     (run_dir / "config.toml").write_text(dump_toml(dataclasses.replace(
         config, replay=dataclasses.replace(config.replay, min_fill=64, capacity=10_000))))
     port = transport.free_port()
@@ -195,6 +205,7 @@ def learner_feed(updates: int) -> list[dict[str, Any]]:
     shard = subprocess.Popen([sys.executable, "-m", "deploy.cli", "replay", "--run-dir", str(run_dir), "--shard", "0",
                               "--connect", transport.endpoint(port)], cwd=REPO, stdout=subprocess.DEVNULL,
                              stderr=subprocess.DEVNULL)
+    stop = threading.Event()
     try:
         pub = transport.declare_data_publisher(session, transport.keys.insert(run_dir.name, 0))
         assert transport.wait_matched(pub, 30)
@@ -202,25 +213,35 @@ def learner_feed(updates: int) -> list[dict[str, Any]]:
             pub.put(wire.encode(wire.Transitions(0, k, 0, np.ones(len(b), dtype=np.float32), b)))
         from common.runtime.service import Rates
 
-        stop = threading.Event()
         prefetcher = Prefetcher(session, run_dir.name, 1, 64, lambda: 0.6, 4, stop, Rates(),
                                 shape=wire.BatchShape.of(geometry, 4))
         prefetcher.start()
         prio = transport.declare_data_publisher(session, transport.keys.priorities(run_dir.name, 0))
         prefetcher.ready.get(timeout=60)
-        start = time.perf_counter()
-        for _ in range(updates):
-            batch = prefetcher.ready.get(timeout=30)
-            result = learner.update_from_batch(geometry, batch.transitions, batch.weights)
-            prio.put(wire.encode(wire.PriorityUpdate(batch.ids, result.abs_td + 1e-6)))
-        remote = updates / (time.perf_counter() - start)
-        stop.set()
+
+        def zenoh_round(n: int) -> float:
+            start = time.perf_counter()
+            for _ in range(n):
+                batch = prefetcher.ready.get(timeout=30)
+                result = learner.update_from_batch(geometry, batch.transitions, batch.weights)
+                prio.put(wire.encode(wire.PriorityUpdate(batch.ids, result.abs_td + 1e-6)))
+            return time.perf_counter() - start
+
+        sizes = [updates // rounds + (k < updates % rounds) for k in range(rounds)]
+        local_s = zenoh_s = 0.0
+        for n in sizes:
+            local_s += local_round(n)
+            zenoh_s += zenoh_round(n)
     finally:
+        stop.set()
         shard.terminate()
         shard.wait(timeout=30)
         session.close()
+        shutil.rmtree(run_dir, ignore_errors=True)
+    local, remote = updates / local_s, updates / zenoh_s
     return [{"what": "learner fed from a local store", "updates_per_s": local},
-            {"what": "learner fed over zenoh (prefetched)", "updates_per_s": remote, "ratio_to_local": remote / local}]
+            {"what": "learner fed over zenoh (prefetched)", "updates_per_s": remote, "ratio_to_local": remote / local,
+             "rounds": rounds}]
 
 
 _ACTOR_LOOP = r"""
@@ -368,6 +389,7 @@ def cpu_shares(seconds: float, min_fill: int = 500) -> list[dict[str, Any]]:
     status = {p.stem: json.loads(p.read_text())["values"] for p in (run_dir / "status").glob("*.json")}
     up.send_signal(signal.SIGTERM)
     up.wait(timeout=120)
+    shutil.rmtree(run_dir.parent, ignore_errors=True)
     for row in rows:
         values = status.get(row["process"], {})
         for key in ("env_steps_per_s", "inserts_per_s", "samples_per_s", "updates_per_s"):
