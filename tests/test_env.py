@@ -13,6 +13,10 @@ from gymnasium.utils.env_checker import check_env
 from common.config import EnvSettings
 from common.lake.env import HEADINGS, LakeBatch, LakeEnv, ground_truth
 from common.lake.gp import (
+    Kernel,
+    Samples,
+    Window,
+    gp_conditional,
     legacy_map_dense,
     legacy_normaliser,
     matern,
@@ -187,6 +191,51 @@ def test_gp_map_stays_right_when_a_boat_resamples_one_place_many_times(small_map
         samples.append(env.positions.copy())
     reference = posterior_variance_dense(env.geometry.water_cells, np.concatenate(samples), 1.5, 0.75, 1e-4)
     np.testing.assert_allclose(env.state.var[0], reference, atol=1e-8, rtol=0)
+
+
+def _conditional_row_by_row(L, W, pos, m, x, kernel, win_idx, win_k):
+    """gp_conditional's arithmetic written the plain way (plain Python floats): the samples within the radius,
+    the forward substitution one row at a time, the covariances one row of W at a time."""
+    near = [j for j in range(m) if (pos[j, 0] - x[0]) ** 2 + (pos[j, 1] - x[1]) ** 2 <= kernel.radius ** 2]
+    v = [matern(math.sqrt((pos[j, 0] - x[0]) ** 2 + (pos[j, 1] - x[1]) ** 2), kernel.nu, kernel.lengthscale)
+         for j in near]
+    s = 1.0 + kernel.noise
+    for t, j in enumerate(near):
+        acc = v[t]
+        for u in range(t):
+            acc -= float(L[j, near[u]]) * v[u]
+        acc /= float(L[j, j])
+        v[t] = acc
+        s -= acc * acc
+    cov = [float(k) for k in win_k]
+    for t, j in enumerate(near):
+        for w, a in enumerate(win_idx):
+            cov[w] -= float(W[j, a]) * v[t]
+    return near, v, cov, max(s, kernel.noise)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_gp_conditional_kernels_give_the_bits_of_the_row_by_row_loops(seed):
+    """The compiled conditional works four rows at a time; its results must be exactly (==) those of the
+    row-by-row loops, for every count of nearby samples modulo 4 (random factors, not a real GP's)."""
+    rng = np.random.default_rng(seed)
+    n_water, size = 60, 40
+    kernel = Kernel(1.5, 2.0, 1e-4, 5.0)
+    for m in (0, 1, 2, 3, 4, 5, 6, 7, 9, 13, 22, 40):
+        L = np.tril(rng.normal(size=(size, size))) + 4 * np.eye(size)
+        W = rng.normal(size=(size, n_water))
+        pos = rng.uniform(0, 8, size=(size, 2))
+        x = rng.uniform(0, 8, size=2)
+        n_win = int(rng.integers(0, n_water))
+        win = Window(np.zeros(n_water, dtype=np.int64), np.zeros(n_water), np.zeros(n_water),
+                     np.zeros(size, dtype=np.int64), np.zeros(size))
+        win.idx[:n_win] = rng.choice(n_water, size=n_win, replace=False)
+        win.k[:n_win] = rng.uniform(0, 1, size=n_win)
+        n_near, s = gp_conditional(Samples(L, W, pos), m, float(x[0]), float(x[1]), kernel, win, n_win)
+        near, v, cov, s_ref = _conditional_row_by_row(L, W, pos, m, x, kernel, win.idx[:n_win], win.k[:n_win])
+        assert n_near == len(near) and list(win.near[:n_near]) == near
+        assert list(win.v[:n_near]) == v and list(win.cov[:n_win]) == cov and s == s_ref
+    assert m == 40 and n_near >= 8  # the blocked passes ran (positive control of the loop sizes)
 
 
 def test_legacy_map_matches_dense_reference():

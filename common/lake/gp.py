@@ -144,6 +144,81 @@ def window(x0: float, x1: float, cell_index: np.ndarray, kernel: Kernel, win: Wi
 # Exact GP, incremental.
 
 
+@njit(cache=True, inline="always")
+def _forward_substitution(L: np.ndarray, near: np.ndarray, v: np.ndarray, n_near: int, s: float) -> float:
+    """``v[:n_near] <- L^-1 v`` restricted to the nearby samples ``near`` (the others' terms vanish); returns
+    ``s - v.v``. Four rows at a time: their sums over the rows solved before the block are four independent
+    chains through one pass (the single-row loop waits on each subtraction), then the triangle inside the
+    block. Every entry's subtractions run in the same order as row by row, so the result is the same bits."""
+    t = 0
+    while t + 4 <= n_near:
+        j0, j1, j2, j3 = near[t], near[t + 1], near[t + 2], near[t + 3]
+        l0, l1, l2, l3 = L[j0], L[j1], L[j2], L[j3]
+        a0, a1, a2, a3 = v[t], v[t + 1], v[t + 2], v[t + 3]
+        for u in range(t):
+            q = near[u]
+            vu = v[u]
+            a0 -= l0[q] * vu
+            a1 -= l1[q] * vu
+            a2 -= l2[q] * vu
+            a3 -= l3[q] * vu
+        a0 /= l0[j0]
+        a1 -= l1[j0] * a0
+        a2 -= l2[j0] * a0
+        a3 -= l3[j0] * a0
+        a1 /= l1[j1]
+        a2 -= l2[j1] * a1
+        a3 -= l3[j1] * a1
+        a2 /= l2[j2]
+        a3 -= l3[j2] * a2
+        a3 /= l3[j3]
+        v[t], v[t + 1], v[t + 2], v[t + 3] = a0, a1, a2, a3
+        s -= a0 * a0
+        s -= a1 * a1
+        s -= a2 * a2
+        s -= a3 * a3
+        t += 4
+    while t < n_near:
+        j = near[t]
+        acc = v[t]
+        for u in range(t):
+            acc -= L[j, near[u]] * v[u]
+        acc /= L[j, j]
+        v[t] = acc
+        s -= acc * acc
+        t += 1
+    return s
+
+
+@njit(cache=True, inline="always")
+def _covariances(W: np.ndarray, near: np.ndarray, v: np.ndarray, n_near: int, win: Window, n_win: int) -> None:
+    """``win.cov[w] = win.k[w] - sum_t W[near[t], win.idx[w]] v[t]``. Four rows of ``W`` a pass: each cell's
+    covariance is loaded and stored once per four rows instead of once per row, and its subtractions run in
+    the same order as row by row (the same bits)."""
+    win_idx, cov = win.idx, win.cov
+    for w in range(n_win):
+        cov[w] = win.k[w]
+    t = 0
+    while t + 4 <= n_near:
+        r0, r1, r2, r3 = W[near[t]], W[near[t + 1]], W[near[t + 2]], W[near[t + 3]]
+        b0, b1, b2, b3 = v[t], v[t + 1], v[t + 2], v[t + 3]
+        for w in range(n_win):
+            a = win_idx[w]
+            c = cov[w]
+            c -= r0[a] * b0
+            c -= r1[a] * b1
+            c -= r2[a] * b2
+            c -= r3[a] * b3
+            cov[w] = c
+        t += 4
+    while t < n_near:
+        row = W[near[t]]
+        vt = v[t]
+        for w in range(n_win):
+            cov[w] -= row[win_idx[w]] * vt
+        t += 1
+
+
 @njit(cache=True)
 def gp_conditional(gp: Samples, m: int, x0: float, x1: float, kernel: Kernel, win: Window,
                    n_win: int) -> tuple[int, float]:
@@ -153,8 +228,7 @@ def gp_conditional(gp: Samples, m: int, x0: float, x1: float, kernel: Kernel, wi
     Writes the covariances into ``win.cov[:n_win]`` and the solve into ``win.near`` (indices of the samples
     within the radius) and ``win.v``; returns ``(n_near, s)`` with ``s = posterior variance at x + noise``.
     The variance reduction this sample makes at window cell ``w`` is ``cov[w]^2 / s``."""
-    L, W, spos = gp.L, gp.W, gp.pos
-    win_idx, win_k, cov, near, v = win.idx, win.k, win.cov, win.near, win.v
+    spos, near, v = gp.pos, win.near, win.v
     noise = kernel.noise
     n_near = 0
     r2 = kernel.radius * kernel.radius
@@ -164,23 +238,8 @@ def gp_conditional(gp: Samples, m: int, x0: float, x1: float, kernel: Kernel, wi
             near[n_near] = j
             v[n_near] = matern(math.sqrt(d2), kernel.nu, kernel.lengthscale)
             n_near += 1
-    # forward substitution restricted to the nearby samples (the others' terms vanish)
-    s = 1.0 + noise
-    for t in range(n_near):
-        j = near[t]
-        acc = v[t]
-        for u in range(t):
-            acc -= L[j, near[u]] * v[u]
-        acc /= L[j, j]
-        v[t] = acc
-        s -= acc * acc
-    for w in range(n_win):
-        cov[w] = win_k[w]
-    for t in range(n_near):
-        row = W[near[t]]
-        vt = v[t]
-        for w in range(n_win):
-            cov[w] -= row[win_idx[w]] * vt
+    s = _forward_substitution(gp.L, near, v, n_near, 1.0 + noise)
+    _covariances(gp.W, near, v, n_near, win, n_win)
     if s < noise:  # rounding guard: the posterior variance is never negative
         s = noise
     return n_near, s
