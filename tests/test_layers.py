@@ -123,3 +123,31 @@ def test_the_lake_imports_without_the_transport_the_viewer_or_torch() -> None:
     probe = "import sys, common.runtime.transport; print('zenoh' in sys.modules)"  # positive control
     control = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert control.stdout.strip() == "True", control.stderr
+
+
+def test_numba_caches_are_dropped_when_any_kernel_source_changes(tmp_path):
+    """numba keys a cached kernel on its own file only; ``common`` drops every kernel cache when any kernel
+    folder's source changed (a caller in fleet.py would otherwise keep an old gp.py callee)."""
+    from common import drop_stale_kernel_caches
+
+    for folder in ("a", "b"):
+        (tmp_path / folder / "__pycache__").mkdir(parents=True)
+        (tmp_path / folder / "k.py").write_text("x = 1\n")
+    names = ("k.f-1.py311.nbi", "k.f-1.py311.nbc")
+    caches = [tmp_path / f / "__pycache__" / name for f in ("a", "b") for name in names]
+    for c in caches:
+        c.write_bytes(b"cache")
+    drop_stale_kernel_caches(tmp_path, ("a", "b"))  # no stamp yet: dropped, stamped
+    assert not any(c.exists() for c in caches)
+    for c in caches:
+        c.write_bytes(b"cache")
+    drop_stale_kernel_caches(tmp_path, ("a", "b"))  # nothing changed: kept (the positive control)
+    assert all(c.exists() for c in caches)
+    (tmp_path / "b" / "k.py").write_text("x = 2\n")  # one folder's source changes: both folders' caches go
+    drop_stale_kernel_caches(tmp_path, ("a", "b"))
+    assert not any(c.exists() for c in caches)
+    other = tmp_path / "a" / "__pycache__" / "k.cpython-311.pyc"
+    other.write_bytes(b"bytecode")
+    (tmp_path / "a" / "k.py").write_text("x = 3\n")
+    drop_stale_kernel_caches(tmp_path, ("a", "b"))
+    assert other.exists()  # Python's own bytecode is not numba's to drop
