@@ -216,16 +216,18 @@ def _conditional_row_by_row(L, W, pos, m, x, kernel, win_idx, win_k):
 
 @pytest.mark.parametrize("seed", range(4))
 def test_gp_conditional_kernels_give_the_bits_of_the_row_by_row_loops(seed):
-    """The compiled conditional works four rows at a time; its results must be exactly (==) those of the
-    row-by-row loops, for every count of nearby samples modulo 4 (random factors, not a real GP's)."""
+    """The compiled conditional works several rows at a time; its results must be exactly (==) those of the
+    row-by-row loops, for every count of nearby samples modulo 8 (random factors, not a real GP's)."""
     rng = np.random.default_rng(seed)
-    n_water, size = 60, 40
+    n_water, size = 60, 48
     kernel = Kernel(1.5, 2.0, 1e-4, 5.0)
-    for m in (0, 1, 2, 3, 4, 5, 6, 7, 9, 13, 22, 40):
+    counts = []
+    for m in range(size):
         L = np.tril(rng.normal(size=(size, size))) + 4 * np.eye(size)
         W = rng.normal(size=(size, n_water))
-        pos = rng.uniform(0, 8, size=(size, 2))
-        x = rng.uniform(0, 8, size=2)
+        pos = rng.uniform(0, 3, size=(size, 2))  # within the radius of x ...
+        pos[4::5] += 20.0  # ... but every fifth, far away: m -> every near count from 0 to 38
+        x = rng.uniform(0, 3, size=2)
         n_win = int(rng.integers(0, n_water))
         win = Window(np.zeros(n_water, dtype=np.int64), np.zeros(n_water), np.zeros(n_water),
                      np.zeros(size, dtype=np.int64), np.zeros(size))
@@ -235,7 +237,9 @@ def test_gp_conditional_kernels_give_the_bits_of_the_row_by_row_loops(seed):
         near, v, cov, s_ref = _conditional_row_by_row(L, W, pos, m, x, kernel, win.idx[:n_win], win.k[:n_win])
         assert n_near == len(near) and list(win.near[:n_near]) == near
         assert list(win.v[:n_near]) == v and list(win.cov[:n_win]) == cov and s == s_ref
-    assert m == 40 and n_near >= 8  # the blocked passes ran (positive control of the loop sizes)
+        counts.append(n_near)
+    # the blocked passes ran in every combination (positive control of the loop sizes)
+    assert {n % 8 for n in counts if n >= 8} == set(range(8)) and max(counts) >= 16
 
 
 def test_legacy_map_matches_dense_reference():

@@ -191,25 +191,54 @@ def _forward_substitution(L: np.ndarray, near: np.ndarray, v: np.ndarray, n_near
 
 
 @njit(cache=True, inline="always")
+def _subtract_8_rows(cov: np.ndarray, win_idx: np.ndarray, n_win: int, W: np.ndarray, near: np.ndarray,
+                     v: np.ndarray, t: int) -> None:
+    r0, r1, r2, r3 = W[near[t]], W[near[t + 1]], W[near[t + 2]], W[near[t + 3]]
+    r4, r5, r6, r7 = W[near[t + 4]], W[near[t + 5]], W[near[t + 6]], W[near[t + 7]]
+    b0, b1, b2, b3, b4, b5, b6, b7 = v[t], v[t + 1], v[t + 2], v[t + 3], v[t + 4], v[t + 5], v[t + 6], v[t + 7]
+    for w in range(n_win):
+        a = win_idx[w]
+        c = cov[w]
+        c -= r0[a] * b0
+        c -= r1[a] * b1
+        c -= r2[a] * b2
+        c -= r3[a] * b3
+        c -= r4[a] * b4
+        c -= r5[a] * b5
+        c -= r6[a] * b6
+        c -= r7[a] * b7
+        cov[w] = c
+
+
+@njit(cache=True, inline="always")
+def _subtract_4_rows(cov: np.ndarray, win_idx: np.ndarray, n_win: int, W: np.ndarray, near: np.ndarray,
+                     v: np.ndarray, t: int) -> None:
+    r0, r1, r2, r3 = W[near[t]], W[near[t + 1]], W[near[t + 2]], W[near[t + 3]]
+    b0, b1, b2, b3 = v[t], v[t + 1], v[t + 2], v[t + 3]
+    for w in range(n_win):
+        a = win_idx[w]
+        c = cov[w]
+        c -= r0[a] * b0
+        c -= r1[a] * b1
+        c -= r2[a] * b2
+        c -= r3[a] * b3
+        cov[w] = c
+
+
+@njit(cache=True, inline="always")
 def _covariances(W: np.ndarray, near: np.ndarray, v: np.ndarray, n_near: int, win: Window, n_win: int) -> None:
-    """``win.cov[w] = win.k[w] - sum_t W[near[t], win.idx[w]] v[t]``. Four rows of ``W`` a pass: each cell's
-    covariance is loaded and stored once per four rows instead of once per row, and its subtractions run in
-    the same order as row by row (the same bits)."""
+    """``win.cov[w] = win.k[w] - sum_t W[near[t], win.idx[w]] v[t]``. Eight rows of ``W`` a pass (then four,
+    then one): each cell's covariance is loaded and stored once per block instead of once per row, and its
+    subtractions run in the same order as row by row (the same bits)."""
     win_idx, cov = win.idx, win.cov
     for w in range(n_win):
         cov[w] = win.k[w]
     t = 0
-    while t + 4 <= n_near:
-        r0, r1, r2, r3 = W[near[t]], W[near[t + 1]], W[near[t + 2]], W[near[t + 3]]
-        b0, b1, b2, b3 = v[t], v[t + 1], v[t + 2], v[t + 3]
-        for w in range(n_win):
-            a = win_idx[w]
-            c = cov[w]
-            c -= r0[a] * b0
-            c -= r1[a] * b1
-            c -= r2[a] * b2
-            c -= r3[a] * b3
-            cov[w] = c
+    while t + 8 <= n_near:
+        _subtract_8_rows(cov, win_idx, n_win, W, near, v, t)
+        t += 8
+    if t + 4 <= n_near:
+        _subtract_4_rows(cov, win_idx, n_win, W, near, v, t)
         t += 4
     while t < n_near:
         row = W[near[t]]
