@@ -147,14 +147,14 @@ def window(x0: float, x1: float, cell_index: np.ndarray, kernel: Kernel, win: Wi
 @njit(cache=True, inline="always")
 def _forward_substitution(L: np.ndarray, near: np.ndarray, v: np.ndarray, n_near: int, s: float) -> float:
     """``v[:n_near] <- L^-1 v`` restricted to the nearby samples ``near`` (the others' terms vanish); returns
-    ``s - v.v``. Four rows at a time: their sums over the rows solved before the block are four independent
-    chains through one pass (the single-row loop waits on each subtraction), then the triangle inside the
-    block. Every entry's subtractions run in the same order as row by row, so the result is the same bits."""
+    ``s - v.v``. Eight rows at a time: their sums over the rows solved before the block are eight independent
+    chains through one pass (the row-by-row loop waits on each subtraction), then the triangle inside the
+    block row by row. Every entry's subtractions run in the same order as row by row: the same bits."""
     t = 0
-    while t + 4 <= n_near:
-        j0, j1, j2, j3 = near[t], near[t + 1], near[t + 2], near[t + 3]
-        l0, l1, l2, l3 = L[j0], L[j1], L[j2], L[j3]
-        a0, a1, a2, a3 = v[t], v[t + 1], v[t + 2], v[t + 3]
+    while t + 8 <= n_near:
+        l0, l1, l2, l3 = L[near[t]], L[near[t + 1]], L[near[t + 2]], L[near[t + 3]]
+        l4, l5, l6, l7 = L[near[t + 4]], L[near[t + 5]], L[near[t + 6]], L[near[t + 7]]
+        a0, a1, a2, a3, a4, a5, a6, a7 = v[t], v[t + 1], v[t + 2], v[t + 3], v[t + 4], v[t + 5], v[t + 6], v[t + 7]
         for u in range(t):
             q = near[u]
             vu = v[u]
@@ -162,32 +162,31 @@ def _forward_substitution(L: np.ndarray, near: np.ndarray, v: np.ndarray, n_near
             a1 -= l1[q] * vu
             a2 -= l2[q] * vu
             a3 -= l3[q] * vu
-        a0 /= l0[j0]
-        a1 -= l1[j0] * a0
-        a2 -= l2[j0] * a0
-        a3 -= l3[j0] * a0
-        a1 /= l1[j1]
-        a2 -= l2[j1] * a1
-        a3 -= l3[j1] * a1
-        a2 /= l2[j2]
-        a3 -= l3[j2] * a2
-        a3 /= l3[j3]
-        v[t], v[t + 1], v[t + 2], v[t + 3] = a0, a1, a2, a3
-        s -= a0 * a0
-        s -= a1 * a1
-        s -= a2 * a2
-        s -= a3 * a3
-        t += 4
+            a4 -= l4[q] * vu
+            a5 -= l5[q] * vu
+            a6 -= l6[q] * vu
+            a7 -= l7[q] * vu
+        v[t], v[t + 1], v[t + 2], v[t + 3], v[t + 4], v[t + 5], v[t + 6], v[t + 7] = a0, a1, a2, a3, a4, a5, a6, a7
+        end = t + 8
+        while t < end:  # the triangle inside the block, then the rows after it
+            t = _substitute_from(L, near, v, t, end - 8)
+            s -= v[t - 1] * v[t - 1]
     while t < n_near:
-        j = near[t]
-        acc = v[t]
-        for u in range(t):
-            acc -= L[j, near[u]] * v[u]
-        acc /= L[j, j]
-        v[t] = acc
-        s -= acc * acc
-        t += 1
+        t = _substitute_from(L, near, v, t, 0)
+        s -= v[t - 1] * v[t - 1]
     return s
+
+
+@njit(cache=True, inline="always")
+def _substitute_from(L: np.ndarray, near: np.ndarray, v: np.ndarray, t: int, first: int) -> int:
+    """Finish entry ``t`` of the substitution: subtract the terms of rows ``first .. t-1`` (those before
+    ``first`` are in ``v[t]`` already) and divide by the diagonal; returns ``t + 1``."""
+    j = near[t]
+    acc = v[t]
+    for u in range(first, t):
+        acc -= L[j, near[u]] * v[u]
+    v[t] = acc / L[j, j]
+    return t + 1
 
 
 @njit(cache=True, inline="always")
