@@ -23,7 +23,9 @@ def _safe_random_actions(batch: LakeBatch, rng: np.random.Generator) -> np.ndarr
     return score.argmax(axis=-1)
 
 
-def measure(model: str, n_lakes: int, steps: int, map_name: str = "ypacarai_58x38") -> dict[str, Any]:
+def measure(model: str, n_lakes: int, steps: int, map_name: str = "ypacarai_58x38",
+            seconds: float = 0.0) -> dict[str, Any]:
+    """Fleet-steps/s over at least ``steps`` fleet steps and at least ``seconds`` of stepping."""
     batch = LakeBatch(n_lakes, model=model, map=map_name)
     batch.reset(seed=0)
     rng = np.random.default_rng(0)
@@ -31,7 +33,7 @@ def measure(model: str, n_lakes: int, steps: int, map_name: str = "ypacarai_58x3
     batch.reset(seed=1)
     done = 0
     start = time.perf_counter()
-    while done < steps:
+    while done < steps or time.perf_counter() - start < seconds:
         batch.step(_safe_random_actions(batch, rng))
         done += n_lakes
     elapsed = time.perf_counter() - start

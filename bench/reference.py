@@ -97,8 +97,8 @@ def measure_reference(directory: Path, python: str, seconds: float) -> dict[str,
 
 
 def run(directory: Path, python: str | None = None, seconds: float = 20.0) -> list[dict[str, Any]]:
-    """The reference's fleet-steps/s and ours (legacy and exact gp models, 1 and 16 lakes) in one run, with
-    each of ours as a multiple of the reference's."""
+    """The reference's fleet-steps/s and ours (legacy and exact gp models, 1 and 16 lakes) in one run, each
+    for ``seconds``, with each of ours as a multiple of the reference's."""
     from threadpoolctl import threadpool_limits
 
     from bench.env import measure
@@ -108,7 +108,9 @@ def run(directory: Path, python: str | None = None, seconds: float = 20.0) -> li
     with threadpool_limits(limits=1):
         for model in ("legacy", "gp"):
             for lakes in (1, 16):
-                ours = measure(model, lakes, steps=int(max(1000, 400 * seconds)), map_name=MAP)
+                # as long as the reference ran: a row of a second or two is at the mercy of one burst
+                # of another tenant's memory traffic (the exact GP on 16 lakes is bound by memory)
+                ours = measure(model, lakes, steps=1000, map_name=MAP, seconds=seconds)
                 rows.append({"environment": "lakefleet", "model": model, "lakes": lakes,
                              "fleet_steps": ours["fleet_steps"], "fleet_steps_per_s": ours["fleet_steps_per_s"]})
     for row in rows:
