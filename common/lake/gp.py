@@ -167,11 +167,11 @@ def _forward_substitution(L: np.ndarray, near: np.ndarray, v: np.ndarray, n_near
             a6 -= l6[q] * vu
             a7 -= l7[q] * vu
         v[t], v[t + 1], v[t + 2], v[t + 3], v[t + 4], v[t + 5], v[t + 6], v[t + 7] = a0, a1, a2, a3, a4, a5, a6, a7
-        end = t + 8
-        while t < end:  # the triangle inside the block, then the rows after it
-            t = _substitute_from(L, near, v, t, end - 8)
+        first = t
+        while t < first + 8:  # the triangle inside the block
+            t = _substitute_from(L, near, v, t, first)
             s -= v[t - 1] * v[t - 1]
-    while t < n_near:
+    while t < n_near:  # the rows after the last block, one by one
         t = _substitute_from(L, near, v, t, 0)
         s -= v[t - 1] * v[t - 1]
     return s
@@ -210,25 +210,16 @@ def _subtract_8_rows(cov: np.ndarray, win_idx: np.ndarray, n_win: int, W: np.nda
 
 
 @njit(cache=True, inline="always")
-def _subtract_4_rows(cov: np.ndarray, win_idx: np.ndarray, n_win: int, W: np.ndarray, near: np.ndarray,
-                     v: np.ndarray, t: int) -> None:
-    r0, r1, r2, r3 = W[near[t]], W[near[t + 1]], W[near[t + 2]], W[near[t + 3]]
-    b0, b1, b2, b3 = v[t], v[t + 1], v[t + 2], v[t + 3]
+def _subtract_row(cov: np.ndarray, win_idx: np.ndarray, n_win: int, row: np.ndarray, a: float) -> None:
     for w in range(n_win):
-        a = win_idx[w]
-        c = cov[w]
-        c -= r0[a] * b0
-        c -= r1[a] * b1
-        c -= r2[a] * b2
-        c -= r3[a] * b3
-        cov[w] = c
+        cov[w] -= row[win_idx[w]] * a
 
 
 @njit(cache=True, inline="always")
 def _covariances(W: np.ndarray, near: np.ndarray, v: np.ndarray, n_near: int, win: Window, n_win: int) -> None:
-    """``win.cov[w] = win.k[w] - sum_t W[near[t], win.idx[w]] v[t]``. Eight rows of ``W`` a pass (then four,
-    then one): each cell's covariance is loaded and stored once per block instead of once per row, and its
-    subtractions run in the same order as row by row (the same bits)."""
+    """``win.cov[w] = win.k[w] - sum_t W[near[t], win.idx[w]] v[t]``. Eight rows of ``W`` a pass (then the
+    rest one by one): each cell's covariance is loaded and stored once per eight rows instead of once per row,
+    and its subtractions run in the same order as row by row (the same bits)."""
     win_idx, cov = win.idx, win.cov
     for w in range(n_win):
         cov[w] = win.k[w]
@@ -236,15 +227,8 @@ def _covariances(W: np.ndarray, near: np.ndarray, v: np.ndarray, n_near: int, wi
     while t + 8 <= n_near:
         _subtract_8_rows(cov, win_idx, n_win, W, near, v, t)
         t += 8
-    if t + 4 <= n_near:
-        _subtract_4_rows(cov, win_idx, n_win, W, near, v, t)
-        t += 4
-    while t < n_near:
-        row = W[near[t]]
-        vt = v[t]
-        for w in range(n_win):
-            cov[w] -= row[win_idx[w]] * vt
-        t += 1
+    for u in range(t, n_near):
+        _subtract_row(cov, win_idx, n_win, W[near[u]], v[u])
 
 
 @njit(cache=True)
@@ -288,9 +272,7 @@ def gp_extend(gp: Samples, row: int, x0: float, x1: float, kernel: Kernel, win: 
     near[n_near] = row
     v[n_near] = acc
     s -= acc * acc
-    w_row = gp.W[row]
-    for w in range(n_win):
-        cov[w] -= w_row[win.idx[w]] * acc
+    _subtract_row(cov, win.idx, n_win, gp.W[row], acc)
     if s < kernel.noise:
         s = kernel.noise
     return n_near + 1, s
