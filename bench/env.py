@@ -23,22 +23,40 @@ def _safe_random_actions(batch: LakeBatch, rng: np.random.Generator) -> np.ndarr
     return score.argmax(axis=-1)
 
 
+class Stepper:
+    """One row's lakes, built and warmed once, stepped with random safe headings for as long as asked, any
+    number of times (the rounds of an interleaved comparison continue the same episodes)."""
+
+    def __init__(self, model: str, n_lakes: int, map_name: str = "ypacarai_58x38") -> None:
+        self.model, self.n_lakes, self.map_name = model, n_lakes, map_name
+        self.batch = LakeBatch(n_lakes, model=model, map=map_name)
+        self.batch.reset(seed=0)
+        self.rng = np.random.default_rng(0)
+        self.batch.step(_safe_random_actions(self.batch, self.rng))  # compile / warm up
+        self.batch.reset(seed=1)
+        self.fleet_steps, self.seconds = 0, 0.0
+
+    def run(self, steps: int = 0, seconds: float = 0.0) -> None:
+        """Step at least ``steps`` fleet steps and at least ``seconds``; adds to the totals."""
+        done = 0
+        start = time.perf_counter()
+        while done < steps or time.perf_counter() - start < seconds:
+            self.batch.step(_safe_random_actions(self.batch, self.rng))
+            done += self.n_lakes
+        self.seconds += time.perf_counter() - start
+        self.fleet_steps += done
+
+    def row(self) -> dict[str, Any]:
+        return {"model": self.model, "map": self.map_name, "lakes": self.n_lakes, "fleet_steps": self.fleet_steps,
+                "fleet_steps_per_s": self.fleet_steps / self.seconds}
+
+
 def measure(model: str, n_lakes: int, steps: int, map_name: str = "ypacarai_58x38",
             seconds: float = 0.0) -> dict[str, Any]:
     """Fleet-steps/s over at least ``steps`` fleet steps and at least ``seconds`` of stepping."""
-    batch = LakeBatch(n_lakes, model=model, map=map_name)
-    batch.reset(seed=0)
-    rng = np.random.default_rng(0)
-    batch.step(_safe_random_actions(batch, rng))  # compile / warm up
-    batch.reset(seed=1)
-    done = 0
-    start = time.perf_counter()
-    while done < steps or time.perf_counter() - start < seconds:
-        batch.step(_safe_random_actions(batch, rng))
-        done += n_lakes
-    elapsed = time.perf_counter() - start
-    return {"model": model, "map": map_name, "lakes": n_lakes, "fleet_steps": done,
-            "fleet_steps_per_s": done / elapsed}
+    stepper = Stepper(model, n_lakes, map_name)
+    stepper.run(steps, seconds)
+    return stepper.row()
 
 
 def cost_per_step(model: str = "gp", episodes: int = 6) -> list[dict[str, Any]]:

@@ -160,14 +160,18 @@ def _insert_rates(config: TrainConfig, shape: wire.BatchShape, seconds: float, k
     return rows
 
 
-FEED_ROUNDS = 3  # local and zenoh-fed updates alternate in this many rounds: drift hits both alike
+# Local and zenoh-fed updates alternate in rounds of about this many updates (~1 s each): the machine's drift
+# falls on both sides alike. In rounds of 50 (3 rounds of 150 updates) the ratio spread 0.87-1.10 over 11 runs
+# on the 2-core VM; in rounds of 25 (12 of 300) 0.95-0.99 over 4.
+FEED_ROUND_UPDATES = 25
 
 
-def learner_feed(updates: int, rounds: int = FEED_ROUNDS) -> list[dict[str, Any]]:
+def learner_feed(updates: int, rounds: int | None = None) -> list[dict[str, Any]]:
     """Compact learner on 58x38: batches from a local store vs from a shard process over Zenoh, ``updates``
-    of each, taken in ``rounds`` alternating rounds (local, zenoh, local, ...) so that the machine's drift
-    over the run (another tenant, turbo, the allocator's state) falls on both sides; each rate is the
-    updates over the summed time of its rounds."""
+    of each, taken in ``rounds`` alternating rounds (local, zenoh, local, ...; by default rounds of
+    ``FEED_ROUND_UPDATES``) so that the machine's drift over the run (another tenant, turbo, the allocator's
+    state) falls on both sides; each rate is the updates over the summed time of its rounds."""
+    rounds = rounds or max(1, updates // FEED_ROUND_UPDATES)
     import torch
 
     from common.lake.env import lake_geometry
@@ -402,7 +406,7 @@ def run(quick: bool = False) -> dict[str, list[dict[str, Any]]]:
     seconds = 1.5 if quick else 8.0
     tables = {
         "insert path vs raw zenoh (64-transition messages, 58x38, 4 boats)": insert_throughput(seconds),
-        "learner updates/s: zenoh vs local store (compact network, batch 64)": learner_feed(40 if quick else 150),
+        "learner updates/s: zenoh vs local store (compact network, batch 64)": learner_feed(40 if quick else 300),
         # --quick: one actor process only
         "actor scaling (processes x 4 lakes, compact network, one thread each)": actor_scaling(
             seconds, most=1 if quick else None),

@@ -92,27 +92,40 @@ def measure_reference(directory: Path, python: str, seconds: float) -> dict[str,
                          "needs gym 0.26, scikit-learn, deap and matplotlib (see bench/reference.py)")
     result = json.loads(proc.stdout.strip().splitlines()[-1])
     return {"environment": "reference (derpberk/MultiAgentEntropyDRL, Environment/)", "model": "its own",
-            "lakes": 1, "fleet_steps": result["fleet_steps"],
+            "lakes": 1, "fleet_steps": result["fleet_steps"], "seconds": result["seconds"],
             "fleet_steps_per_s": result["fleet_steps"] / result["seconds"]}
 
 
-def run(directory: Path, python: str | None = None, seconds: float = 20.0) -> list[dict[str, Any]]:
+def run(directory: Path, python: str | None = None, seconds: float = 20.0, rounds: int = 4) -> list[dict[str, Any]]:
     """The reference's fleet-steps/s and ours (legacy and exact gp models, 1 and 16 lakes) in one run, each
-    for ``seconds``, with each of ours as a multiple of the reference's."""
+    for ``seconds`` in all, with each of ours as a multiple of the reference's. The rows take turns in
+    ``rounds`` rounds (reference, ours, ..., reference, ours, ...), each row's lakes continuing their
+    episodes, so that the machine's drift over the minutes of the run falls on every row alike (one row of 20 s
+    after the other: the reference measured 935 and 1,272 fleet-steps/s in two 10-s runs a minute apart)."""
     from threadpoolctl import threadpool_limits
 
-    from bench.env import measure
+    from bench.env import Stepper
 
-    reference = measure_reference(directory, python or sys.executable, seconds)
-    rows = [reference]
+    environment = check_checkout(directory)
+    python = python or sys.executable
+    steps, elapsed = 0, 0.0
     with threadpool_limits(limits=1):
-        for model in ("legacy", "gp"):
-            for lakes in (1, 16):
-                # as long as the reference ran: a row of a second or two is at the mercy of one burst
-                # of another tenant's memory traffic (the exact GP on 16 lakes is bound by memory)
-                ours = measure(model, lakes, steps=1000, map_name=MAP, seconds=seconds)
-                rows.append({"environment": "lakefleet", "model": model, "lakes": lakes,
-                             "fleet_steps": ours["fleet_steps"], "fleet_steps_per_s": ours["fleet_steps_per_s"]})
+        # each of ours for as long as the reference: a row of a second or two is at the mercy of one burst of
+        # another tenant's memory traffic (the exact GP on 16 lakes is bound by memory)
+        ours = [Stepper(model, lakes, MAP) for model in ("legacy", "gp") for lakes in (1, 16)]
+        for _ in range(rounds):
+            part = measure_reference(directory, python, seconds / rounds)
+            steps += part["fleet_steps"]
+            elapsed += part["seconds"]
+            for stepper in ours:
+                stepper.run(seconds=seconds / rounds)
+    reference = {"environment": f"reference (derpberk/MultiAgentEntropyDRL, {environment.name}/)",
+                 "model": "its own", "lakes": 1, "fleet_steps": steps, "fleet_steps_per_s": steps / elapsed}
+    rows = [reference]
+    for stepper in ours:
+        row = stepper.row()
+        rows.append({"environment": "lakefleet", "model": row["model"], "lakes": row["lakes"],
+                     "fleet_steps": row["fleet_steps"], "fleet_steps_per_s": row["fleet_steps_per_s"]})
     for row in rows:
         row["x_reference"] = row["fleet_steps_per_s"] / reference["fleet_steps_per_s"]
     return rows

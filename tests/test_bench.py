@@ -59,3 +59,53 @@ def test_each_quick_benchmark_runs_and_writes_valid_json(tmp_path):
         assert tables and all(isinstance(table, list) and table for table in tables.values()), (name, rows)
         assert all(isinstance(row, dict) and row for table in tables.values() for row in table), name
         assert _finite_numbers(rows), name
+
+
+# A stand-in for the reference's Environment/MultiAgentEnvironment.py: the API the driver uses, a known
+# cost per step (an oracle for its rate), and one line in a log per process that imports it (one per round).
+_STAND_IN = '''
+import os, time
+with open(os.environ["STAND_IN_LOG"], "a") as log:
+    log.write("imported\\n")
+
+class _Vehicle:
+    def check_action(self, action):
+        return action % 2 == 1  # odd headings "collide": the driver must pick an even one
+
+class _Fleet:
+    vehicles = [_Vehicle() for _ in range(4)]
+
+class UncertaintyReductionMA:
+    def __init__(self, **kwargs):
+        assert kwargs["number_of_agents"] == 4 and kwargs["navigation_map"].shape == (58, 38)
+        self.fleet, self.t = _Fleet(), 0
+
+    def reset(self):
+        self.t = 0
+
+    def step(self, actions):
+        assert all(a % 2 == 0 for a in actions), actions
+        time.sleep(0.004)
+        self.t += 1
+        return None, None, self.t % 50 == 0, None
+'''
+
+
+def test_the_reference_bench_runs_the_reference_in_rounds_beside_ours(tmp_path, monkeypatch):
+    from bench import reference
+
+    checkout = tmp_path / "checkout"
+    (checkout / "Environment").mkdir(parents=True)
+    (checkout / "Environment" / "MultiAgentEnvironment.py").write_text(_STAND_IN)
+    log = tmp_path / "imports.log"
+    monkeypatch.setenv("STAND_IN_LOG", str(log))
+    rows = reference.run(checkout, sys.executable, seconds=1.2, rounds=3)
+    assert log.read_text().count("imported") == 3  # one reference process per round
+    ref, ours = rows[0], rows[1:]
+    # 4 ms a step (sleep) plus the driver's own work: at most 250 fleet-steps/s, and not far below
+    assert 120 < ref["fleet_steps_per_s"] <= 250, ref
+    assert ref["x_reference"] == 1.0
+    assert {(r["model"], r["lakes"]) for r in ours} == {("legacy", 1), ("legacy", 16), ("gp", 1), ("gp", 16)}
+    for row in ours:
+        assert row["fleet_steps"] > 0
+        assert row["x_reference"] == row["fleet_steps_per_s"] / ref["fleet_steps_per_s"]
