@@ -106,7 +106,6 @@ def run(directory: Path, python: str | None = None, seconds: float = 20.0, round
 
     from bench.env import Stepper
 
-    environment = check_checkout(directory)
     python = python or sys.executable
     steps, elapsed = 0, 0.0
     with threadpool_limits(limits=1):
@@ -119,13 +118,12 @@ def run(directory: Path, python: str | None = None, seconds: float = 20.0, round
             elapsed += part["seconds"]
             for stepper in ours:
                 stepper.run(seconds=seconds / rounds)
-    reference = {"environment": f"reference (derpberk/MultiAgentEntropyDRL, {environment.name}/)",
-                 "model": "its own", "lakes": 1, "fleet_steps": steps, "fleet_steps_per_s": steps / elapsed}
+    reference = {**part, "fleet_steps": steps, "seconds": elapsed, "fleet_steps_per_s": steps / elapsed}
     rows = [reference]
     for stepper in ours:
         row = stepper.row()
-        rows.append({"environment": "lakefleet", "model": row["model"], "lakes": row["lakes"],
-                     "fleet_steps": row["fleet_steps"], "fleet_steps_per_s": row["fleet_steps_per_s"]})
+        rows.append({"environment": "lakefleet", **{k: row[k] for k in ("model", "lakes", "fleet_steps",
+                                                                        "fleet_steps_per_s")}})
     for row in rows:
         row["x_reference"] = row["fleet_steps_per_s"] / reference["fleet_steps_per_s"]
     return rows

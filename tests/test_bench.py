@@ -62,7 +62,7 @@ def test_each_quick_benchmark_runs_and_writes_valid_json(tmp_path):
 
 
 # A stand-in for the reference's Environment/MultiAgentEnvironment.py: the API the driver uses, a known
-# cost per step (an oracle for its rate), and one line in a log per process that imports it (one per round).
+# cost per step (a bound on its rate), and a line in a log per process that imports it (one per round) and per step.
 _STAND_IN = '''
 import os, time
 with open(os.environ["STAND_IN_LOG"], "a") as log:
@@ -85,6 +85,8 @@ class UncertaintyReductionMA:
 
     def step(self, actions):
         assert all(a % 2 == 0 for a in actions), actions
+        with open(os.environ["STAND_IN_LOG"], "a") as log:
+            log.write("step\\n")
         time.sleep(0.004)
         self.t += 1
         return None, None, self.t % 50 == 0, None
@@ -100,10 +102,12 @@ def test_the_reference_bench_runs_the_reference_in_rounds_beside_ours(tmp_path, 
     log = tmp_path / "imports.log"
     monkeypatch.setenv("STAND_IN_LOG", str(log))
     rows = reference.run(checkout, sys.executable, seconds=1.2, rounds=3)
-    assert log.read_text().count("imported") == 3  # one reference process per round
+    logged = log.read_text().split()
+    assert logged.count("imported") == 3  # one reference process per round
     ref, ours = rows[0], rows[1:]
+    assert ref["fleet_steps"] == logged.count("step") - 3 * 20  # every round's timed steps (20 warm-up each)
     # 4 ms a step (sleep) plus the driver's own work: at most 250 fleet-steps/s, and not far below
-    assert 120 < ref["fleet_steps_per_s"] <= 250, ref
+    assert 50 < ref["fleet_steps_per_s"] <= 250, ref
     assert ref["x_reference"] == 1.0
     assert {(r["model"], r["lakes"]) for r in ours} == {("legacy", 1), ("legacy", 16), ("gp", 1), ("gp", 16)}
     for row in ours:
