@@ -5,7 +5,10 @@ For each network kind and CPU thread count (and once on CUDA when there is a GPU
     parameters       learnable scalars of the Q-network
     macs_per_forward multiply-adds of one observation's forward pass (FLOPs ~= 2x)
     forward_ms       latency of one fleet step: fresh noise + Q of a batch of 4 observations of 58x38
-    updates_per_s    learner updates per second: batch 64, double DQN, Adam (``DQNLearner.update``)
+    updates_per_s    learner updates per second: batch 64, double DQN, Adam (``DQNLearner.update``, on full
+                     observations)
+    batch_updates_per_s  the same from a sampled batch of compact transitions, the learner service's path
+                     (``DQNLearner.update_from_batch``: for ``ego`` its views straight from the compact form)
     update_gflops    the update's arithmetic rate: ~5 forward passes' multiply-adds (forward and backward of
                      Q(s), the two forwards of s') x 2 FLOPs x batch / update time
     forward_gflops   the same for a fleet step's forward (4 observations)
@@ -55,8 +58,11 @@ def _timings(step: Callable[[], None], seconds: float, min_runs: int, max_runs: 
     return times
 
 
-def _measure(learner: DQNLearner, seconds: float) -> tuple[float, float]:
-    """(median forward ms for a fleet step, updates per second)."""
+def _measure(learner: DQNLearner, seconds: float) -> tuple[float, float, float]:
+    """(median forward ms for a fleet step, updates per second on full observations, on a compact batch)."""
+    from bench.pipeline import random_batch
+    from common.lake.env import lake_geometry
+
     device = learner.device
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     rng = np.random.default_rng(0)
@@ -78,9 +84,17 @@ def _measure(learner: DQNLearner, seconds: float) -> tuple[float, float]:
     def update() -> None:
         learner.update(**batch)
 
+    geometry = lake_geometry()
+    compact = random_batch(BATCH, rng, geometry.n_water)
+    weights = np.ones(BATCH, np.float32)
+
+    def batch_update() -> None:
+        learner.update_from_batch(geometry, compact, weights)
+
     forward_s = _timings(forward, seconds / 2, min_runs=5, max_runs=500, sync=sync, warmup=5)
     update_s = _timings(update, seconds, min_runs=2, max_runs=500, sync=sync)
-    return 1e3 * statistics.median(forward_s), len(update_s) / sum(update_s)
+    batch_s = _timings(batch_update, seconds, min_runs=2, max_runs=500, sync=sync)
+    return 1e3 * statistics.median(forward_s), len(update_s) / sum(update_s), len(batch_s) / sum(batch_s)
 
 
 def _sgemm_gflops(device: str, size: int = 2048) -> float:
@@ -135,11 +149,12 @@ def measure(networks: Sequence[str] = ("paper", "compact", "ego"), threads: Sequ
                         "macs_per_forward": (float(macs), "multiply-adds")}
                 for n_threads in threads if dev == "cpu" else [previous_threads]:
                     torch.set_num_threads(n_threads)
-                    forward_ms, updates_per_s = _measure(learner, seconds)
+                    forward_ms, updates_per_s, batch_updates_per_s = _measure(learner, seconds)
                     update_gflops = 5 * 2 * macs * BATCH * updates_per_s / 1e9
                     peak = _sgemm_gflops(dev)
                     rows += _rows(network, dev, n_threads, {
                         **size, "forward_ms": (forward_ms, "ms"), "updates_per_s": (updates_per_s, "1/s"),
+                        "batch_updates_per_s": (batch_updates_per_s, "1/s"),
                         "update_gflops": (update_gflops, "GFLOP/s"),
                         "forward_gflops": (2 * macs * FLEET / (forward_ms / 1e3) / 1e9, "GFLOP/s"),
                         "sgemm_gflops": (peak, "GFLOP/s"), "of_peak": (update_gflops / peak, "fraction")})

@@ -47,7 +47,11 @@ Sizes on the 58x38 lake (noisy layers count mu and sigma; ``noisy=False`` halves
 On the 2-core development machine (1 thread) a batch-64 double-DQN update takes ~0.7-0.8 s with ``paper``,
 ~30-35 ms with ``compact`` and ~25-27 ms with ``ego`` (which is overhead-bound: ~12% of what one thread
 reaches on a large float32 matrix product, ``lakefleet bench agent``); a fleet step's forward (batch 4,
-fresh noise) ~15-18 ms and ~1.2-1.5 ms for the first two. The
+fresh noise) ~15-18 ms and ~1.2-1.5 ms for the first two. The layers read ``inputs(obs)``: for ``ego`` its
+two views, which hold no parameter, so an update computes them once per state for both networks, and the
+learner builds them straight from a sampled batch's compact transitions (``inputs_from_compact``,
+``common.lake.obs.build_ego_views``) instead of the full maps: on the AMD EPYC VM an ``ego`` update from a
+sampled batch went from ~26 to ~40 per second (1.48x, ``batch_updates_per_s`` of ``lakefleet bench agent``). The
 boat window costs ~7% of a compact update and ~0.3 ms of a forward (44 -> 47 ms and 1.1 -> 1.4 ms, measured
 side by side on a loaded machine).
 
@@ -77,7 +81,7 @@ from torch import nn
 
 from common.config import LearnerConfig, NetworkConfig
 from common.lake.fleet import N_HEADINGS as N_ACTIONS
-from common.lake.obs import CH_OWN
+from common.lake.obs import CH_OWN, LakeGeometry, build_ego_views, build_observations
 
 SURROUNDINGS = 7  # compact: side of the window around the observing boat, cells (odd: the boat is its centre)
 SMALL_BATCH = 32  # below this many rows a noisy layer applies its noise without forming the noisy weight
@@ -254,22 +258,43 @@ class QNetwork(nn.Module):
             self.coarse = nn.Sequential(dense(self.flat_features, hidden), act)
             self.trunk = nn.Sequential(dense(2 * hidden, hidden), act)
 
-    def streams(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The dueling streams: V ``(B, 1)`` and A ``(B, n_actions)``."""
+    def inputs(self, obs: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """What the layers read, from full observations ``(B, 4, H, W)``: for ``ego`` the two views
+        ``(boat_window (B, 4 * 9 * 9), coarse view (B, 4 * 25 * 17))``, for the others ``(obs,)``. They hold
+        no parameter, so an update computes them once for the online and the target network."""
         if self.features is None:  # ego
-            near = self.surroundings(boat_window(obs, self.window))
-            far = self.coarse(ego_coarse_view(obs, EGO_BLOCK).reshape(obs.shape[0], -1))
-            h = self.trunk(torch.cat([near, far], dim=1))
+            return boat_window(obs, self.window), ego_coarse_view(obs, EGO_BLOCK).reshape(obs.shape[0], -1)
+        return (obs,)
+
+    def inputs_from_compact(self, geometry: LakeGeometry, uncertainty: np.ndarray, cells: np.ndarray,
+                            agent: np.ndarray, device: torch.device | str = "cpu") -> tuple[torch.Tensor, ...]:
+        """``inputs`` of compact observations (a sampled batch: ``common.lake.obs``): for ``ego`` the views
+        straight from them (``build_ego_views``, no full maps), for the others the full maps."""
+        if self.features is None:
+            near, far = build_ego_views(geometry, uncertainty, cells, agent, self.window, EGO_BLOCK)
+            return torch.from_numpy(near).to(device), torch.from_numpy(far).to(device)
+        return (torch.from_numpy(build_observations(geometry, uncertainty, cells, agent)).to(device),)
+
+    def streams(self, *inputs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The dueling streams of ``inputs(obs)``: V ``(B, 1)`` and A ``(B, n_actions)``."""
+        if self.features is None:  # ego
+            near, far = inputs
+            h = self.trunk(torch.cat([self.surroundings(near), self.coarse(far)], dim=1))
             return self.value(h), self.advantage(h)
+        (obs,) = inputs
         h = self.trunk(self.features(obs))
         if self.window:
             h = h + self.surroundings(boat_window(obs, self.window))
         return self.value(h), self.advantage(h)
 
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        """obs ``(B, 4, H, W)`` float32 -> Q ``(B, n_actions)``: ``Q = V + A - mean_a A`` (Eq. 19)."""
-        value, advantage = self.streams(obs)
+    def q_values(self, *inputs: torch.Tensor) -> torch.Tensor:
+        """Q ``(B, n_actions)`` of ``inputs(obs)``: ``Q = V + A - mean_a A`` (Eq. 19)."""
+        value, advantage = self.streams(*inputs)
         return value + advantage - advantage.mean(dim=1, keepdim=True)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """obs ``(B, 4, H, W)`` float32 -> Q ``(B, n_actions)``."""
+        return self.q_values(*self.inputs(obs))
 
     def noisy_layers(self) -> list[NoisyLinear]:
         return [m for m in self.modules() if isinstance(m, NoisyLinear)]

@@ -37,7 +37,7 @@ import torch.nn.functional as F
 
 from common.config import LearnerConfig, NetworkConfig
 from common.lake.fleet import unpack_headings
-from common.lake.obs import LakeGeometry, build_observations
+from common.lake.obs import LakeGeometry
 from common.network import (
     N_ACTIONS,
     build_network,
@@ -102,22 +102,33 @@ class DQNLearner:
         next_safe, safe: ``(B, 8)`` bool safe headings at ``s'`` and ``s`` (None: every heading);
         demo: ``(B,)`` bool, the transitions whose heading a teacher demonstrated (None: none).
         """
-        obs, next_obs = self._floats(obs), self._floats(next_obs)
+        inputs = self.online.inputs(self._floats(obs))
+        next_inputs = self.online.inputs(self._floats(next_obs))
+        return self.update_inputs(inputs, actions, rewards, next_inputs, discounts, weights, next_safe=next_safe,
+                                  safe=safe, demo=demo)
+
+    def update_inputs(self, inputs: tuple[torch.Tensor, ...], actions: ArrayLike, rewards: ArrayLike,
+                      next_inputs: tuple[torch.Tensor, ...], discounts: ArrayLike, weights: ArrayLike, *,
+                      next_safe: ArrayLike | None = None, safe: ArrayLike | None = None,
+                      demo: ArrayLike | None = None) -> UpdateResult:
+        """``update`` on what the layers read (``QNetwork.inputs`` of ``s`` and ``s'``): the views of
+        ``s'`` serve both networks."""
         rewards, discounts, weights = self._floats(rewards), self._floats(discounts), self._floats(weights)
         actions = torch.as_tensor(actions, device=self.device).long()
         self.online.reset_noise(self.generator)
         self.target.reset_noise(self.generator)
 
-        q_all = self.online(obs)
+        q_all = self.online.q_values(*inputs)
         q = q_all.gather(1, actions[:, None]).squeeze(1)  # Q(s, a)
+        n = q_all.shape[0]
         with torch.no_grad():
-            allowed = self._allowed(next_safe, next_obs.shape[0])
+            allowed = self._allowed(next_safe, n)
             if self.config.double_dqn:
-                online_next = self.online(next_obs).masked_fill(~allowed, -torch.inf)
+                online_next = self.online.q_values(*next_inputs).masked_fill(~allowed, -torch.inf)
                 next_actions = online_next.argmax(dim=1, keepdim=True)
-                next_q = self.target(next_obs).gather(1, next_actions).squeeze(1)
+                next_q = self.target.q_values(*next_inputs).gather(1, next_actions).squeeze(1)
             else:
-                next_q = self.target(next_obs).masked_fill(~allowed, -torch.inf).max(dim=1).values
+                next_q = self.target.q_values(*next_inputs).masked_fill(~allowed, -torch.inf).max(dim=1).values
             target_q = rewards + discounts * next_q  # y = r + gamma^n Q_target(s', a*)
         td = q - target_q
         if self.config.loss == "huber":
@@ -129,7 +140,7 @@ class DQNLearner:
             demo_t = torch.as_tensor(demo, device=self.device).bool()
             if bool(demo_t.any()):
                 margins = torch.full_like(q_all, self.config.margin).scatter(1, actions[:, None], 0.0)
-                best = (q_all + margins).masked_fill(~self._allowed(safe, obs.shape[0]), -torch.inf).max(1).values
+                best = (q_all + margins).masked_fill(~self._allowed(safe, n), -torch.inf).max(1).values
                 large_margin = torch.where(demo_t, best - q, torch.zeros_like(q))
                 loss = loss + self.config.demo_weight * (weights * large_margin).mean()
 
@@ -164,12 +175,14 @@ class DQNLearner:
 
     def update_from_batch(self, geometry: LakeGeometry, batch: TransitionBatch,
                           weights: ArrayLike) -> UpdateResult:
-        """``update`` on compact transitions: the full observations and the masks are built here."""
-        obs = build_observations(geometry, batch.uncertainty, batch.cells, batch.agent)
-        next_obs = build_observations(geometry, batch.next_uncertainty, batch.next_cells, batch.agent)
-        return self.update(obs, batch.action, batch.reward, next_obs, batch.discount, weights,
-                           next_safe=unpack_headings(batch.next_safe), safe=unpack_headings(batch.safe),
-                           demo=batch.demo.astype(bool))
+        """``update`` on compact transitions: the network's inputs (for ``ego`` its views, without the full
+        maps: ``QNetwork.inputs_from_compact``) and the masks are built here."""
+        inputs = self.online.inputs_from_compact(geometry, batch.uncertainty, batch.cells, batch.agent, self.device)
+        next_inputs = self.online.inputs_from_compact(geometry, batch.next_uncertainty, batch.next_cells,
+                                                      batch.agent, self.device)
+        return self.update_inputs(inputs, batch.action, batch.reward, next_inputs, batch.discount, weights,
+                                  next_safe=unpack_headings(batch.next_safe), safe=unpack_headings(batch.safe),
+                                  demo=batch.demo.astype(bool))
 
     # ------------------------------------------------------------------------------------------------------
     # Acting (the in-process trainer) and publishing weights.

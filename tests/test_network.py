@@ -52,7 +52,7 @@ def test_dueling_q_averages_to_value_and_centres_advantage(kind: str) -> None:
     obs = _obs(5, SMALL)
     with torch.no_grad():
         q = net(obs)
-        value, advantage = net.streams(obs)
+        value, advantage = net.streams(*net.inputs(obs))
     torch.testing.assert_close(q.mean(dim=1, keepdim=True), value)
     torch.testing.assert_close(q - value, advantage - advantage.mean(dim=1, keepdim=True))
 
@@ -261,6 +261,63 @@ def test_ego_coarse_view_matches_block_means_around_the_boat(block: int) -> None
     for b, (r, c) in enumerate([(0, 0), (6, 4), (12, 8), (3, 7)]):
         obs[b, 2, r, c] = 1
     torch.testing.assert_close(ego_coarse_view(obs, block), ego_view_reference(obs, block))
+
+
+def boat_window_reference(obs: torch.Tensor, size: int) -> torch.Tensor:
+    """The window around the observing boat by loops (off-map cells 0), flattened channel-major."""
+    batch, channels, height, width = obs.shape
+    out = torch.zeros(batch, channels, size, size)
+    for b in range(batch):
+        own = int(obs[b, 2].reshape(-1).argmax())
+        r0, c0 = own // width, own % width
+        for dr in range(size):
+            for dc in range(size):
+                r, c = r0 - size // 2 + dr, c0 - size // 2 + dc
+                if 0 <= r < height and 0 <= c < width:
+                    out[b, :, dr, dc] = obs[b, :, r, c]
+    return out.reshape(batch, -1)
+
+
+@pytest.mark.parametrize(("shape", "window", "block", "seed"),
+                         [((13, 9), 5, 3, 0), ((58, 38), 9, 5, 1), ((20, 31), 9, 5, 2), ((7, 7), 3, 5, 3)])
+def test_ego_views_from_compact_observations_equal_the_views_of_the_full_maps(
+        shape: tuple[int, int], window: int, block: int, seed: int) -> None:
+    """``build_ego_views`` (the learner's path) against loops over the full maps, on a random lake with boats
+    on its edges, boats sharing a cell (the observer's too) and random uncertainty."""
+    from common.lake.obs import LakeGeometry, build_ego_views, build_observations
+
+    rng = np.random.default_rng(seed)
+    nav = (rng.random(shape) < 0.7).astype(np.uint8)
+    geometry = LakeGeometry.from_map(nav)
+    n, boats = 12, 4
+    cells = np.stack([rng.integers(0, shape[0], (n, boats)), rng.integers(0, shape[1], (n, boats))], -1)
+    cells[0] = [0, 0]  # every boat in the corner: the observer's own cell holds the others too
+    cells[1, :, 0] = shape[0] - 1  # the bottom edge
+    cells[2, 1:] = cells[2, 0]
+    uncertainty = rng.random((n, geometry.n_water)).astype(np.float16)
+    agent = rng.integers(0, boats, n)
+    near, far = build_ego_views(geometry, uncertainty, cells.astype(np.int16), agent, window, block)
+    obs = torch.from_numpy(build_observations(geometry, uncertainty, cells, agent))
+    torch.testing.assert_close(torch.from_numpy(near), boat_window_reference(obs, window), rtol=0, atol=1e-6)
+    torch.testing.assert_close(torch.from_numpy(far), ego_view_reference(obs, block).reshape(n, -1),
+                               rtol=0, atol=1e-6)
+    assert far[:, 3 * far.shape[1] // 4:].max() > 0  # the other boats' channel is not empty
+
+
+def test_ego_views_refuse_bad_compact_observations_by_field() -> None:
+    from common.lake.obs import LakeGeometry, build_ego_views
+
+    geometry = LakeGeometry.from_map(np.ones((6, 5), np.uint8))
+    good = (np.zeros((2, 30), np.float32), np.zeros((2, 3, 2), np.int16), np.zeros(2, np.int16))
+    assert build_ego_views(geometry, *good, 3, 3)[0].shape == (2, 36)  # positive control
+    with pytest.raises(ValueError, match="uncertainty"):
+        build_ego_views(geometry, np.zeros((2, 29)), *good[1:], 3, 3)
+    with pytest.raises(ValueError, match="cells"):
+        build_ego_views(geometry, good[0], np.full((2, 3, 2), 6, np.int16), good[2], 3, 3)
+    with pytest.raises(ValueError, match="agent"):
+        build_ego_views(geometry, *good[:2], np.full(2, 3, np.int16), 3, 3)
+    with pytest.raises(ValueError, match="odd"):
+        build_ego_views(geometry, *good, 4, 3)
 
 
 def test_ego_network_sees_the_same_scene_the_same_wherever_it_is() -> None:

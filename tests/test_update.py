@@ -225,15 +225,25 @@ def _geometry_and_transitions(n: int = 8) -> tuple[LakeGeometry, TransitionBatch
     return geometry, batch
 
 
-def test_update_from_batch_equals_update_on_built_observations() -> None:
+@pytest.mark.parametrize("kind", ["paper", "ego"])
+def test_update_from_batch_equals_update_on_built_observations(kind: str) -> None:
+    """The learner's path (for ``ego``: the views straight from the compact batch, no full maps) against
+    ``update`` on the full observations: the same TD errors and the same weights after the step."""
     geometry, batch = _geometry_and_transitions()
     weights = np.ones(len(batch), np.float32)
-    a, b = _learner(), _learner()
+    network = dataclasses.replace(NET, kind=kind)
+    a, b = _learner(network=network), _learner(network=network)
     from_batch = a.update_from_batch(geometry, batch, weights)
     obs = build_observations(geometry, batch.uncertainty, batch.cells, batch.agent)
     next_obs = build_observations(geometry, batch.next_uncertainty, batch.next_cells, batch.agent)
     direct = b.update(obs, batch.action, batch.reward, next_obs, batch.discount, weights)
-    np.testing.assert_array_equal(from_batch.abs_td, direct.abs_td)
+    if kind == "paper":  # the same full maps: bit for bit
+        np.testing.assert_array_equal(from_batch.abs_td, direct.abs_td)
+    else:  # the coarse view's block sums in float64 there, float32 integral images here
+        np.testing.assert_allclose(from_batch.abs_td, direct.abs_td, rtol=1e-4, atol=1e-5)
+    assert from_batch.abs_td.max() > 0.01  # not vacuous: the TD errors are not all zero
+    for name, value in a.online.state_dict().items():
+        torch.testing.assert_close(value, b.online.state_dict()[name], rtol=1e-4, atol=1e-5, msg=name)
 
 
 def test_act_returns_headings_greedy_is_deterministic_and_epsilon_explores() -> None:
