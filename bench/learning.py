@@ -187,7 +187,7 @@ def read_baselines(path: str | Path) -> dict[str, dict[str, float]]:
     rows = {}
     with Path(path).open() as f:
         for row in csv.DictReader(f):
-            if row["policy"] in ("greedy", "rss", "drl"):
+            if row["policy"] in ("greedy", "rss") or row["policy"].split(":")[0] == "drl":
                 continue  # measured here on the same missions
             rows[row["policy"]] = {k: float(v) for k, v in row.items() if k != "policy" and v not in ("", "nan")}
     return rows

@@ -81,8 +81,8 @@ def run_mission(task: dict[str, Any]) -> dict[str, Any]:
     started = time.perf_counter()
     settings = env_settings(**task["settings"])
     spec, index, scenario = task["policy"], int(task["index"]), task["scenario"]
-    label = policy_label(spec)
-    seed = mission_seed(label, index)
+    seed = mission_seed(policy_label(spec), index)  # two drl files play the same missions with the same seeds
+    label = task.get("label") or policy_label(spec)
     rng = np.random.default_rng(seed)
     env = LakeEnv(settings=settings)
     obs, info = env.reset(seed=seed, options={"start": scenario["start"],
@@ -344,7 +344,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from common.lake.maps import load_map
-    from evaluation.policies import DEFAULT_OFFLINE_GA, DEFAULT_RECEDING_GA, check_spec, make_policy, policy_label
+    from evaluation.policies import DEFAULT_OFFLINE_GA, DEFAULT_RECEDING_GA, check_spec, make_policy, policy_labels
     from evaluation.scenarios import load_scenarios
 
     specs = [p.strip() for p in args.policies.split(",") if p.strip()]
@@ -352,9 +352,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("policies: none given")
     for spec in specs:
         check_spec(spec)
-    labels = [policy_label(s) for s in specs]
-    if len(set(labels)) != len(labels):
-        raise ValueError(f"policies: a policy is listed twice ({args.policies})")
+    labels = policy_labels(specs)
     if args.workers < 1:
         raise ValueError(f"workers: must be >= 1 (got {args.workers})")
     scenario_file = load_scenarios(args.scenarios)
@@ -377,10 +375,10 @@ def run(args: argparse.Namespace) -> int:
     recorder.send_layout(viz.layout(missions=[(label, k) for label in labels for k in range(len(scenarios))],
                                     training=False))
     viz.log_colour_bars(recorder)
-    tasks = [{"policy": spec, "index": k, "scenario": scenario.to_dict(),
+    tasks = [{"policy": spec, "label": label, "index": k, "scenario": scenario.to_dict(),
               "settings": dataclasses.asdict(settings), "offline_ga": dataclasses.asdict(offline),
               "receding_ga": dataclasses.asdict(receding), "rerun": bool(recorder)}
-             for spec in specs for k, scenario in enumerate(scenarios)]
+             for spec, label in zip(specs, labels, strict=True) for k, scenario in enumerate(scenarios)]
     nav = load_map(settings.map)
     config = {"policies": specs, "scenarios": str(args.scenarios or "default"), "n_scenarios": len(scenarios),
               "settings": dataclasses.asdict(settings), "offline_ga": dataclasses.asdict(offline),

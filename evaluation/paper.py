@@ -43,7 +43,7 @@ def comparison_rows(summary: list[dict[str, Any]]) -> tuple[list[str], list[list
         header += [f"{METRIC_TITLES[metric]} ours", f"{METRIC_TITLES[metric]} paper"]
     rows = []
     for row in summary:
-        name, published = TABLE3.get(row["policy"], ("-", {}))
+        name, published = TABLE3.get(row["policy"].split(":")[0], ("-", {}))  # drl:NAME: a DRL row too
         cells = [row["policy"], name]
         for metric in METRICS:
             d = DIGITS[metric]

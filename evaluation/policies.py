@@ -252,8 +252,26 @@ class NetworkPolicy:
 
 
 def policy_label(spec: str) -> str:
-    """The name a spec is reported under (``drl:runs/x.pt`` -> ``drl``)."""
+    """The name a spec is reported under (``drl:runs/x.pt`` -> ``drl``), and the name its missions' seeds
+    are drawn for (``harness.mission_seed``)."""
     return "drl" if spec.startswith("drl:") else spec
+
+
+def policy_labels(specs: list[str]) -> list[str]:
+    """The names an evaluation reports ``specs`` under, one each, all different: ``policy_label``'s, except
+    that several ``drl:`` specs are told apart by the shipped policy's name or the file's stem
+    (``drl:pretrained``, ``drl:minute-0080.0``; ``-2``, ``-3`` after a stem already taken). A spec listed twice
+    is refused."""
+    if len(set(specs)) != len(specs):
+        raise ValueError(f"policies: a policy is listed twice ({','.join(specs)})")
+    several = sum(spec.startswith("drl:") for spec in specs) > 1
+    labels: list[str] = []
+    for spec in specs:
+        label = f"drl:{Path(spec[4:]).stem}" if several and spec.startswith("drl:") else policy_label(spec)
+        if label in labels:
+            label = next(f"{label}-{k}" for k in range(2, len(specs) + 2) if f"{label}-{k}" not in labels)
+        labels.append(label)
+    return labels
 
 
 def check_spec(spec: str) -> None:

@@ -427,6 +427,43 @@ def test_harness_is_deterministic_across_runs_and_workers(small_file, tmp_path):
             assert row_a[key] == row_b[key]
 
 
+def test_harness_compares_two_network_files_in_one_run(small_file, tmp_path):
+    """Two ``drl:`` files, one run: a row each, told apart by their stems, each row what that file plays alone
+    (same missions, same seeds); the same file twice is refused."""
+    from common.config import LearnerConfig, NetworkConfig
+    from learner import checkpoint
+    from learner.update import DQNLearner
+
+    shape = tuple(mission_env(load_scenarios(small_file)).observation_space.shape[1:])
+    paths = []
+    for seed, name in ((0, "first"), (1, "second")):
+        learner = DQNLearner(NetworkConfig(kind="ego", hidden=16), LearnerConfig(), shape, seed=seed)
+        paths.append(checkpoint.save_policy(tmp_path / f"{name}.pt", learner))
+    evaluate(small_file, tmp_path / "both", policies=f"greedy,drl:{paths[0]},drl:{paths[1]}", model="legacy")
+    both = {row["policy"]: row for row in read_csv(tmp_path / "both" / "summary.csv")}
+    assert list(both) == ["greedy", "drl:first", "drl:second"]
+    for path, label in zip(paths, ("drl:first", "drl:second"), strict=True):
+        evaluate(small_file, tmp_path / label[4:], policies=f"drl:{path}", model="legacy")
+        (alone,) = read_csv(tmp_path / label[4:] / "summary.csv")
+        assert alone["policy"] == "drl"
+        for key in ("aer_mean", "uncertainty_mean", "rmse_mean"):
+            assert both[label][key] == alone[key]
+    assert both["drl:first"]["aer_mean"] != both["drl:second"]["aer_mean"]  # two different networks
+    parser = argparse.ArgumentParser()
+    harness.add_arguments(parser)
+    with pytest.raises(ValueError, match="listed twice"):
+        harness.run(parser.parse_args(["--policies", f"drl:{paths[0]},drl:{paths[0]}", "--scenarios",
+                                       str(small_file), "--out", str(tmp_path / "twice"), "--quiet"]))
+
+
+def test_policy_labels_tell_network_files_apart():
+    from evaluation.policies import policy_labels
+
+    assert policy_labels(["greedy", "drl:runs/a/minute-0080.0.pt"]) == ["greedy", "drl"]
+    assert policy_labels(["drl:pretrained", "drl:x/policy.pt", "drl:y/policy.pt", "rss"]) == [
+        "drl:pretrained", "drl:policy", "drl:policy-2", "rss"]
+
+
 def test_mission_seed_depends_on_policy_and_scenario():
     assert harness.mission_seed("rss", 0) == harness.mission_seed("rss", 0)
     assert len({harness.mission_seed(p, k) for p in ("rss", "rw") for k in range(5)}) == 10
