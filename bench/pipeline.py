@@ -108,7 +108,7 @@ def insert_throughput(seconds: float) -> list[dict[str, Any]]:
     return rows
 
 
-END_GRACE_S = 10.0  # how long after the sender exits its END message may take to arrive
+END_GRACE_S = 10.0  # after the sender exits, how long its END may take to arrive once no message comes any more
 
 
 def _insert_rates(config: TrainConfig, shape: wire.BatchShape, seconds: float, kind: str,
@@ -136,22 +136,29 @@ def _insert_rates(config: TrainConfig, shape: wire.BatchShape, seconds: float, k
         code = _SENDER.format(repo=str(REPO), port=port, key=key, raw=raw, seconds=seconds, paths=paths,
                               flow_key=flow_key)
         sender = subprocess.Popen([sys.executable, "-c", code], cwd=REPO, stdout=subprocess.PIPE, text=True)
-        started, gone = None, None
-        while not done.is_set():
-            inserted = server.drain(timeout=0.05)
-            if started is None and (received[0] or inserted):
-                started = time.monotonic()
-            if gone is None and sender.poll() is not None:
-                gone = time.monotonic()  # its END is on the way, or it failed
-            if gone is not None and (sender.returncode or time.monotonic() - gone > END_GRACE_S):
-                raise RuntimeError(f"the benchmark's sender exited ({sender.returncode}) and its END "
-                                   f"did not arrive within {END_GRACE_S} s")
-        server.drain(timeout=0.2)
-        elapsed = time.monotonic() - (started or time.monotonic())
-        sender.wait(timeout=30)
-        for entity in entities:
-            entity.undeclare()
-        session.close()
+        try:
+            started, idle_since, seen = None, None, 0
+            while not done.is_set():
+                inserted = server.drain(timeout=0.05)
+                now = time.monotonic()
+                if started is None and (received[0] or inserted):
+                    started = now
+                if received[0] + int(server.rates.totals.get("inserts", 0)) != seen:  # still draining a backlog
+                    seen, idle_since = received[0] + int(server.rates.totals.get("inserts", 0)), None
+                if sender.poll() is not None and idle_since is None:
+                    idle_since = now  # the sender is gone and nothing came since: its END is on the way
+                if idle_since is not None and (sender.returncode or now - idle_since > END_GRACE_S):
+                    raise RuntimeError(f"the benchmark's sender exited ({sender.returncode}) and its END "
+                                       f"did not arrive within {END_GRACE_S} s of the last message")
+            server.drain(timeout=0.2)
+            elapsed = time.monotonic() - (started or time.monotonic())
+            sender.wait(timeout=30)
+        finally:  # an error must not leave the session's threads (and the process) running
+            if sender.poll() is None:
+                sender.kill()
+            for entity in entities:
+                entity.undeclare()
+            session.close()
         count = received[0] * 64 if raw else int(server.rates.totals.get("inserts", 0))
         path = "lakefleet insert path (decode+store)" + (", sender follows the flow signal" if flow else "")
         rows.append({"what": f"{'raw zenoh' if raw else path}, {kind}",

@@ -47,11 +47,13 @@ Sizes on the 58x38 lake (noisy layers count mu and sigma; ``noisy=False`` halves
 On the 2-core development machine (1 thread) a batch-64 double-DQN update takes ~0.7-0.8 s with ``paper``,
 ~30-35 ms with ``compact`` and ~25-27 ms with ``ego`` (which is overhead-bound: ~12% of what one thread
 reaches on a large float32 matrix product, ``lakefleet bench agent``); a fleet step's forward (batch 4,
-fresh noise) ~15-18 ms and ~1.2-1.5 ms for the first two. The layers read ``inputs(obs)``: for ``ego`` its
-two views, which hold no parameter, so an update computes them once per state for both networks, and the
-learner builds them straight from a sampled batch's compact transitions (``inputs_from_compact``,
-``common.lake.obs.build_ego_views``) instead of the full maps: on the AMD EPYC VM an ``ego`` update from a
-sampled batch went from ~26 to ~40 per second (1.48x, ``batch_updates_per_s`` of ``lakefleet bench agent``). The
+fresh noise) ~15-18 ms and ~1.2-1.5 ms for the first two. The layers read ``inputs(obs)``, everything
+computed from the observation that holds no parameter (``ego``: its two views; ``compact``: the map and the
+boat window), so an update computes them once per state for both networks; the learner builds ``ego``'s
+straight from a sampled batch's compact transitions (``inputs_from_compact``,
+``common.lake.obs.build_ego_views``) instead of the full maps. On the AMD EPYC VM that took an ``ego`` update
+from a sampled batch from ~26 to ~40 per second (1.48x, the code before and after timed back to back;
+``lakefleet bench agent`` reports the path as ``batch_updates_per_s``). The
 boat window costs ~7% of a compact update and ~0.3 ms of a forward (44 -> 47 ms and 1.1 -> 1.4 ms, measured
 side by side on a loaded machine).
 
@@ -260,20 +262,23 @@ class QNetwork(nn.Module):
 
     def inputs(self, obs: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """What the layers read, from full observations ``(B, 4, H, W)``: for ``ego`` the two views
-        ``(boat_window (B, 4 * 9 * 9), coarse view (B, 4 * 25 * 17))``, for the others ``(obs,)``. They hold
+        ``(boat_window (B, 4 * 9 * 9), coarse view (B, 4 * 25 * 17))``, for ``compact`` ``(obs, boat_window
+        (B, 4 * 7 * 7))``, for ``paper`` ``(obs,)``. They hold
         no parameter, so an update computes them once for the online and the target network."""
         if self.features is None:  # ego
             return boat_window(obs, self.window), ego_coarse_view(obs, EGO_BLOCK).reshape(obs.shape[0], -1)
+        if self.window:  # compact: the map and the boat window
+            return obs, boat_window(obs, self.window)
         return (obs,)
 
     def inputs_from_compact(self, geometry: LakeGeometry, uncertainty: np.ndarray, cells: np.ndarray,
                             agent: np.ndarray, device: torch.device | str = "cpu") -> tuple[torch.Tensor, ...]:
         """``inputs`` of compact observations (a sampled batch: ``common.lake.obs``): for ``ego`` the views
-        straight from them (``build_ego_views``, no full maps), for the others the full maps."""
+        straight from them (``build_ego_views``, no full maps), for the others ``inputs`` of the full maps."""
         if self.features is None:
             near, far = build_ego_views(geometry, uncertainty, cells, agent, self.window, EGO_BLOCK)
             return torch.from_numpy(near).to(device), torch.from_numpy(far).to(device)
-        return (torch.from_numpy(build_observations(geometry, uncertainty, cells, agent)).to(device),)
+        return self.inputs(torch.from_numpy(build_observations(geometry, uncertainty, cells, agent)).to(device))
 
     def streams(self, *inputs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The dueling streams of ``inputs(obs)``: V ``(B, 1)`` and A ``(B, n_actions)``."""
@@ -281,10 +286,9 @@ class QNetwork(nn.Module):
             near, far = inputs
             h = self.trunk(torch.cat([self.surroundings(near), self.coarse(far)], dim=1))
             return self.value(h), self.advantage(h)
-        (obs,) = inputs
-        h = self.trunk(self.features(obs))
-        if self.window:
-            h = h + self.surroundings(boat_window(obs, self.window))
+        h = self.trunk(self.features(inputs[0]))
+        if self.window:  # compact
+            h = h + self.surroundings(inputs[1])
         return self.value(h), self.advantage(h)
 
     def q_values(self, *inputs: torch.Tensor) -> torch.Tensor:

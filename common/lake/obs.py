@@ -148,8 +148,8 @@ def ego_view_shape(shape: tuple[int, int], block: int) -> tuple[int, int]:
 def build_ego_views(geometry: LakeGeometry, uncertainty: np.ndarray, cells: np.ndarray, agent: np.ndarray,
                     window: int, block: int) -> tuple[np.ndarray, np.ndarray]:
     """The two egocentric views of the ``ego`` network straight from compact observations, without the full
-    ``(B, 4, H, W)`` maps (what the learner does with a sampled batch; ~0.3 ms for 64 against ~5 ms for the
-    full maps' gathers and integral images in torch, twice per update).
+    ``(B, 4, H, W)`` maps (what the learner does with a sampled batch; on the EPYC VM, 1 thread, ~0.8 ms for
+    64 against ~5 ms for the full maps' gathers and integral images in torch, which an update did three times).
 
     Equals ``common.network.boat_window`` and ``ego_coarse_view`` of ``build_observations(...)``, flattened:
     ``near (B, 4 * window**2)``, the ``window x window`` (odd) cells of every channel centred on the observing
