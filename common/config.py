@@ -311,6 +311,9 @@ class LearnerConfig:
     grad_clip: float = 0.0  # max gradient norm; 0 = no clipping
     demo_weight: float = 1.0  # weight of the large-margin loss on demonstrations (DQfD's lambda_E; 0 = off)
     margin: float = 0.8  # the large margin: how far the demonstrated heading must lead the others (DQfD's l)
+    # learner updates over which demo_weight falls linearly to 0 (0 = constant): a teacher the policy has
+    # passed (greedy) stops pulling it back once the TD targets can speak for themselves
+    demo_decay: int = 0
     epsilon_start: float = 1.0  # epsilon-greedy (only when network.noisy is False) ...
     epsilon_end: float = 0.05
     epsilon_fraction: float = 0.33  # ... annealed over this fraction of training
@@ -329,6 +332,8 @@ class LearnerConfig:
         _check(_is_num(self.grad_clip) and self.grad_clip >= 0, "grad_clip", self.grad_clip, "must be >= 0")
         _check(_is_num(self.demo_weight) and self.demo_weight >= 0, "demo_weight", self.demo_weight, "must be >= 0")
         _check(_is_num(self.margin) and self.margin >= 0, "margin", self.margin, "must be >= 0")
+        _check(_is_int(self.demo_decay) and self.demo_decay >= 0, "demo_decay", self.demo_decay,
+               "must be an integer >= 0")
         for name in ("epsilon_start", "epsilon_end", "epsilon_fraction"):
             value = getattr(self, name)
             _check(_is_num(value) and 0 <= value <= 1, name, value, "must be in [0, 1]")

@@ -11,6 +11,8 @@ demonstration flags ``e`` (1: the heading came from the greedy teacher):
     J_E = max_{a' in S(s)} [Q_online(s, a') + margin * (a' != a)] - Q_online(s, a)   (DQfD, Hester et al. 2018)
     L   = mean_i( w_i * td_i**2 ) + demo_weight * mean_i( w_i * e_i * J_E,i )
 
+(``demo_weight`` times ``1 - updates / demo_decay``, floored at 0, when ``demo_decay`` is set.)
+
 ``td**2`` is Eq. 18 of the paper (Huber instead as an option). The large-margin term makes the teacher's
 heading the best one by at least ``margin`` wherever the TD targets do not say otherwise; on the policy's own
 transitions (``e = 0``) it is absent. Without masks (``network.mask_unsafe = false``) ``S`` is every heading.
@@ -136,13 +138,14 @@ class DQNLearner:
         else:
             per_sample = td.pow(2)
         loss = (weights * per_sample).mean()
-        if demo is not None and self.config.demo_weight > 0:
+        demo_weight = self.demo_weight()
+        if demo is not None and demo_weight > 0:
             demo_t = torch.as_tensor(demo, device=self.device).bool()
             if bool(demo_t.any()):
                 margins = torch.full_like(q_all, self.config.margin).scatter(1, actions[:, None], 0.0)
                 best = (q_all + margins).masked_fill(~self._allowed(safe, n), -torch.inf).max(1).values
                 large_margin = torch.where(demo_t, best - q, torch.zeros_like(q))
-                loss = loss + self.config.demo_weight * (weights * large_margin).mean()
+                loss = loss + demo_weight * (weights * large_margin).mean()
 
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -165,6 +168,12 @@ class DQNLearner:
             mean_abs_td=float(abs_td.mean()),
             grad_norm=float(grad_norm),
         )
+
+    def demo_weight(self) -> float:
+        """The large-margin loss's weight at this update: ``demo_weight``, falling linearly to 0 over the
+        first ``demo_decay`` updates when that is set."""
+        weight, decay = self.config.demo_weight, self.config.demo_decay
+        return weight if decay == 0 else weight * max(0.0, 1.0 - self.updates / decay)
 
     def _allowed(self, safe: ArrayLike | None, n: int) -> torch.Tensor:
         """``(n, n_actions)`` bool: the headings a max may run over (all, without masks or a safe one)."""

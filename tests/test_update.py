@@ -133,6 +133,39 @@ def test_large_margin_loss_on_demonstrations_matches_dqfd() -> None:
                                                                              rel=1e-4)
 
 
+@pytest.mark.parametrize("updates", [0, 3, 10, 25])
+def test_demo_decay_steps_like_a_constant_weight_of_the_linear_schedule(updates: int) -> None:
+    """After ``u`` updates with ``demo_decay=D``, one step equals a step with the constant weight
+    ``w * max(0, 1 - u / D)``, written here by hand (0 once ``u >= D``): same loss, same weights after."""
+    batch = _batch(seed=3)
+    rng = np.random.default_rng(6)
+    safe = rng.random((40, 8)) < 0.6
+    safe[np.arange(40), batch["actions"]] = True
+    demo = rng.random(40) < 0.5
+    expected_weight = 0.7 * max(0.0, 1.0 - updates / 10)
+
+    def stepped(**settings: object) -> tuple[DQNLearner, float]:
+        learner = _learner(margin=0.8, **settings)
+        learner.update(**_batch(seed=5))
+        learner.updates = updates  # where the schedule stands; the nets and Adam are the same in both
+        return learner, learner.update(**batch, safe=safe, demo=demo).loss
+
+    decayed, decayed_loss = stepped(demo_weight=0.7, demo_decay=10)
+    constant, constant_loss = stepped(demo_weight=expected_weight)
+    assert decayed_loss == pytest.approx(constant_loss, rel=1e-6)
+    assert _same(decayed.online, constant.online)
+    # positive control: the margin term moves this step, so a wrong weight would show
+    other, other_loss = stepped(demo_weight=expected_weight + 0.3)
+    assert other_loss != pytest.approx(constant_loss, rel=1e-6) and not _same(other.online, constant.online)
+
+
+def test_demo_decay_must_be_a_non_negative_integer() -> None:
+    with pytest.raises(ValueError, match="demo_decay"):
+        LearnerConfig(demo_decay=-1)
+    with pytest.raises(ValueError, match="demo_decay"):
+        LearnerConfig(demo_decay=2.5)
+
+
 def test_weighted_mse_loss_is_mean_of_weight_times_square() -> None:
     learner = _learner()
     batch = _batch()
