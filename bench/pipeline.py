@@ -143,8 +143,9 @@ def _insert_rates(config: TrainConfig, shape: wire.BatchShape, seconds: float, k
                 now = time.monotonic()
                 if started is None and (received[0] or inserted):
                     started = now
-                if received[0] + int(server.rates.totals.get("inserts", 0)) != seen:  # still draining a backlog
-                    seen, idle_since = received[0] + int(server.rates.totals.get("inserts", 0)), None
+                count = received[0] + int(server.rates.totals.get("inserts", 0))
+                if count != seen:  # still draining a backlog
+                    seen, idle_since = count, None
                 if sender.poll() is not None and idle_since is None:
                     idle_since = now  # the sender is gone and nothing came since: its END is on the way
                 if idle_since is not None and (sender.returncode or now - idle_since > END_GRACE_S):
