@@ -247,6 +247,10 @@ class NetworkConfig:
     noisy: bool = True  # noisy dense layers (Fortunato et al.); False: plain layers + epsilon-greedy
     sigma0: float = 0.5  # factorised-noise initial scale
     hidden: int = 256  # width of the dense layers
+    # ego: side (odd, cells) of the full-resolution window around the observing boat, and of the blocks (odd,
+    # cells) of its coarse whole-lake view (``common.network``)
+    ego_window: int = 9
+    ego_block: int = 5
     negative_slope: float = 0.01  # Leaky-ReLU
     # The policy picks only headings that keep the boat on water (acting, evaluation and the target's max);
     # False: every heading, collisions are learned from their penalty as in the paper.
@@ -258,6 +262,9 @@ class NetworkConfig:
         _check(isinstance(self.noisy, bool), "noisy", self.noisy, "must be true or false")
         _check(_is_pos(self.sigma0), "sigma0", self.sigma0, "must be a number > 0")
         _check(_is_int(self.hidden) and self.hidden >= 1, "hidden", self.hidden, "must be an integer >= 1")
+        for name in ("ego_window", "ego_block"):
+            value = getattr(self, name)
+            _check(_is_int(value) and value >= 1 and value % 2 == 1, name, value, "must be an odd integer >= 1")
         _check(_is_num(self.negative_slope) and 0 <= self.negative_slope < 1, "negative_slope",
                self.negative_slope, "must be in [0, 1)")
 

@@ -4,9 +4,9 @@ Three variants, chosen by ``NetworkConfig.kind``:
 
 ``ego`` (the default)
     The lake as seen from the observing boat, in two views centred on its cell (found as the largest entry
-    of its one-hot channel, as for ``compact``'s window): the ``EGO_WINDOW`` x ``EGO_WINDOW`` (9 x 9) window of
+    of its one-hot channel, as for ``compact``'s window): the ``ego_window`` x ``ego_window`` (9 x 9) window of
     all four channels at full resolution (``boat_window``), and a coarse view of the whole lake: the means of
-    ``EGO_BLOCK`` x ``EGO_BLOCK`` (5 x 5) blocks of every channel, one block every 5 cells in each direction,
+    ``ego_block`` x ``ego_block`` (5 x 5) blocks of every channel, one block every 5 cells in each direction,
     as far as the map can reach from anywhere (58x38 lake: 25 x 17 blocks; ``ego_coarse_view``, from an
     integral image). Each view goes through its own noisy dense layer of ``hidden`` units, the two are
     concatenated into one more (512 -> 256), then the dueling head. No convolution: both views are already
@@ -87,8 +87,6 @@ from common.lake.obs import CH_OWN, LakeGeometry, build_ego_views, build_observa
 
 SURROUNDINGS = 7  # compact: side of the window around the observing boat, cells (odd: the boat is its centre)
 SMALL_BATCH = 32  # below this many rows a noisy layer applies its noise without forming the noisy weight
-EGO_WINDOW = 9  # ego: side of the full-resolution window around the observing boat, cells (odd)
-EGO_BLOCK = 5  # ego: the coarse view averages BLOCK x BLOCK cells, one such block every BLOCK cells (odd)
 
 
 def scaled_noise(x: torch.Tensor) -> torch.Tensor:
@@ -241,7 +239,7 @@ class QNetwork(nn.Module):
         else:
             probe = torch.zeros(1, *self.obs_shape)
             probe[0, CH_OWN, 0, 0] = 1.0
-            self.flat_features = int(ego_coarse_view(probe, EGO_BLOCK).numel())
+            self.flat_features = int(ego_coarse_view(probe, config.ego_block).numel())
 
         def dense(n_in: int, n_out: int) -> nn.Module:
             return NoisyLinear(n_in, n_out, config.sigma0) if config.noisy else nn.Linear(n_in, n_out)
@@ -253,7 +251,8 @@ class QNetwork(nn.Module):
         self.trunk = nn.Sequential(*trunk)
         self.value = nn.Sequential(dense(hidden, hidden), act, dense(hidden, 1))
         self.advantage = nn.Sequential(dense(hidden, hidden), act, dense(hidden, n_actions))
-        self.window = {"compact": SURROUNDINGS, "ego": EGO_WINDOW}.get(config.kind, 0)
+        self.window = {"compact": SURROUNDINGS, "ego": config.ego_window}.get(config.kind, 0)
+        self.block = config.ego_block
         if self.window:
             self.surroundings = nn.Sequential(dense(channels * self.window**2, hidden), act)
         if config.kind == "ego":
@@ -266,7 +265,7 @@ class QNetwork(nn.Module):
         (B, 4 * 7 * 7))``, for ``paper`` ``(obs,)``. They hold
         no parameter, so an update computes them once for the online and the target network."""
         if self.features is None:  # ego
-            return boat_window(obs, self.window), ego_coarse_view(obs, EGO_BLOCK).reshape(obs.shape[0], -1)
+            return boat_window(obs, self.window), ego_coarse_view(obs, self.block).reshape(obs.shape[0], -1)
         if self.window:  # compact: the map and the boat window
             return obs, boat_window(obs, self.window)
         return (obs,)
@@ -276,7 +275,7 @@ class QNetwork(nn.Module):
         """``inputs`` of compact observations (a sampled batch: ``common.lake.obs``): for ``ego`` the views
         straight from them (``build_ego_views``, no full maps), for the others ``inputs`` of the full maps."""
         if self.features is None:
-            near, far = build_ego_views(geometry, uncertainty, cells, agent, self.window, EGO_BLOCK)
+            near, far = build_ego_views(geometry, uncertainty, cells, agent, self.window, self.block)
             return torch.from_numpy(near).to(device), torch.from_numpy(far).to(device)
         return self.inputs(torch.from_numpy(build_observations(geometry, uncertainty, cells, agent)).to(device))
 

@@ -349,3 +349,38 @@ def test_ego_network_is_the_documented_size() -> None:
     # window 4 x 9 x 9 and coarse view 4 x 25 x 17 (58 x 38 lake, blocks of 5), each to 256, then 512 -> 256
     assert net.flat_features == 4 * 25 * 17
     assert flops_per_forward(net, LAKE) == (4 * 81 + 4 * 25 * 17 + 512) * 256 + 2 * 256 * 256 + 256 * 9
+
+
+@pytest.mark.parametrize(("window", "block"), [(21, 5), (9, 3)])
+def test_ego_network_reads_the_views_its_config_names(window: int, block: int) -> None:
+    """``network.ego_window`` / ``ego_block`` reach the layers: the network's inputs (from full maps and from
+    compact observations) equal the loops' window and block means at those sizes, and the dense layers are
+    sized for them; the defaults' 9 / 5 views are another input (so the check is not vacuous)."""
+    from common.lake.obs import LakeGeometry, build_observations
+
+    rng = np.random.default_rng(window + block)
+    geometry = LakeGeometry.from_map((rng.random((30, 22)) < 0.8).astype(np.uint8))
+    n, boats = 6, 3
+    cells = np.stack([rng.integers(0, 30, (n, boats)), rng.integers(0, 22, (n, boats))], -1).astype(np.int16)
+    uncertainty = rng.random((n, geometry.n_water)).astype(np.float16)
+    agent = rng.integers(0, boats, n)
+    obs = torch.from_numpy(build_observations(geometry, uncertainty, cells, agent))
+    net = build_network(NetworkConfig(kind="ego", ego_window=window, ego_block=block), (4, 30, 22))
+    near, far = net.inputs(obs)
+    torch.testing.assert_close(near, boat_window_reference(obs, window), rtol=0, atol=1e-6)
+    torch.testing.assert_close(far, ego_view_reference(obs, block).reshape(n, -1), rtol=0, atol=1e-5)
+    near_c, far_c = net.inputs_from_compact(geometry, uncertainty, cells, agent)
+    torch.testing.assert_close(near_c, near, rtol=0, atol=1e-5)
+    torch.testing.assert_close(far_c, far, rtol=0, atol=1e-5)
+    assert net.surroundings[0].in_features == 4 * window**2 and net.coarse[0].in_features == far.shape[1]
+    default = build_network(NetworkConfig(kind="ego"), (4, 30, 22)).inputs(obs)
+    assert (default[0].shape[1], default[1].shape[1]) != (near.shape[1], far.shape[1])
+    with torch.no_grad():
+        assert net(obs).shape == (n, 8)
+
+
+@pytest.mark.parametrize(("field", "value"), [("ego_window", 8), ("ego_block", 0), ("ego_window", 9.0)])
+def test_ego_view_sizes_must_be_odd_integers(field: str, value: object) -> None:
+    assert NetworkConfig(ego_window=21, ego_block=3).ego_window == 21  # positive control
+    with pytest.raises(ValueError, match=field):
+        NetworkConfig(**{field: value})
