@@ -321,6 +321,10 @@ class LearnerConfig:
     # learner updates over which demo_weight falls linearly to 0 (0 = constant): a teacher the policy has
     # passed (greedy) stops pulling it back once the TD targets can speak for themselves
     demo_decay: int = 0
+    # learner updates over which the learning rate falls linearly from lr to lr_end (0 = constant lr): a
+    # constant step size leaves the weights in a noise ball around the fixed point; a falling one shrinks it
+    lr_decay: int = 0
+    lr_end: float = 1e-4
     epsilon_start: float = 1.0  # epsilon-greedy (only when network.noisy is False) ...
     epsilon_end: float = 0.05
     epsilon_fraction: float = 0.33  # ... annealed over this fraction of training
@@ -341,6 +345,8 @@ class LearnerConfig:
         _check(_is_num(self.margin) and self.margin >= 0, "margin", self.margin, "must be >= 0")
         _check(_is_int(self.demo_decay) and self.demo_decay >= 0, "demo_decay", self.demo_decay,
                "must be an integer >= 0")
+        _check(_is_int(self.lr_decay) and self.lr_decay >= 0, "lr_decay", self.lr_decay, "must be an integer >= 0")
+        _check(_is_pos(self.lr_end), "lr_end", self.lr_end, "must be a number > 0")
         for name in ("epsilon_start", "epsilon_end", "epsilon_fraction"):
             value = getattr(self, name)
             _check(_is_num(value) and 0 <= value <= 1, name, value, "must be in [0, 1]")

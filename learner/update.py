@@ -11,7 +11,8 @@ demonstration flags ``e`` (1: the heading came from the greedy teacher):
     J_E = max_{a' in S(s)} [Q_online(s, a') + margin * (a' != a)] - Q_online(s, a)   (DQfD, Hester et al. 2018)
     L   = mean_i( w_i * td_i**2 ) + demo_weight * mean_i( w_i * e_i * J_E,i )
 
-(``demo_weight`` times ``1 - updates / demo_decay``, floored at 0, when ``demo_decay`` is set.)
+(``demo_weight`` times ``1 - updates / demo_decay``, floored at 0, when ``demo_decay`` is set.) Adam's step
+size is ``lr``, or with ``lr_decay`` set ``lr + (lr_end - lr) * min(1, updates / lr_decay)``.
 
 ``td**2`` is Eq. 18 of the paper (Huber instead as an option). The large-margin term makes the teacher's
 heading the best one by at least ``margin`` wherever the TD targets do not say otherwise; on the policy's own
@@ -150,6 +151,9 @@ class DQNLearner:
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         parameters = list(self.online.parameters())
+        if self.config.lr_decay:
+            for group in self.optimizer.param_groups:
+                group["lr"] = self.learning_rate()
         if self.config.grad_clip > 0:
             grad_norm = torch.nn.utils.clip_grad_norm_(parameters, self.config.grad_clip)
         else:
@@ -174,6 +178,12 @@ class DQNLearner:
         first ``demo_decay`` updates when that is set."""
         weight, decay = self.config.demo_weight, self.config.demo_decay
         return weight if decay == 0 else weight * max(0.0, 1.0 - self.updates / decay)
+
+    def learning_rate(self) -> float:
+        """Adam's step size at this update: ``lr``, moving linearly to ``lr_end`` over the first ``lr_decay``
+        updates when that is set (then ``lr_end``)."""
+        lr, decay = self.config.lr, self.config.lr_decay
+        return lr if decay == 0 else lr + (self.config.lr_end - lr) * min(1.0, self.updates / decay)
 
     def _allowed(self, safe: ArrayLike | None, n: int) -> torch.Tensor:
         """``(n, n_actions)`` bool: the headings a max may run over (all, without masks or a safe one)."""

@@ -166,6 +166,37 @@ def test_demo_decay_must_be_a_non_negative_integer() -> None:
         LearnerConfig(demo_decay=2.5)
 
 
+@pytest.mark.parametrize("updates", [0, 4, 10, 25])
+def test_lr_decay_steps_like_adam_at_the_linear_schedules_rate(updates: int) -> None:
+    """After ``u`` updates with ``lr_decay=D``, one step equals Adam's step at the rate
+    ``1e-3 + (1e-4 - 1e-3) * min(1, u / D)``, written here by hand, set on a constant-rate learner's optimizer."""
+    batch = _batch(seed=3)
+    expected_lr = 1e-3 + (1e-4 - 1e-3) * min(1.0, updates / 10)
+
+    def stepped(lr: float | None, **settings: object) -> DQNLearner:
+        learner = _learner(lr=1e-3, **settings)
+        learner.update(**_batch(seed=5))  # Adam's moments are the same in both
+        learner.updates = updates
+        if lr is not None:
+            for group in learner.optimizer.param_groups:
+                group["lr"] = lr
+        learner.update(**batch)
+        return learner
+
+    decayed = stepped(None, lr_decay=10, lr_end=1e-4)
+    assert _same(decayed.online, stepped(expected_lr).online)
+    # positive control: another rate moves the weights elsewhere
+    assert not _same(decayed.online, stepped(expected_lr * 1.5).online)
+
+
+def test_lr_schedule_settings_are_checked_by_name() -> None:
+    assert LearnerConfig(lr_decay=100, lr_end=1e-5).lr_end == 1e-5  # positive control
+    with pytest.raises(ValueError, match="lr_decay"):
+        LearnerConfig(lr_decay=-1)
+    with pytest.raises(ValueError, match="lr_end"):
+        LearnerConfig(lr_end=0.0)
+
+
 def test_weighted_mse_loss_is_mean_of_weight_times_square() -> None:
     learner = _learner()
     batch = _batch()
