@@ -321,9 +321,11 @@ class LearnerConfig:
     # learner updates over which demo_weight falls linearly to 0 (0 = constant): a teacher the policy has
     # passed (greedy) stops pulling it back once the TD targets can speak for themselves
     demo_decay: int = 0
-    # learner updates over which the learning rate falls linearly from lr to lr_end (0 = constant lr): a
-    # constant step size leaves the weights in a noise ball around the fixed point; a falling one shrinks it
-    lr_decay: int = 0
+    # learner updates over which the learning rate falls linearly from lr to lr_end, then stays (0 = constant
+    # lr): a constant step size leaves the weights in a noise ball around the fixed point; a falling one
+    # shrinks it. 120,000 is about 45-55 minutes of a 2-core CPU learner (README, "What learns"); a CUDA
+    # learner gets there sooner, as the schedule follows updates, not minutes
+    lr_decay: int = 120_000
     lr_end: float = 1e-4
     epsilon_start: float = 1.0  # epsilon-greedy (only when network.noisy is False) ...
     epsilon_end: float = 0.05

@@ -174,7 +174,7 @@ def test_lr_decay_steps_like_adam_at_the_linear_schedules_rate(updates: int) -> 
     expected_lr = 1e-3 + (1e-4 - 1e-3) * min(1.0, updates / 10)
 
     def stepped(lr: float | None, **settings: object) -> DQNLearner:
-        learner = _learner(lr=1e-3, **settings)
+        learner = _learner(lr=1e-3, **({"lr_decay": 0} | settings))  # constant unless the call decays it
         learner.update(**_batch(seed=5))  # Adam's moments are the same in both
         learner.updates = updates
         if lr is not None:
