@@ -323,7 +323,7 @@ class LearnerConfig:
     demo_decay: int = 0
     # learner updates over which the learning rate falls linearly from lr to lr_end, then stays (0 = constant
     # lr): a constant step size leaves the weights in a noise ball around the fixed point; a falling one
-    # shrinks it. 120,000 is about 45-55 minutes of a 2-core CPU learner (README, "What learns"); a CUDA
+    # shrinks it. 120,000 is about 40-55 minutes of a 2-core CPU learner (README, "What learns"); a CUDA
     # learner gets there sooner, as the schedule follows updates, not minutes
     lr_decay: int = 120_000
     lr_end: float = 1e-4
@@ -349,6 +349,10 @@ class LearnerConfig:
                "must be an integer >= 0")
         _check(_is_int(self.lr_decay) and self.lr_decay >= 0, "lr_decay", self.lr_decay, "must be an integer >= 0")
         _check(_is_pos(self.lr_end), "lr_end", self.lr_end, "must be a number > 0")
+        # with the schedule on by default, a smaller lr set alone would otherwise rise to lr_end unnoticed
+        _check(self.lr_decay == 0 or self.lr_end <= self.lr, "lr_end", self.lr_end,
+               f"must be <= lr ({self.lr}) while lr_decay > 0 (the rate falls; set lr_end too, or lr_decay=0 "
+               "for a constant lr)")
         for name in ("epsilon_start", "epsilon_end", "epsilon_fraction"):
             value = getattr(self, name)
             _check(_is_num(value) and 0 <= value <= 1, name, value, "must be in [0, 1]")

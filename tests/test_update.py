@@ -197,6 +197,16 @@ def test_lr_schedule_settings_are_checked_by_name() -> None:
         LearnerConfig(lr_end=0.0)
 
 
+def test_a_falling_rate_must_not_rise() -> None:
+    """With the schedule on (the default), an ``lr`` set below ``lr_end`` alone is refused by name rather than
+    left to climb to ``lr_end``; a constant rate or an ``lr_end`` set with it is accepted."""
+    with pytest.raises(ValueError, match=r"lr_end: must be <= lr \(5e-05\)"):
+        LearnerConfig(lr=5e-5)
+    assert LearnerConfig(lr=5e-5, lr_decay=0).lr == 5e-5  # positive controls
+    assert LearnerConfig(lr=5e-5, lr_end=1e-5).lr_end == 1e-5
+    assert LearnerConfig(lr=1e-4).lr_end == 1e-4  # deploy/paper.toml's lr equals the default lr_end
+
+
 def test_weighted_mse_loss_is_mean_of_weight_times_square() -> None:
     learner = _learner()
     batch = _batch()
