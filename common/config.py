@@ -327,6 +327,10 @@ class LearnerConfig:
     # learner gets there sooner, as the schedule follows updates, not minutes
     lr_decay: int = 120_000
     lr_end: float = 1e-4
+    # updates an exponential moving average of the online weights spans (step max(1/N, 1/updates); 0 = off):
+    # the kept policies, the policy files and a checkpoint's acting weights are then that average, where
+    # the online weights wander between checkpoints; the actors still act (explore) with the online weights
+    average_horizon: int = 0
     epsilon_start: float = 1.0  # epsilon-greedy (only when network.noisy is False) ...
     epsilon_end: float = 0.05
     epsilon_fraction: float = 0.33  # ... annealed over this fraction of training
@@ -353,6 +357,8 @@ class LearnerConfig:
         _check(self.lr_decay == 0 or self.lr_end <= self.lr, "lr_end", self.lr_end,
                f"must be <= lr ({self.lr}) while lr_decay > 0 (the rate falls; set lr_end too, or lr_decay=0 "
                "for a constant lr)")
+        _check(_is_int(self.average_horizon) and self.average_horizon >= 0, "average_horizon",
+               self.average_horizon, "must be an integer >= 0")
         for name in ("epsilon_start", "epsilon_end", "epsilon_fraction"):
             value = getattr(self, name)
             _check(_is_num(value) and 0 <= value <= 1, name, value, "must be in [0, 1]")

@@ -11,11 +11,11 @@ Naming: ``checkpoint_path(dir, index)`` -> ``dir/checkpoint_000000123.pt``; ``la
 ``prune_checkpoints`` go by that index (an episode or update count, the caller's choice).
 
 A *policy file* (``save_policy`` / ``load_policy``) is what acting needs and nothing else: the online
-network's weights in float16, its config and observation shape, and plain ``extra`` values (the run's
-config, the update count, the minute of training). About 3 MB for the ``ego`` network, against ~25 MB for a
-checkpoint (two networks and Adam's moments in float32). Runs keep one every ``keep_every_minutes`` in
-``RUN/policies/minute-MMM.pt`` (the learning curve, ``lakefleet bench learning``); the shipped pretrained
-policies are such files. ``load_policy`` reads either kind.
+network's weights (or their moving average, ``learner.average_horizon``) in float16, its config and
+observation shape, and plain ``extra`` values (the run's config, the update count, the minute of training).
+About 3 MB for the ``ego`` network, against ~25 MB for a checkpoint (two networks and Adam's moments in
+float32). Runs keep one every ``keep_every_minutes`` in ``RUN/policies/minute-MMM.pt`` (the learning curve,
+``lakefleet bench learning``); the shipped pretrained policies are such files. ``load_policy`` reads either kind.
 """
 
 from __future__ import annotations
@@ -66,9 +66,10 @@ def save_checkpoint(path: str | Path, learner: DQNLearner, extra: dict[str, Any]
 
 
 def save_policy(path: str | Path, learner: DQNLearner, extra: dict[str, Any] | None = None) -> Path:
-    """Write the learner's online network as a policy file (float16 weights), atomically."""
+    """Write the learner's policy network (``policy_network()``: the online one, or its moving average when
+    ``average_horizon`` is set) as a policy file (float16 weights), atomically."""
     return write_policy(path, dataclasses.asdict(learner.network_config), learner.obs_shape, learner.n_actions,
-                        learner.online.state_dict(), extra)
+                        learner.policy_network().state_dict(), extra)
 
 
 def write_policy(path: str | Path, network_config: dict[str, Any], obs_shape, n_actions: int,
@@ -86,7 +87,8 @@ def write_policy(path: str | Path, network_config: dict[str, Any], obs_shape, n_
 
 def load_policy(path: str | Path) -> dict[str, Any]:
     """What acting needs from a policy file or a checkpoint: ``{"network_config": dict, "obs_shape": list,
-    "n_actions": int, "weights": {name: float32 tensor}, "extra": dict}``. Raises ``ValueError`` for a file
+    "n_actions": int, "weights": {name: float32 tensor}, "extra": dict}``; a checkpoint's weights are its
+    moving average when it holds one (``average_horizon``), else its online network's. Raises ``ValueError`` for a file
     of neither kind or one that cannot be read (truncated, corrupt)."""
     try:
         contents = torch.load(path, map_location="cpu", weights_only=True)
@@ -102,7 +104,7 @@ def load_policy(path: str | Path) -> dict[str, Any]:
     if isinstance(contents, dict) and contents.get("format_version") == FORMAT_VERSION and "learner" in contents:
         state = contents["learner"]
         return {"network_config": dict(state["network_config"]), "obs_shape": list(state["obs_shape"]),
-                "n_actions": int(state["n_actions"]), "weights": state["online"],
+                "n_actions": int(state["n_actions"]), "weights": state.get("averaged", state["online"]),
                 "extra": {"updates": int(state["updates"]), **contents.get("extra", {})}}
     raise ValueError(f"{path}: neither a lakefleet policy file nor a checkpoint")
 
@@ -169,7 +171,8 @@ def load_newest_valid(directory: str | Path, learner: DQNLearner) -> tuple[Path 
 
 class PolicyKeeper:
     """Writes ``directory/minute-MMM.pt`` (a policy file) each time another ``every_minutes`` of training
-    have passed; ``maybe_keep`` is cheap to call after every update."""
+    have passed; ``maybe_keep`` is cheap to call after every update. With a moving average on, that file holds
+    the average and ``minute-MMM-online.pt`` beside it the online weights (``list_policies`` skips those)."""
 
     def __init__(self, directory: str | Path, every_minutes: float, started: float) -> None:
         self.directory = Path(directory)
@@ -184,7 +187,12 @@ class PolicyKeeper:
         self.kept = int((now - self.started) // self.every_s)
         minute = self.kept * self.every_s / 60.0
         path = self.directory / f"minute-{minute:06.1f}.pt"
-        return save_policy(path, learner, {**extra, "minute": minute, "updates": learner.updates})
+        values = {**extra, "minute": minute, "updates": learner.updates}
+        if learner.averaged is not None:  # the online weights beside the average, to measure one against the other
+            write_policy(self.directory / f"minute-{minute:06.1f}-online.pt",
+                         dataclasses.asdict(learner.network_config), learner.obs_shape, learner.n_actions,
+                         learner.online.state_dict(), values)
+        return save_policy(path, learner, values)
 
 
 def list_policies(directory: str | Path) -> list[tuple[float, Path]]:

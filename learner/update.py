@@ -22,9 +22,13 @@ Every update draws a fresh noise sample in both networks, takes one Adam step (o
 gradient norm), and every ``target_update`` updates copies the online weights into the target network.
 The new priorities are ``|td|`` (the replay store adds its ``eps``, the only place it is added).
 
+With ``average_horizon`` N set, a third copy follows the online weights as a moving average (step
+``max(1/N, 1/updates)``) and is what ``policy_network()`` returns for policy files: the online weights of a
+constant-size step keep wandering around where the loss would settle, and their average sits nearer it.
+
 ``DQNLearner`` is saveable (Acme style): ``state_dict()`` returns everything a checkpoint holds (both
-networks, Adam, the update counter, RNG states, the configs as plain dicts) and ``load_state_dict()`` takes
-it back. Everything in it loads with ``torch.load(..., weights_only=True)``.
+networks, the average when on, Adam, the update counter, RNG states, the configs as plain dicts) and
+``load_state_dict()`` takes it back. Everything in it loads with ``torch.load(..., weights_only=True)``.
 """
 
 from __future__ import annotations
@@ -86,6 +90,11 @@ class DQNLearner:
         self.online.to(self.device)
         self.target = copy.deepcopy(self.online)
         self.target.requires_grad_(False)
+        # the moving average of the online weights (learner.average_horizon), None when off
+        self.averaged = None
+        if learner_config.average_horizon > 0:
+            self.averaged = copy.deepcopy(self.online)
+            self.averaged.requires_grad_(False)
         # fused: one kernel for all parameters; ~2 ms of a ~35 ms compact update on one CPU thread
         self.optimizer = torch.optim.Adam(self.online.parameters(), lr=learner_config.lr, fused=True)
         self.generator = torch.Generator(device=self.device)
@@ -161,6 +170,8 @@ class DQNLearner:
         self.optimizer.step()
 
         self.updates += 1
+        if self.averaged is not None:
+            self._average()
         if self.updates % self.config.target_update == 0:
             self.target.load_state_dict(self.online.state_dict())
 
@@ -172,6 +183,19 @@ class DQNLearner:
             mean_abs_td=float(abs_td.mean()),
             grad_norm=float(grad_norm),
         )
+
+    def _average(self) -> None:
+        """One step of the moving average: ``a += alpha * (w - a)`` with ``alpha = max(1/N, 1/updates)`` (the
+        first update copies; until N updates it is the plain mean of the weights so far)."""
+        alpha = max(1.0 / self.config.average_horizon, 1.0 / self.updates)
+        with torch.no_grad():
+            for mean, weight in zip(self.averaged.parameters(), self.online.parameters(), strict=True):
+                mean.lerp_(weight, alpha)
+
+    def policy_network(self) -> torch.nn.Module:
+        """The network a policy file holds: the moving average when ``average_horizon`` is set, else the
+        online network."""
+        return self.online if self.averaged is None else self.averaged
 
     def demo_weight(self) -> float:
         """The large-margin loss's weight at this update: ``demo_weight``, falling linearly to 0 over the
@@ -234,6 +258,7 @@ class DQNLearner:
         return {
             "online": self.online.state_dict(),
             "target": self.target.state_dict(),
+            **({} if self.averaged is None else {"averaged": self.averaged.state_dict()}),
             "optimizer": self.optimizer.state_dict(),
             "updates": self.updates,
             "torch_rng": self.generator.get_state(),
@@ -256,6 +281,10 @@ class DQNLearner:
         check_state_shapes(self.target.state_dict(), state["target"], "checkpoint target network")
         self.online.load_state_dict(state["online"])
         self.target.load_state_dict(state["target"])
+        if self.averaged is not None:  # a checkpoint written without the average starts it at the online weights
+            averaged = state.get("averaged", state["online"])
+            check_state_shapes(self.averaged.state_dict(), averaged, "checkpoint averaged network")
+            self.averaged.load_state_dict(averaged)
         self.optimizer.load_state_dict(state["optimizer"])
         self.updates = int(state["updates"])
         if state["torch_rng_device"] == self.device.type:  # a CPU generator state does not fit a CUDA one
