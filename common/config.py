@@ -329,8 +329,9 @@ class LearnerConfig:
     lr_end: float = 1e-4
     # updates an exponential moving average of the online weights spans (step max(1/N, 1/updates); 0 = off):
     # the kept policies, the policy files and a checkpoint's acting weights are then that average, where
-    # the online weights wander between checkpoints; the actors still act (explore) with the online weights
-    average_horizon: int = 0
+    # the online weights wander between checkpoints; the actors still act (explore) with the online weights.
+    # 20,000 won over the online weights in two paired 60-minute runs (README, "What learns")
+    average_horizon: int = 20_000
     epsilon_start: float = 1.0  # epsilon-greedy (only when network.noisy is False) ...
     epsilon_end: float = 0.05
     epsilon_fraction: float = 0.33  # ... annealed over this fraction of training

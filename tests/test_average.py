@@ -71,7 +71,7 @@ def test_policy_files_hold_the_average_and_kept_policies_keep_the_online_weights
         assert torch.equal(online["weights"][name], learner.online.state_dict()[name].half().float())
     assert online["extra"]["updates"] == kept["extra"]["updates"] == 5
     # without the average: one file, the online weights (positive control of the two above)
-    plain = _learner()
+    plain = _learner(average_horizon=0)
     for t in range(5):
         plain.update(**_batch(seed=t))
     started = time.monotonic()
@@ -97,7 +97,7 @@ def test_a_checkpoint_restores_the_average_and_acts_with_it(tmp_path) -> None:
     for name, tensor in a.averaged.state_dict().items():
         assert torch.equal(b.averaged.state_dict()[name], tensor)
     # a checkpoint written without the average: the average starts at its online weights
-    plain = _learner()
+    plain = _learner(average_horizon=0)
     plain.update(**_batch(seed=1))
     older = save_checkpoint(tmp_path / "plain.pt", plain)
     c = _learner(seed=3, average_horizon=5)
