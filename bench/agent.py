@@ -14,6 +14,8 @@ For each network kind and CPU thread count (and once on CUDA when there is a GPU
     forward_gflops   the same for a fleet step's forward (4 observations)
     of_peak          update_gflops over the practical peak of as many threads: a 2048 x 2048 float32
                      matrix product on the same threads (``sgemm_gflops``)
+    average_ms       what the moving average of the weights (``learner.average_horizon``, on by default) adds
+                     to each update: one step of it, median (the updates above include it)
 
 Rows are ``{"name", "value", "unit"}`` dicts like ``bench.replay``'s, with ``network``, ``device``,
 ``threads`` and ``metric`` added for tables. Each timing runs for about ``seconds`` (a paper-sized update on
@@ -58,8 +60,9 @@ def _timings(step: Callable[[], None], seconds: float, min_runs: int, max_runs: 
     return times
 
 
-def _measure(learner: DQNLearner, seconds: float) -> tuple[float, float, float]:
-    """(median forward ms for a fleet step, updates per second on full observations, on a compact batch)."""
+def _measure(learner: DQNLearner, seconds: float) -> tuple[float, float, float, float]:
+    """(median forward ms for a fleet step, updates per second on full observations, on a compact batch,
+    median ms of one moving-average step: 0 without one)."""
     from bench.pipeline import random_batch
     from common.lake.env import lake_geometry
 
@@ -94,7 +97,10 @@ def _measure(learner: DQNLearner, seconds: float) -> tuple[float, float, float]:
     forward_s = _timings(forward, seconds / 2, min_runs=5, max_runs=500, sync=sync, warmup=5)
     update_s = _timings(update, seconds, min_runs=2, max_runs=500, sync=sync)
     batch_s = _timings(batch_update, seconds, min_runs=2, max_runs=500, sync=sync)
-    return 1e3 * statistics.median(forward_s), len(update_s) / sum(update_s), len(batch_s) / sum(batch_s)
+    average_s = ([0.0] if learner.averaged is None
+                 else _timings(learner._average, seconds / 4, min_runs=5, max_runs=500, sync=sync, warmup=2))
+    return (1e3 * statistics.median(forward_s), len(update_s) / sum(update_s), len(batch_s) / sum(batch_s),
+            1e3 * statistics.median(average_s))
 
 
 def _sgemm_gflops(device: str, size: int = 2048) -> float:
@@ -149,7 +155,7 @@ def measure(networks: Sequence[str] = ("paper", "compact", "ego"), threads: Sequ
                         "macs_per_forward": (float(macs), "multiply-adds")}
                 for n_threads in threads if dev == "cpu" else [previous_threads]:
                     torch.set_num_threads(n_threads)
-                    forward_ms, updates_per_s, batch_updates_per_s = _measure(learner, seconds)
+                    forward_ms, updates_per_s, batch_updates_per_s, average_ms = _measure(learner, seconds)
                     update_gflops = 5 * 2 * macs * BATCH * updates_per_s / 1e9
                     peak = _sgemm_gflops(dev)
                     rows += _rows(network, dev, n_threads, {
@@ -157,7 +163,8 @@ def measure(networks: Sequence[str] = ("paper", "compact", "ego"), threads: Sequ
                         "batch_updates_per_s": (batch_updates_per_s, "1/s"),
                         "update_gflops": (update_gflops, "GFLOP/s"),
                         "forward_gflops": (2 * macs * FLEET / (forward_ms / 1e3) / 1e9, "GFLOP/s"),
-                        "sgemm_gflops": (peak, "GFLOP/s"), "of_peak": (update_gflops / peak, "fraction")})
+                        "sgemm_gflops": (peak, "GFLOP/s"), "of_peak": (update_gflops / peak, "fraction"),
+                        "average_ms": (average_ms, "ms")})
     finally:
         torch.set_num_threads(previous_threads)
     rows += _replay_rows(quick)

@@ -10,8 +10,9 @@ name, so a reader never sees half a checkpoint and a crash leaves the previous o
 Naming: ``checkpoint_path(dir, index)`` -> ``dir/checkpoint_000000123.pt``; ``latest_checkpoint`` and
 ``prune_checkpoints`` go by that index (an episode or update count, the caller's choice).
 
-A *policy file* (``save_policy`` / ``load_policy``) is what acting needs and nothing else: the online
-network's weights (or their moving average, ``learner.average_horizon``) in float16, its config and
+A *policy file* (``save_policy`` / ``load_policy``) is what acting needs and nothing else: the acting
+network's weights (the moving average of the online ones, ``learner.average_horizon``, or with 0 the online
+ones) in float16, its config and
 observation shape, and plain ``extra`` values (the run's config, the update count, the minute of training).
 About 3 MB for the ``ego`` network, against ~25 MB for a checkpoint (two networks and Adam's moments in
 float32). Runs keep one every ``keep_every_minutes`` in ``RUN/policies/minute-MMM.pt`` (the learning curve,
@@ -65,11 +66,13 @@ def save_checkpoint(path: str | Path, learner: DQNLearner, extra: dict[str, Any]
                                           "extra": extra})
 
 
-def save_policy(path: str | Path, learner: DQNLearner, extra: dict[str, Any] | None = None) -> Path:
-    """Write the learner's policy network (``policy_network()``: the online one, or its moving average when
-    ``average_horizon`` is set) as a policy file (float16 weights), atomically."""
+def save_policy(path: str | Path, learner: DQNLearner, extra: dict[str, Any] | None = None,
+                network: torch.nn.Module | None = None) -> Path:
+    """Write one of the learner's networks as a policy file (float16 weights), atomically: ``network``, by
+    default ``policy_network()`` (the moving average when ``average_horizon`` is set, else the online one)."""
+    network = learner.policy_network() if network is None else network
     return write_policy(path, dataclasses.asdict(learner.network_config), learner.obs_shape, learner.n_actions,
-                        learner.policy_network().state_dict(), extra)
+                        network.state_dict(), extra)
 
 
 def write_policy(path: str | Path, network_config: dict[str, Any], obs_shape, n_actions: int,
@@ -189,9 +192,7 @@ class PolicyKeeper:
         path = self.directory / f"minute-{minute:06.1f}.pt"
         values = {**extra, "minute": minute, "updates": learner.updates}
         if learner.averaged is not None:  # the online weights beside the average, to measure one against the other
-            write_policy(self.directory / f"minute-{minute:06.1f}-online.pt",
-                         dataclasses.asdict(learner.network_config), learner.obs_shape, learner.n_actions,
-                         learner.online.state_dict(), values)
+            save_policy(self.directory / f"minute-{minute:06.1f}-online.pt", learner, values, learner.online)
         return save_policy(path, learner, values)
 
 
