@@ -98,7 +98,7 @@ def _measure(learner: DQNLearner, seconds: float) -> tuple[float, float, float, 
     update_s = _timings(update, seconds, min_runs=2, max_runs=500, sync=sync)
     batch_s = _timings(batch_update, seconds, min_runs=2, max_runs=500, sync=sync)
     average_s = ([0.0] if learner.averaged is None
-                 else _timings(learner._average, seconds / 4, min_runs=5, max_runs=500, sync=sync, warmup=2))
+                 else _timings(learner.average_step, seconds / 4, min_runs=5, max_runs=500, sync=sync, warmup=2))
     return (1e3 * statistics.median(forward_s), len(update_s) / sum(update_s), len(batch_s) / sum(batch_s),
             1e3 * statistics.median(average_s))
 

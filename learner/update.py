@@ -171,7 +171,7 @@ class DQNLearner:
 
         self.updates += 1
         if self.averaged is not None:
-            self._average()
+            self.average_step()
         if self.updates % self.config.target_update == 0:
             self.target.load_state_dict(self.online.state_dict())
 
@@ -184,9 +184,10 @@ class DQNLearner:
             grad_norm=float(grad_norm),
         )
 
-    def _average(self) -> None:
+    def average_step(self) -> None:
         """One step of the moving average: ``a += alpha * (w - a)`` with ``alpha = max(1/N, 1/updates)`` (the
-        first update copies; until N updates it is the plain mean of the weights so far)."""
+        first update copies; until N updates it is the plain mean of the weights so far). ``update`` calls it after
+        each optimizer step; ``lakefleet bench agent`` times it on its own."""
         alpha = max(1.0 / self.config.average_horizon, 1.0 / self.updates)
         with torch.no_grad():
             for mean, weight in zip(self.averaged.parameters(), self.online.parameters(), strict=True):
