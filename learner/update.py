@@ -186,8 +186,8 @@ class DQNLearner:
 
     def average_step(self) -> None:
         """One step of the moving average: ``a += alpha * (w - a)`` with ``alpha = max(1/N, 1/updates)`` (the
-        first update copies; until N updates it is the plain mean of the weights so far). ``update`` calls it after
-        each optimizer step; ``lakefleet bench agent`` times it on its own."""
+        first update copies; until N updates it is the plain mean of the weights so far). ``update_inputs`` calls it
+        after each optimizer step; ``lakefleet bench agent`` times it on its own."""
         alpha = max(1.0 / self.config.average_horizon, 1.0 / self.updates)
         with torch.no_grad():
             for mean, weight in zip(self.averaged.parameters(), self.online.parameters(), strict=True):
