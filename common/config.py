@@ -332,6 +332,14 @@ class LearnerConfig:
     # the online weights wander between checkpoints; the actors still act (explore) with the online weights.
     # 20,000 won over the online weights in two paired 60-minute runs (README, "What learns")
     average_horizon: int = 20_000
+    # Munchausen targets (Vieillard et al. 2020; 0 = off, the plain double-DQN target): the target network's
+    # softmax policy pi = softmax(Q_target / munchausen_tau) over the safe headings replaces the max at s'
+    # (its soft value) and adds munchausen * clip(tau * log pi(a|s), munchausen_clip, 0) to the reward: an
+    # implicit KL penalty between successive policies, which widens the action gaps. The paper's values are
+    # alpha 0.9, tau 0.03, clip -1 (learner.update)
+    munchausen: float = 0.0
+    munchausen_tau: float = 0.03
+    munchausen_clip: float = -1.0
     epsilon_start: float = 1.0  # epsilon-greedy (only when network.noisy is False) ...
     epsilon_end: float = 0.05
     epsilon_fraction: float = 0.33  # ... annealed over this fraction of training
@@ -360,6 +368,11 @@ class LearnerConfig:
                "for a constant lr)")
         _check(_is_int(self.average_horizon) and self.average_horizon >= 0, "average_horizon",
                self.average_horizon, "must be an integer >= 0")
+        _check(_is_num(self.munchausen) and 0 <= self.munchausen <= 1, "munchausen", self.munchausen,
+               "must be in [0, 1]")
+        _check(_is_pos(self.munchausen_tau), "munchausen_tau", self.munchausen_tau, "must be a number > 0")
+        _check(_is_num(self.munchausen_clip) and self.munchausen_clip < 0, "munchausen_clip",
+               self.munchausen_clip, "must be a number < 0")
         for name in ("epsilon_start", "epsilon_end", "epsilon_fraction"):
             value = getattr(self, name)
             _check(_is_num(value) and 0 <= value <= 1, name, value, "must be in [0, 1]")

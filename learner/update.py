@@ -11,6 +11,8 @@ demonstration flags ``e`` (1: the heading came from the greedy teacher):
     J_E = max_{a' in S(s)} [Q_online(s, a') + margin * (a' != a)] - Q_online(s, a)   (DQfD, Hester et al. 2018)
     L   = mean_i( w_i * td_i**2 ) + demo_weight * mean_i( w_i * e_i * J_E,i )
 
+With ``munchausen`` (alpha) > 0 the target is Munchausen DQN's instead (``_munchausen_target``: the target
+network's softmax policy gives a soft value at ``s'`` and a log-policy bonus for ``a``; no double-DQN argmax).
 (``demo_weight`` times ``1 - updates / demo_decay``, floored at 0, when ``demo_decay`` is set.) Adam's step
 size is ``lr``, or with ``lr_decay`` set ``lr + (lr_end - lr) * min(1, updates / lr_decay)``.
 
@@ -135,13 +137,17 @@ class DQNLearner:
         n = q_all.shape[0]
         with torch.no_grad():
             allowed = self._allowed(next_safe, n)
-            if self.config.double_dqn:
-                online_next = self.online.q_values(*next_inputs).masked_fill(~allowed, -torch.inf)
-                next_actions = online_next.argmax(dim=1, keepdim=True)
-                next_q = self.target.q_values(*next_inputs).gather(1, next_actions).squeeze(1)
+            if self.config.munchausen > 0:
+                target_q = self._munchausen_target(inputs, next_inputs, actions, rewards, discounts, allowed,
+                                                   self._allowed(safe, n))
             else:
-                next_q = self.target.q_values(*next_inputs).masked_fill(~allowed, -torch.inf).max(dim=1).values
-            target_q = rewards + discounts * next_q  # y = r + gamma^n Q_target(s', a*)
+                if self.config.double_dqn:
+                    online_next = self.online.q_values(*next_inputs).masked_fill(~allowed, -torch.inf)
+                    next_actions = online_next.argmax(dim=1, keepdim=True)
+                    next_q = self.target.q_values(*next_inputs).gather(1, next_actions).squeeze(1)
+                else:
+                    next_q = self.target.q_values(*next_inputs).masked_fill(~allowed, -torch.inf).max(dim=1).values
+                target_q = rewards + discounts * next_q  # y = r + gamma^n Q_target(s', a*)
         td = q - target_q
         if self.config.loss == "huber":
             per_sample = F.huber_loss(q, target_q, reduction="none", delta=1.0)
@@ -183,6 +189,25 @@ class DQNLearner:
             mean_abs_td=float(abs_td.mean()),
             grad_norm=float(grad_norm),
         )
+
+    def _munchausen_target(self, inputs: tuple[torch.Tensor, ...], next_inputs: tuple[torch.Tensor, ...],
+                           actions: torch.Tensor, rewards: torch.Tensor, discounts: torch.Tensor,
+                           next_allowed: torch.Tensor, allowed: torch.Tensor) -> torch.Tensor:
+        """The Munchausen target (``munchausen`` alpha > 0): with the target network's softmax policy
+        ``pi = softmax(Q_target / tau)`` over the allowed headings,
+
+            y = r + alpha * clip(tau * log pi(a|s), l0, 0) + d * sum_a' pi(a'|s') (Q_target(s', a') - tau log pi(a'|s'))
+
+        The bonus rides on the first heading of an n-step transition only (its later rewards are summed into
+        ``r`` by the actor). Unsafe headings have probability 0 and drop out of the sum."""
+        tau, alpha = self.config.munchausen_tau, self.config.munchausen
+        q_next = self.target.q_values(*next_inputs).masked_fill(~next_allowed, -torch.inf)
+        log_pi_next = torch.log_softmax(q_next / tau, dim=1)
+        soft = torch.where(next_allowed, log_pi_next.exp() * (q_next - tau * log_pi_next), 0.0).sum(dim=1)
+        q_now = self.target.q_values(*inputs).masked_fill(~allowed, -torch.inf)
+        log_pi = torch.log_softmax(q_now / tau, dim=1).gather(1, actions[:, None]).squeeze(1)
+        bonus = alpha * (tau * log_pi).clamp(min=self.config.munchausen_clip, max=0.0)
+        return rewards + bonus + discounts * soft
 
     def average_step(self) -> None:
         """One step of the moving average: ``a += alpha * (w - a)`` with ``alpha = max(1/N, 1/updates)`` (the

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -104,6 +105,63 @@ def test_target_maximises_over_the_safe_headings_only(double: bool) -> None:
     result = learner.update(**batch, next_safe=next_safe)
     np.testing.assert_allclose(result.abs_td, np.abs(td), rtol=1e-4, atol=1e-5)
     assert not np.allclose(td, _reference_td(online, target, batch, double))  # the masks mattered
+
+
+def _reference_munchausen_td(online: QNetwork, target: QNetwork, batch: dict[str, np.ndarray], alpha: float,
+                             tau: float, clip: float, safe: np.ndarray,
+                             next_safe: np.ndarray) -> tuple[np.ndarray, list]:
+    """Munchausen TD errors one transition at a time with python floats (Vieillard et al. 2020, Eq. 2 with the
+    log-policy clipped to [clip, 0]), the softmax over the safe headings only; also each clipped bonus's raw value."""
+    def log_policy(q: list[float], allowed: list[int]) -> dict[int, float]:
+        top = max(q[h] / tau for h in allowed)
+        log_z = top + math.log(sum(math.exp(q[h] / tau - top) for h in allowed))
+        return {h: q[h] / tau - log_z for h in allowed}
+
+    tds, raw = [], []
+    with torch.no_grad():
+        for i in range(len(batch["actions"])):
+            s = torch.from_numpy(batch["obs"][i : i + 1])
+            s_next = torch.from_numpy(batch["next_obs"][i : i + 1])
+            q_next = [float(v) for v in target(s_next)[0]]
+            allowed_next = [h for h in range(8) if not next_safe[i].any() or next_safe[i, h]]
+            log_pi_next = log_policy(q_next, allowed_next)
+            soft = sum(math.exp(log_pi_next[h]) * (q_next[h] - tau * log_pi_next[h]) for h in allowed_next)
+            q_now = [float(v) for v in target(s)[0]]
+            a = int(batch["actions"][i])
+            allowed = [h for h in range(8) if not safe[i].any() or safe[i, h]]
+            # the replay holds only headings taken, and a taken heading is safe (or none was)
+            assert a in allowed
+            raw.append(tau * log_policy(q_now, allowed)[a])
+            bonus = alpha * min(0.0, max(clip, raw[-1]))
+            y = float(batch["rewards"][i]) + bonus + float(batch["discounts"][i]) * soft
+            tds.append(float(online(s)[0, a]) - y)
+    return np.array(tds), raw
+
+
+@pytest.mark.parametrize(("tau", "clip"), [(0.03, -0.05), (0.3, -0.6)])
+def test_munchausen_td_matches_the_reference(tau: float, clip: float) -> None:
+    learner = _learner(munchausen=0.9, munchausen_tau=tau, munchausen_clip=clip)
+    learner.update(**_batch(seed=5))
+    batch = _batch()
+    rng = np.random.default_rng(9)
+    safe, next_safe = rng.random((40, 8)) < 0.5, rng.random((40, 8)) < 0.4
+    safe[np.arange(40), batch["actions"]] = True
+    safe[:2], next_safe[:3] = False, False  # no safe heading: the softmax runs over every heading
+    online, target = _frozen_copies(learner)
+    td, raw = _reference_munchausen_td(online, target, batch, 0.9, tau, clip, safe, next_safe)
+    result = learner.update(**batch, safe=safe, next_safe=next_safe)
+    np.testing.assert_allclose(result.abs_td, np.abs(td), rtol=1e-4, atol=1e-5)
+    assert any(r < clip for r in raw) and any(clip < r < 0 for r in raw)  # the clip bit and let pass
+    # positive control: the plain double-DQN target gives other TD errors on the same nets and batch
+    assert not np.allclose(td, _reference_td(online, target, batch, True, next_safe), atol=1e-3)
+
+
+def test_munchausen_settings_are_checked_by_name() -> None:
+    for name, value in (("munchausen", 1.5), ("munchausen", -0.1), ("munchausen_tau", 0.0),
+                        ("munchausen_clip", 0.0)):
+        with pytest.raises(ValueError, match=name):
+            LearnerConfig(**{name: value})
+    LearnerConfig(munchausen=0.9, munchausen_tau=0.03, munchausen_clip=-1.0)  # the paper's values pass
 
 
 def test_large_margin_loss_on_demonstrations_matches_dqfd() -> None:
