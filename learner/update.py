@@ -201,13 +201,18 @@ class DQNLearner:
         The bonus rides on the first heading of an n-step transition only (its later rewards are summed into
         ``r`` by the actor). Unsafe headings have probability 0 and drop out of the sum."""
         tau, alpha = self.config.munchausen_tau, self.config.munchausen
-        q_next = self.target.q_values(*next_inputs).masked_fill(~next_allowed, -torch.inf)
-        log_pi_next = torch.log_softmax(q_next / tau, dim=1)
+        q_next, log_pi_next = self._target_log_policy(next_inputs, next_allowed)
         soft = torch.where(next_allowed, log_pi_next.exp() * (q_next - tau * log_pi_next), 0.0).sum(dim=1)
-        q_now = self.target.q_values(*inputs).masked_fill(~allowed, -torch.inf)
-        log_pi = torch.log_softmax(q_now / tau, dim=1).gather(1, actions[:, None]).squeeze(1)
+        log_pi = self._target_log_policy(inputs, allowed)[1].gather(1, actions[:, None]).squeeze(1)
         bonus = alpha * (tau * log_pi).clamp(min=self.config.munchausen_clip, max=0.0)
         return rewards + bonus + discounts * soft
+
+    def _target_log_policy(self, inputs: tuple[torch.Tensor, ...],
+                           allowed: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``Q_target`` with the headings not allowed at -inf, and its softmax policy's log,
+        ``log_softmax(Q_target / munchausen_tau)`` (-inf where not allowed)."""
+        q = self.target.q_values(*inputs).masked_fill(~allowed, -torch.inf)
+        return q, torch.log_softmax(q / self.config.munchausen_tau, dim=1)
 
     def average_step(self) -> None:
         """One step of the moving average: ``a += alpha * (w - a)`` with ``alpha = max(1/N, 1/updates)`` (the
