@@ -255,9 +255,14 @@ class NetworkConfig:
     # The policy picks only headings that keep the boat on water (acting, evaluation and the target's max);
     # False: every heading, collisions are learned from their penalty as in the paper.
     mask_unsafe: bool = True
+    # 0: the head estimates Q (the expected return). N >= 2: a distributional head (QR-DQN, Dabney et al. 2018)
+    # estimating N quantiles of the return per heading, Q being their mean (``learner.update``)
+    quantiles: int = 0
 
     def __post_init__(self) -> None:
         _check(self.kind in NETWORKS, "kind", self.kind, f"must be one of {NETWORKS}")
+        _check(_is_int(self.quantiles) and (self.quantiles == 0 or 2 <= self.quantiles <= 256), "quantiles",
+               self.quantiles, "must be 0 (an expected-value head) or an integer in [2, 256]")
         _check(isinstance(self.mask_unsafe, bool), "mask_unsafe", self.mask_unsafe, "must be true or false")
         _check(isinstance(self.noisy, bool), "noisy", self.noisy, "must be true or false")
         _check(_is_pos(self.sigma0), "sigma0", self.sigma0, "must be a number > 0")

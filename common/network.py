@@ -58,6 +58,9 @@ boat window costs ~7% of a compact update and ~0.3 ms of a forward (44 -> 47 ms 
 side by side on a loaded machine).
 
 Every activation is a Leaky-ReLU. The dueling head combines the streams as ``Q = V + A - mean_a(A)``.
+With ``quantiles`` N > 0 the head is distributional (QR-DQN): each stream has N outputs per heading, the same
+rule combines them quantile by quantile (``quantile_values``: ``(B, 8, N)``), and ``forward`` / ``q_values``
+return their mean, so whoever acts on Q (actors, evaluation) is unchanged.
 
 Noise (``NetworkConfig.noisy``): every dense layer, heads included, is a ``NoisyLinear`` with factorised
 Gaussian noise (Fortunato et al. 2018). The noise sample is kept until ``reset_noise()`` draws a new one;
@@ -87,6 +90,11 @@ from common.lake.obs import CH_OWN, LakeGeometry, build_ego_views, build_observa
 
 SURROUNDINGS = 7  # compact: side of the window around the observing boat, cells (odd: the boat is its centre)
 SMALL_BATCH = 32  # below this many rows a noisy layer applies its noise without forming the noisy weight
+
+
+def quantile_levels(n: int, device: torch.device | str = "cpu") -> torch.Tensor:
+    """The levels ``(n,)`` a distributional head's outputs estimate: the midpoints ``(2 j + 1) / (2 n)``."""
+    return (2 * torch.arange(n, device=device, dtype=torch.float32) + 1) / (2 * n)
 
 
 def scaled_noise(x: torch.Tensor) -> torch.Tensor:
@@ -249,8 +257,11 @@ class QNetwork(nn.Module):
         for i in range(n_trunk):
             trunk += [dense(self.flat_features if i == 0 else hidden, hidden), act]
         self.trunk = nn.Sequential(*trunk)
-        self.value = nn.Sequential(dense(hidden, hidden), act, dense(hidden, 1))
-        self.advantage = nn.Sequential(dense(hidden, hidden), act, dense(hidden, n_actions))
+        # a distributional head (``quantiles`` N > 0) has N outputs per stream and heading, in that order
+        self.n_quantiles = config.quantiles
+        per_output = max(1, config.quantiles)
+        self.value = nn.Sequential(dense(hidden, hidden), act, dense(hidden, per_output))
+        self.advantage = nn.Sequential(dense(hidden, hidden), act, dense(hidden, n_actions * per_output))
         self.window = {"compact": SURROUNDINGS, "ego": config.ego_window}.get(config.kind, 0)
         self.block = config.ego_block
         if self.window:
@@ -280,7 +291,8 @@ class QNetwork(nn.Module):
         return self.inputs(torch.from_numpy(build_observations(geometry, uncertainty, cells, agent)).to(device))
 
     def streams(self, *inputs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The dueling streams of ``inputs(obs)``: V ``(B, 1)`` and A ``(B, n_actions)``."""
+        """The dueling streams of ``inputs(obs)``: V ``(B, 1)`` and A ``(B, n_actions)`` (with ``quantiles``
+        N > 0: ``(B, N)`` and ``(B, n_actions * N)``, heading-major)."""
         if self.features is None:  # ego
             near, far = inputs
             h = self.trunk(torch.cat([self.surroundings(near), self.coarse(far)], dim=1))
@@ -291,8 +303,22 @@ class QNetwork(nn.Module):
         return self.value(h), self.advantage(h)
 
     def q_values(self, *inputs: torch.Tensor) -> torch.Tensor:
-        """Q ``(B, n_actions)`` of ``inputs(obs)``: ``Q = V + A - mean_a A`` (Eq. 19)."""
+        """Q ``(B, n_actions)`` of ``inputs(obs)``: ``Q = V + A - mean_a A`` (Eq. 19); with a distributional
+        head the mean of the heading's quantiles."""
+        if self.n_quantiles:
+            return self.quantile_values(*inputs).mean(dim=2)
         value, advantage = self.streams(*inputs)
+        return value + advantage - advantage.mean(dim=1, keepdim=True)
+
+    def quantile_values(self, *inputs: torch.Tensor) -> torch.Tensor:
+        """The distributional head's quantiles ``(B, n_actions, N)`` of ``inputs(obs)``, the dueling rule per
+        quantile (``Z_j = V_j + A_j - mean_a A_j``, Rainbow's combination) for the levels
+        ``(2 j + 1) / (2 N)``, ``j = 0 .. N - 1`` (``quantile_levels``). Only for ``quantiles`` > 0."""
+        if not self.n_quantiles:
+            raise ValueError("quantiles: this network has an expected-value head (network.quantiles = 0)")
+        value, advantage = self.streams(*inputs)
+        value = value.reshape(value.shape[0], 1, self.n_quantiles)
+        advantage = advantage.reshape(advantage.shape[0], self.n_actions, self.n_quantiles)
         return value + advantage - advantage.mean(dim=1, keepdim=True)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:

@@ -11,6 +11,18 @@ demonstration flags ``e`` (1: the heading came from the greedy teacher):
     J_E = max_{a' in S(s)} [Q_online(s, a') + margin * (a' != a)] - Q_online(s, a)   (DQfD, Hester et al. 2018)
     L   = mean_i( w_i * td_i**2 ) + demo_weight * mean_i( w_i * e_i * J_E,i )
 
+With a distributional head (``network.quantiles`` N > 0; QR-DQN, Dabney et al. 2018) the online network
+gives N quantiles ``z_j(s, a)`` at the levels ``tau_j = (2 j + 1) / (2 N)`` and Q is their mean; ``a*`` is
+chosen on Q as above, the target quantiles are ``y_k = r + d * z_target,k(s', a*)``, and the TD term of the
+loss is the quantile Huber loss (kappa 1, whatever ``loss`` says)
+
+    rho(u, tau) = |tau - 1{u < 0}| * huber(u)     with u = y_k - z_j(s, a)
+    L_TD,i = sum_j mean_k rho(u_jk, tau_j)
+
+weighted by ``w`` as before. The priorities are ``|td|`` with ``td = Q(s, a) - mean_k y_k``, and the large-margin
+term is ``J_E`` of the means, times N: the quantile loss sums over N outputs, so the pull of a demonstration
+stays in proportion to the TD term's. Munchausen targets are not defined for it here (refused).
+
 With ``munchausen`` (alpha) > 0 the target is Munchausen DQN's instead (``_munchausen_target``: the target
 network's softmax policy gives a soft value at ``s'`` and a log-policy bonus for ``a``; no double-DQN argmax).
 (``demo_weight`` times ``1 - updates / demo_decay``, floored at 0, when ``demo_decay`` is set.) Adam's step
@@ -52,6 +64,7 @@ from common.network import (
     build_network,
     check_state_shapes,
     noise_off,
+    quantile_levels,
     select_actions,
     state_to_arrays,
 )
@@ -90,6 +103,10 @@ class DQNLearner:
             torch.manual_seed(seed)
             self.online = build_network(network_config, self.obs_shape, n_actions)
         self.online.to(self.device)
+        self.n_quantiles = network_config.quantiles
+        if self.n_quantiles and learner_config.munchausen > 0:
+            raise ValueError("munchausen: Munchausen targets are not defined for a distributional head "
+                             f"(network.quantiles = {self.n_quantiles}); set one of them to 0")
         self.target = copy.deepcopy(self.online)
         self.target.requires_grad_(False)
         # the moving average of the online weights (learner.average_horizon), None when off
@@ -132,12 +149,20 @@ class DQNLearner:
         self.online.reset_noise(self.generator)
         self.target.reset_noise(self.generator)
 
-        q_all = self.online.q_values(*inputs)
+        if self.n_quantiles:
+            z_all = self.online.quantile_values(*inputs)  # (B, 8, N)
+            z = z_all[torch.arange(z_all.shape[0], device=self.device), actions]  # (B, N): z_j(s, a)
+            q_all = z_all.mean(dim=2)
+        else:
+            q_all = self.online.q_values(*inputs)
         q = q_all.gather(1, actions[:, None]).squeeze(1)  # Q(s, a)
         n = q_all.shape[0]
         with torch.no_grad():
             allowed = self._allowed(next_safe, n)
-            if self.config.munchausen > 0:
+            if self.n_quantiles:
+                target_z = self._quantile_target(next_inputs, rewards, discounts, allowed)  # (B, N)
+                target_q = target_z.mean(dim=1)
+            elif self.config.munchausen > 0:
                 target_q = self._munchausen_target(inputs, next_inputs, actions, rewards, discounts, allowed,
                                                    self._allowed(safe, n))
             else:
@@ -149,7 +174,9 @@ class DQNLearner:
                     next_q = self.target.q_values(*next_inputs).masked_fill(~allowed, -torch.inf).max(dim=1).values
                 target_q = rewards + discounts * next_q  # y = r + gamma^n Q_target(s', a*)
         td = q - target_q
-        if self.config.loss == "huber":
+        if self.n_quantiles:
+            per_sample = self._quantile_loss(z, target_z)
+        elif self.config.loss == "huber":
             per_sample = F.huber_loss(q, target_q, reduction="none", delta=1.0)
         else:
             per_sample = td.pow(2)
@@ -161,7 +188,9 @@ class DQNLearner:
                 margins = torch.full_like(q_all, self.config.margin).scatter(1, actions[:, None], 0.0)
                 best = (q_all + margins).masked_fill(~self._allowed(safe, n), -torch.inf).max(1).values
                 large_margin = torch.where(demo_t, best - q, torch.zeros_like(q))
-                loss = loss + demo_weight * (weights * large_margin).mean()
+                # the quantile loss sums over N outputs: N times the margin keeps the two terms' balance
+                scale = max(1, self.n_quantiles)
+                loss = loss + scale * demo_weight * (weights * large_margin).mean()
 
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -189,6 +218,24 @@ class DQNLearner:
             mean_abs_td=float(abs_td.mean()),
             grad_norm=float(grad_norm),
         )
+
+    def _quantile_target(self, next_inputs: tuple[torch.Tensor, ...], rewards: torch.Tensor,
+                         discounts: torch.Tensor, allowed: torch.Tensor) -> torch.Tensor:
+        """The target quantiles ``(B, N)``: ``r + d * z_target(s', a*)``, ``a*`` the allowed heading of the
+        largest mean (the online network's with ``double_dqn``, else the target's)."""
+        next_z = self.target.quantile_values(*next_inputs)  # (B, 8, N)
+        chooser = self.online.q_values(*next_inputs) if self.config.double_dqn else next_z.mean(dim=2)
+        best = chooser.masked_fill(~allowed, -torch.inf).argmax(dim=1)
+        chosen = next_z[torch.arange(next_z.shape[0], device=self.device), best]
+        return rewards[:, None] + discounts[:, None] * chosen
+
+    def _quantile_loss(self, z: torch.Tensor, target_z: torch.Tensor) -> torch.Tensor:
+        """The quantile Huber loss ``(B,)`` of quantiles ``z`` ``(B, N)`` against target samples ``target_z``
+        ``(B, N)``: ``sum_j mean_k |tau_j - 1{u < 0}| huber(u)``, ``u = target_z[k] - z[j]``, kappa 1."""
+        u = target_z[:, None, :] - z[:, :, None]  # (B, N_j, N_k)
+        huber = torch.where(u.abs() <= 1.0, 0.5 * u.pow(2), u.abs() - 0.5)
+        levels = quantile_levels(self.n_quantiles, self.device)[None, :, None]
+        return ((levels - (u.detach() < 0).float()).abs() * huber).mean(dim=2).sum(dim=1)
 
     def _munchausen_target(self, inputs: tuple[torch.Tensor, ...], next_inputs: tuple[torch.Tensor, ...],
                            actions: torch.Tensor, rewards: torch.Tensor, discounts: torch.Tensor,

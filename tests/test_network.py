@@ -57,6 +57,25 @@ def test_dueling_q_averages_to_value_and_centres_advantage(kind: str) -> None:
     torch.testing.assert_close(q - value, advantage - advantage.mean(dim=1, keepdim=True))
 
 
+@pytest.mark.parametrize("kind", ["paper", "compact", "ego"])
+def test_distributional_head_gives_quantiles_whose_mean_is_q(kind: str) -> None:
+    net = build_network(NetworkConfig(kind=kind, quantiles=7), SMALL)
+    net.reset_noise()
+    obs = _obs(5, SMALL)
+    with torch.no_grad():
+        z = net.quantile_values(*net.inputs(obs))
+        q = net(obs)
+        value, advantage = net.streams(*net.inputs(obs))
+    assert z.shape == (5, 8, 7) and q.shape == (5, 8)
+    torch.testing.assert_close(q, z.mean(dim=2))
+    # the dueling rule per quantile: V_j + A_j - mean_a A_j, the streams read heading-major
+    value, advantage = value.reshape(5, 1, 7), advantage.reshape(5, 8, 7)
+    torch.testing.assert_close(z, value + advantage - advantage.mean(dim=1, keepdim=True))
+    assert not torch.allclose(z[..., 0], z[..., -1])  # the quantiles are separate outputs
+    with pytest.raises(ValueError, match="quantiles"):  # an expected-value head has none
+        build_network(NetworkConfig(kind=kind), SMALL).quantile_values(*net.inputs(obs))
+
+
 def test_noise_changes_output_only_when_resampled() -> None:
     net = build_network(NetworkConfig(kind="compact"), SMALL)
     obs = _obs(4, SMALL)

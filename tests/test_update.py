@@ -164,6 +164,114 @@ def test_munchausen_settings_are_checked_by_name() -> None:
     LearnerConfig(munchausen=0.9, munchausen_tau=0.03, munchausen_clip=-1.0)  # the paper's values pass
 
 
+QNET = dataclasses.replace(NET, quantiles=5)
+
+
+def _reference_quantile_update(online: QNetwork, target: QNetwork, batch: dict[str, np.ndarray], double: bool,
+                               next_safe: np.ndarray) -> tuple[np.ndarray, float]:
+    """QR-DQN one transition at a time in python floats (Dabney et al. 2018, quantile Huber loss with kappa 1):
+    the TD error of the means and the importance-weighted loss."""
+    tds, losses = [], []
+    with torch.no_grad():
+        for i in range(len(batch["actions"])):
+            s = torch.from_numpy(batch["obs"][i : i + 1])
+            s_next = torch.from_numpy(batch["next_obs"][i : i + 1])
+            z = [float(v) for v in online.quantile_values(*online.inputs(s))[0, int(batch["actions"][i])]]
+            n = len(z)
+            z_next = target.quantile_values(*target.inputs(s_next))[0]
+            chooser = online.quantile_values(*online.inputs(s_next))[0] if double else z_next
+            allowed = [h for h in range(8) if not next_safe[i].any() or next_safe[i, h]]
+            best = max(allowed, key=lambda h: sum(float(v) for v in chooser[h]) / n)
+            y = [float(batch["rewards"][i]) + float(batch["discounts"][i]) * float(v) for v in z_next[best]]
+            loss = 0.0
+            for j in range(n):
+                level = (2 * j + 1) / (2 * n)
+                for k in range(n):
+                    u = y[k] - z[j]
+                    huber = 0.5 * u * u if abs(u) <= 1 else abs(u) - 0.5
+                    loss += abs(level - (1.0 if u < 0 else 0.0)) * huber / n
+            losses.append(float(batch["weights"][i]) * loss)
+            tds.append(sum(z) / n - sum(y) / n)
+    return np.array(tds), float(np.mean(losses))
+
+
+@pytest.mark.parametrize("double", [True, False])
+def test_quantile_td_and_loss_match_the_reference(double: bool) -> None:
+    learner = _learner(network=QNET, double_dqn=double)
+    learner.update(**_batch(seed=5))
+    batch = _batch()
+    batch["rewards"] *= 3.0  # target quantiles on both sides of the Huber threshold
+    rng = np.random.default_rng(9)
+    next_safe = rng.random((40, 8)) < 0.4
+    next_safe[:3] = False  # no safe heading: every heading is allowed
+    online, target = _frozen_copies(learner)
+    td, loss = _reference_quantile_update(online, target, batch, double, next_safe)
+    result = learner.update(**batch, next_safe=next_safe)
+    np.testing.assert_allclose(result.abs_td, np.abs(td), rtol=1e-4, atol=1e-5)
+    assert result.loss == pytest.approx(loss, rel=1e-4)
+    # positive controls: the other chooser, and the expected-value loss on the same means, differ
+    other_td, other_loss = _reference_quantile_update(online, target, batch, not double, next_safe)
+    assert not np.allclose(td, other_td, atol=1e-3)
+    assert loss != pytest.approx(np.mean(batch["weights"] * td**2), rel=1e-2)
+
+
+def test_quantile_head_weights_the_margin_loss_by_its_quantile_count() -> None:
+    """With demonstrations, the loss is the reference quantile loss plus N * demo_weight * J_E of the means."""
+    learner = _learner(network=QNET, demo_weight=0.7, margin=0.8)
+    learner.update(**_batch(seed=5))
+    batch = _batch()
+    rng = np.random.default_rng(4)
+    safe = rng.random((40, 8)) < 0.6
+    safe[np.arange(40), batch["actions"]] = True
+    demo = rng.random(40) < 0.5
+    online, target = _frozen_copies(learner)
+    _, quantile_loss = _reference_quantile_update(online, target, batch, True, np.ones((40, 8), bool))
+    with torch.no_grad():
+        q = online(torch.from_numpy(batch["obs"])).numpy()
+    terms = [max(q[i, h] + (0.0 if h == a else 0.8) for h in range(8) if safe[i, h]) - q[i, a] if demo[i] else 0.0
+             for i, a in enumerate(int(x) for x in batch["actions"])]
+    assert max(terms) > 0  # not vacuous
+    expected = quantile_loss + 5 * 0.7 * np.mean(batch["weights"] * np.array(terms))
+    assert learner.update(**batch, safe=safe, demo=demo).loss == pytest.approx(expected, rel=1e-4)
+
+
+def test_quantile_head_learns_the_quantiles_of_a_random_reward() -> None:
+    """One state, terminal transitions, reward 4 in two of every ten and 0 otherwise: each output settles
+    where the expected quantile Huber loss of its level is lowest under that two-point law, found here by a
+    grid search (levels 0.1-0.9 miss the law's step at 0.8, so each minimum is unique)."""
+    learner = _learner(network=dataclasses.replace(QNET, noisy=False), lr=3e-3)
+    obs = np.repeat(np.random.default_rng(2).random((1, *SHAPE), dtype=np.float32), 10, axis=0)
+    rewards = np.array([4.0] * 2 + [0.0] * 8, np.float32)
+    for _ in range(120):
+        learner.update(obs, np.zeros(10, np.int64), rewards, obs, np.zeros(10, np.float32), np.ones(10, np.float32))
+    with torch.no_grad():
+        learned = learner.online.quantile_values(*learner.online.inputs(torch.from_numpy(obs[:1])))[0, 0].numpy()
+    grid = np.linspace(-1.0, 5.0, 6001)
+
+    def expected_loss(level: float, value: np.ndarray) -> np.ndarray:
+        total = np.zeros_like(value)
+        for reward, p in ((0.0, 0.8), (4.0, 0.2)):
+            u = reward - value
+            huber = np.where(np.abs(u) <= 1, 0.5 * u**2, np.abs(u) - 0.5)
+            total += p * np.abs(level - (u < 0)) * huber
+        return total
+
+    oracle = np.array([grid[np.argmin(expected_loss(level, grid))] for level in (2 * np.arange(5) + 1) / 10])
+    assert oracle[-1] - oracle[0] > 3.0  # the law's spread is large: a head learning the mean cannot pass
+    np.testing.assert_allclose(learned, oracle, atol=0.05)
+
+
+def test_distributional_head_settings_are_checked_by_name() -> None:
+    for value in (1, -2, 2.5, "8", 257):
+        with pytest.raises(ValueError, match="quantiles"):
+            NetworkConfig(quantiles=value)
+    NetworkConfig(quantiles=0)
+    NetworkConfig(quantiles=32)  # the positive controls
+    with pytest.raises(ValueError, match="munchausen"):
+        _learner(network=QNET, munchausen=0.9)
+    _learner(network=QNET)
+
+
 def test_large_margin_loss_on_demonstrations_matches_dqfd() -> None:
     learner = _learner(demo_weight=0.7, margin=0.8)
     learner.update(**_batch(seed=5))
@@ -357,13 +465,13 @@ def _geometry_and_transitions(n: int = 8) -> tuple[LakeGeometry, TransitionBatch
     return geometry, batch
 
 
-@pytest.mark.parametrize("kind", ["paper", "ego"])
-def test_update_from_batch_equals_update_on_built_observations(kind: str) -> None:
+@pytest.mark.parametrize(("kind", "quantiles"), [("paper", 0), ("ego", 0), ("ego", 5)])
+def test_update_from_batch_equals_update_on_built_observations(kind: str, quantiles: int) -> None:
     """The learner's path (for ``ego``: the views straight from the compact batch, no full maps) against
     ``update`` on the full observations: the same TD errors and the same weights after the step."""
     geometry, batch = _geometry_and_transitions()
     weights = np.ones(len(batch), np.float32)
-    network = dataclasses.replace(NET, kind=kind)
+    network = dataclasses.replace(NET, kind=kind, quantiles=quantiles)
     a, b = _learner(network=network), _learner(network=network)
     from_batch = a.update_from_batch(geometry, batch, weights)
     obs = build_observations(geometry, batch.uncertainty, batch.cells, batch.agent)

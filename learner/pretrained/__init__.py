@@ -17,6 +17,9 @@ HERE = Path(__file__).resolve().parent
 PRETRAINED = {"pretrained": "gp", "pretrained-legacy": "legacy"}  # drl:<name> -> the model it was trained on
 # env settings that do not change what the network sees or is paid for (evaluation switches RMSE tracking on)
 IRRELEVANT_ENV = ("track_rmse",)
+# settings added after a shipped policy was made, with the value that builds and trains what the code did
+# before they existed: a config without the key matches today's default only at that value
+ADDED_SINCE = {("network", "quantiles"): 0}
 
 
 def pretrained_path(name: str) -> Path:
@@ -41,6 +44,8 @@ def config_difference(trained: dict, model: str) -> str | None:
         for key, value in now.items():
             if table == "env" and key in IRRELEVANT_ENV:
                 continue
+            if key not in then and (table, key) in ADDED_SINCE and ADDED_SINCE[(table, key)] == value:
+                continue  # added since, at the value that is what the code did without it
             if key not in then:
                 return f"{table}.{key} did not exist when it was trained"
             if then[key] != value:
