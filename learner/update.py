@@ -20,8 +20,9 @@ loss is the quantile Huber loss (kappa 1, whatever ``loss`` says)
     L_TD,i = sum_j mean_k rho(u_jk, tau_j)
 
 weighted by ``w`` as before. The priorities are ``|td|`` with ``td = Q(s, a) - mean_k y_k``, and the large-margin
-term is ``J_E`` of the means, times N: the quantile loss sums over N outputs, so the pull of a demonstration
-stays in proportion to the TD term's. Munchausen targets are not defined for it here (refused).
+term is ``J_E`` of the means, with ``demo_weight`` as it is. (Scaling it by N, to match the quantile loss's sum
+over N outputs, pinned the legacy policy near its greedy teacher: 0.057 at minute 30, README.) Munchausen
+targets are not defined for it here (refused).
 
 With ``munchausen`` (alpha) > 0 the target is Munchausen DQN's instead (``_munchausen_target``: the target
 network's softmax policy gives a soft value at ``s'`` and a log-policy bonus for ``a``; no double-DQN argmax).
@@ -188,9 +189,7 @@ class DQNLearner:
                 margins = torch.full_like(q_all, self.config.margin).scatter(1, actions[:, None], 0.0)
                 best = (q_all + margins).masked_fill(~self._allowed(safe, n), -torch.inf).max(1).values
                 large_margin = torch.where(demo_t, best - q, torch.zeros_like(q))
-                # the quantile loss sums over N outputs: N times the margin keeps the two terms' balance
-                scale = max(1, self.n_quantiles)
-                loss = loss + scale * demo_weight * (weights * large_margin).mean()
+                loss = loss + demo_weight * (weights * large_margin).mean()
 
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()

@@ -215,8 +215,8 @@ def test_quantile_td_and_loss_match_the_reference(double: bool) -> None:
     assert loss != pytest.approx(np.mean(batch["weights"] * td**2), rel=1e-2)
 
 
-def test_quantile_head_weights_the_margin_loss_by_its_quantile_count() -> None:
-    """With demonstrations, the loss is the reference quantile loss plus N * demo_weight * J_E of the means."""
+def test_quantile_head_adds_the_margin_loss_of_the_means() -> None:
+    """With demonstrations, the loss is the reference quantile loss plus demo_weight * J_E of the means."""
     learner = _learner(network=QNET, demo_weight=0.7, margin=0.8)
     learner.update(**_batch(seed=5))
     batch = _batch()
@@ -231,7 +231,7 @@ def test_quantile_head_weights_the_margin_loss_by_its_quantile_count() -> None:
     terms = [max(q[i, h] + (0.0 if h == a else 0.8) for h in range(8) if safe[i, h]) - q[i, a] if demo[i] else 0.0
              for i, a in enumerate(int(x) for x in batch["actions"])]
     assert max(terms) > 0  # not vacuous
-    expected = quantile_loss + 5 * 0.7 * np.mean(batch["weights"] * np.array(terms))
+    expected = quantile_loss + 0.7 * np.mean(batch["weights"] * np.array(terms))
     assert learner.update(**batch, safe=safe, demo=demo).loss == pytest.approx(expected, rel=1e-4)
 
 
