@@ -167,12 +167,9 @@ class DQNLearner:
                 target_q = self._munchausen_target(inputs, next_inputs, actions, rewards, discounts, allowed,
                                                    self._allowed(safe, n))
             else:
-                if self.config.double_dqn:
-                    online_next = self.online.q_values(*next_inputs).masked_fill(~allowed, -torch.inf)
-                    next_actions = online_next.argmax(dim=1, keepdim=True)
-                    next_q = self.target.q_values(*next_inputs).gather(1, next_actions).squeeze(1)
-                else:
-                    next_q = self.target.q_values(*next_inputs).masked_fill(~allowed, -torch.inf).max(dim=1).values
+                next_all = self.target.q_values(*next_inputs)
+                best = self._next_headings(next_inputs, next_all, allowed)
+                next_q = next_all.gather(1, best[:, None]).squeeze(1)
                 target_q = rewards + discounts * next_q  # y = r + gamma^n Q_target(s', a*)
         td = q - target_q
         if self.n_quantiles:
@@ -223,16 +220,23 @@ class DQNLearner:
         """The target quantiles ``(B, N)``: ``r + d * z_target(s', a*)``, ``a*`` the allowed heading of the
         largest mean (the online network's with ``double_dqn``, else the target's)."""
         next_z = self.target.quantile_values(*next_inputs)  # (B, 8, N)
-        chooser = self.online.q_values(*next_inputs) if self.config.double_dqn else next_z.mean(dim=2)
-        best = chooser.masked_fill(~allowed, -torch.inf).argmax(dim=1)
+        best = self._next_headings(next_inputs, next_z.mean(dim=2), allowed)
         chosen = next_z[torch.arange(next_z.shape[0], device=self.device), best]
         return rewards[:, None] + discounts[:, None] * chosen
+
+    def _next_headings(self, next_inputs: tuple[torch.Tensor, ...], target_q: torch.Tensor,
+                       allowed: torch.Tensor) -> torch.Tensor:
+        """``a*`` ``(B,)``: the allowed heading at ``s'`` of the largest Q, the online network's with
+        ``double_dqn`` (double DQN), else ``target_q``'s (the target network's, already computed)."""
+        chooser = self.online.q_values(*next_inputs) if self.config.double_dqn else target_q
+        return chooser.masked_fill(~allowed, -torch.inf).argmax(dim=1)
 
     def _quantile_loss(self, z: torch.Tensor, target_z: torch.Tensor) -> torch.Tensor:
         """The quantile Huber loss ``(B,)`` of quantiles ``z`` ``(B, N)`` against target samples ``target_z``
         ``(B, N)``: ``sum_j mean_k |tau_j - 1{u < 0}| huber(u)``, ``u = target_z[k] - z[j]``, kappa 1."""
-        u = target_z[:, None, :] - z[:, :, None]  # (B, N_j, N_k)
-        huber = torch.where(u.abs() <= 1.0, 0.5 * u.pow(2), u.abs() - 0.5)
+        z_jk, target_jk = torch.broadcast_tensors(z[:, :, None], target_z[:, None, :])  # (B, N_j, N_k)
+        u = target_jk - z_jk
+        huber = F.huber_loss(z_jk, target_jk, reduction="none", delta=1.0)
         levels = quantile_levels(self.n_quantiles, self.device)[None, :, None]
         return ((levels - (u.detach() < 0).float()).abs() * huber).mean(dim=2).sum(dim=1)
 

@@ -44,7 +44,8 @@ def test_a_policy_trained_on_other_settings_is_refused_by_its_config(name: str) 
     assert "network.kind" in config_difference(other_network, PRETRAINED[name])
     # a setting added since the policy was made: absent means the behaviour of then (quantiles 0, the
     # expected-value head); a policy that says otherwise, or lacks a setting it must have had, is refused
-    assert "quantiles" not in trained["network"]
+    without = {**trained, "network": {k: v for k, v in trained["network"].items() if k != "quantiles"}}
+    assert config_difference(without, PRETRAINED[name]) is None
     distributional = {**trained, "network": {**trained["network"], "quantiles": 32}}
     assert "network.quantiles" in config_difference(distributional, PRETRAINED[name])
     no_mask = {**trained, "network": {k: v for k, v in trained["network"].items() if k != "mask_unsafe"}}
