@@ -6,9 +6,9 @@ own Q estimates), which hands out compact transitions (``common.protocol.transit
 
 Headings: with ``mask_unsafe`` (``network.mask_unsafe``, the default) the policy picks only among the headings
 that keep the boat on water (``LakeBatch.safe_headings``), and the bootstrap max over ``Q(s', .)`` runs over
-the safe headings of ``s'`` too. A *teacher* actor (``teacher=True``) takes the greedy planner's headings
-instead (``LakeBatch.greedy_headings``) and flags its transitions as demonstrations; it still computes Q for
-the priorities.
+the safe headings of ``s'`` too. A *teacher* actor (``teacher``: a planner of ``actors.teachers``; ``True``
+for the greedy rule) takes the planner's headings instead and flags its transitions as demonstrations; it
+still computes Q for the priorities.
 
 The same class serves the in-process trainer (sharing the learner's network) and the actor processes
 (which load broadcast weights with ``load_weights``).
@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from actors.adder import FleetState, NStepAdder
+from actors.teachers import GreedyTeacher, Teacher
 from common.lake.env import LakeBatch
 from common.lake.fleet import pack_headings
 from common.network import QNetwork, load_arrays, noise_off
@@ -46,11 +47,11 @@ class FleetActor:
     """Acts on ``lakes`` with ``network``; ``step()`` returns the transitions completed so far."""
 
     def __init__(self, lakes: LakeBatch, network: QNetwork, *, gamma: float, n_step: int, mask_unsafe: bool,
-                 epsilon: float = 0.0, seed: int = 0, device: str = "cpu", teacher: bool = False) -> None:
+                 epsilon: float = 0.0, seed: int = 0, device: str = "cpu", teacher: bool | Teacher = False) -> None:
         self.lakes = lakes
         self.network = network
         self.mask_unsafe = mask_unsafe
-        self.teacher = teacher
+        self.teacher: Teacher | None = GreedyTeacher() if teacher is True else (teacher or None)
         self.gamma = gamma
         self.n_step = n_step
         self.epsilon = epsilon  # epsilon-greedy (plain network); 0 with noisy layers
@@ -62,11 +63,11 @@ class FleetActor:
         self.env_steps = 0  # fleet steps, summed over lakes
         n_lakes, n_agents = lakes.n_lakes, lakes.n_agents
         self.obs, _ = lakes.reset(seed=seed)
-        self.adder = NStepAdder(n_lakes, n_agents, gamma=gamma, n_step=n_step, demo=teacher)
+        self.adder = NStepAdder(n_lakes, n_agents, gamma=gamma, n_step=n_step, demo=self.teacher is not None)
 
     @classmethod
     def from_config(cls, lakes: LakeBatch, network: QNetwork, config, *, epsilon: float = 0.0, seed: int = 0,
-                    teacher: bool = False) -> FleetActor:
+                    teacher: bool | Teacher = False) -> FleetActor:
         """The actor a run's ``config`` (``TrainConfig``) describes: its discount, n-step and masking."""
         return cls(lakes, network, gamma=config.learner.gamma, n_step=config.learner.n_step,
                    mask_unsafe=config.network.mask_unsafe, epsilon=epsilon, seed=seed,
@@ -114,8 +115,8 @@ class FleetActor:
         q = self._q_values(self.obs.reshape(-1, *shape[2:])).reshape(n_lakes, n_agents, -1)
         q_safe = self._masked(q, safe_now)
         self.adder.bootstrap(q_safe.max(axis=2))  # the transitions completed last step end at these states
-        if self.teacher:
-            actions = lakes.greedy_headings()
+        if self.teacher is not None:
+            actions = self.teacher.headings(lakes)
         else:
             actions = q_safe.argmax(axis=2)
             if self.epsilon > 0:

@@ -4,8 +4,10 @@
 - Noisy layers sampled at every step; in epsilon mode actor ``i`` of ``N`` explores with
   ``ape_x_epsilon ** (1 + 7 i / (N - 1))`` (Ape-X). Headings that would hit land are never picked
   (``network.mask_unsafe``).
-- ``teacher_lakes`` > 0: the actor also steps that many lakes with the greedy planner; their transitions go
-  out flagged as demonstrations (same messages, same shards), their episodes are counted, not reported.
+- ``teacher_lakes`` > 0: the actor also steps that many lakes with a planner (``teacher``: greedy, or
+  receding horizon ``rhH``; ``actors.teachers``); their transitions go out flagged as demonstrations (same
+  messages, same shards), their episodes are counted, not reported. With ``teacher_share`` > 0 they step
+  only while they have taken at most that share of the actor's time (an expensive planner).
 - Transitions are grouped into messages of ``distributed.message_size`` and sent round-robin over the
   shards through BLOCK publishers: when a shard is full of work the put blocks (backpressure), nothing is
   dropped; while no shard subscribes to the key (not up yet, or its link is down) the actor waits too, since
@@ -33,6 +35,7 @@ import numpy as np
 import torch
 
 from actors.actor import EpisodeRecord, FleetActor
+from actors.teachers import TeacherClock, make_teacher
 from common.lake.env import LakeBatch
 from common.network import build_network, state_to_arrays
 from common.protocol import wire
@@ -123,10 +126,12 @@ class ActorNode:
         epsilon = 0.0 if config.network.noisy else ape_x_epsilon(index, n_actors, config.distributed.ape_x_epsilon)
         seed = config.seed * 1000 + 17 * index + 1
         self.actor = FleetActor.from_config(self.lakes, self.network, config, epsilon=epsilon, seed=seed)
-        self.teacher = None  # the greedy planner on lakes of its own: demonstrations (``teacher_lakes``)
+        self.teacher = None  # a planner on lakes of its own: demonstrations (``teacher_lakes``, ``teacher``)
         if config.teacher_lakes:
-            self.teacher = FleetActor.from_config(LakeBatch(config.teacher_lakes, config.env),
-                                                  self.network, config, seed=seed + 7_777_777, teacher=True)
+            teacher_lakes = LakeBatch(config.teacher_lakes, config.env)
+            self.teacher = FleetActor.from_config(teacher_lakes, self.network, config, seed=seed + 7_777_777,
+                                                  teacher=make_teacher(config.teacher, teacher_lakes, seed))
+        self.teacher_clock = TeacherClock(config.teacher_share)
         run, session = service.run, service.session
         # the run's shards: the declared ones, and those a joining host added while they are up
         self.shards = ShardSet(session, run, config.replay.shards)
@@ -176,8 +181,10 @@ class ActorNode:
         self.steps += 1
         self.service.rates.add("env_steps", self.lakes.n_lakes)
         self._queue(batch, priorities)
-        if self.teacher is not None:
+        if self.teacher is not None and self.teacher_clock.due():
+            started = time.perf_counter()
             demos, demo_priorities, demo_episodes = self.teacher.step()  # not the policy's episodes: not reported
+            self.teacher_clock.add(time.perf_counter() - started)
             self.service.rates.add("demo_steps", self.teacher.lakes.n_lakes)
             self.service.rates.add("demo_episodes", len(demo_episodes))
             self._queue(demos, demo_priorities)

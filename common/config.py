@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import tomllib
 import typing
 from pathlib import Path
@@ -236,6 +237,8 @@ def _toml_scalar(value: Any) -> str:
 
 NETWORKS = ("paper", "compact", "ego")
 LOSSES = ("mse", "huber")
+# the planners a teacher lake can follow (``actors.teachers``): the greedy rule, or receding horizon rhH
+TEACHER_PATTERN = re.compile(r"greedy|rh([1-9][0-9]*)")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -431,9 +434,16 @@ class TrainConfig:
     distributed: DistributedConfig = dataclasses.field(default_factory=DistributedConfig)
     episodes: int = 50_000
     lakes: int = 4  # lakes each actor steps at once (one forward pass serves them all)
-    # lakes each actor (and the in-process trainer) also steps with the greedy planner as a teacher: their
+    # lakes each actor (and the in-process trainer) also steps with a planner as a teacher: their
     # transitions are demonstrations (the learner's large-margin loss); 0 = no teacher
     teacher_lakes: int = 1
+    # the planner they follow (actors.teachers): "greedy" (the compiled greedy rule) or "rhH" (receding
+    # horizon over H steps, e.g. "rh10": a GA plan search every fleet step, ~200-300x greedy's cost)
+    teacher: str = "greedy"
+    # share of an actor's stepping time the teacher lakes may take: 0 = they step with every step of its
+    # own lakes (right for greedy); in (0, 1) they step only while their time stays within that share (an rhH
+    # teacher; README, "What learns")
+    teacher_share: float = 0.0
     updates_per_step: float = 1.0  # learner updates per fleet step (in-process trainer)
     seed: int = 0
     checkpoint_every: int = 500  # episodes between checkpoints (in-process trainer)
@@ -445,6 +455,10 @@ class TrainConfig:
     def __post_init__(self) -> None:
         _check(_is_int(self.episodes) and self.episodes >= 1, "episodes", self.episodes, "must be an integer >= 1")
         _check(_is_int(self.lakes) and self.lakes >= 1, "lakes", self.lakes, "must be an integer >= 1")
+        _check(isinstance(self.teacher, str) and TEACHER_PATTERN.fullmatch(self.teacher) is not None, "teacher",
+               self.teacher, "must be 'greedy' or 'rhH' with a horizon H >= 1, e.g. 'rh10'")
+        _check(_is_num(self.teacher_share) and 0 <= self.teacher_share < 1, "teacher_share", self.teacher_share,
+               "must be in [0, 1)")
         _check(_is_int(self.teacher_lakes) and self.teacher_lakes >= 0, "teacher_lakes", self.teacher_lakes,
                "must be an integer >= 0")
         _check(_is_num(self.updates_per_step) and self.updates_per_step >= 0, "updates_per_step",

@@ -1,0 +1,100 @@
+"""The planners a run's teacher lakes follow (``teacher``, ``teacher_lakes``, ``teacher_share``).
+
+A teacher lake is stepped by a planner instead of the policy; its transitions are flagged as demonstrations,
+which the learner's large-margin loss pulls the policy towards (``learner.demo_weight``). Two planners:
+
+- ``greedy`` (the default): the lake's compiled greedy rule (``LakeBatch.greedy_headings``), ~0.6 ms a fleet
+  step on the legacy model and ~2.6 ms on the gp model (the evaluation's seconds per mission over its 101
+  steps), so it steps with every step of the actor's own lakes.
+- ``rhH`` (``rh5``, ``rh10``, ...): the receding-horizon GA planner of the evaluation (``evaluation.policies``,
+  ``DEFAULT_RECEDING_GA``) on each teacher lake, one plan search per fleet step: ~0.2 s for ``rh10`` on the
+  legacy model, ~0.5 s on the gp model (one EPYC core), some 200-300 times greedy's cost. It plays far better
+  than greedy (legacy: 0.038 against 0.061), but in lockstep it would slow an actor (~7 ms a step of its four
+  lakes) some 30-fold; an actor gives it a share of its time instead (``TeacherClock``).
+
+The planner reads a mirror ``LakeEnv`` of each teacher lake (``LakeState.snapshot``/``restore``) and never
+steps the batch itself; the actor steps it with the headings returned.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Protocol
+
+import numpy as np
+
+from common.config import TEACHER_PATTERN
+from common.lake.env import LakeBatch, LakeEnv
+
+
+class Teacher(Protocol):
+    name: str
+
+    def headings(self, lakes: LakeBatch) -> np.ndarray:
+        """``(n_lakes, n_agents)`` int64: the planner's headings for every lake of ``lakes`` now."""
+        ...
+
+
+class GreedyTeacher:
+    """The greedy rule: each boat in turn takes the safe heading whose sample reduces the map most."""
+
+    name = "greedy"
+
+    def headings(self, lakes: LakeBatch) -> np.ndarray:
+        return lakes.greedy_headings()
+
+
+class RecedingHorizonTeacher:
+    """``rhH`` on each lake of a batch: one planner (and its plan of the previous step) per lake, restarted
+    when its lake starts a new episode."""
+
+    def __init__(self, lakes: LakeBatch, horizon: int, seed: int) -> None:
+        from evaluation.policies import RecedingHorizon  # the planner and its GA (DEAP) only where asked for
+
+        settings = dataclasses.replace(lakes.settings, track_rmse=False)
+        self.name = f"rh{horizon}"
+        self.planners = [RecedingHorizon(settings, horizon) for _ in range(lakes.n_lakes)]
+        self.mirrors = [LakeEnv(settings=settings) for _ in range(lakes.n_lakes)]
+        self.rngs = [np.random.default_rng([seed, b]) for b in range(lakes.n_lakes)]
+        self.plan_searches = 0
+
+    def headings(self, lakes: LakeBatch) -> np.ndarray:
+        out = np.zeros((lakes.n_lakes, lakes.n_agents), dtype=np.int64)
+        for b, (planner, mirror) in enumerate(zip(self.planners, self.mirrors, strict=True)):
+            mirror.state.restore(0, lakes.state.snapshot(b))
+            if mirror.steps == 0:  # a new episode (the batch resets a finished lake in the same step)
+                planner.reset(mirror, self.rngs[b])
+            out[b] = planner.act(mirror, None)
+            self.plan_searches += 1
+        return out
+
+
+def make_teacher(spec: str, lakes: LakeBatch, seed: int = 0) -> Teacher:
+    """The planner ``spec`` (``TrainConfig.teacher``: ``greedy`` or ``rhH``) names, for the lakes ``lakes``."""
+    match = TEACHER_PATTERN.fullmatch(spec) if isinstance(spec, str) else None
+    if match is None:
+        raise ValueError(f"teacher: must be 'greedy' or 'rhH' with a horizon H >= 1, e.g. 'rh10' (got {spec!r})")
+    if match.group(1) is None:
+        return GreedyTeacher()
+    return RecedingHorizonTeacher(lakes, int(match.group(1)), seed)
+
+
+class TeacherClock:
+    """When the teacher lakes step. ``share`` 0: with every step of the actor's own lakes. ``share`` in
+    (0, 1): only while the time spent stepping them stays within ``share`` of the time since the clock
+    started (an expensive planner then costs that share of the actor, whatever its speed)."""
+
+    def __init__(self, share: float, now: float | None = None) -> None:
+        self.share = float(share)
+        self.start = time.perf_counter() if now is None else now
+        self.spent = 0.0
+
+    def due(self, now: float | None = None) -> bool:
+        if self.share <= 0:
+            return True
+        now = time.perf_counter() if now is None else now
+        return self.spent <= self.share * (now - self.start)
+
+    def add(self, seconds: float) -> None:
+        self.spent += seconds

@@ -1,0 +1,92 @@
+"""The teacher lakes' planners (``actors.teachers``): the receding-horizon teacher plays what the evaluation's
+planner plays on a lake of its own, episode after episode; the clock keeps an expensive teacher within its
+share of the actor's time; the settings are checked by name."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from actors.actor import FleetActor
+from actors.teachers import GreedyTeacher, RecedingHorizonTeacher, TeacherClock, make_teacher
+from common.config import NetworkConfig, TrainConfig, load_config
+from common.lake.env import LakeBatch, LakeEnv
+from common.network import build_network
+from evaluation.policies import RecedingHorizon
+from tests.test_actor import GAMMA, LoggedLakes, lake_map, run_actor
+
+
+def test_receding_horizon_teacher_plays_what_the_evaluation_planner_plays(tmp_path):
+    """The reference is the evaluation's planner as the evaluation harness runs it: on a ``LakeEnv`` of its own
+    that it steps itself, reset at each episode's start, with the generator the teacher gives that lake."""
+    settings = {"map": lake_map(tmp_path), "n_agents": 2, "distance_budget": 6.0}
+    lakes = LoggedLakes(2, **settings)
+    teacher = make_teacher("rh3", lakes, seed=5)
+    assert isinstance(teacher, RecedingHorizonTeacher)
+    net = build_network(NetworkConfig(kind="ego"), (4, 9, 8))
+    actor = FleetActor(lakes, net, gamma=GAMMA, n_step=2, mask_unsafe=True, seed=3, teacher=teacher)
+    envs = [LakeEnv(**settings) for _ in range(2)]
+    for b, env in enumerate(envs):
+        env.reset(seed=3 + b)  # what the actor's reset(seed=3) gives lake b
+    planner_settings = dataclasses.replace(envs[0].settings, track_rmse=False)
+    planners = [RecedingHorizon(planner_settings, 3) for _ in range(2)]
+    rngs = [np.random.default_rng([5, b]) for b in range(2)]
+    batch, _ = run_actor(actor, 30)
+    episodes = 0
+    for record in lakes.log:
+        for b, env in enumerate(envs):
+            np.testing.assert_array_equal(env.cells, record["before"]["cells"][b])
+            if env.steps == 0:
+                planners[b].reset(env, rngs[b])
+            headings = planners[b].act(env, None)
+            np.testing.assert_array_equal(record["before"]["actions"][b], headings)
+            env.step(headings)
+            if env.done:
+                episodes += 1
+                env.reset()  # the lake's own generator goes on, as the batch's does
+    assert episodes >= 4  # both lakes ran through episode ends: the planners restarted with them
+    assert teacher.plan_searches == 30 * 2
+    assert len(batch) > 0 and batch.demo.all()
+
+
+def test_greedy_teacher_is_the_default_and_specs_are_checked():
+    lakes = LakeBatch(1, n_agents=2)
+    assert isinstance(make_teacher("greedy", lakes), GreedyTeacher)
+    assert make_teacher("rh10", lakes).name == "rh10"
+    for bad in ("rh0", "rh", "greedy2", "RH10", 10, None):
+        with pytest.raises(ValueError, match="teacher"):
+            make_teacher(bad, lakes)
+
+
+def test_teacher_settings_are_checked_by_name():
+    config = load_config(TrainConfig, overrides={"teacher": "rh5", "teacher_share": 0.5})
+    assert (config.teacher, config.teacher_share) == ("rh5", 0.5)  # positive control
+    assert load_config(TrainConfig).teacher == "greedy"
+    for overrides, field in (({"teacher": "rh0"}, "teacher"), ({"teacher": "planner"}, "teacher"),
+                             ({"teacher": 5}, "teacher"), ({"teacher_share": 1.0}, "teacher_share"),
+                             ({"teacher_share": -0.1}, "teacher_share"), ({"teacher_share": "half"}, "teacher_share")):
+        with pytest.raises(ValueError, match=field):
+            load_config(TrainConfig, overrides=overrides)
+
+
+@pytest.mark.parametrize("share", [0.1, 0.3, 0.6])
+def test_teacher_clock_keeps_an_expensive_teacher_within_its_share(share):
+    """A simulated actor: its own step takes 0.01 s, a teacher step 0.2 s; over 200 s the teacher's part of
+    the time is ``share`` up to one teacher step."""
+    clock = TeacherClock(share, now=0.0)
+    now, teacher_time = 0.0, 0.0
+    while now < 200.0:
+        now += 0.01
+        if clock.due(now):
+            now += 0.2
+            teacher_time += 0.2
+            clock.add(0.2)
+    assert abs(teacher_time / now - share) <= 0.2 / 200.0 + 1e-9
+
+
+def test_teacher_clock_without_a_share_steps_the_teacher_every_time():
+    clock = TeacherClock(0.0, now=0.0)
+    clock.add(1e6)  # however long it took
+    assert all(clock.due(float(t)) for t in range(100))
