@@ -5,6 +5,7 @@ share of the actor's time; the settings are checked by name."""
 from __future__ import annotations
 
 import dataclasses
+import time
 
 import numpy as np
 import pytest
@@ -90,3 +91,30 @@ def test_teacher_clock_without_a_share_steps_the_teacher_every_time():
     clock = TeacherClock(0.0, now=0.0)
     clock.add(1e6)  # however long it took
     assert all(clock.due(float(t)) for t in range(100))
+
+
+def test_in_process_trainer_steps_a_receding_horizon_teacher_within_its_share(tmp_path):
+    """``lakefleet train --local`` with ``teacher="rh2"``: demonstrations reach replay, and the teacher's
+    stepping time stays within ``teacher_share`` of the run (up to one plan search)."""
+    from deploy.local import LocalTrainer
+
+    overrides = {"env.map": lake_map(tmp_path), "env.n_agents": 2, "env.distance_budget": 6.0, "lakes": 2,
+                 "teacher": "rh2", "teacher_share": 0.3, "network.kind": "ego", "replay.min_fill": 50,
+                 "checkpoint_every": 100_000, "keep_every_minutes": 0.0}
+    config = load_config(TrainConfig, overrides=overrides)
+    trainer = LocalTrainer(config, tmp_path / "run")
+    inserted = {"demo": 0, "policy": 0}
+    insert = trainer.table.insert
+
+    def counting_insert(batch, td_abs, **kwargs):
+        inserted["demo"] += int(batch.demo.sum())
+        inserted["policy"] += int((batch.demo == 0).sum())
+        return insert(batch, td_abs, **kwargs)
+
+    trainer.table.insert = counting_insert
+    trainer.run(max_seconds=6.0, show_progress=False)
+    clock = trainer.teacher_clock
+    elapsed = time.perf_counter() - clock.start
+    assert inserted["demo"] > 0 and inserted["policy"] > inserted["demo"]
+    assert trainer.teacher.teacher.plan_searches > 0
+    assert clock.spent <= 0.3 * elapsed + 0.5  # a plan search of rh2 on this lake is a few ms; 0.5 s is slack
