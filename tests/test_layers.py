@@ -24,8 +24,10 @@ ROOT = Path(__file__).resolve().parents[1]
 LAYER = {"common.config": 0, "common.lake": 1, "common.network": 2, "common.protocol": 2, "common.runtime": 3,
          "actors": 4, "replay": 4, "learner": 4, "evaluation": 4, "deploy": 5, "bench": 5}
 # Sideways edges that the design allows: the in-process trainer keeps a replay store, the evaluation plays the
-# shipped policies, and the command line (deploy.cli) dispatches to the benchmarks, which start stacks.
-SIDEWAYS = {("learner", "replay"), ("evaluation", "learner"), ("deploy", "bench"), ("bench", "deploy")}
+# shipped policies, an actor's teacher lakes may follow the evaluation's receding-horizon planner, and the
+# command line (deploy.cli) dispatches to the benchmarks, which start stacks.
+SIDEWAYS = {("learner", "replay"), ("evaluation", "learner"), ("actors", "evaluation"), ("deploy", "bench"),
+            ("bench", "deploy")}
 # Third-party packages that only the runtime layer and above may import.
 RUNTIME_ONLY = {"zenoh": 3, "rerun": 3, "torch": 2}
 
@@ -102,6 +104,7 @@ def test_every_import_points_down_the_layers() -> None:
     ("replay.service", "from learner.update import td_errors"),
     ("learner.service", "def f():\n    from deploy.up import main"),
     ("common.protocol.wire", "from ..runtime import transport"),
+    ("evaluation.policies", "from actors.teachers import make_teacher"),  # the allowed edge is one way
 ])
 def test_the_checker_finds_a_planted_upward_import(module: str, line: str) -> None:
     assert violations(module, line), f"{module}: {line!r} should break the layers"
@@ -111,6 +114,7 @@ def test_the_checker_accepts_downward_and_allowed_imports() -> None:
     assert not violations("learner.service", "from replay.store import PrioritizedStore\nimport torch")
     assert not violations("common.runtime.transport", "import zenoh\nfrom common.protocol import wire")
     assert not violations("deploy.up", "from learner import service\nimport rerun")
+    assert not violations("actors.teachers", "def f():\n    from evaluation.policies import RecedingHorizon")
 
 
 def test_the_lake_imports_without_the_transport_the_viewer_or_torch() -> None:
