@@ -16,13 +16,14 @@ The same class serves the in-process trainer (sharing the learner's network) and
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from actors.adder import FleetState, NStepAdder
-from actors.teachers import GreedyTeacher, Teacher
+from actors.teachers import GreedyTeacher, Teacher, TeacherClock, make_teacher
 from common.lake.env import LakeBatch
 from common.lake.fleet import pack_headings
 from common.network import QNetwork, load_arrays, noise_off
@@ -165,3 +166,36 @@ class FleetActor:
         flat_actions = actions.reshape(-1)
         for k in np.flatnonzero(self.rng.random(actions.size) < self.epsilon):
             flat_actions[k] = self.rng.choice(np.flatnonzero(flat_allowed[k]))
+
+
+class TeacherLakes:
+    """A run's teacher lakes (``teacher_lakes``, ``teacher``, ``teacher_share``): a teacher ``FleetActor`` on
+    lakes of its own, following the planner ``teacher`` names, and the clock that decides when it steps. The
+    actor processes and the in-process trainer both step their policy lakes, then this."""
+
+    def __init__(self, config, network: QNetwork, *, seed: int, planner_seed: int) -> None:
+        self.lakes = LakeBatch(config.teacher_lakes, config.env)
+        self.planner = make_teacher(config.teacher, self.lakes, planner_seed)
+        self.actor = FleetActor.from_config(self.lakes, network, config, seed=seed, teacher=self.planner)
+        self.clock = TeacherClock(config.teacher_share)
+
+    @classmethod
+    def from_config(cls, config, network: QNetwork, *, seed: int, planner_seed: int) -> TeacherLakes | None:
+        """The teacher lakes ``config`` (``TrainConfig``) asks for, or ``None`` when it asks for none."""
+        if not config.teacher_lakes:
+            return None
+        return cls(config, network, seed=seed, planner_seed=planner_seed)
+
+    @property
+    def n_lakes(self) -> int:
+        return self.lakes.n_lakes
+
+    def step(self) -> tuple[TransitionBatch | None, np.ndarray | None, list[EpisodeRecord]] | None:
+        """One fleet step of the teacher lakes if the clock says it is due (``FleetActor.step``'s result, the
+        transitions flagged as demonstrations), else ``None``; the step's time goes on the clock."""
+        if not self.clock.due():
+            return None
+        started = time.perf_counter()
+        out = self.actor.step()
+        self.clock.add(time.perf_counter() - started)
+        return out

@@ -34,8 +34,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from actors.actor import EpisodeRecord, FleetActor
-from actors.teachers import TeacherClock, make_teacher
+from actors.actor import EpisodeRecord, FleetActor, TeacherLakes
 from common.lake.env import LakeBatch
 from common.network import build_network, state_to_arrays
 from common.protocol import wire
@@ -126,12 +125,8 @@ class ActorNode:
         epsilon = 0.0 if config.network.noisy else ape_x_epsilon(index, n_actors, config.distributed.ape_x_epsilon)
         seed = config.seed * 1000 + 17 * index + 1
         self.actor = FleetActor.from_config(self.lakes, self.network, config, epsilon=epsilon, seed=seed)
-        self.teacher = None  # a planner on lakes of its own: demonstrations (``teacher_lakes``, ``teacher``)
-        if config.teacher_lakes:
-            teacher_lakes = LakeBatch(config.teacher_lakes, config.env)
-            self.teacher = FleetActor.from_config(teacher_lakes, self.network, config, seed=seed + 7_777_777,
-                                                  teacher=make_teacher(config.teacher, teacher_lakes, seed))
-        self.teacher_clock = TeacherClock(config.teacher_share)
+        # a planner on lakes of its own: demonstrations (``teacher_lakes``, ``teacher``, ``teacher_share``)
+        self.teacher = TeacherLakes.from_config(config, self.network, seed=seed + 7_777_777, planner_seed=seed)
         run, session = service.run, service.session
         # the run's shards: the declared ones, and those a joining host added while they are up
         self.shards = ShardSet(session, run, config.replay.shards)
@@ -181,11 +176,10 @@ class ActorNode:
         self.steps += 1
         self.service.rates.add("env_steps", self.lakes.n_lakes)
         self._queue(batch, priorities)
-        if self.teacher is not None and self.teacher_clock.due():
-            started = time.perf_counter()
-            demos, demo_priorities, demo_episodes = self.teacher.step()  # not the policy's episodes: not reported
-            self.teacher_clock.add(time.perf_counter() - started)
-            self.service.rates.add("demo_steps", self.teacher.lakes.n_lakes)
+        demo = self.teacher.step() if self.teacher is not None else None
+        if demo is not None:
+            demos, demo_priorities, demo_episodes = demo  # not the policy's episodes: counted, not reported
+            self.service.rates.add("demo_steps", self.teacher.n_lakes)
             self.service.rates.add("demo_episodes", len(demo_episodes))
             self._queue(demos, demo_priorities)
         if self.pending_count >= self.config.distributed.message_size:

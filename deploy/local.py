@@ -21,8 +21,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from actors.actor import EpisodeRecord, FleetActor
-from actors.teachers import TeacherClock, make_teacher
+from actors.actor import EpisodeRecord, FleetActor, TeacherLakes
 from common.config import TrainConfig, dump_toml
 from common.lake.env import LakeBatch
 from common.network import epsilon_at
@@ -58,13 +57,9 @@ class LocalTrainer:
         self.learner = DQNLearner(config.network, config.learner, obs_shape, seed=config.seed)
         self.actor = FleetActor.from_config(self.lakes, self.learner.online, config, seed=config.seed,
                                             epsilon=0.0 if config.network.noisy else config.learner.epsilon_start)
-        self.teacher = None  # a planner on lakes of its own: demonstrations (``teacher_lakes``, ``teacher``)
-        if config.teacher_lakes:
-            teacher_lakes = LakeBatch(config.teacher_lakes, config.env)
-            self.teacher = FleetActor.from_config(teacher_lakes, self.learner.online, config,
-                                                  seed=config.seed + 7_777_777,
-                                                  teacher=make_teacher(config.teacher, teacher_lakes, config.seed))
-        self.teacher_clock = TeacherClock(config.teacher_share)
+        # a planner on lakes of its own: demonstrations (``teacher_lakes``, ``teacher``, ``teacher_share``)
+        self.teacher = TeacherLakes.from_config(config, self.learner.online, seed=config.seed + 7_777_777,
+                                                planner_seed=config.seed)
         # the shards' replay table, holding all of the capacity (one table), sampled the way the learner samples
         self.table = ReplayTable(config.replay, wire.BatchShape.of(geometry, config.env.n_agents), tables=1,
                                  batch_size=config.learner.batch_size, seed=config.seed)
@@ -122,13 +117,12 @@ class LocalTrainer:
                 if batch is not None:
                     self.table.insert(batch, priorities)
                 stepped = self.lakes.n_lakes
-                if self.teacher is not None and self.teacher_clock.due():
-                    started = time.perf_counter()
-                    demos, demo_priorities, _ = self.teacher.step()  # the teacher's episodes are not the policy's
-                    self.teacher_clock.add(time.perf_counter() - started)
+                demo = self.teacher.step() if self.teacher is not None else None
+                if demo is not None:
+                    demos, demo_priorities, _ = demo  # the teacher's episodes are not the policy's
                     if demos is not None:
                         self.table.insert(demos, demo_priorities)
-                    stepped += self.teacher.lakes.n_lakes
+                    stepped += self.teacher.n_lakes
                 if self.table.ready:
                     owed += config.updates_per_step * stepped
                     while owed >= 1.0:

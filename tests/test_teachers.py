@@ -94,12 +94,16 @@ def test_teacher_clock_without_a_share_steps_the_teacher_every_time():
 
 
 def test_in_process_trainer_steps_a_receding_horizon_teacher_within_its_share(tmp_path):
-    """``lakefleet train --local`` with ``teacher="rh2"``: demonstrations reach replay, and the teacher's
-    stepping time stays within ``teacher_share`` of the run (up to one plan search)."""
+    """``lakefleet train --local`` with ``teacher="rh2"`` made expensive (each plan search sleeps 0.2 s, far
+    more than the trainer's own work per step): demonstrations reach replay, and the teacher's stepping time
+    is ``teacher_share`` of the run's, to within one teacher step plus one loop of the trainer's own work.
+    A trainer that skipped the clock would spend nearly all its time in the teacher (the upper bound fails),
+    one that never stepped the teacher none (the lower bound fails)."""
     from deploy.local import LocalTrainer
 
+    share, sleep_s = 0.3, 0.2
     overrides = {"env.map": lake_map(tmp_path), "env.n_agents": 2, "env.distance_budget": 6.0, "lakes": 2,
-                 "teacher": "rh2", "teacher_share": 0.3, "network.kind": "ego", "replay.min_fill": 50,
+                 "teacher": "rh2", "teacher_share": share, "network.kind": "ego", "replay.min_fill": 50,
                  "checkpoint_every": 100_000, "keep_every_minutes": 0.0}
     config = load_config(TrainConfig, overrides=overrides)
     trainer = LocalTrainer(config, tmp_path / "run")
@@ -111,10 +115,34 @@ def test_in_process_trainer_steps_a_receding_horizon_teacher_within_its_share(tm
         inserted["policy"] += int((batch.demo == 0).sum())
         return insert(batch, td_abs, **kwargs)
 
+    planner = trainer.teacher.planner
+    plan = planner.headings
+
+    def slow_plan(lakes):
+        time.sleep(sleep_s)
+        return plan(lakes)
+
+    loops = {"n": 0, "refused": 0, "longest": 0.0, "last": None}
+    step = trainer.teacher.step
+
+    def timed_step():  # called once a loop of the trainer: the longest loop bounds the clock's lag
+        at = time.perf_counter()
+        if loops["last"] is not None:
+            loops["longest"] = max(loops["longest"], at - loops["last"])
+        loops["last"] = at
+        loops["n"] += 1
+        out = step()
+        loops["refused"] += out is None
+        return out
+
     trainer.table.insert = counting_insert
-    trainer.run(max_seconds=6.0, show_progress=False)
-    clock = trainer.teacher_clock
-    elapsed = time.perf_counter() - clock.start
+    planner.headings = slow_plan
+    trainer.teacher.step = timed_step
+    trainer.run(max_seconds=8.0, show_progress=False)
+    clock = trainer.teacher.clock
+    elapsed = loops["last"] - clock.start  # to the last loop (not the run's closing save)
     assert inserted["demo"] > 0 and inserted["policy"] > inserted["demo"]
-    assert trainer.teacher.teacher.plan_searches > 0
-    assert clock.spent <= 0.3 * elapsed + 0.5  # a plan search of rh2 on this lake is a few ms; 0.5 s is slack
+    assert planner.plan_searches >= 5
+    assert loops["refused"] > 0 and loops["n"] == loops["refused"] + planner.plan_searches
+    slack = loops["longest"] + 0.1
+    assert share * elapsed - slack <= clock.spent <= share * elapsed + slack, (clock.spent, elapsed, slack)
