@@ -6,8 +6,8 @@ own Q estimates), which hands out compact transitions (``common.protocol.transit
 
 Headings: with ``mask_unsafe`` (``network.mask_unsafe``, the default) the policy picks only among the headings
 that keep the boat on water (``LakeBatch.safe_headings``), and the bootstrap max over ``Q(s', .)`` runs over
-the safe headings of ``s'`` too. A *teacher* actor (``teacher``: a planner of ``actors.teachers``; ``True``
-for the greedy rule) takes the planner's headings instead and flags its transitions as demonstrations; it
+the safe headings of ``s'`` too. A *teacher* actor (``teacher``: a planner of ``actors.teachers``, e.g.
+``GreedyTeacher()``) takes the planner's headings instead and flags its transitions as demonstrations; it
 still computes Q for the priorities.
 
 The same class serves the in-process trainer (sharing the learner's network) and the actor processes
@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from actors.adder import FleetState, NStepAdder
-from actors.teachers import GreedyTeacher, Teacher, TeacherClock, make_teacher
+from actors.teachers import Teacher, TeacherClock, make_teacher
 from common.lake.env import LakeBatch
 from common.lake.fleet import pack_headings
 from common.network import QNetwork, load_arrays, noise_off
@@ -48,11 +48,11 @@ class FleetActor:
     """Acts on ``lakes`` with ``network``; ``step()`` returns the transitions completed so far."""
 
     def __init__(self, lakes: LakeBatch, network: QNetwork, *, gamma: float, n_step: int, mask_unsafe: bool,
-                 epsilon: float = 0.0, seed: int = 0, device: str = "cpu", teacher: bool | Teacher = False) -> None:
+                 epsilon: float = 0.0, seed: int = 0, device: str = "cpu", teacher: Teacher | None = None) -> None:
         self.lakes = lakes
         self.network = network
         self.mask_unsafe = mask_unsafe
-        self.teacher: Teacher | None = GreedyTeacher() if teacher is True else (teacher or None)
+        self.teacher = teacher
         self.gamma = gamma
         self.n_step = n_step
         self.epsilon = epsilon  # epsilon-greedy (plain network); 0 with noisy layers
@@ -68,7 +68,7 @@ class FleetActor:
 
     @classmethod
     def from_config(cls, lakes: LakeBatch, network: QNetwork, config, *, epsilon: float = 0.0, seed: int = 0,
-                    teacher: bool | Teacher = False) -> FleetActor:
+                    teacher: Teacher | None = None) -> FleetActor:
         """The actor a run's ``config`` (``TrainConfig``) describes: its discount, n-step and masking."""
         return cls(lakes, network, gamma=config.learner.gamma, n_step=config.learner.n_step,
                    mask_unsafe=config.network.mask_unsafe, epsilon=epsilon, seed=seed,

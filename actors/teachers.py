@@ -24,7 +24,7 @@ from typing import Protocol
 
 import numpy as np
 
-from common.config import TEACHER_PATTERN
+from common.config import TEACHER_PATTERN, TEACHER_RULE
 from common.lake.env import LakeBatch, LakeEnv
 
 
@@ -74,7 +74,7 @@ def make_teacher(spec: str, lakes: LakeBatch, seed: int = 0) -> Teacher:
     """The planner ``spec`` (``TrainConfig.teacher``: ``greedy`` or ``rhH``) names, for the lakes ``lakes``."""
     match = TEACHER_PATTERN.fullmatch(spec) if isinstance(spec, str) else None
     if match is None:
-        raise ValueError(f"teacher: must be 'greedy' or 'rhH' with a horizon H >= 1, e.g. 'rh10' (got {spec!r})")
+        raise ValueError(f"teacher: {TEACHER_RULE} (got {spec!r})")
     if match.group(1) is None:
         return GreedyTeacher()
     return RecedingHorizonTeacher(lakes, int(match.group(1)), seed)

@@ -239,6 +239,7 @@ NETWORKS = ("paper", "compact", "ego")
 LOSSES = ("mse", "huber")
 # the planners a teacher lake can follow (``actors.teachers``): the greedy rule, or receding horizon rhH
 TEACHER_PATTERN = re.compile(r"greedy|rh([1-9][0-9]*)")
+TEACHER_RULE = "must be 'greedy' or 'rhH' with a horizon H >= 1, e.g. 'rh10'"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -456,7 +457,7 @@ class TrainConfig:
         _check(_is_int(self.episodes) and self.episodes >= 1, "episodes", self.episodes, "must be an integer >= 1")
         _check(_is_int(self.lakes) and self.lakes >= 1, "lakes", self.lakes, "must be an integer >= 1")
         _check(isinstance(self.teacher, str) and TEACHER_PATTERN.fullmatch(self.teacher) is not None, "teacher",
-               self.teacher, "must be 'greedy' or 'rhH' with a horizon H >= 1, e.g. 'rh10'")
+               self.teacher, TEACHER_RULE)
         _check(_is_num(self.teacher_share) and 0 <= self.teacher_share < 1, "teacher_share", self.teacher_share,
                "must be in [0, 1)")
         _check(_is_int(self.teacher_lakes) and self.teacher_lakes >= 0, "teacher_lakes", self.teacher_lakes,

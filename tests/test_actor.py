@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from actors.actor import FleetActor
+from actors.teachers import GreedyTeacher
 from common.config import NetworkConfig
 from common.lake.env import LakeBatch
 from common.lake.fleet import pack_headings
@@ -155,7 +156,7 @@ def test_teacher_actor_takes_the_greedy_headings_and_flags_demonstrations(tmp_pa
     lakes = LoggedLakes(2, map=lake_map(tmp_path), n_agents=2, distance_budget=8.0)
     twin = LakeBatch(2, map=lake_map(tmp_path), n_agents=2, distance_budget=8.0)
     net = build_network(NetworkConfig(kind="ego"), (4, 9, 8))
-    actor = FleetActor(lakes, net, gamma=GAMMA, n_step=2, mask_unsafe=True, seed=3, teacher=True)
+    actor = FleetActor(lakes, net, gamma=GAMMA, n_step=2, mask_unsafe=True, seed=3, teacher=GreedyTeacher())
     twin.reset(seed=3)
     batch, _ = run_actor(actor, 20)
     for record in lakes.log:  # the twin follows the greedy rule by itself and stays in step
