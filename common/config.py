@@ -236,6 +236,7 @@ def _toml_scalar(value: Any) -> str:
 # The agent: network, replay, learner, and the in-process trainer that ties them to the lake.
 
 NETWORKS = ("paper", "compact", "ego")
+NOISE_IN = ("all", "streams", "output")
 LOSSES = ("mse", "huber")
 # the planners a teacher lake can follow (``actors.teachers``): the greedy rule, or receding horizon rhH
 TEACHER_PATTERN = re.compile(r"greedy|rh([1-9][0-9]*)")
@@ -250,6 +251,11 @@ class NetworkConfig:
     kind: str = "ego"
     noisy: bool = True  # noisy dense layers (Fortunato et al.); False: plain layers + epsilon-greedy
     sigma0: float = 0.5  # factorised-noise initial scale
+    # which dense layers are noisy (with ``noisy``): "all" (every one, the paper's), "streams" (the value and
+    # advantage streams only; the views' and the trunk's layers plain) or "output" (the two output layers
+    # only). Under Adam the hidden layers' sigmas grow with their mus (~0.08 -> ~0.14 over a legacy hour,
+    # as large as the mus), so "all" acts and learns through hidden features that are about half noise
+    noise_in: str = "all"
     hidden: int = 256  # width of the dense layers
     # ego: side (odd, cells) of the full-resolution window around the observing boat, and of the blocks (odd,
     # cells) of its coarse whole-lake view (``common.network``)
@@ -269,6 +275,7 @@ class NetworkConfig:
                self.quantiles, "must be 0 (an expected-value head) or an integer in [2, 256]")
         _check(isinstance(self.mask_unsafe, bool), "mask_unsafe", self.mask_unsafe, "must be true or false")
         _check(isinstance(self.noisy, bool), "noisy", self.noisy, "must be true or false")
+        _check(self.noise_in in NOISE_IN, "noise_in", self.noise_in, f"must be one of {NOISE_IN}")
         _check(_is_pos(self.sigma0), "sigma0", self.sigma0, "must be a number > 0")
         _check(_is_int(self.hidden) and self.hidden >= 1, "hidden", self.hidden, "must be an integer >= 1")
         for name in ("ego_window", "ego_block"):

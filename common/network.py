@@ -63,11 +63,12 @@ rule combines them quantile by quantile (``quantile_values``: ``(B, 8, N)``), an
 return their mean, so whoever acts on Q (actors, evaluation) is unchanged.
 
 Noise (``NetworkConfig.noisy``): every dense layer, heads included, is a ``NoisyLinear`` with factorised
-Gaussian noise (Fortunato et al. 2018). The noise sample is kept until ``reset_noise()`` draws a new one;
-callers resample it before each action selection and each update. ``net.set_noise(False)`` (or the
-``noise_off(net)`` context, or ``net.eval()``) acts with the mean weights, for greedy evaluation. With
-``noisy=False`` the dense layers are plain ``nn.Linear`` and exploration is epsilon-greedy
-(``epsilon_at``, ``select_actions``).
+Gaussian noise (Fortunato et al. 2018); ``noise_in="streams"`` keeps it to the dueling streams' layers,
+``"output"`` to their two output layers, the others being plain ``nn.Linear``. The noise sample is kept
+until ``reset_noise()`` draws a new one; callers resample it before each action selection and each update.
+``net.set_noise(False)`` (or the ``noise_off(net)`` context, or ``net.eval()``) acts with the mean weights,
+for greedy evaluation. With ``noisy=False`` the dense layers are plain ``nn.Linear`` and exploration is
+epsilon-greedy (``epsilon_at``, ``select_actions``).
 
 Broadcasting weights: ``state_to_arrays`` / ``load_arrays`` turn the network's state into named numpy arrays
 (float16 by default) and back; the noise samples are not part of the state.
@@ -249,8 +250,11 @@ class QNetwork(nn.Module):
             probe[0, CH_OWN, 0, 0] = 1.0
             self.flat_features = int(ego_coarse_view(probe, config.ego_block).numel())
 
-        def dense(n_in: int, n_out: int) -> nn.Module:
-            return NoisyLinear(n_in, n_out, config.sigma0) if config.noisy else nn.Linear(n_in, n_out)
+        def dense(n_in: int, n_out: int, *, place: str = "hidden") -> nn.Module:
+            """A noisy layer where ``config.noise_in`` puts noise (``place``: "hidden", "stream", "output")."""
+            noisy = config.noisy and {"all": True, "streams": place != "hidden", "output": place == "output"}[
+                config.noise_in]
+            return NoisyLinear(n_in, n_out, config.sigma0) if noisy else nn.Linear(n_in, n_out)
 
         hidden = config.hidden
         trunk: list[nn.Module] = []
@@ -260,8 +264,10 @@ class QNetwork(nn.Module):
         # a distributional head (``quantiles`` N > 0) has N outputs per stream and heading, in that order
         self.n_quantiles = config.quantiles
         per_output = max(1, config.quantiles)
-        self.value = nn.Sequential(dense(hidden, hidden), act, dense(hidden, per_output))
-        self.advantage = nn.Sequential(dense(hidden, hidden), act, dense(hidden, n_actions * per_output))
+        self.value = nn.Sequential(dense(hidden, hidden, place="stream"), act,
+                                   dense(hidden, per_output, place="output"))
+        self.advantage = nn.Sequential(dense(hidden, hidden, place="stream"), act,
+                                       dense(hidden, n_actions * per_output, place="output"))
         self.window = {"compact": SURROUNDINGS, "ego": config.ego_window}.get(config.kind, 0)
         self.block = config.ego_block
         if self.window:

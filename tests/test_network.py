@@ -8,11 +8,14 @@ import numpy as np
 import pytest
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 from common.config import LearnerConfig, NetworkConfig
 from common.network import (
     NoisyLinear,
+    boat_window,
     build_network,
+    ego_coarse_view,
     epsilon_at,
     flops_per_forward,
     load_arrays,
@@ -154,6 +157,54 @@ def test_plain_network_has_no_noisy_layers_and_is_deterministic() -> None:
         before = net(obs)
         net.reset_noise()
         assert torch.equal(before, net(obs))
+
+
+# which named layers each ``noise_in`` makes noisy, written out by hand from the architecture
+NOISY_BY_PLACE = {
+    "all": {"surroundings.0", "coarse.0", "trunk.0", "value.0", "value.2", "advantage.0", "advantage.2"},
+    "streams": {"value.0", "value.2", "advantage.0", "advantage.2"},
+    "output": {"value.2", "advantage.2"},
+}
+
+
+@pytest.mark.parametrize("noise_in", sorted(NOISY_BY_PLACE))
+def test_noise_in_puts_noise_only_in_the_layers_it_names(noise_in: str) -> None:
+    net = build_network(NetworkConfig(kind="ego", noise_in=noise_in), (4, 16, 14))
+    dense = {name: m for name, m in net.named_modules() if isinstance(m, nn.Linear | NoisyLinear)}
+    assert set(dense) == NOISY_BY_PLACE["all"]  # the ego network's seven dense layers
+    noisy = {name for name, m in dense.items() if isinstance(m, NoisyLinear)}
+    assert noisy == NOISY_BY_PLACE[noise_in]
+    obs = torch.zeros(3, 4, 16, 14)
+    obs[:, 0] = 1.0
+    obs[:, 1] = torch.rand(3, 16, 14, generator=torch.Generator().manual_seed(3))
+    obs[torch.arange(3), 2, torch.tensor([2, 8, 13]), torch.tensor([1, 7, 12])] = 1.0
+    with torch.no_grad():
+        net.reset_noise(torch.Generator().manual_seed(1))
+        first = net(obs)
+        net.reset_noise(torch.Generator().manual_seed(2))
+        second = net(obs)
+        with noise_off(net):
+            mean = net(obs)
+    assert not torch.allclose(first, second)  # a noisy policy still explores (positive control)
+    # the mean network is the plain layers plus the noisy ones' mu: rebuild it by hand from the weights
+    h_near = F.leaky_relu(F.linear(boat_window(obs, 9), *_mean(dense["surroundings.0"])), 0.01)
+    h_far = F.leaky_relu(F.linear(ego_coarse_view(obs, 5).reshape(3, -1), *_mean(dense["coarse.0"])), 0.01)
+    h = F.leaky_relu(F.linear(torch.cat([h_near, h_far], 1), *_mean(dense["trunk.0"])), 0.01)
+    value = F.linear(F.leaky_relu(F.linear(h, *_mean(dense["value.0"])), 0.01), *_mean(dense["value.2"]))
+    adv = F.linear(F.leaky_relu(F.linear(h, *_mean(dense["advantage.0"])), 0.01), *_mean(dense["advantage.2"]))
+    torch.testing.assert_close(mean, value + adv - adv.mean(1, keepdim=True))
+
+
+def _mean(layer: nn.Module) -> tuple[torch.Tensor, torch.Tensor]:
+    if isinstance(layer, NoisyLinear):
+        return layer.weight_mu, layer.bias_mu
+    return layer.weight, layer.bias
+
+
+def test_noise_in_refuses_an_unknown_place() -> None:
+    with pytest.raises(ValueError, match="noise_in"):
+        NetworkConfig(noise_in="trunk")
+    assert NetworkConfig(noise_in="streams").noise_in == "streams"  # positive control
 
 
 def test_epsilon_anneals_over_the_first_third() -> None:

@@ -19,7 +19,7 @@ PRETRAINED = {"pretrained": "gp", "pretrained-legacy": "legacy"}  # drl:<name> -
 IRRELEVANT_ENV = ("track_rmse",)
 # settings added after a shipped policy was made, with the value that builds and trains what the code did
 # before they existed: a config without the key matches today's default only at that value
-ADDED_SINCE = {("network", "quantiles"): 0}
+ADDED_SINCE = {("network", "quantiles"): 0, ("network", "noise_in"): "all"}
 
 
 def pretrained_path(name: str) -> Path:
