@@ -91,6 +91,8 @@ from common.lake.obs import CH_OWN, LakeGeometry, build_ego_views, build_observa
 
 SURROUNDINGS = 7  # compact: side of the window around the observing boat, cells (odd: the boat is its centre)
 SMALL_BATCH = 32  # below this many rows a noisy layer applies its noise without forming the noisy weight
+# the places of the dense layers that each ``NetworkConfig.noise_in`` makes noisy
+NOISY_PLACES = {"all": {"hidden", "stream", "output"}, "streams": {"stream", "output"}, "output": {"output"}}
 
 
 def quantile_levels(n: int, device: torch.device | str = "cpu") -> torch.Tensor:
@@ -252,8 +254,7 @@ class QNetwork(nn.Module):
 
         def dense(n_in: int, n_out: int, *, place: str = "hidden") -> nn.Module:
             """A noisy layer where ``config.noise_in`` puts noise (``place``: "hidden", "stream", "output")."""
-            noisy = config.noisy and {"all": True, "streams": place != "hidden", "output": place == "output"}[
-                config.noise_in]
+            noisy = config.noisy and place in NOISY_PLACES[config.noise_in]
             return NoisyLinear(n_in, n_out, config.sigma0) if noisy else nn.Linear(n_in, n_out)
 
         hidden = config.hidden
