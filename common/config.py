@@ -236,7 +236,9 @@ def _toml_scalar(value: Any) -> str:
 # The agent: network, replay, learner, and the in-process trainer that ties them to the lake.
 
 NETWORKS = ("paper", "compact", "ego")
-NOISE_IN = ("all", "streams", "output")
+# the places of the dense layers (``common.network``) that each ``NetworkConfig.noise_in`` makes noisy
+NOISY_PLACES = {"all": {"hidden", "stream", "output"}, "streams": {"stream", "output"}, "output": {"output"}}
+NOISE_IN = tuple(NOISY_PLACES)
 LOSSES = ("mse", "huber")
 # the planners a teacher lake can follow (``actors.teachers``): the greedy rule, or receding horizon rhH
 TEACHER_PATTERN = re.compile(r"greedy|rh([1-9][0-9]*)")

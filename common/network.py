@@ -85,14 +85,12 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from common.config import LearnerConfig, NetworkConfig
+from common.config import NOISY_PLACES, LearnerConfig, NetworkConfig
 from common.lake.fleet import N_HEADINGS as N_ACTIONS
 from common.lake.obs import CH_OWN, LakeGeometry, build_ego_views, build_observations
 
 SURROUNDINGS = 7  # compact: side of the window around the observing boat, cells (odd: the boat is its centre)
 SMALL_BATCH = 32  # below this many rows a noisy layer applies its noise without forming the noisy weight
-# the places of the dense layers that each ``NetworkConfig.noise_in`` makes noisy
-NOISY_PLACES = {"all": {"hidden", "stream", "output"}, "streams": {"stream", "output"}, "output": {"output"}}
 
 
 def quantile_levels(n: int, device: torch.device | str = "cpu") -> torch.Tensor:
