@@ -239,6 +239,10 @@ NETWORKS = ("paper", "compact", "ego")
 # the places of the dense layers (``common.network``) that each ``NetworkConfig.noise_in`` makes noisy
 NOISY_PLACES = {"all": {"hidden", "stream", "output"}, "streams": {"stream", "output"}, "output": {"output"}}
 NOISE_IN = tuple(NOISY_PLACES)
+# network settings added after policy files and checkpoints were first written, each with the value that
+# builds what the code did before it existed: a saved network config without the key means that value, not
+# today's default (``saved_network_values``; ``learner.checkpoint.load_policy``, ``learner.pretrained``)
+NETWORK_ADDED_SINCE = {"mask_unsafe": False, "quantiles": 0, "noise_in": "all"}
 LOSSES = ("mse", "huber")
 # the planners a teacher lake can follow (``actors.teachers``): the greedy rule, or receding horizon rhH
 TEACHER_PATTERN = re.compile(r"greedy|rh([1-9][0-9]*)")
@@ -285,6 +289,12 @@ class NetworkConfig:
             _check(_is_int(value) and value >= 1 and value % 2 == 1, name, value, "must be an odd integer >= 1")
         _check(_is_num(self.negative_slope) and 0 <= self.negative_slope < 1, "negative_slope",
                self.negative_slope, "must be in [0, 1)")
+
+
+def saved_network_values(values: dict[str, Any]) -> dict[str, Any]:
+    """A saved network config (a policy file's or a checkpoint's) with the settings it predates filled in as
+    the code then behaved (``NETWORK_ADDED_SINCE``), ready for ``NetworkConfig(**...)``."""
+    return {**NETWORK_ADDED_SINCE, **values}
 
 
 @dataclasses.dataclass(frozen=True)

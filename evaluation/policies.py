@@ -223,8 +223,9 @@ class NetworkPolicy:
         if tuple(obs_shape[1:]) != lake:
             raise ValueError(f"drl:{path}: the network takes a {obs_shape[1]}x{obs_shape[2]} lake (rows x "
                              f"columns), the missions' map {settings.map} is {lake[0]}x{lake[1]}")
-        # a network saved before masks existed was trained to avoid land by itself: act as it learned
-        config = NetworkConfig(**{"mask_unsafe": False, **policy["network_config"]})
+        # load_policy fills in the settings a file predates as the code then behaved (a network saved before
+        # masks existed was trained to avoid land by itself, one saved before noise_in was noisy everywhere)
+        config = NetworkConfig(**policy["network_config"])
         self.mask_unsafe = config.mask_unsafe
         self.network = build_network(config, obs_shape)
         self.network.load_state_dict(policy["weights"])

@@ -31,6 +31,7 @@ from typing import Any
 
 import torch
 
+from common.config import saved_network_values
 from learner.update import DQNLearner
 
 FORMAT_VERSION = 1
@@ -102,11 +103,12 @@ def load_policy(path: str | Path) -> dict[str, Any]:
             raise ValueError(f"{path}: policy file format {contents.get('format_version')!r}, this version "
                              f"reads {POLICY_FORMAT_VERSION}")
         weights = {name: t.float() for name, t in contents["weights"].items()}
-        return {"network_config": dict(contents["network_config"]), "obs_shape": list(contents["obs_shape"]),
+        return {"network_config": saved_network_values(contents["network_config"]),
+                "obs_shape": list(contents["obs_shape"]),
                 "n_actions": int(contents["n_actions"]), "weights": weights, "extra": dict(contents["extra"])}
     if isinstance(contents, dict) and contents.get("format_version") == FORMAT_VERSION and "learner" in contents:
         state = contents["learner"]
-        return {"network_config": dict(state["network_config"]), "obs_shape": list(state["obs_shape"]),
+        return {"network_config": saved_network_values(state["network_config"]), "obs_shape": list(state["obs_shape"]),
                 "n_actions": int(state["n_actions"]), "weights": state.get("averaged", state["online"]),
                 "extra": {"updates": int(state["updates"]), **contents.get("extra", {})}}
     raise ValueError(f"{path}: neither a lakefleet policy file nor a checkpoint")

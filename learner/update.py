@@ -57,7 +57,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from common.config import LearnerConfig, NetworkConfig
+from common.config import LearnerConfig, NetworkConfig, saved_network_values
 from common.lake.fleet import unpack_headings
 from common.lake.obs import LakeGeometry
 from common.network import (
@@ -378,7 +378,7 @@ class DQNLearner:
         learner_values = dict(state["learner_config"])
         if device is not None:
             learner_values["device"] = device
-        learner = cls(NetworkConfig(**state["network_config"]), LearnerConfig(**learner_values),
+        learner = cls(NetworkConfig(**saved_network_values(state["network_config"])), LearnerConfig(**learner_values),
                       tuple(state["obs_shape"]), seed=int(state["seed"]), n_actions=int(state["n_actions"]))
         learner.load_state_dict(state)
         return learner

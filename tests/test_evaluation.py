@@ -349,6 +349,47 @@ def test_drl_policy_acts_greedily_over_the_safe_headings(small_file, tmp_path, k
     assert unsafe_preferred > 0  # the mask mattered: the raw argmax would have driven onto land
 
 
+@pytest.mark.parametrize("kind", ["checkpoint", "policy"])
+def test_a_file_older_than_a_network_setting_loads_as_the_code_then_built_it(small_file, tmp_path, kind):
+    """A file saved before ``noise_in``, ``quantiles`` and ``mask_unsafe`` existed means noise in every layer,
+    an expected-value head and no mask, whatever today's defaults are: its network is rebuilt so, and gives
+    the saved network's Q-values."""
+    import torch
+
+    from common.config import LearnerConfig, NetworkConfig
+    from common.network import build_network
+    from learner import checkpoint
+    from learner.update import DQNLearner
+
+    env = mission_env(load_scenarios(small_file))
+    obs_shape = tuple(env.observation_space.shape[1:])
+    then = NetworkConfig(kind="ego", hidden=16, noise_in="all", quantiles=0, mask_unsafe=False)
+    learner = DQNLearner(then, LearnerConfig(average_horizon=0), obs_shape, seed=0)
+    save = checkpoint.save_checkpoint if kind == "checkpoint" else checkpoint.save_policy
+    path = save(tmp_path / "checkpoint_000000001.pt", learner)
+    contents = torch.load(path, weights_only=True)
+    saved = contents["learner"]["network_config"] if kind == "checkpoint" else contents["network_config"]
+    for key in ("noise_in", "quantiles", "mask_unsafe"):
+        del saved[key]
+    torch.save(contents, path)
+
+    policy = make_policy(f"drl:{path}", env.settings)
+    assert (policy.network.__class__, policy.mask_unsafe) == (learner.online.__class__, False)
+    obs = torch.from_numpy(env.state.observations(env._index)[0])
+    with torch.no_grad():
+        learner.online.set_noise(False)
+        expected = learner.online(obs).numpy()
+        got = policy.network(obs).numpy()
+    np.testing.assert_allclose(got, expected, rtol=1e-2, atol=1e-3)  # float16 weights in a policy file
+    if kind == "checkpoint":
+        restored = DQNLearner.from_state(contents["learner"])
+        assert restored.network_config == then
+    # the filled-in value matters: these weights do not fit a network with noise in the output layers only
+    other = build_network(NetworkConfig(kind="ego", hidden=16, noise_in="output"), obs_shape)
+    with pytest.raises(RuntimeError):
+        other.load_state_dict(checkpoint.load_policy(path)["weights"])
+
+
 def test_drl_policy_refuses_a_damaged_file_with_one_line(small_file, tmp_path):
     from common.config import LearnerConfig, NetworkConfig
     from learner import checkpoint

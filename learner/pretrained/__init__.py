@@ -13,13 +13,15 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
+from common.config import NETWORK_ADDED_SINCE
+
 HERE = Path(__file__).resolve().parent
 PRETRAINED = {"pretrained": "gp", "pretrained-legacy": "legacy"}  # drl:<name> -> the model it was trained on
 # env settings that do not change what the network sees or is paid for (evaluation switches RMSE tracking on)
 IRRELEVANT_ENV = ("track_rmse",)
 # settings added after a shipped policy was made, with the value that builds and trains what the code did
 # before they existed: a config without the key matches today's default only at that value
-ADDED_SINCE = {("network", "quantiles"): 0, ("network", "noise_in"): "all"}
+ADDED_SINCE = {("network", key): value for key, value in NETWORK_ADDED_SINCE.items()}
 
 
 def pretrained_path(name: str) -> Path:
