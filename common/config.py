@@ -257,11 +257,13 @@ class NetworkConfig:
     kind: str = "ego"
     noisy: bool = True  # noisy dense layers (Fortunato et al.); False: plain layers + epsilon-greedy
     sigma0: float = 0.5  # factorised-noise initial scale
-    # which dense layers are noisy (with ``noisy``): "all" (every one, the paper's), "streams" (the value and
-    # advantage streams only; the views' and the trunk's layers plain) or "output" (the two output layers
-    # only). Under Adam the hidden layers' sigmas grow with their mus (~0.08 -> ~0.14 over minutes 10-50 of a
-    # legacy run, as large as the mus), so "all" acts and learns through hidden features about half noise
-    noise_in: str = "all"
+    # which dense layers are noisy (with ``noisy``): "output" (the default: the two output layers only),
+    # "streams" (the value and advantage streams; the views' and the trunk's layers plain) or "all" (every
+    # one, the paper's). Under Adam the hidden layers' sigmas grow with their mus (~0.08 -> ~0.14 over minutes
+    # 10-50 of a legacy run, as large as the mus), so "all" acts and learns through hidden features about half
+    # noise; "output" halves the learned parameters and learns at least as well per minute (README, "What
+    # learns")
+    noise_in: str = "output"
     hidden: int = 256  # width of the dense layers
     # ego: side (odd, cells) of the full-resolution window around the observing boat, and of the blocks (odd,
     # cells) of its coarse whole-lake view (``common.network``)

@@ -62,9 +62,10 @@ With ``quantiles`` N > 0 the head is distributional (QR-DQN): each stream has N 
 rule combines them quantile by quantile (``quantile_values``: ``(B, 8, N)``), and ``forward`` / ``q_values``
 return their mean, so whoever acts on Q (actors, evaluation) is unchanged.
 
-Noise (``NetworkConfig.noisy``): every dense layer, heads included, is a ``NoisyLinear`` with factorised
-Gaussian noise (Fortunato et al. 2018); ``noise_in="streams"`` keeps it to the dueling streams' layers,
-``"output"`` to their two output layers, the others being plain ``nn.Linear``. The noise sample is kept
+Noise (``NetworkConfig.noisy``): with ``noise_in="output"`` (the default) the dueling head's two output
+layers are ``NoisyLinear`` with factorised Gaussian noise (Fortunato et al. 2018) and the other dense layers
+plain ``nn.Linear``; ``"streams"`` adds the streams' hidden layers, ``"all"`` makes every dense layer noisy
+(the paper's). The noise sample is kept
 until ``reset_noise()`` draws a new one; callers resample it before each action selection and each update.
 ``net.set_noise(False)`` (or the ``noise_off(net)`` context, or ``net.eval()``) acts with the mean weights,
 for greedy evaluation. With ``noisy=False`` the dense layers are plain ``nn.Linear`` and exploration is

@@ -115,7 +115,7 @@ def test_noisy_sigma_starts_at_sigma0_over_sqrt_fan_in() -> None:
     assert torch.allclose(layer.weight_sigma, torch.full((7, 100), 0.5 / math.sqrt(100)))
     assert torch.allclose(layer.bias_sigma, torch.full((7,), 0.05))
     assert layer.weight_mu.abs().max() <= 1 / math.sqrt(100)
-    net = build_network(NetworkConfig(kind="compact", sigma0=0.3), SMALL)
+    net = build_network(NetworkConfig(kind="compact", sigma0=0.3, noise_in="all"), SMALL)
     first = net.trunk[0]
     assert isinstance(first, NoisyLinear)
     assert torch.allclose(first.weight_sigma, torch.full_like(first.weight_sigma, 0.3 / math.sqrt(144)))
@@ -242,8 +242,10 @@ def test_parameter_count_matches_layer_sizes() -> None:
     flat = 16 * 6 * 4
     dense = (flat + 1) * 256 + 2 * 257 * 256 + 2 * 257 * 256 + 257 * 1 + 257 * 8
     assert parameter_count(net) == convs + dense
-    noisy = build_network(NetworkConfig(kind="paper"), SMALL)
-    assert parameter_count(noisy) == convs + 2 * dense
+    noisy = build_network(NetworkConfig(kind="paper", noise_in="all"), SMALL)
+    assert parameter_count(noisy) == convs + 2 * dense  # a sigma beside every weight and bias
+    outputs = 257 * 1 + 257 * 8  # the value and advantage output layers
+    assert parameter_count(build_network(NetworkConfig(kind="paper"), SMALL)) == convs + dense + outputs
 
 
 def test_flops_count_conv_and_dense_multiply_adds() -> None:
@@ -257,11 +259,11 @@ def test_flops_count_conv_and_dense_multiply_adds() -> None:
 
 
 def test_weights_round_trip_through_arrays() -> None:
-    source = build_network(NetworkConfig(kind="compact"), SMALL)
+    source = build_network(NetworkConfig(kind="compact", noise_in="all"), SMALL)
     arrays = state_to_arrays(source, dtype=np.float32)
     assert not any("eps" in name for name in arrays)  # noise samples are not shipped
     assert state_to_arrays(source)["trunk.0.weight_mu"].dtype == np.float16
-    copy = build_network(NetworkConfig(kind="compact"), SMALL)
+    copy = build_network(NetworkConfig(kind="compact", noise_in="all"), SMALL)
     load_arrays(copy, arrays)
     obs = _obs(3, SMALL)
     with torch.no_grad(), noise_off(source), noise_off(copy):

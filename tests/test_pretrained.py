@@ -49,7 +49,12 @@ def test_a_policy_trained_on_other_settings_is_refused_by_its_config(name: str) 
     distributional = {**trained, "network": {**trained["network"], "quantiles": 32}}
     assert "network.quantiles" in config_difference(distributional, PRETRAINED[name])
     no_mask = {**trained, "network": {k: v for k, v in trained["network"].items() if k != "mask_unsafe"}}
-    assert "network.mask_unsafe did not exist" in config_difference(no_mask, PRETRAINED[name])
+    assert "network.mask_unsafe was False" in config_difference(no_mask, PRETRAINED[name])
+    # a policy made before noise_in existed was noisy everywhere, not what today's default ("output") builds
+    noisy_everywhere = {**trained, "network": {k: v for k, v in trained["network"].items() if k != "noise_in"}}
+    assert "network.noise_in was 'all'" in config_difference(noisy_everywhere, PRETRAINED[name])
+    unknown = {**trained, "network": {k: v for k, v in trained["network"].items() if k != "hidden"}}
+    assert "network.hidden did not exist" in config_difference(unknown, PRETRAINED[name])
 
 
 @pytest.mark.parametrize("kind", ["checkpoint", "kept policy"])

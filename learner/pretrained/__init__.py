@@ -46,8 +46,11 @@ def config_difference(trained: dict, model: str) -> str | None:
         for key, value in now.items():
             if table == "env" and key in IRRELEVANT_ENV:
                 continue
-            if key not in then and (table, key) in ADDED_SINCE and ADDED_SINCE[(table, key)] == value:
-                continue  # added since, at the value that is what the code did without it
+            if key not in then and (table, key) in ADDED_SINCE:
+                if ADDED_SINCE[(table, key)] == value:
+                    continue  # added since, at the value that is what the code did without it
+                return (f"{table}.{key} was {ADDED_SINCE[(table, key)]!r} when it was trained (before the setting "
+                        f"existed), the default is now {value!r}")
             if key not in then:
                 return f"{table}.{key} did not exist when it was trained"
             if then[key] != value:
