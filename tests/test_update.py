@@ -24,7 +24,7 @@ from learner.checkpoint import (
 from learner.update import DQNLearner
 
 SHAPE = (4, 12, 10)
-NET = NetworkConfig(kind="paper", hidden=32, noise_in="all")  # noise in every layer: the hardest case for the references
+NET = NetworkConfig(kind="paper", hidden=32, noise_in="all")  # noise in every layer: the references' hardest case
 
 
 def _learner(seed: int = 0, network: NetworkConfig = NET, shape: tuple[int, int, int] = SHAPE,
