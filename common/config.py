@@ -241,7 +241,8 @@ NOISY_PLACES = {"all": {"hidden", "stream", "output"}, "streams": {"stream", "ou
 NOISE_IN = tuple(NOISY_PLACES)
 # network settings added after policy files and checkpoints were first written, each with the value that
 # builds what the code did before it existed: a saved network config without the key means that value, not
-# today's default (``saved_network_values``; ``learner.checkpoint.load_policy``, ``learner.pretrained``)
+# today's default (``saved_network_values``: ``learner.checkpoint.load_policy``, ``DQNLearner.from_state``,
+# ``learner.pretrained.config_difference``)
 NETWORK_ADDED_SINCE = {"mask_unsafe": False, "quantiles": 0, "noise_in": "all"}
 LOSSES = ("mse", "huber")
 # the planners a teacher lake can follow (``actors.teachers``): the greedy rule, or receding horizon rhH

@@ -374,7 +374,8 @@ def test_a_file_older_than_a_network_setting_loads_as_the_code_then_built_it(sma
     torch.save(contents, path)
 
     policy = make_policy(f"drl:{path}", env.settings)
-    assert (policy.network.__class__, policy.mask_unsafe) == (learner.online.__class__, False)
+    # rebuilt with noise in every layer (the same learned tensors, sigmas included) and without the mask
+    assert (set(policy.network.state_dict()), policy.mask_unsafe) == (set(learner.online.state_dict()), False)
     obs = torch.from_numpy(env.state.observations(env._index)[0])
     with torch.no_grad():
         learner.online.set_noise(False)

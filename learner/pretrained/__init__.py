@@ -13,15 +13,10 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
-from common.config import NETWORK_ADDED_SINCE
-
 HERE = Path(__file__).resolve().parent
 PRETRAINED = {"pretrained": "gp", "pretrained-legacy": "legacy"}  # drl:<name> -> the model it was trained on
 # env settings that do not change what the network sees or is paid for (evaluation switches RMSE tracking on)
 IRRELEVANT_ENV = ("track_rmse",)
-# settings added after a shipped policy was made, with the value that builds and trains what the code did
-# before they existed: a config without the key matches today's default only at that value
-ADDED_SINCE = {("network", key): value for key, value in NETWORK_ADDED_SINCE.items()}
 
 
 def pretrained_path(name: str) -> Path:
@@ -37,20 +32,17 @@ def pretrained_path(name: str) -> Path:
 def config_difference(trained: dict, model: str) -> str | None:
     """Why a run's resolved ``config`` (a dict) no longer matches today's defaults of ``model`` in the lake
     and network tables, or None when it does."""
-    from common.config import TrainConfig, load_config
+    from common.config import TrainConfig, load_config, saved_network_values
 
     today = load_config(TrainConfig, overrides={"env.model": model})
     for table in ("env", "network"):
         now = dataclasses.asdict(getattr(today, table))
         then = dict(trained.get(table, {}))
+        if table == "network":  # settings added since it was made read as the code then behaved
+            then = saved_network_values(then)
         for key, value in now.items():
             if table == "env" and key in IRRELEVANT_ENV:
                 continue
-            if key not in then and (table, key) in ADDED_SINCE:
-                if ADDED_SINCE[(table, key)] == value:
-                    continue  # added since, at the value that is what the code did without it
-                return (f"{table}.{key} was {ADDED_SINCE[(table, key)]!r} when it was trained (before the setting "
-                        f"existed), the default is now {value!r}")
             if key not in then:
                 return f"{table}.{key} did not exist when it was trained"
             if then[key] != value:
