@@ -344,7 +344,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from common.lake.maps import load_map
-    from evaluation.policies import DEFAULT_OFFLINE_GA, DEFAULT_RECEDING_GA, check_spec, make_policy, policy_labels
+    from evaluation.policies import (
+        DEFAULT_OFFLINE_GA,
+        DEFAULT_RECEDING_GA,
+        check_spec,
+        make_policy,
+        network_spec,
+        policy_labels,
+    )
     from evaluation.scenarios import load_scenarios
 
     specs = [p.strip() for p in args.policies.split(",") if p.strip()]
@@ -367,7 +374,7 @@ def run(args: argparse.Namespace) -> int:
     receding = dataclasses.replace(DEFAULT_RECEDING_GA, population=args.rh_population,
                                    generations=args.rh_generations)
     for spec in specs:  # a policy file that cannot play these missions is refused before anything is written
-        if spec.startswith("drl:"):
+        if network_spec(spec):
             make_policy(spec, settings, offline, receding)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -26,6 +26,11 @@ Specs (``make_policy``):
             weights), over the safe headings when it was trained so (``network.mask_unsafe``).
             ``drl:pretrained`` and ``drl:pretrained-legacy`` are the policies shipped with the package
             (``learner/pretrained``: trained on the gp and the legacy model).
+``drlH:PATH`` (e.g. ``drl5:pretrained-legacy``) the same network with an ``H``-step look-ahead at every step
+            (decision-time search, ``NetworkRollout``): each boat tries each of its safe headings on a copy of
+            the lake, the fleet then plays the network's headings for ``H - 1`` steps, and the boat takes the
+            heading with the best discounted own reward plus the network's value at the end. No GA, ~5-10 s a
+            mission on one core where ``rh10`` needs 20-50.
 
 GA budgets: ``DEFAULT_OFFLINE_GA`` (population 100 x 120 generations) and ``DEFAULT_RECEDING_GA``
 (population 32 x 16 generations per step); measured costs are in ``evaluation/README.md``.
@@ -41,9 +46,11 @@ import numpy as np
 
 from common.config import EnvSettings
 from common.lake.env import LakeEnv
+from common.lake.fleet import N_HEADINGS
 from evaluation.genetic import DEFAULT_OFFLINE_GA, DEFAULT_RECEDING_GA, GASettings, optimise
 from evaluation.rollouts import (
     DEATH_PENALTY,
+    ROLLOUT_KERNEL_CUTOFF,
     PlanEvaluator,
     follow,
     pick_heading,
@@ -233,6 +240,11 @@ class NetworkPolicy:
         self.network.eval()
         self.obs_shape = obs_shape
         self.path = str(path)
+        # the discount its Q-values were learned with (a file without its run's config: the default's)
+        from common.config import LearnerConfig
+
+        learner = policy["extra"].get("config", {}).get("learner", {})
+        self.gamma = float(learner.get("gamma", LearnerConfig().gamma))
 
     def reset(self, env: LakeEnv, rng: np.random.Generator) -> None:
         want = tuple(env.observation_space.shape[1:])
@@ -252,10 +264,115 @@ class NetworkPolicy:
         return {"checkpoint": self.path}
 
 
+class NetworkRollout(NetworkPolicy):
+    """``drlH:PATH``: the network's greedy policy improved by an ``H``-step look-ahead at every step.
+
+    For every boat ``i`` and every heading ``a`` safe for it, one copy of the lake (a ``LakeBatch`` lake, the
+    state copied as the planners copy it) plays ``a`` for boat ``i`` and the network's own heading for the
+    other boats, then ``H - 1`` more steps in which every boat takes the network's heading (greedy over its
+    safe headings). The score of ``(i, a)`` is boat ``i``'s own discounted reward over those ``H`` steps (the
+    env's decoupled reward, crowding penalty included) plus ``gamma**H`` times its network value
+    ``max_a' Q`` at the end, ``gamma`` the discount the network learned with; a rollout that reaches the
+    episode's end adds no value after it, and the horizon shrinks to the steps the episode has left. Each boat
+    takes its best-scoring heading (ties: the lowest heading index); the boats choose independently, each
+    assuming the others follow the network. ``H = 1`` is a one-step look-ahead, ``r + gamma max Q(s')`` with
+    the exact reward.
+
+    It costs ``H`` network passes over ``n_agents * 8 * n_agents`` observations and ``H`` fleet steps of
+    ``n_agents * 8`` lakes per step (the views come from the lake's compact state, ``build_ego_views``, for
+    the ``ego`` network). Rollouts use the planners' kernel cutoff (``rollouts.ROLLOUT_KERNEL_CUTOFF``;
+    ``kernel_cutoff=None``: the mission's own, exact rollouts).
+    A slow twin in ``tests/test_rollout_policy.py`` scores every heading with ``LakeEnv.clone()``.
+    """
+
+    def __init__(self, path: str | Path, settings: EnvSettings, horizon: int,
+                 kernel_cutoff: float | None = ROLLOUT_KERNEL_CUTOFF) -> None:
+        if horizon < 1:
+            raise ValueError(f"drl{horizon}: the look-ahead horizon must be at least 1 step")
+        super().__init__(path, settings)
+        from common.lake.env import LakeBatch, lake_geometry
+        from evaluation.rollouts import rollout_settings
+
+        self.horizon = int(horizon)
+        self.name = f"drl{self.horizon}"
+        self.geometry = lake_geometry(settings)
+        self.batch = LakeBatch(settings.n_agents * N_HEADINGS, rollout_settings(settings, kernel_cutoff))
+        self.fleet_steps = 0
+
+    def q_values(self, var: np.ndarray, cells: np.ndarray) -> np.ndarray:
+        """Q ``(L, n_agents, 8)`` of every boat of ``L`` lakes from their uncertainty ``(L, n_water)`` and
+        cells ``(L, n_agents, 2)``, noise off."""
+        lakes, boats = cells.shape[:2]
+        uncertainty = np.repeat(var, boats, axis=0)
+        every = np.repeat(cells, boats, axis=0)
+        agent = np.tile(np.arange(boats), lakes)
+        with self.torch.no_grad():
+            inputs = self.network.inputs_from_compact(self.geometry, uncertainty, every, agent)
+            q = self.network.q_values(*inputs).numpy()
+        return q.reshape(lakes, boats, -1)
+
+    def masked(self, q: np.ndarray, safe: np.ndarray) -> np.ndarray:
+        """``q`` with the unsafe headings at ``-inf`` when the network was trained with masks (a boat with no
+        safe heading keeps all)."""
+        if not self.mask_unsafe:
+            return q
+        return np.where(safe | ~safe.any(axis=-1, keepdims=True), q, -np.inf)
+
+    def scores(self, env: LakeEnv) -> np.ndarray:
+        """``(n_agents, 8)``: the look-ahead score of each boat's each heading now, ``-inf`` where unsafe
+        (where the network was trained with masks)."""
+        from evaluation.rollouts import copy_lake_state
+
+        n = env.settings.n_agents
+        state = self.batch.state
+        safe_now = env.safe_headings()
+        own = self.masked(self.q_values(env.state.var[:1], env.state.cells()[:1])[0], safe_now).argmax(axis=1)
+        rows = np.arange(n * N_HEADINGS)
+        boat = np.repeat(np.arange(n), N_HEADINGS)
+        heading = np.tile(np.arange(N_HEADINGS), n)
+        tried = safe_now[boat, heading] | (not self.mask_unsafe)
+        actions = np.repeat(own[None], len(rows), axis=0)
+        actions[rows, boat] = np.where(tried, heading, own[boat])
+        copy_lake_state(env, self.batch)
+        horizon = min(self.horizon, env.settings.max_steps - env.steps)
+        total = np.zeros(len(rows))
+        going = np.ones(len(rows), dtype=bool)
+        discount = 1.0
+        for t in range(horizon):
+            rewards = state.step(actions, rows)
+            self.fleet_steps += len(rows)
+            total += np.where(going, discount * rewards[rows, boat], 0.0)
+            discount *= self.gamma
+            going &= ~(state.terminated() | state.truncated())
+            if not going.any():
+                break
+            q = self.masked(self.q_values(state.var, state.cells()), state.safe_headings())
+            if t == horizon - 1:
+                total += np.where(going, discount * q[rows, boat].max(axis=1), 0.0)
+            else:
+                actions = q.argmax(axis=2)
+        return np.where(tried, total, -np.inf).reshape(n, N_HEADINGS)
+
+    def act(self, env: LakeEnv, observation: np.ndarray) -> np.ndarray:
+        return self.scores(env).argmax(axis=1).astype(np.int64)
+
+    def report(self) -> dict[str, Any]:
+        return {"checkpoint": self.path, "horizon": self.horizon, "fleet_steps": self.fleet_steps}
+
+
+NETWORK_SPEC = re.compile(r"drl(\d*):(.+)")
+
+
+def network_spec(spec: str) -> tuple[int, str] | None:
+    """``(horizon, path)`` of a network spec (``drl:PATH`` -> 0, ``drlH:PATH`` -> H), ``None`` for others."""
+    match = NETWORK_SPEC.fullmatch(spec)
+    return None if match is None else (int(match.group(1) or 0), match.group(2))
+
+
 def policy_label(spec: str) -> str:
-    """The name a spec is reported under (``drl:runs/x.pt`` -> ``drl``), and the name its missions' seeds
-    are drawn for (``harness.mission_seed``)."""
-    return "drl" if spec.startswith("drl:") else spec
+    """The name a spec is reported under (``drl:runs/x.pt`` -> ``drl``, ``drl5:pretrained`` -> ``drl5``), and
+    the name its missions' seeds are drawn for (``harness.mission_seed``)."""
+    return spec.split(":", 1)[0] if network_spec(spec) else spec
 
 
 def policy_labels(specs: list[str]) -> list[str]:
@@ -265,10 +382,12 @@ def policy_labels(specs: list[str]) -> list[str]:
     is refused."""
     if len(set(specs)) != len(specs):
         raise ValueError(f"policies: a policy is listed twice ({','.join(specs)})")
-    several = sum(spec.startswith("drl:") for spec in specs) > 1
+    kinds = [policy_label(spec) for spec in specs]
     labels: list[str] = []
-    for spec in specs:
-        label = f"drl:{Path(spec[4:]).stem}" if several and spec.startswith("drl:") else policy_label(spec)
+    for spec, kind in zip(specs, kinds, strict=True):
+        parsed = network_spec(spec)
+        several = parsed is not None and kinds.count(kind) > 1
+        label = f"{kind}:{Path(parsed[1]).stem}" if several else kind
         if label in labels:
             label = next(f"{label}-{k}" for k in range(2, len(specs) + 2) if f"{label}-{k}" not in labels)
         labels.append(label)
@@ -279,10 +398,11 @@ def check_spec(spec: str) -> None:
     """Refuse an unknown policy spec (without building anything)."""
     if spec in ("rss", "rw", "ga", "greedy") or re.fullmatch(r"rh[1-9]\d*", spec):
         return
-    if spec.startswith("drl:") and len(spec) > 4:
+    parsed = network_spec(spec)
+    if parsed is not None and not spec.startswith("drl0"):
         return
-    raise ValueError(f"policies: unknown policy {spec!r} "
-                     "(known: rss, rw, ga, rhH e.g. rh5, greedy, drl:PATH, drl:pretrained, drl:pretrained-legacy)")
+    raise ValueError(f"policies: unknown policy {spec!r} (known: rss, rw, ga, rhH e.g. rh5, greedy, drl:PATH, "
+                     "drl:pretrained, drl:pretrained-legacy, drlH:PATH e.g. drl5:pretrained)")
 
 
 def resolve_policy_path(name: str) -> Path:
@@ -307,4 +427,7 @@ def make_policy(spec: str, settings: EnvSettings, offline_ga: GASettings = DEFAU
         return Greedy()
     if spec.startswith("rh"):
         return RecedingHorizon(settings, int(spec[2:]), receding_ga)
-    return NetworkPolicy(resolve_policy_path(spec[4:]), settings)
+    horizon, name = network_spec(spec)  # type: ignore[misc]
+    if horizon:
+        return NetworkRollout(resolve_policy_path(name), settings, horizon)
+    return NetworkPolicy(resolve_policy_path(name), settings)

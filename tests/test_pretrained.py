@@ -1,5 +1,6 @@
 """The shipped policies: each is today's (lake and network settings), loads, and beats greedy on the first
-three default scenarios of its model; a policy trained on other settings is refused by its config."""
+three default scenarios of its model (and, searched five steps ahead, itself on two); a policy trained on other
+settings is refused by its config."""
 
 from __future__ import annotations
 
@@ -32,6 +33,17 @@ def test_shipped_policy_is_current_and_beats_greedy_on_three_default_scenarios(n
     drl = final_uncertainty(f"drl:{name}", model)
     greedy = final_uncertainty("greedy", model)
     assert drl.mean() < greedy.mean(), f"drl:{name} {drl.round(4)} vs greedy {greedy.round(4)}"
+
+
+@pytest.mark.parametrize("name", sorted(PRETRAINED))
+def test_a_five_step_look_ahead_improves_the_shipped_policy(name: str) -> None:
+    """``drl5:NAME`` (the network's headings searched five steps ahead) leaves less uncertainty than the network
+    alone on the same two missions (README, "Searching with the network": 0.0363 against 0.0409 legacy,
+    0.1632 against 0.1667 gp over the ten; two missions keep it to ~10 s a model)."""
+    model = PRETRAINED[name]
+    alone = final_uncertainty(f"drl:{name}", model, count=2)
+    searched = final_uncertainty(f"drl5:{name}", model, count=2)
+    assert searched.mean() < alone.mean(), f"drl5:{name} {searched.round(4)} vs drl:{name} {alone.round(4)}"
 
 
 @pytest.mark.parametrize("name", sorted(PRETRAINED))
