@@ -2,13 +2,16 @@
 
     lakefleet bench learning [--minutes 60] [--every 5] [--local] [--set KEY=VALUE ...] [--config FILE]
                              [--out DIR] [--scenarios FILE] [--baselines SUMMARY.csv] [--label NAME]
+                             [--search H]
 
 1. Trains for ``--minutes`` of wall-clock time: the distributed stack exactly as ``lakefleet up`` starts it
    (its defaults, plus ``--config``/``--set``), or the in-process trainer with ``--local``. The run keeps its
    policy every ``--every`` minutes (``keep_every_minutes``: ``RUN/policies/minute-MMM.pt``).
 2. Afterwards — not during, the evaluation would take CPU from the training — every kept policy and the
    final checkpoint play the scenario file (default: the 10 shipped missions) greedily, noise off, and
-   greedy and random safe search play the same missions.
+   greedy and random safe search play the same missions. With ``--search H`` each of them plays again as
+   ``drlH:`` (the same network searched ``H`` steps ahead at every step, ``evaluation.policies.NetworkRollout``),
+   a second curve: the same checkpoints with and without the search.
 3. Writes ``DIR/curve.png`` (final uncertainty against minutes of training, every policy's spread as a band,
    the baselines as horizontal lines), ``DIR/curve.csv`` and the JSON (``--json``), prints the table and the
    minute at which the network first beats greedy.
@@ -52,9 +55,14 @@ def add_arguments(parser) -> None:
     group.add_argument("--baselines", help="a `lakefleet evaluate` summary.csv on the same scenarios: ga/rh lines")
     group.add_argument("--label", default="drl", help="the network's name in the table and figure")
     group.add_argument("--skip-training", action="store_true", help="evaluate the policies already in OUT/run")
+    group.add_argument("--search", type=int, default=0, metavar="H",
+                       help="also play every kept policy searched H steps ahead (drlH:), a second curve (0: no)")
 
 
 def run(args) -> dict[str, list[dict[str, Any]]]:
+    search = int(getattr(args, "search", 0) or 0)
+    if search < 0:
+        raise ValueError(f"--search: the look-ahead horizon must be >= 0 (0: none), got {search}")
     out = Path(args.out or f"runs/bench/learning-{time.strftime('%Y%m%d-%H%M%S')}")
     run_dir = out / "run"
     out.mkdir(parents=True, exist_ok=True)
@@ -69,16 +77,23 @@ def run(args) -> dict[str, list[dict[str, Any]]]:
           flush=True)
     rows = [dict(minute=minute, **evaluate_spec(f"drl:{path}", scenarios, model), policy=str(path))
             for minute, path in policies]
+    searched = [dict(minute=minute, **evaluate_spec(f"drl{search}:{path}", scenarios, model), policy=str(path))
+                for minute, path in policies] if search else []
     baselines = {name: evaluate_spec(name, scenarios, model) for name in ("greedy", "rss")}
     baselines.update(read_baselines(args.baselines) if args.baselines else {})
     beats = first_minute_below(rows, baselines["greedy"]["uncertainty_mean"])
-    write_curve(out / "curve.png", rows, baselines, args.label, title=_title(run_dir, scenarios, args))
-    write_csv(out / "curve.csv", rows, baselines)
+    write_curve(out / "curve.png", rows, baselines, args.label, title=_title(run_dir, scenarios, args),
+                searched=searched, search=search)
+    write_csv(out / "curve.csv", rows, baselines, searched=searched, search=search)
     summary = {"minutes_to_beat_greedy": beats, "final_uncertainty": rows[-1]["uncertainty_mean"],
                "greedy_uncertainty": baselines["greedy"]["uncertainty_mean"], "run": str(run_dir),
                "figure": str(out / "curve.png")}
-    (out / "summary.json").write_text(json.dumps({"summary": summary, "rows": rows, "baselines": baselines},
-                                                 indent=1) + "\n")
+    if search:
+        summary.update(search=search, searched_final_uncertainty=searched[-1]["uncertainty_mean"],
+                       searched_minutes_to_beat_greedy=first_minute_below(searched,
+                                                                          baselines["greedy"]["uncertainty_mean"]))
+    (out / "summary.json").write_text(json.dumps({"summary": summary, "rows": rows, "searched": searched,
+                                                  "baselines": baselines}, indent=1) + "\n")
     if beats is None:
         print(f"the network did not beat greedy ({baselines['greedy']['uncertainty_mean']:.4f}) within the run")
     else:
@@ -86,6 +101,9 @@ def run(args) -> dict[str, list[dict[str, Any]]]:
     table = [{"minute": r["minute"], "updates": r.get("updates", ""), "U(t=T) mean": r["uncertainty_mean"],
               "U(t=T) std": r["uncertainty_std"], "RMSE": r["rmse_mean"], "collisions": r["collisions_mean"],
               "AER": r["aer_mean"]} for r in rows]
+    table += [{"minute": f"{r['minute']} drl{search}", "updates": r.get("updates", ""),
+               "U(t=T) mean": r["uncertainty_mean"], "U(t=T) std": r["uncertainty_std"], "RMSE": r["rmse_mean"],
+               "collisions": r["collisions_mean"], "AER": r["aer_mean"]} for r in searched]
     table += [{"minute": name, "U(t=T) mean": b["uncertainty_mean"], "U(t=T) std": b.get("uncertainty_std", ""),
                "RMSE": b.get("rmse_mean", ""), "collisions": b.get("collisions_mean", ""),
                "AER": b.get("aer_mean", "")} for name, b in baselines.items()]
@@ -200,21 +218,24 @@ def first_minute_below(rows: list[dict[str, Any]], level: float) -> float | None
     return None
 
 
-def write_csv(path: Path, rows: list[dict[str, Any]], baselines: dict[str, dict[str, float]]) -> None:
+def write_csv(path: Path, rows: list[dict[str, Any]], baselines: dict[str, dict[str, float]],
+              searched: list[dict[str, Any]] = (), search: int = 0) -> None:  # type: ignore[assignment]
+    """One row per kept policy (``drl``, then ``drlH`` for ``searched``), then one per baseline."""
     with path.open("w", newline="") as f:
         writer = csv.writer(f)
         writer.writerow(["policy", "minute", "updates", "uncertainty_mean", "uncertainty_std", "rmse_mean",
                          "aer_mean", "collisions_mean"])
-        for r in rows:
-            writer.writerow(["drl", r["minute"], r.get("updates", ""), r["uncertainty_mean"], r["uncertainty_std"],
-                             r["rmse_mean"], r["aer_mean"], r["collisions_mean"]])
+        for name, group in (("drl", rows), (f"drl{search}", searched)):
+            for r in group:
+                writer.writerow([name, r["minute"], r.get("updates", ""), r["uncertainty_mean"],
+                                 r["uncertainty_std"], r["rmse_mean"], r["aer_mean"], r["collisions_mean"]])
         for name, b in baselines.items():
             writer.writerow([name, "", "", b["uncertainty_mean"], b.get("uncertainty_std", ""),
                              b.get("rmse_mean", ""), b.get("aer_mean", ""), b.get("collisions_mean", "")])
 
 
 def write_curve(path: Path, rows: list[dict[str, Any]], baselines: dict[str, dict[str, float]], label: str,
-                title: str) -> None:
+                title: str, searched: list[dict[str, Any]] = (), search: int = 0) -> None:  # type: ignore[assignment]
     import matplotlib
 
     matplotlib.use("Agg")
@@ -226,6 +247,11 @@ def write_curve(path: Path, rows: list[dict[str, Any]], baselines: dict[str, dic
     fig, ax = plt.subplots(figsize=(8, 4.8))
     ax.plot(minutes, mean, "o-", color="black", label=f"{label}: the run's policy, noise off")
     ax.fill_between(minutes, mean - std, mean + std, color="black", alpha=0.12)
+    if searched:
+        found = np.array([r["uncertainty_mean"] for r in searched])
+        spread = np.array([r["uncertainty_std"] for r in searched])
+        ax.plot(minutes, found, "s-", color="tab:orange", label=f"drl{search}: the same, searched {search} steps ahead")
+        ax.fill_between(minutes, found - spread, found + spread, color="tab:orange", alpha=0.12)
     for name, b in baselines.items():
         colour, style = BASELINE_STYLE.get(name, ("tab:olive", "--"))
         ax.axhline(b["uncertainty_mean"], color=colour, linestyle=style, label=f"{name} {b['uncertainty_mean']:.4f}")

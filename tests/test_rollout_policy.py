@@ -152,3 +152,37 @@ def test_evaluate_plays_a_look_ahead_policy_beside_the_network(small_file, tmp_p
     assert sorted({m["policy"] for m in missions}) == ["drl", "drl3"]
     assert all(m["collisions"] == 0 and m["steps"] == 25 for m in missions)
     assert {m["report"].get("horizon") for m in missions} == {None, 3}
+
+
+def test_bench_learning_plays_each_kept_policy_with_and_without_the_search(small_file, tmp_path):  # noqa: F811
+    """``lakefleet bench learning --search H --skip-training``: every kept policy gives a ``drl`` and a ``drlH``
+    row, each equal to that spec's own evaluation on the same missions."""
+    import argparse
+    import csv
+
+    from bench import learning
+
+    env = mission_env(load_scenarios(small_file))
+    path, _ = network_file(env, tmp_path)
+    out = tmp_path / "bench"
+    (out / "run" / "policies").mkdir(parents=True)
+    for minute in ("0005.0", "0010.0"):
+        (out / "run" / "policies" / f"minute-{minute}.pt").write_bytes(path.read_bytes())
+    parser = argparse.ArgumentParser()
+    learning.add_arguments(parser)
+    args = parser.parse_args(["--out", str(out), "--scenarios", str(small_file), "--skip-training", "--search", "2"])
+    learning.run(args)
+    with (out / "curve.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert [(r["policy"], r["minute"]) for r in rows[:4]] == [("drl", "5.0"), ("drl", "10.0"), ("drl2", "5.0"),
+                                                               ("drl2", "10.0")]
+    scenarios = load_scenarios(small_file)
+    for name, row in (("drl", rows[0]), ("drl2", rows[2])):
+        alone = learning.evaluate_spec(f"{name}:{path}", scenarios, scenarios.model)
+        assert float(row["uncertainty_mean"]) == pytest.approx(alone["uncertainty_mean"], rel=1e-12)
+    assert rows[0]["uncertainty_mean"] != rows[2]["uncertainty_mean"]  # the search changed the play
+    summary = json.loads((out / "summary.json").read_text())["summary"]
+    assert summary["search"] == 2 and summary["searched_final_uncertainty"] == float(rows[3]["uncertainty_mean"])
+    with pytest.raises(ValueError, match="--search"):
+        learning.run(parser.parse_args(["--out", str(out), "--scenarios", str(small_file), "--skip-training",
+                                        "--search", "-1"]))
