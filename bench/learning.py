@@ -23,6 +23,7 @@ in the same session), rather than being recomputed by every learning run.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import json
@@ -75,11 +76,12 @@ def run(args) -> dict[str, list[dict[str, Any]]]:
     model = scenarios.model
     print(f"evaluating {len(policies)} policies and the baselines on {len(scenarios.scenarios)} missions ...",
           flush=True)
-    rows = [dict(minute=minute, **evaluate_spec(f"drl:{path}", scenarios, model), policy=str(path))
-            for minute, path in policies]
-    searched = [dict(minute=minute, **evaluate_spec(f"drl{search}:{path}", scenarios, model), policy=str(path))
-                for minute, path in policies] if search else []
-    baselines = {name: evaluate_spec(name, scenarios, model) for name in ("greedy", "rss")}
+    with one_thread():  # as the evaluation's workers: no oversubscribed cores
+        rows = [dict(minute=minute, **evaluate_spec(f"drl:{path}", scenarios, model), policy=str(path))
+                for minute, path in policies]
+        searched = [dict(minute=minute, **evaluate_spec(f"drl{search}:{path}", scenarios, model),
+                         policy=str(path)) for minute, path in policies] if search else []
+        baselines = {name: evaluate_spec(name, scenarios, model) for name in ("greedy", "rss")}
     baselines.update(read_baselines(args.baselines) if args.baselines else {})
     beats = first_minute_below(rows, baselines["greedy"]["uncertainty_mean"])
     write_curve(out / "curve.png", rows, baselines, args.label, title=_title(run_dir, scenarios, args),
@@ -108,6 +110,22 @@ def run(args) -> dict[str, list[dict[str, Any]]]:
                "RMSE": b.get("rmse_mean", ""), "collisions": b.get("collisions_mean", ""),
                "AER": b.get("aer_mean", "")} for name, b in baselines.items()]
     return {f"lakefleet bench learning: {out}": table}
+
+
+@contextlib.contextmanager
+def one_thread():
+    """Torch and the OpenMP/BLAS pools on one thread for the block (the evaluation runs one mission at a
+    time; torch's own pool would spin a second thread per process)."""
+    import torch
+    from threadpoolctl import threadpool_limits
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with threadpool_limits(1):
+            yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def _scenarios(args):
