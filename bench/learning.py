@@ -28,6 +28,7 @@ import csv
 import dataclasses
 import json
 import os
+import re
 import subprocess
 import sys
 import time
@@ -223,7 +224,7 @@ def read_baselines(path: str | Path) -> dict[str, dict[str, float]]:
     rows = {}
     with Path(path).open() as f:
         for row in csv.DictReader(f):
-            if row["policy"] in ("greedy", "rss") or row["policy"].split(":")[0] == "drl":
+            if row["policy"] in ("greedy", "rss") or re.fullmatch(r"drl\d*", row["policy"].split(":")[0]):
                 continue  # measured here on the same missions
             rows[row["policy"]] = {k: float(v) for k, v in row.items() if k != "policy" and v not in ("", "nan")}
     return rows

@@ -186,3 +186,14 @@ def test_bench_learning_plays_each_kept_policy_with_and_without_the_search(small
     with pytest.raises(ValueError, match="--search"):
         learning.run(parser.parse_args(["--out", str(out), "--scenarios", str(small_file), "--skip-training",
                                         "--search", "-1"]))
+
+
+def test_bench_baselines_leave_out_every_network_row(tmp_path):
+    """``--baselines SUMMARY.csv`` takes the planners' rows; the network's, searched or not, are measured by the
+    bench itself."""
+    from bench.learning import read_baselines
+
+    summary = tmp_path / "summary.csv"
+    summary.write_text("policy,uncertainty_mean\nrh10,0.0382\ngreedy,0.0605\ndrl,0.0409\ndrl5,0.0363\n"
+                       "drl10:pretrained,0.0338\nga,0.058\n")
+    assert sorted(read_baselines(summary)) == ["ga", "rh10"]
