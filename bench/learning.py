@@ -238,13 +238,13 @@ def first_minute_below(rows: list[dict[str, Any]], level: float) -> float | None
 
 
 def write_csv(path: Path, rows: list[dict[str, Any]], baselines: dict[str, dict[str, float]],
-              searched: list[dict[str, Any]] = (), search: int = 0) -> None:  # type: ignore[assignment]
+              searched: list[dict[str, Any]] | None = None, search: int = 0) -> None:
     """One row per kept policy (``drl``, then ``drlH`` for ``searched``), then one per baseline."""
     with path.open("w", newline="") as f:
         writer = csv.writer(f)
         writer.writerow(["policy", "minute", "updates", "uncertainty_mean", "uncertainty_std", "rmse_mean",
                          "aer_mean", "collisions_mean"])
-        for name, group in (("drl", rows), (f"drl{search}", searched)):
+        for name, group in (("drl", rows), (f"drl{search}", searched or [])):
             for r in group:
                 writer.writerow([name, r["minute"], r.get("updates", ""), r["uncertainty_mean"],
                                  r["uncertainty_std"], r["rmse_mean"], r["aer_mean"], r["collisions_mean"]])
@@ -254,7 +254,7 @@ def write_csv(path: Path, rows: list[dict[str, Any]], baselines: dict[str, dict[
 
 
 def write_curve(path: Path, rows: list[dict[str, Any]], baselines: dict[str, dict[str, float]], label: str,
-                title: str, searched: list[dict[str, Any]] = (), search: int = 0) -> None:  # type: ignore[assignment]
+                title: str, searched: list[dict[str, Any]] | None = None, search: int = 0) -> None:
     import matplotlib
 
     matplotlib.use("Agg")

@@ -29,8 +29,8 @@ Specs (``make_policy``):
 ``drlH:PATH`` (e.g. ``drl5:pretrained-legacy``) the same network with an ``H``-step look-ahead at every step
             (decision-time search, ``NetworkRollout``): each boat tries each of its safe headings on a copy of
             the lake, the fleet then plays the network's headings for ``H - 1`` steps, and the boat takes the
-            heading with the best discounted own reward plus the network's value at the end. No GA, ~5-10 s a
-            mission on one core where ``rh10`` needs 20-50.
+            heading with the best discounted own reward plus the network's value at the end. No GA, 3-9 s a
+            mission on one core at H 5-10 where ``rh10`` needs 13-46 (README, "Searching with the network").
 
 GA budgets: ``DEFAULT_OFFLINE_GA`` (population 100 x 120 generations) and ``DEFAULT_RECEDING_GA``
 (population 32 x 16 generations per step); measured costs are in ``evaluation/README.md``.
@@ -255,10 +255,14 @@ class NetworkPolicy:
     def act(self, env: LakeEnv, observation: np.ndarray) -> np.ndarray:
         with self.torch.no_grad():
             q = self.network(self.torch.as_tensor(observation, dtype=self.torch.float32)).numpy()
-        if self.mask_unsafe:  # as it was trained: only headings that keep the boat on water
-            safe = env.safe_headings()
-            q = np.where(safe | ~safe.any(axis=1, keepdims=True), q, -np.inf)
-        return q.argmax(axis=1).astype(np.int64)
+        return self.masked(q, env.safe_headings()).argmax(axis=1).astype(np.int64)
+
+    def masked(self, q: np.ndarray, safe: np.ndarray) -> np.ndarray:
+        """``q`` with the unsafe headings at ``-inf`` when the network was trained with masks, as it was trained:
+        only headings that keep the boat on water (a boat with no safe heading keeps all)."""
+        if not self.mask_unsafe:
+            return q
+        return np.where(safe | ~safe.any(axis=-1, keepdims=True), q, -np.inf)
 
     def report(self) -> dict[str, Any]:
         return {"checkpoint": self.path}
@@ -299,24 +303,16 @@ class NetworkRollout(NetworkPolicy):
         self.batch = LakeBatch(settings.n_agents * N_HEADINGS, rollout_settings(settings, kernel_cutoff))
         self.fleet_steps = 0
 
-    def q_values(self, var: np.ndarray, cells: np.ndarray) -> np.ndarray:
+    def q_values(self, var: np.ndarray, cells: np.ndarray, agent: np.ndarray | None = None) -> np.ndarray:
         """Q ``(L, n_agents, 8)`` of every boat of ``L`` lakes from their uncertainty ``(L, n_water)`` and
-        cells ``(L, n_agents, 2)``, noise off."""
+        cells ``(L, n_agents, 2)``, noise off; with ``agent (L,)`` only that boat's of each lake, ``(L, 8)``."""
         lakes, boats = cells.shape[:2]
-        uncertainty = np.repeat(var, boats, axis=0)
-        every = np.repeat(cells, boats, axis=0)
-        agent = np.tile(np.arange(boats), lakes)
+        if agent is None:
+            return self.q_values(np.repeat(var, boats, axis=0), np.repeat(cells, boats, axis=0),
+                                 np.tile(np.arange(boats), lakes)).reshape(lakes, boats, -1)
         with self.torch.no_grad():
-            inputs = self.network.inputs_from_compact(self.geometry, uncertainty, every, agent)
-            q = self.network.q_values(*inputs).numpy()
-        return q.reshape(lakes, boats, -1)
-
-    def masked(self, q: np.ndarray, safe: np.ndarray) -> np.ndarray:
-        """``q`` with the unsafe headings at ``-inf`` when the network was trained with masks (a boat with no
-        safe heading keeps all)."""
-        if not self.mask_unsafe:
-            return q
-        return np.where(safe | ~safe.any(axis=-1, keepdims=True), q, -np.inf)
+            inputs = self.network.inputs_from_compact(self.geometry, var, cells, agent)
+            return self.network.q_values(*inputs).numpy()
 
     def scores(self, env: LakeEnv) -> np.ndarray:
         """``(n_agents, 8)``: the look-ahead score of each boat's each heading now, ``-inf`` where unsafe
@@ -346,11 +342,12 @@ class NetworkRollout(NetworkPolicy):
             going &= ~(state.terminated() | state.truncated())
             if not going.any():
                 break
-            q = self.masked(self.q_values(state.var, state.cells()), state.safe_headings())
-            if t == horizon - 1:
-                total += np.where(going, discount * q[rows, boat].max(axis=1), 0.0)
+            if t == horizon - 1:  # the leaf: only the deciding boat's value
+                leaf = self.q_values(state.var, state.cells(), boat)
+                value = self.masked(leaf, state.safe_headings()[rows, boat]).max(axis=1)
+                total += np.where(going, discount * value, 0.0)
             else:
-                actions = q.argmax(axis=2)
+                actions = self.masked(self.q_values(state.var, state.cells()), state.safe_headings()).argmax(axis=2)
         return np.where(tried, total, -np.inf).reshape(n, N_HEADINGS)
 
     def act(self, env: LakeEnv, observation: np.ndarray) -> np.ndarray:
@@ -360,7 +357,7 @@ class NetworkRollout(NetworkPolicy):
         return {"checkpoint": self.path, "horizon": self.horizon, "fleet_steps": self.fleet_steps}
 
 
-NETWORK_SPEC = re.compile(r"drl(\d*):(.+)")
+NETWORK_SPEC = re.compile(r"drl([1-9]\d*)?:(.+)")  # drl:PATH, or drlH:PATH with H >= 1
 
 
 def network_spec(spec: str) -> tuple[int, str] | None:
@@ -398,8 +395,7 @@ def check_spec(spec: str) -> None:
     """Refuse an unknown policy spec (without building anything)."""
     if spec in ("rss", "rw", "ga", "greedy") or re.fullmatch(r"rh[1-9]\d*", spec):
         return
-    parsed = network_spec(spec)
-    if parsed is not None and not spec.startswith("drl0"):
+    if network_spec(spec) is not None:
         return
     raise ValueError(f"policies: unknown policy {spec!r} (known: rss, rw, ga, rhH e.g. rh5, greedy, drl:PATH, "
                      "drl:pretrained, drl:pretrained-legacy, drlH:PATH e.g. drl5:pretrained)")

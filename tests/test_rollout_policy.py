@@ -21,7 +21,7 @@ from evaluation.policies import (
 from evaluation.scenarios import load_scenarios
 from learner import checkpoint
 from learner.update import DQNLearner
-from tests.test_evaluation import lake_with_island, mission_env, small_file  # noqa: F401 - the fixture
+from tests.test_evaluation import mission_env, small_file  # noqa: F401 - the fixture
 
 GAMMA = 0.7  # not the default, so that a policy reading the wrong discount fails
 
