@@ -14,7 +14,9 @@
    a second curve: the same checkpoints with and without the search.
 3. Writes ``DIR/curve.png`` (final uncertainty against minutes of training, every policy's spread as a band,
    the baselines as horizontal lines), ``DIR/curve.csv`` and the JSON (``--json``), prints the table and the
-   minute at which the network first beats greedy.
+   minute at which the network first beats greedy. Where a floor exists for the missions and model
+   (``evaluation.floor``: the best-known plans, ``evaluation/floors/``), the figure draws it as a line too and
+   every CSV row gets its ``gap_pct`` (100 * (U mean / floor mean - 1)), with a ``floor`` row last.
 
 The offline GA and receding horizon lines cost about half an hour of CPU per scenario file; they come from
 a ``lakefleet evaluate`` run's ``summary.csv`` given with ``--baselines`` (evaluated on the same scenarios,
@@ -69,6 +71,7 @@ def run(args) -> dict[str, list[dict[str, Any]]]:
     run_dir = out / "run"
     out.mkdir(parents=True, exist_ok=True)
     scenarios = _scenarios(args)
+    floor = floor_level(scenarios)  # before training: a damaged floor file is refused at once
     if not args.skip_training:
         train(args, run_dir)
     policies = kept_policies(run_dir)
@@ -86,11 +89,11 @@ def run(args) -> dict[str, list[dict[str, Any]]]:
     baselines.update(read_baselines(args.baselines) if args.baselines else {})
     beats = first_minute_below(rows, baselines["greedy"]["uncertainty_mean"])
     write_curve(out / "curve.png", rows, baselines, args.label, title=_title(run_dir, scenarios, args),
-                searched=searched, search=search)
-    write_csv(out / "curve.csv", rows, baselines, searched=searched, search=search)
+                searched=searched, search=search, floor=floor)
+    write_csv(out / "curve.csv", rows, baselines, searched=searched, search=search, floor=floor)
     summary = {"minutes_to_beat_greedy": beats, "final_uncertainty": rows[-1]["uncertainty_mean"],
                "greedy_uncertainty": baselines["greedy"]["uncertainty_mean"], "run": str(run_dir),
-               "figure": str(out / "curve.png")}
+               "figure": str(out / "curve.png"), "floor_uncertainty": floor if floor == floor else None}
     if search:
         summary.update(search=search, searched_final_uncertainty=searched[-1]["uncertainty_mean"],
                        searched_minutes_to_beat_greedy=first_minute_below(searched,
@@ -110,6 +113,7 @@ def run(args) -> dict[str, list[dict[str, Any]]]:
     table += [{"minute": name, "U(t=T) mean": b["uncertainty_mean"], "U(t=T) std": b.get("uncertainty_std", ""),
                "RMSE": b.get("rmse_mean", ""), "collisions": b.get("collisions_mean", ""),
                "AER": b.get("aer_mean", "")} for name, b in baselines.items()]
+    table += [{"minute": "floor", "U(t=T) mean": floor}] if floor == floor else []
     return {f"lakefleet bench learning: {out}": table}
 
 
@@ -137,6 +141,14 @@ def _scenarios(args):
     if model is not None and model != scenarios.model:
         scenarios = dataclasses.replace(scenarios, model=str(model))
     return scenarios
+
+
+def floor_level(scenarios) -> float:
+    """The floor's mean U over every mission of ``scenarios`` (its model), nan where there is none."""
+    from evaluation.floor import load_floor
+
+    floor = load_floor(scenarios, scenarios.model)
+    return floor.mean() if floor is not None else float("nan")
 
 
 def _setting(args, key: str) -> Any:
@@ -238,23 +250,35 @@ def first_minute_below(rows: list[dict[str, Any]], level: float) -> float | None
 
 
 def write_csv(path: Path, rows: list[dict[str, Any]], baselines: dict[str, dict[str, float]],
-              searched: list[dict[str, Any]] | None = None, search: int = 0) -> None:
-    """One row per kept policy (``drl``, then ``drlH`` for ``searched``), then one per baseline."""
+              searched: list[dict[str, Any]] | None = None, search: int = 0, floor: float = float("nan")) -> None:
+    """One row per kept policy (``drl``, then ``drlH`` for ``searched``), then one per baseline; each with its
+    ``gap_pct`` to ``floor`` (empty without one), and a ``floor`` row last where there is one."""
+    from evaluation.floor import gap_pct
+
+    def gap(u: float) -> Any:
+        value = gap_pct(float(u), floor)
+        return value if value == value else ""
+
     with path.open("w", newline="") as f:
         writer = csv.writer(f)
         writer.writerow(["policy", "minute", "updates", "uncertainty_mean", "uncertainty_std", "rmse_mean",
-                         "aer_mean", "collisions_mean"])
+                         "aer_mean", "collisions_mean", "gap_pct"])
         for name, group in (("drl", rows), (f"drl{search}", searched or [])):
             for r in group:
                 writer.writerow([name, r["minute"], r.get("updates", ""), r["uncertainty_mean"],
-                                 r["uncertainty_std"], r["rmse_mean"], r["aer_mean"], r["collisions_mean"]])
+                                 r["uncertainty_std"], r["rmse_mean"], r["aer_mean"], r["collisions_mean"],
+                                 gap(r["uncertainty_mean"])])
         for name, b in baselines.items():
             writer.writerow([name, "", "", b["uncertainty_mean"], b.get("uncertainty_std", ""),
-                             b.get("rmse_mean", ""), b.get("aer_mean", ""), b.get("collisions_mean", "")])
+                             b.get("rmse_mean", ""), b.get("aer_mean", ""), b.get("collisions_mean", ""),
+                             gap(b["uncertainty_mean"])])
+        if floor == floor:
+            writer.writerow(["floor", "", "", floor, "", "", "", "", 0.0])
 
 
 def write_curve(path: Path, rows: list[dict[str, Any]], baselines: dict[str, dict[str, float]], label: str,
-                title: str, searched: list[dict[str, Any]] | None = None, search: int = 0) -> None:
+                title: str, searched: list[dict[str, Any]] | None = None, search: int = 0,
+                floor: float = float("nan")) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -274,6 +298,8 @@ def write_curve(path: Path, rows: list[dict[str, Any]], baselines: dict[str, dic
     for name, b in baselines.items():
         colour, style = BASELINE_STYLE.get(name, ("tab:olive", "--"))
         ax.axhline(b["uncertainty_mean"], color=colour, linestyle=style, label=f"{name} {b['uncertainty_mean']:.4f}")
+    if floor == floor:  # the best-known plans (evaluation.floor)
+        ax.axhline(floor, color="black", linestyle="-", linewidth=2.0, alpha=0.6, label=f"floor {floor:.4f}")
     ax.set_xlabel("minutes of training (wall-clock)")
     ax.set_ylabel("final mean uncertainty U(t=T)")
     ax.set_title(title, fontsize=9)

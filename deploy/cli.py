@@ -209,6 +209,12 @@ def _evaluate(args: argparse.Namespace) -> int:
     return harness.run(args)
 
 
+def _floor(args: argparse.Namespace) -> int:
+    from evaluation import floor
+
+    return {"show": floor.show, "merge": floor.merge_files, "improve": floor.improve}[args.floor_command](args)
+
+
 def _version() -> str:
     from importlib.metadata import PackageNotFoundError, version
 
@@ -236,6 +242,9 @@ EXAMPLES = {
     "view": ["lakefleet view runs/legacy --web"],
     "evaluate": ["lakefleet evaluate --policies greedy,drl:pretrained --out runs/eval",
                  "lakefleet evaluate --paper --out runs/table3"],
+    "floor": ["lakefleet floor show --scenarios validation --model legacy",
+              "lakefleet floor improve --policy sa600 --model legacy --workers 2",
+              "lakefleet floor merge runs/eval/better-plans.json"],
 }
 EXIT_CODES = "exit status: 0 done, 2 bad usage or input (one line naming it), 1 the command failed."
 
@@ -355,6 +364,20 @@ def build_parser() -> argparse.ArgumentParser:
     harness.add_arguments(evaluate)
     evaluate.set_defaults(func=_evaluate)
 
+    from evaluation import floor as floors
+
+    floor = _command(sub, "floor", "the best-known plan of every mission (evaluation/floors): show, merge, improve")
+    floor_sub = floor.add_subparsers(dest="floor_command", required=True, metavar="{show,merge,improve}")
+    for name, text in (("show", "every mission's floor U, who found it, and the mean"),
+                       ("merge", "merge better-plans.json files (lakefleet evaluate) into the floor files"),
+                       ("improve", "run a planner on the missions; keep every plan that beats the floor")):
+        command = floor_sub.add_parser(name, help=text, description=text, formatter_class=_FORMAT,
+                                       epilog="examples:\n" + "\n".join(f"  {line}" for line in
+                                                                        floors.FLOOR_EXAMPLES[name])
+                                       + f"\n\n{EXIT_CODES}")
+        floors.add_arguments(command, name)
+    floor.set_defaults(func=_floor)
+
     return parser
 
 
@@ -367,6 +390,9 @@ def main(argv: list[str] | None = None) -> int:
         return int(importlib.import_module(ROLE_MAINS[argv[0]]).main(argv[1:]) or 0)
     parser = build_parser()
     args = parser.parse_args(argv)
+    import shlex
+
+    args.command_line = shlex.join(["lakefleet", *argv])  # what a planner's floor plans record as their command
     try:
         return int(args.func(args) or 0)
     except ValueError as err:  # bad settings and inputs: a clear message, no traceback

@@ -21,8 +21,15 @@ Written to ``--out``:
                   mission) and seconds of compute per mission (the policy's own CPU time, planning and
                   acting, one thread; ``wall_seconds_mean``: the same in wall-clock time;
                   ``mission_seconds_mean``: the whole mission's wall time, env steps and RMSE included).
-``summary.md``    the same table in markdown (``paper.md`` beside Table 3 with ``--paper``).
+                  Where a floor exists for the run's missions and model: ``floor_uncertainty_mean`` (the
+                  floor's mean U over the missions the policy played) and ``gap_pct`` = 100 * (U mean / floor
+                  mean - 1); empty otherwise.
+``summary.md``    the same table in markdown (``paper.md`` beside Table 3 with ``--paper``); with a floor, a
+                  ``floor`` row on top and a "gap to floor" column (also in the printed table).
 ``missions.json`` every mission's metrics and its policy's report (GA evaluations, fitness history).
+``better-plans.json``  where a floor exists (``evaluation.floor``: the best-known plan of every mission, kept in
+                  ``evaluation/floors/``) and a mission's played plan beats it (replayed, 0 collisions): the
+                  best such plan of each mission, for ``lakefleet floor merge OUT/better-plans.json``.
 ``config.json``   the resolved settings of the run.
 ``paths.png``, ``curves.png``  the paper's Figs. 15 and 16.
 ``rerun/evaluate-0.rrd``  (``--rerun``, default save; see ``common.runtime.recording``) every mission as it
@@ -38,6 +45,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 import sys
 import time
 import zlib
@@ -55,10 +63,19 @@ PATH_COLUMNS = ("Algorithm", "Run", "Step", "Boat", "Row", "Col")
 SUMMARY_COLUMNS = ("policy", "aer_mean", "aer_std", "uncertainty_mean", "uncertainty_std", "distance_mean",
                    "distance_std", "rmse_mean", "rmse_std", "collisions_mean", "seconds_mean", "seconds_std",
                    "collisions_std", "wall_seconds_mean", "mission_seconds_mean", "water_uncertainty_mean",
-                   "missions")
+                   "missions", "floor_uncertainty_mean", "gap_pct")
 MISSION_METRICS = ("aer", "uncertainty", "distance", "rmse", "collisions", "seconds")
 DEFAULT_POLICIES = "rss,rw,ga,rh5,rh10,greedy"
-COST = {"ga": 10.0, "rh10": 8.0, "rh5": 4.0}  # rough relative cost, to start the long missions first
+COST = {"ga": 10.0, "rh10": 8.0, "rh5": 4.0, "lawnmower": 0.5}  # rough relative cost: long missions first
+SA_SECONDS = 10.0  # ``sa`` without a budget
+
+
+def mission_cost(spec: str) -> float:
+    """A rough relative cost of one mission of ``spec`` (``saN``: about N, its budget in seconds)."""
+    match = re.fullmatch(r"sa(\d*)", spec)
+    if match:
+        return float(match.group(1)) if match.group(1) else SA_SECONDS
+    return COST.get(spec, 1.0)
 
 
 def mission_seed(policy: str, index: int) -> int:
@@ -72,7 +89,8 @@ def mission_seed(policy: str, index: int) -> int:
 
 def run_mission(task: dict[str, Any]) -> dict[str, Any]:
     """Run ``task["policy"]`` on one scenario. ``task``: policy spec, scenario index and dict, env settings
-    dict, offline and receding GA settings dicts."""
+    dict, offline and receding GA settings dicts. The result's ``headings`` are the headings played,
+    ``n_agents x n_steps`` ints (the layout of a floor file's plans and of the offline GA's plan)."""
     from common.config import env_settings
     from common.lake.env import LakeEnv
     from evaluation.genetic import GASettings
@@ -100,11 +118,13 @@ def run_mission(task: dict[str, Any]) -> dict[str, Any]:
     frames = {"uncertainty": [env.uncertainty.astype(np.float16)], "rewards": [],
               "ground_truth": env.ground_truth} if task.get("rerun") else None
     total = 0.0
+    played: list[list[int]] = []
     while True:
         cpu, wall = time.process_time(), time.perf_counter()
         headings = policy.act(env, obs)
         seconds += time.process_time() - cpu
         wall_seconds += time.perf_counter() - wall
+        played.append([int(h) for h in np.asarray(headings).reshape(-1)])
         obs, reward, terminated, truncated, info = env.step(headings)
         total += reward
         log["reward"].append(total)
@@ -126,6 +146,7 @@ def run_mission(task: dict[str, Any]) -> dict[str, Any]:
         "collisions": log["collisions"][-1], "steps": len(log["reward"]) - 1, "terminated": bool(terminated),
         "seconds": seconds, "wall_seconds": wall_seconds, "mission_seconds": time.perf_counter() - started,
         "log": log, "positions": positions, "report": policy.report(), "frames": frames,
+        "headings": [list(boat) for boat in zip(*played, strict=True)],
     }
 
 
@@ -151,7 +172,7 @@ def run_missions(tasks: list[dict[str, Any]], workers: int, progress: bool = Tru
     bar; ``on_result`` sees each result as it arrives."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    order = sorted(range(len(tasks)), key=lambda k: -COST.get(tasks[k]["policy"], 1.0))
+    order = sorted(range(len(tasks)), key=lambda k: -mission_cost(tasks[k]["policy"]))
     ordered = [tasks[k] for k in order]
     results: list[dict[str, Any]] = []
     columns = (TextColumn("[bold]evaluate"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
@@ -199,8 +220,9 @@ def _std(values: list[float]) -> float:
     return float(np.std(values, ddof=1)) if len(values) > 1 else 0.0
 
 
-def summarise(results: list[dict[str, Any]], policies: list[str]) -> list[dict[str, Any]]:
-    """One row per policy (in ``policies`` order) with the ``SUMMARY_COLUMNS``."""
+def summarise(results: list[dict[str, Any]], policies: list[str], floor: Any = None) -> list[dict[str, Any]]:
+    """One row per policy (in ``policies`` order) with the ``SUMMARY_COLUMNS``; the floor columns from
+    ``floor`` (an ``evaluation.floor.Floor``; nan without one)."""
     rows = []
     for policy in policies:
         mine = [r for r in results if r["policy"] == policy]
@@ -215,19 +237,57 @@ def summarise(results: list[dict[str, Any]], policies: list[str]) -> list[dict[s
         row["mission_seconds_mean"] = float(np.mean([r["mission_seconds"] for r in mine]))
         row["water_uncertainty_mean"] = float(np.mean([r["water_uncertainty"] for r in mine]))
         row["missions"] = len(mine)
+        row["floor_uncertainty_mean"] = row["gap_pct"] = float("nan")
+        if floor is not None:
+            from evaluation.floor import gap_pct
+
+            row["floor_uncertainty_mean"] = floor.mean(r["index"] for r in mine)
+            row["gap_pct"] = gap_pct(row["uncertainty_mean"], row["floor_uncertainty_mean"])
         rows.append(row)
     return rows
 
 
-def summary_markdown(rows: list[dict[str, Any]]) -> str:
-    lines = ["| policy | AER | U(t=T) | distance | RMSE | collisions | seconds / mission |",
-             "|---|---|---|---|---|---|---|"]
-    for r in rows:
-        lines.append(f"| {r['policy']} | {r['aer_mean']:.2f} ± {r['aer_std']:.2f} | "
-                     f"{r['uncertainty_mean']:.4f} ± {r['uncertainty_std']:.4f} | "
-                     f"{r['distance_mean']:.2f} ± {r['distance_std']:.2f} | "
-                     f"{r['rmse_mean']:.4f} ± {r['rmse_std']:.4f} | {r['collisions_mean']:.1f} | "
-                     f"{r['seconds_mean']:.2f} |")
+def floor_row(floor: Any, indices: list[int]) -> dict[str, Any] | None:
+    """The ``floor`` line of the tables: the floor's mean and std of U over ``indices`` (None without a
+    floor, or when it lacks one of them)."""
+    if floor is None:
+        return None
+    values = [floor.uncertainty(k) for k in indices]
+    if not values or not all(math.isfinite(v) for v in values):
+        return None
+    return {"policy": "floor", "uncertainty_mean": float(np.mean(values)), "uncertainty_std": _std(values),
+            "missions": len(values)}
+
+
+def _has_gap(rows: list[dict[str, Any]]) -> bool:
+    return any(math.isfinite(r.get("gap_pct", float("nan"))) for r in rows)
+
+
+def _gap(row: dict[str, Any]) -> str:
+    gap = row.get("gap_pct", float("nan"))
+    return f"{gap:+.2f} %" if math.isfinite(gap) else "-"
+
+
+def _cells(r: dict[str, Any], gap: bool) -> list[str]:
+    """One table row: the metrics of a policy, or the floor's U alone."""
+    if r["policy"] == "floor" and "aer_mean" not in r:
+        cells = [r["policy"], "-", f"{r['uncertainty_mean']:.4f} ± {r['uncertainty_std']:.4f}", "-", "-", "-", "-"]
+        return cells + (["0 (best known)"] if gap else [])
+    cells = [r["policy"], f"{r['aer_mean']:.2f} ± {r['aer_std']:.2f}",
+             f"{r['uncertainty_mean']:.4f} ± {r['uncertainty_std']:.4f}",
+             f"{r['distance_mean']:.2f} ± {r['distance_std']:.2f}", f"{r['rmse_mean']:.4f} ± {r['rmse_std']:.4f}",
+             f"{r['collisions_mean']:.1f}", f"{r['seconds_mean']:.2f}"]
+    return cells + ([_gap(r)] if gap else [])
+
+
+def summary_markdown(rows: list[dict[str, Any]], floor: dict[str, Any] | None = None) -> str:
+    """The summary table; with ``floor`` (``floor_row``) a floor line on top and a "gap to floor" column."""
+    gap = floor is not None or _has_gap(rows)
+    header = ["policy", "AER", "U(t=T)", "distance", "RMSE", "collisions", "seconds / mission"]
+    header += ["gap to floor"] if gap else []
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for r in ([floor] if floor is not None else []) + rows:
+        lines.append("| " + " | ".join(_cells(r, gap)) + " |")
     return "\n".join(lines)
 
 
@@ -243,8 +303,8 @@ def _number(x: float) -> str:
 
 
 def write_outputs(out: Path, results: list[dict[str, Any]], policies: list[str], nav: np.ndarray,
-                  figure_scenario: int, title: str) -> list[dict[str, Any]]:
-    """Write every file of the module docstring; return the summary rows."""
+                  figure_scenario: int, title: str, floor: Any = None) -> list[dict[str, Any]]:
+    """Write every file of the module docstring but better-plans.json; return the summary rows."""
     from evaluation.figures import plot_curves, plot_paths
 
     out.mkdir(parents=True, exist_ok=True)
@@ -261,12 +321,14 @@ def write_outputs(out: Path, results: list[dict[str, Any]], policies: list[str],
                 path_rows.append([r["policy"], r["index"], t, boat, _number(row), _number(col)])
     _write_csv(out / "steps.csv", STEP_COLUMNS, step_rows)
     _write_csv(out / "paths.csv", PATH_COLUMNS, path_rows)
-    summary = summarise(results, policies)
+    summary = summarise(results, policies, floor)
     summary_rows = [[row["policy"]] + [_number(row[c]) if c != "missions" else row[c]
                                        for c in SUMMARY_COLUMNS[1:]] for row in summary]
     _write_csv(out / "summary.csv", SUMMARY_COLUMNS, summary_rows)
-    (out / "summary.md").write_text(summary_markdown(summary) + "\n")
-    missions = [{k: v for k, v in r.items() if k not in ("log", "positions", "frames")} for r in results]
+    on_top = floor_row(floor, sorted({r["index"] for r in results}))
+    (out / "summary.md").write_text(summary_markdown(summary, on_top) + "\n")
+    missions = [{k: v for k, v in r.items() if k not in ("log", "positions", "frames", "headings")}
+                for r in results]
     (out / "missions.json").write_text(json.dumps(missions, indent=1) + "\n")
     on_scenario = {r["policy"]: np.asarray(r["positions"]) for r in results if r["index"] == figure_scenario}
     if on_scenario:
@@ -279,20 +341,18 @@ def write_outputs(out: Path, results: list[dict[str, Any]], policies: list[str],
     return summary
 
 
-def print_summary(rows: list[dict[str, Any]], title: str, paper: bool) -> None:
+def print_summary(rows: list[dict[str, Any]], title: str, paper: bool, floor: dict[str, Any] | None = None) -> None:
     from rich.console import Console
     from rich.table import Table
 
     console = Console(width=None if sys.stdout.isatty() else 150)  # a log file gets the whole table
     table = Table(title=title)
-    for name in ("policy", "AER", "U(t=T)", "distance", "RMSE", "collisions", "s / mission"):
+    gap = floor is not None or _has_gap(rows)
+    for name in ("policy", "AER", "U(t=T)", "distance", "RMSE", "collisions", "s / mission") + (
+            ("gap to floor",) if gap else ()):
         table.add_column(name, justify="left" if name == "policy" else "right")
-    for r in rows:
-        table.add_row(r["policy"], f"{r['aer_mean']:.2f} ± {r['aer_std']:.2f}",
-                      f"{r['uncertainty_mean']:.4f} ± {r['uncertainty_std']:.4f}",
-                      f"{r['distance_mean']:.2f} ± {r['distance_std']:.2f}",
-                      f"{r['rmse_mean']:.4f} ± {r['rmse_std']:.4f}", f"{r['collisions_mean']:.1f}",
-                      f"{r['seconds_mean']:.2f}")
+    for r in ([floor] if floor is not None else []) + rows:
+        table.add_row(*_cells(r, gap))
     console.print(table)
     if paper:
         from evaluation.paper import comparison_rows
@@ -339,11 +399,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rh-population", type=int, default=DEFAULT_RECEDING_GA.population)
     parser.add_argument("--rh-generations", type=int, default=DEFAULT_RECEDING_GA.generations)
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--floors", metavar="DIR", default=None,
+                        help="floor directory (default: $LAKEFLEET_FLOORS, else evaluation/floors): the gap to "
+                             "the best-known plans")
     viz.add_rerun_arguments(parser, every=False)
 
 
 def run(args: argparse.Namespace) -> int:
     from common.lake.maps import load_map
+    from evaluation.floor import load_floor, mission_set, set_name
     from evaluation.policies import (
         DEFAULT_OFFLINE_GA,
         DEFAULT_RECEDING_GA,
@@ -369,6 +433,8 @@ def run(args: argparse.Namespace) -> int:
         if args.limit < 1:
             raise ValueError(f"limit: must be >= 1 (got {args.limit})")
         scenarios = scenarios[: args.limit]
+    missions = mission_set(scenario_file, args.model, name=set_name(args.scenarios))
+    floor = load_floor(missions, floors=getattr(args, "floors", None))  # a damaged floor file: refused here
     offline = dataclasses.replace(DEFAULT_OFFLINE_GA, population=args.ga_population,
                                   generations=args.ga_generations)
     receding = dataclasses.replace(DEFAULT_RECEDING_GA, population=args.rh_population,
@@ -382,10 +448,7 @@ def run(args: argparse.Namespace) -> int:
     recorder.send_layout(viz.layout(missions=[(label, k) for label in labels for k in range(len(scenarios))],
                                     training=False))
     viz.log_colour_bars(recorder)
-    tasks = [{"policy": spec, "label": label, "index": k, "scenario": scenario.to_dict(),
-              "settings": dataclasses.asdict(settings), "offline_ga": dataclasses.asdict(offline),
-              "receding_ga": dataclasses.asdict(receding), "rerun": bool(recorder)}
-             for spec, label in zip(specs, labels, strict=True) for k, scenario in enumerate(scenarios)]
+    tasks = mission_tasks(specs, labels, scenarios, settings, offline, receding, rerun=bool(recorder))
     nav = load_map(settings.map)
     config = {"policies": specs, "scenarios": str(args.scenarios or "default"), "n_scenarios": len(scenarios),
               "settings": dataclasses.asdict(settings), "offline_ga": dataclasses.asdict(offline),
@@ -395,14 +458,44 @@ def run(args: argparse.Namespace) -> int:
     results = run_missions(tasks, args.workers, progress=not args.quiet,
                            on_result=lambda result: log_mission(recorder, result, nav))
     title = f"{settings.model} model, {len(scenarios)} scenarios, {settings.n_agents} boats on {settings.map}"
-    summary = write_outputs(out, results, labels, nav, args.figure_scenario, title)
-    viz.log_summary_text(recorder, f"## {title}\n\n{summary_markdown(summary)}")
+    summary = write_outputs(out, results, labels, nav, args.figure_scenario, title, floor)
+    on_top = floor_row(floor, list(range(len(scenarios))))
+    viz.log_summary_text(recorder, f"## {title}\n\n{summary_markdown(summary, on_top)}")
     recorder.close()
     if args.paper:
         (out / "paper.md").write_text(paper_markdown(summary) + "\n")
-    print_summary(summary, title, args.paper)
+    print_summary(summary, title, args.paper, on_top)
+    write_better_plans(out, results, missions, floor, getattr(args, "command_line", None))
     print(f"{len(results)} missions in {time.perf_counter() - start:.1f} s; wrote {out}")
     return 0
+
+
+def mission_tasks(specs: list[str], labels: list[str], scenarios: list[Any], settings: EnvSettings,
+                  offline: Any, receding: Any, rerun: bool = False) -> list[dict[str, Any]]:
+    """The ``run_mission`` tasks of every (policy, scenario)."""
+    return [{"policy": spec, "label": label, "index": k, "scenario": scenario.to_dict(),
+             "settings": dataclasses.asdict(settings), "offline_ga": dataclasses.asdict(offline),
+             "receding_ga": dataclasses.asdict(receding), "rerun": rerun}
+            for spec, label in zip(specs, labels, strict=True) for k, scenario in enumerate(scenarios)]
+
+
+def write_better_plans(out: Path, results: list[dict[str, Any]], missions: Any, floor: Any,
+                       command: str | None = None) -> Path | None:
+    """Where a floor exists: ``OUT/better-plans.json`` with each mission's best played plan that beats it
+    (replayed, 0 collisions), and one line naming the merge command; None (and no file) otherwise."""
+    from evaluation.floor import candidates_from_results, command_line, write_candidates
+
+    path = out / "better-plans.json"
+    path.unlink(missing_ok=True)  # an earlier run's file in the same directory is not this run's
+    if floor is None:
+        return None
+    candidates = candidates_from_results(results, missions, floor, command or command_line())
+    if not candidates:
+        return None
+    write_candidates(path, missions, candidates)
+    print(f"{len(candidates)} missions' plans beat the floor ({floor.path.name}): "
+          f"lakefleet floor merge {path}")
+    return path
 
 
 def log_mission(recorder: viz.Recorder, result: dict[str, Any], nav: np.ndarray) -> None:
@@ -419,6 +512,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="lakefleet evaluate", description=__doc__.splitlines()[0])
     add_arguments(parser)
     args = parser.parse_args(argv)
+    import shlex
+
+    args.command_line = shlex.join(["python", "-m", "evaluation.harness", *(sys.argv[1:] if argv is None else argv)])
     try:
         return run(args)
     except ValueError as err:

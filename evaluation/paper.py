@@ -7,6 +7,7 @@ distance and the RMSE of the GP regression of the water-quality field.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 METRICS = ("aer", "uncertainty", "distance", "rmse")
@@ -37,10 +38,13 @@ DIGITS = {"aer": 2, "uncertainty": 3, "distance": 2, "rmse": 4}
 
 
 def comparison_rows(summary: list[dict[str, Any]]) -> tuple[list[str], list[list[str]]]:
-    """Header and rows: for every policy, ours and the paper's ``mean ± std`` of each metric."""
+    """Header and rows: for every policy, ours and the paper's ``mean ± std`` of each metric; where a floor
+    exists (a row's ``gap_pct``, ``evaluation.floor``) a last column, our U's gap to the floor."""
     header = ["policy", "paper name"]
     for metric in METRICS:
         header += [f"{METRIC_TITLES[metric]} ours", f"{METRIC_TITLES[metric]} paper"]
+    gap = any(math.isfinite(row.get("gap_pct", math.nan)) for row in summary)
+    header += ["gap to floor"] if gap else []
     rows = []
     for row in summary:
         name, published = TABLE3.get(row["policy"].split(":")[0], ("-", {}))  # drl:NAME: a DRL row too
@@ -49,6 +53,9 @@ def comparison_rows(summary: list[dict[str, Any]]) -> tuple[list[str], list[list
             d = DIGITS[metric]
             cells.append(_cell(row[f"{metric}_mean"], row[f"{metric}_std"], d))
             cells.append(_cell(*published[metric], d) if metric in published else "-")
+        if gap:
+            value = row.get("gap_pct", math.nan)
+            cells.append(f"{value:+.2f} %" if math.isfinite(value) else "-")
         rows.append(cells)
     return header, rows
 

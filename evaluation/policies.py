@@ -20,6 +20,12 @@ Specs (``make_policy``):
 ``rhH``     receding horizon (e.g. ``rh5``, ``rh10``): each step, a GA optimises the next ``H`` joint headings
             from a copy of the current state; the first is executed. The population is seeded with the
             previous step's best plan shifted by one step, and random-wandering / random-safe plans.
+``lawnmower`` coverage as field teams fly it: the water in one band per boat, each swept by parallel lines
+            (every 2nd or 3rd row or column); the best of a few variants by exact U, planned at reset
+            (``evaluation.lawnmower``).
+``sa``, ``saN`` the offline optimiser: simulated annealing over the whole joint plan, seeded by the lawnmower
+            variants, at reset (``evaluation.annealing``); ``N`` is its budget in seconds of moves (``sa`` =
+            ``sa10``), counted in moves so that a mission's plan is the same on any machine.
 ``greedy``  each boat in turn takes the safe heading whose sample would reduce the map's uncertainty most,
             given the samples the boats before it have chosen this step (exact GP / legacy arithmetic).
 ``drl:PATH`` the trained Q-network of a learner checkpoint or policy file, greedy with the noise off (mean
@@ -58,7 +64,8 @@ from evaluation.rollouts import (
     random_safe_plans,
 )
 
-BASELINES = ("rss", "rw", "ga", "rh5", "rh10", "greedy")
+BASELINES = ("rss", "rw", "ga", "rh5", "rh10", "greedy", "lawnmower", "sa")
+ANNEALER_SPEC = re.compile(r"sa([1-9]\d*)?")  # sa, or saN with a budget of N seconds
 
 
 class Policy(Protocol):
@@ -182,6 +189,50 @@ class RecedingHorizon:
     def report(self) -> dict[str, Any]:
         return {"evaluations": self.evaluations, "fleet_steps": self.evaluator.fleet_steps,
                 "all_plans_collided_steps": self.deaths}
+
+
+class OfflineAnnealer:
+    """``sa`` / ``saN``: at reset, the lawnmower's variants (best first) seed ``evaluation.annealing.anneal``
+    over the whole mission's plan; the policy plays the better, by exact U, of the annealed plan and the best
+    seed. ``seconds`` sets the budget (``MOVES_PER_SECOND[model]`` moves a second); from 30 seconds on the
+    moves split over three chains (the three best seeds) and a reheated chain from the best of them."""
+
+    def __init__(self, settings: EnvSettings, seconds: int = 10) -> None:
+        from evaluation.annealing import MOVES_PER_SECOND, AnnealSettings
+        from evaluation.lawnmower import Lawnmower
+
+        if seconds < 1:
+            raise ValueError(f"sa{seconds}: the budget must be at least 1 second")
+        self.name = "sa" if seconds == 10 else f"sa{seconds}"
+        self.seconds = int(seconds)
+        self.settings = settings
+        self.lawnmower = Lawnmower(settings)
+        several = seconds >= 30
+        self.anneal = AnnealSettings(moves=int(seconds * MOVES_PER_SECOND[settings.model]),
+                                     starts=3 if several else 1, reheat=0.25 if several else 0.0)
+        self.evaluator = PlanEvaluator(settings, 2, kernel_cutoff=None)
+        self.objective = None
+
+    def reset(self, env: LakeEnv, rng: np.random.Generator) -> None:
+        from evaluation.annealing import PlanObjective, anneal
+
+        s = env.settings
+        if self.objective is None:
+            self.objective = PlanObjective(env.state.nav, s.model, s.nu, s.lengthscale, s.noise, s.step_length)
+        self.lawnmower.reset(env, rng)
+        order = np.argsort(self.lawnmower.scores, kind="stable")
+        seeds = [self.lawnmower.plans[k] for k in order]
+        plan, self.result = anneal(self.objective, env.positions, seeds, self.anneal, int(rng.integers(2**31)))
+        scores = self.evaluator.uncertainty(env, np.stack([plan, seeds[0]]))
+        self.plan = plan if scores[0] <= scores[1] else seeds[0]
+        self.result.update(uncertainty=float(scores.min()), seed_uncertainty=float(scores[1]))
+        self.first_step = env.steps
+
+    def act(self, env: LakeEnv, observation: np.ndarray) -> np.ndarray:
+        return self.plan[:, env.steps - self.first_step].copy()
+
+    def report(self) -> dict[str, Any]:
+        return dict(getattr(self, "result", {}))
 
 
 class Greedy:
@@ -393,11 +444,14 @@ def policy_labels(specs: list[str]) -> list[str]:
 
 def check_spec(spec: str) -> None:
     """Refuse an unknown policy spec (without building anything)."""
-    if spec in ("rss", "rw", "ga", "greedy") or re.fullmatch(r"rh[1-9]\d*", spec):
+    if spec in ("rss", "rw", "ga", "greedy", "lawnmower") or re.fullmatch(r"rh[1-9]\d*", spec):
+        return
+    if ANNEALER_SPEC.fullmatch(spec):
         return
     if network_spec(spec) is not None:
         return
-    raise ValueError(f"policies: unknown policy {spec!r} (known: rss, rw, ga, rhH e.g. rh5, greedy, drl:PATH, "
+    raise ValueError(f"policies: unknown policy {spec!r} (known: rss, rw, ga, rhH e.g. rh5, greedy, lawnmower, "
+                     "sa, saN e.g. sa60, drl:PATH, "
                      "drl:pretrained, drl:pretrained-legacy, drlH:PATH e.g. drl5:pretrained)")
 
 
@@ -421,6 +475,13 @@ def make_policy(spec: str, settings: EnvSettings, offline_ga: GASettings = DEFAU
         return OfflineGA(settings, offline_ga)
     if spec == "greedy":
         return Greedy()
+    if spec == "lawnmower":
+        from evaluation.lawnmower import Lawnmower
+
+        return Lawnmower(settings)
+    annealer = ANNEALER_SPEC.fullmatch(spec)
+    if annealer:
+        return OfflineAnnealer(settings, int(annealer.group(1) or 10))
     if spec.startswith("rh"):
         return RecedingHorizon(settings, int(spec[2:]), receding_ga)
     horizon, name = network_spec(spec)  # type: ignore[misc]

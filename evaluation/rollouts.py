@@ -142,6 +142,10 @@ class PlanEvaluator:
 
     ``fitness(env, plans (P, n_agents, H))`` -> ``(P,)`` float64; ``rollouts`` and ``fleet_steps`` count the
     work. ``kernel_cutoff``: see ``rollout_settings`` (``None`` for rollouts bit-identical to the env's).
+
+    ``uncertainty(env, plans)`` -> ``(P,)`` float64: the paper's metric U (the map's uncertainty summed over
+    water cells divided by the grid's cell count, the env's ``info["mean_uncertainty"]``) after each plan.
+    Built with ``kernel_cutoff=None`` it is exactly what ``LakeEnv`` reports after stepping the plan.
     """
 
     def __init__(self, settings: EnvSettings, capacity: int,
@@ -183,3 +187,39 @@ class PlanEvaluator:
             alive[active[hit]] = False
         self.rollouts += n_plans
         return np.where(alive, returns, DEATH_PENALTY)
+
+    def uncertainty(self, env: LakeEnv, plans: np.ndarray) -> np.ndarray:
+        """U ``(P,)`` float64 (the env's ``info["mean_uncertainty"]``) at the end of each joint plan
+        ``(P, n_agents, H)`` played from ``env``'s current state. No death penalty: a plan that collides is
+        stepped on (a blocked boat stays put and samples again), and stops, as the env's episode does, at the
+        step where the fleet's collisions exceed ``max_collisions``; its U is the map's then. ``H`` must not
+        exceed the steps the episode has left."""
+        plans = np.asarray(plans, dtype=np.int64)
+        if plans.ndim != 3 or plans.shape[1] != self.settings.n_agents:
+            raise ValueError(f"plans: expected shape (P, {self.settings.n_agents}, H), got {plans.shape}")
+        n_plans, _, horizon = plans.shape
+        left = self.settings.max_steps - env.steps
+        if horizon > left:
+            raise ValueError(f"plans: {horizon} steps, but the episode has {left} left")
+        out = np.empty(n_plans)
+        for lo in range(0, n_plans, self.capacity):
+            out[lo : lo + self.capacity] = self._uncertainty_chunk(env, plans[lo : lo + self.capacity])
+        return out
+
+    def _uncertainty_chunk(self, env: LakeEnv, plans: np.ndarray) -> np.ndarray:
+        n_plans, n_agents, horizon = plans.shape
+        lakes = self.batch.state
+        index = np.arange(n_plans, dtype=np.int64)
+        copy_lake_state(env, self.batch, None if n_plans == self.capacity else index)
+        going = ~lakes.terminated()[index]
+        actions = np.zeros((self.capacity, n_agents), dtype=np.int64)
+        for t in range(horizon):
+            active = index[going]
+            if len(active) == 0:
+                break
+            actions[active] = plans[active, :, t]
+            lakes.step(actions, active)
+            self.fleet_steps += len(active)
+            going[active] = ~lakes.terminated()[active]
+        self.rollouts += n_plans
+        return lakes.var[index].sum(axis=1) / (lakes.height * lakes.width)
