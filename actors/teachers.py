@@ -1,7 +1,7 @@
 """The planners a run's teacher lakes follow (``teacher``, ``teacher_lakes``, ``teacher_share``).
 
 A teacher lake is stepped by a planner instead of the policy; its transitions are flagged as demonstrations,
-which the learner's large-margin loss pulls the policy towards (``learner.demo_weight``). Two planners:
+which the learner's large-margin loss pulls the policy towards (``learner.demo_weight``). Three planners:
 
 - ``greedy`` (the default): the lake's compiled greedy rule (``LakeBatch.greedy_headings``), ~0.6 ms a fleet
   step on the legacy model and ~2.6 ms on the gp model (the evaluation's seconds per mission over its 101
@@ -11,6 +11,10 @@ which the learner's large-margin loss pulls the policy towards (``learner.demo_w
   legacy model, ~0.5 s on the gp model (one EPYC core), some 200-300 times greedy's cost. It plays far better
   than greedy (legacy: 0.038 against 0.061), but in lockstep it would slow an actor (~7 ms a step of its four
   lakes) some 30-fold; an actor gives it a share of its time instead (``TeacherClock``).
+
+- ``saN`` (``sa`` = ``sa10``): the offline optimiser of the evaluation (``evaluation.annealing``), one
+  plan of the whole episode when the lake starts one (N seconds' worth of moves), then followed; give it a
+  ``teacher_share`` as for ``rhH``, since one plan blocks the actor for its budget.
 
 The planner reads a mirror ``LakeEnv`` of each teacher lake (``LakeState.snapshot``/``restore``) and never
 steps the batch itself; the actor steps it with the headings returned.
@@ -70,11 +74,40 @@ class RecedingHorizonTeacher:
         return out
 
 
+class PlanTeacher:
+    """``sa`` / ``saN`` on each lake of a batch: when its lake starts an episode, the offline optimiser
+    (``evaluation.policies.OfflineAnnealer``, N seconds' worth of moves) plans the whole episode from the
+    starts, and the lake follows that plan to the end."""
+
+    def __init__(self, lakes: LakeBatch, seconds: int, seed: int) -> None:
+        from evaluation.policies import OfflineAnnealer  # the optimiser only where asked for
+
+        settings = dataclasses.replace(lakes.settings, track_rmse=False)
+        self.name = "sa" if seconds == 10 else f"sa{seconds}"
+        self.planners = [OfflineAnnealer(settings, seconds) for _ in range(lakes.n_lakes)]
+        self.mirrors = [LakeEnv(settings=settings) for _ in range(lakes.n_lakes)]
+        self.rngs = [np.random.default_rng([seed, b]) for b in range(lakes.n_lakes)]
+        self.plan_searches = 0
+
+    def headings(self, lakes: LakeBatch) -> np.ndarray:
+        out = np.zeros((lakes.n_lakes, lakes.n_agents), dtype=np.int64)
+        for b, (planner, mirror) in enumerate(zip(self.planners, self.mirrors, strict=True)):
+            mirror.state.restore(0, lakes.state.snapshot(b))
+            if mirror.steps == 0:  # a new episode: plan it whole
+                planner.reset(mirror, self.rngs[b])
+                self.plan_searches += 1
+            out[b] = planner.act(mirror, None)
+        return out
+
+
 def make_teacher(spec: str, lakes: LakeBatch, seed: int = 0) -> Teacher:
-    """The planner ``spec`` (``TrainConfig.teacher``: ``greedy`` or ``rhH``) names, for the lakes ``lakes``."""
+    """The planner ``spec`` (``TrainConfig.teacher``: ``greedy``, ``rhH`` or ``saN``) names, for the lakes
+    ``lakes``."""
     match = TEACHER_PATTERN.fullmatch(spec) if isinstance(spec, str) else None
     if match is None:
         raise ValueError(f"teacher: {TEACHER_RULE} (got {spec!r})")
+    if spec.startswith("sa"):
+        return PlanTeacher(lakes, int(match.group(2) or 10), seed)
     if match.group(1) is None:
         return GreedyTeacher()
     return RecedingHorizonTeacher(lakes, int(match.group(1)), seed)

@@ -42,7 +42,8 @@ import numpy as np
 from common.config import CommandError
 
 BASELINE_STYLE = {"greedy": ("tab:red", "--"), "rss": ("tab:gray", ":"), "rw": ("tab:brown", ":"),
-                  "ga": ("tab:green", "-."), "rh5": ("tab:purple", "--"), "rh10": ("tab:blue", "-.")}
+                  "ga": ("tab:green", "-."), "rh5": ("tab:purple", "--"), "rh10": ("tab:blue", "-."),
+                  "lawnmower": ("tab:olive", ":"), "sa": ("tab:cyan", "--")}
 
 
 def add_arguments(parser) -> None:

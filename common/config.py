@@ -245,9 +245,10 @@ NOISE_IN = tuple(NOISY_PLACES)
 # ``learner.pretrained.config_difference``)
 NETWORK_ADDED_SINCE = {"mask_unsafe": False, "quantiles": 0, "noise_in": "all"}
 LOSSES = ("mse", "huber")
-# the planners a teacher lake can follow (``actors.teachers``): the greedy rule, or receding horizon rhH
-TEACHER_PATTERN = re.compile(r"greedy|rh([1-9][0-9]*)")
-TEACHER_RULE = "must be 'greedy' or 'rhH' with a horizon H >= 1, e.g. 'rh10'"
+# the planners a teacher lake can follow (``actors.teachers``): the greedy rule, receding horizon rhH, or the
+# offline optimiser saN (a plan of N seconds' moves per episode, evaluation.annealing)
+TEACHER_PATTERN = re.compile(r"greedy|rh([1-9][0-9]*)|sa([1-9][0-9]*)?")
+TEACHER_RULE = "must be 'greedy', 'rhH' with a horizon H >= 1 (e.g. 'rh10') or 'sa'/'saN' with N >= 1 (e.g. 'sa2')"
 
 
 @dataclasses.dataclass(frozen=True)

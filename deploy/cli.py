@@ -82,6 +82,7 @@ BENCHMARKS = {
     "viz": "bench.viz",
     "learning": "bench.learning",
     "chaos": "bench.chaos",
+    "scale": "bench.scale",
 }
 
 

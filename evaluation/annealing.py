@@ -16,12 +16,12 @@ annealer holds is collision-free.
 The objective (lower is better), the sum of the final uncertainty over water cells:
 
 ``legacy``  ``sum_a max(0, 1 - 0.75 S_a)``, ``S_a = sum_s k(|s - a|)`` over samples ``s`` within
-            ``LEGACY_RADIUS`` cells of cell ``a``: an incremental form (adding or removing a sample touches
-            the cells within that radius).
+            ``LEGACY_RADIUS`` lengthscales of cell ``a``: an incremental form (adding or removing a sample
+            touches the cells within that radius).
 ``gp``      ``sum_a var_a`` with ``var_a`` the posterior variance of cell ``a`` given only the samples within
-            ``GP_RADIUS`` cells of it (a local GP, one small Cholesky solve per cell; the kernel's support
-            makes farther samples nearly irrelevant); moving a sample recomputes the cells near its old and
-            new position. The samples are found through per-cell linked lists.
+            ``GP_RADIUS`` lengthscales of it, its ``GP_NEAREST`` nearest where there are more (a local GP, one
+            small Cholesky solve per cell, the kernel read from a table linear in squared distance); moving a
+            sample recomputes the cells near its old and new position, found through per-cell linked lists.
 
 Both are proxies of the env's exact U, computed only to rank plans; the planner's result is replayed
 exactly (``rollouts.PlanEvaluator.uncertainty``) and the policy plays the best of its seeds and its result.
@@ -55,8 +55,8 @@ from numba import njit
 from common.lake.fleet import HEADINGS, N_HEADINGS, POSITION_DECIMALS
 from common.lake.gp import LEGACY_FACTOR, matern
 
-LEGACY_RADIUS = 6.0  # cells: k(6) = 1.5e-5 at nu 1.5, l 0.75
-GP_RADIUS = 3.0  # cells
+LEGACY_RADIUS = 8.0  # lengthscales (6 cells at the default 0.75): k = 1.5e-5 there at nu 1.5
+GP_RADIUS = 4.0  # lengthscales (3 cells)
 SWAP_REACH = 8
 WINDOW = 12
 REDRAW = 4
@@ -67,7 +67,7 @@ CALIBRATION_MOVES = 400
 START_TEMPERATURE = 0.3
 COOLING_END = 1e-3
 MOVES_PER_SECOND = {"legacy": 60_000, "gp": 11_000}  # the budget's unit: moves a "second" of ``saN``
-TABLE_STEP = 2.5e-4  # squared cells: the gp objective reads the kernel from a table
+TABLE_STEP = 4.5e-4  # squared lengthscales: the gp objective reads the kernel from a table at these steps
 GP_NEAREST = 12  # a cell's local GP conditions on at most its 12 nearest samples
 GP_MAX_NEAR = 160  # samples a local solve may take; a move that would exceed it is refused
 REVERSE = np.array([(h + N_HEADINGS // 2) % N_HEADINGS for h in range(N_HEADINGS)], dtype=np.int64)
@@ -150,10 +150,10 @@ def _legacy_value(s: float) -> float:
 
 
 @njit(cache=True, inline="always")
-def _k2(d2: float, table: np.ndarray) -> float:
-    """The kernel at squared distance ``d2`` from ``table`` (values at ``d2 = j * TABLE_STEP``), linear
+def _k2(d2: float, table: np.ndarray, per_step: float) -> float:
+    """The kernel at squared distance ``d2`` (cells) from ``table`` (values at ``d2 = j / per_step``), linear
     interpolation; 0 beyond the table."""
-    u = d2 / TABLE_STEP
+    u = d2 * per_step
     j = int(u)
     if j >= table.shape[0] - 1:
         return 0.0
@@ -162,16 +162,18 @@ def _k2(d2: float, table: np.ndarray) -> float:
 
 
 def kernel_table(radius: float, nu: float, lengthscale: float) -> np.ndarray:
-    """Kernel values at squared distances ``0, TABLE_STEP, ...`` up to ``radius**2`` (and one past). The gp
-    objective takes ``2 * GP_RADIUS``: two samples near one cell are at most that far apart."""
+    """Kernel values at squared distances (cells) ``0, step, 2 step ...`` up to ``radius**2`` (and one past),
+    ``step = TABLE_STEP * lengthscale**2``. The gp objective takes ``2 * GP_RADIUS`` lengthscales: two samples
+    near one cell are at most that far apart."""
+    step = TABLE_STEP * lengthscale * lengthscale
     from common.lake.gp import matern_matrix
 
-    d = np.sqrt(np.arange(int(radius * radius / TABLE_STEP) + 2) * TABLE_STEP)
+    d = np.sqrt(np.arange(int(radius * radius / step) + 2) * step)
     return matern_matrix(np.zeros((1, 2)), np.stack([d, np.zeros_like(d)], 1), nu, lengthscale)[0]
 
 
 @njit(cache=True)
-def _local_variance(a0: float, a1: float, radius: float, table: np.ndarray, noise: float,
+def _local_variance(a0: float, a1: float, radius: float, table: np.ndarray, per_step: float, noise: float,
                     flat: np.ndarray, head: np.ndarray, nxt: np.ndarray, width: int, height: int,
                     near: np.ndarray, K: np.ndarray, kv: np.ndarray) -> float:
     """Posterior variance at the point ``(a0, a1)`` given the samples within ``radius`` of it (found through
@@ -191,7 +193,7 @@ def _local_variance(a0: float, a1: float, radius: float, table: np.ndarray, nois
                     if n == near.shape[0]:
                         return -1.0
                     near[n] = s
-                    kv[n] = _k2(d2, table)
+                    kv[n] = _k2(d2, table, per_step)
                     n += 1
                 s = nxt[s]
     if n == 0:
@@ -217,7 +219,8 @@ def _local_variance(a0: float, a1: float, radius: float, table: np.ndarray, nois
             if i == j:
                 v = 1.0 + noise
             else:
-                v = _k2((flat[si, 0] - flat[sj, 0]) ** 2 + (flat[si, 1] - flat[sj, 1]) ** 2, table)
+                v = _k2((flat[si, 0] - flat[sj, 0]) ** 2 + (flat[si, 1] - flat[sj, 1]) ** 2, table,
+                         per_step)
             for k in range(j):
                 v -= K[i, k] * K[j, k]
             if i == j:
@@ -366,6 +369,7 @@ def _chain(objective: int, plan: np.ndarray, pos: np.ndarray, nav: np.ndarray, c
     n_water = water_rc.shape[0]
     height, width = nav.shape
     n_samples = n_agents * (horizon + 1)
+    per_step = 1.0 / (TABLE_STEP * lengthscale * lengthscale)
     flat = pos.reshape(n_samples, 2)
     # the objective's state
     S = np.zeros(n_water)  # legacy: kernel sums
@@ -393,7 +397,7 @@ def _chain(objective: int, plan: np.ndarray, pos: np.ndarray, nav: np.ndarray, c
         for s in range(n_samples):
             _list_insert(s, _cell_of(flat[s, 0], flat[s, 1], width), head, nxt, prv)
         for a in range(n_water):
-            var[a] = _local_variance(water_rc[a, 0], water_rc[a, 1], radius, table, noise, flat, head,
+            var[a] = _local_variance(water_rc[a, 0], water_rc[a, 1], radius, table, per_step, noise, flat, head,
                                      nxt, width, height, near, K, kv)
             current += var[a]
     best = current
@@ -472,7 +476,7 @@ def _chain(objective: int, plan: np.ndarray, pos: np.ndarray, nav: np.ndarray, c
             delta = 0.0
             for w in range(n_touched):
                 a = touched[w]
-                v = _local_variance(water_rc[a, 0], water_rc[a, 1], radius, table, noise, flat, head,
+                v = _local_variance(water_rc[a, 0], water_rc[a, 1], radius, table, per_step, noise, flat, head,
                                     nxt, width, height, near, K, kv)
                 if v < 0.0:
                     delta = np.inf
@@ -526,6 +530,7 @@ def _objective(objective: int, pos: np.ndarray, nav: np.ndarray, cell_index: np.
     flat = pos.reshape(n_samples, 2)
     n_water = water_rc.shape[0]
     height, width = nav.shape
+    per_step = 1.0 / (TABLE_STEP * lengthscale * lengthscale)
     total = 0.0
     if objective == OBJ_LEGACY:
         S = np.zeros(n_water)
@@ -547,7 +552,7 @@ def _objective(objective: int, pos: np.ndarray, nav: np.ndarray, cell_index: np.
     K = np.zeros((GP_MAX_NEAR, GP_MAX_NEAR))
     kv = np.zeros(GP_MAX_NEAR)
     for a in range(n_water):
-        v = _local_variance(water_rc[a, 0], water_rc[a, 1], radius, table, noise, flat, head, nxt,
+        v = _local_variance(water_rc[a, 0], water_rc[a, 1], radius, table, per_step, noise, flat, head, nxt,
                             width, height, near, K, kv)
         total += v if v >= 0.0 else np.inf
     return total
@@ -571,7 +576,7 @@ class PlanObjective:
         self.water_rc = water.astype(np.float64)
         self.model = model
         self.kind = OBJ_LEGACY if model == "legacy" else OBJ_GP
-        self.radius = LEGACY_RADIUS if model == "legacy" else GP_RADIUS
+        self.radius = (LEGACY_RADIUS if model == "legacy" else GP_RADIUS) * float(lengthscale)
         self.nu, self.lengthscale, self.noise = float(nu), float(lengthscale), float(noise)
         self.step = float(step_length)
         self.headings = np.ascontiguousarray(HEADINGS)

@@ -46,22 +46,24 @@ def _legacy_twin(nav, samples, settings) -> float:
     cells = np.argwhere(nav == 1).astype(float)
     k = matern_matrix(cells, samples, settings.nu, settings.lengthscale)
     d = np.sqrt(((cells[:, None] - samples[None]) ** 2).sum(-1))
-    kernel_sum = np.where(d <= annealing.LEGACY_RADIUS, k, 0.0).sum(axis=1)
+    kernel_sum = np.where(d <= annealing.LEGACY_RADIUS * settings.lengthscale, k, 0.0).sum(axis=1)
     return float(np.maximum(0.0, 1.0 - LEGACY_FACTOR * kernel_sum).sum())
 
 
 def _gp_twin(nav, samples, settings, table: bool = True) -> float:
     """Each water cell's variance from a dense solve over its nearest ``GP_NEAREST`` samples within
-    ``GP_RADIUS`` (ties: lower sample index), the kernel read linearly in squared distance from values at
-    multiples of ``TABLE_STEP`` (``table=False``: the exact kernel, Eq. 4's dense solve)."""
-    step = annealing.TABLE_STEP
-    grid = np.arange(int((2 * annealing.GP_RADIUS) ** 2 / step) + 2) * step
+    ``GP_RADIUS`` lengthscales (ties: lower sample index), the kernel read linearly in squared distance from
+    values at multiples of ``TABLE_STEP`` squared lengthscales (``table=False``: the exact kernel, Eq. 4's
+    dense solve)."""
+    radius = annealing.GP_RADIUS * settings.lengthscale
+    step = annealing.TABLE_STEP * settings.lengthscale**2
+    grid = np.arange(int((2 * radius) ** 2 / step) + 2) * step
     values = matern_matrix(np.zeros((1, 2)), np.stack([np.sqrt(grid), 0 * grid], 1), settings.nu,
                            settings.lengthscale)[0]
     total = 0.0
     for cell in np.argwhere(nav == 1).astype(float):
         d = np.sqrt(((samples - cell) ** 2).sum(-1))
-        near = np.flatnonzero(d <= annealing.GP_RADIUS)
+        near = np.flatnonzero(d <= radius)
         near = near[np.lexsort((near, d[near]))][: annealing.GP_NEAREST]
         if not len(near):
             total += 1.0

@@ -20,7 +20,7 @@ from pathlib import Path
 from deploy.cli import BENCHMARKS
 
 REPO = Path(__file__).resolve().parents[1]
-QUICK = ("pipeline", "agent", "env", "viz", "replay")  # the longest first: two lanes finish close together
+QUICK = ("pipeline", "agent", "env", "viz", "replay", "scale")  # the longest first: two lanes finish close together
 BUDGETED = ("learning", "chaos")
 
 

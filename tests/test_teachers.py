@@ -146,3 +146,41 @@ def test_in_process_trainer_steps_a_receding_horizon_teacher_within_its_share(tm
     assert loops["refused"] > 0 and loops["n"] == loops["refused"] + planner.plan_searches
     slack = loops["longest"] + 0.1
     assert share * elapsed - slack <= clock.spent <= share * elapsed + slack, (clock.spent, elapsed, slack)
+
+
+def test_plan_teacher_plays_the_offline_optimisers_plan_episode_after_episode(tmp_path):
+    """``sa1`` teacher lakes: each episode plays the plan the evaluation's optimiser makes for that episode's
+    starts on a LakeEnv of its own (the reference), with the generator the teacher gives that lake."""
+    from actors.teachers import PlanTeacher
+    from evaluation.policies import OfflineAnnealer
+
+    settings = {"map": lake_map(tmp_path), "n_agents": 2, "distance_budget": 6.0, "model": "legacy"}
+    lakes = LoggedLakes(2, **settings)
+    teacher = make_teacher("sa1", lakes, seed=5)
+    assert isinstance(teacher, PlanTeacher)
+    net = build_network(NetworkConfig(kind="ego"), (4, 9, 8))
+    actor = FleetActor(lakes, net, gamma=GAMMA, n_step=2, mask_unsafe=True, seed=3, teacher=teacher)
+    envs = [LakeEnv(**settings) for _ in range(2)]
+    for b, env in enumerate(envs):
+        env.reset(seed=3 + b)
+    planner_settings = dataclasses.replace(envs[0].settings, track_rmse=False)
+    planners = [OfflineAnnealer(planner_settings, 1) for _ in range(2)]
+    rngs = [np.random.default_rng([5, b]) for b in range(2)]
+    batch, _ = run_actor(actor, 24)
+    episodes = 0
+    for record in lakes.log:
+        for b, env in enumerate(envs):
+            np.testing.assert_array_equal(env.cells, record["before"]["cells"][b])
+            if env.steps == 0:
+                planners[b].reset(env, rngs[b])
+            headings = planners[b].act(env, None)
+            np.testing.assert_array_equal(record["before"]["actions"][b], headings)
+            env.step(headings)
+            assert int(env.state.collisions[0].sum()) == 0  # the optimiser's plans never hit land
+            if env.done:
+                episodes += 1
+                env.reset()
+    assert episodes >= 4 and teacher.plan_searches == episodes + 2 - sum(env.steps == 0 for env in envs)
+    assert len(batch) > 0 and batch.demo.all()
+    with pytest.raises(ValueError, match="teacher"):
+        make_teacher("sa0", lakes)

@@ -1,0 +1,99 @@
+"""``lakefleet bench scale``: the planners and the network as the lake grows, U and seconds a mission.
+
+    lakefleet bench scale [--quick]
+
+The same lake at the three shipped resolutions (``ypacarai_58x38``, ``ypacarai_75x60``, ``ypacarai_150x121``),
+4 boats, the same distance budget in metres: a cell's side is taken as proportional to
+``1 / sqrt(water cells)`` (the three grids cover the same water), so the budget in cells is
+``100 * sqrt(n_water / n_water_58x38)`` (144 and 283 cells on the finer grids). The kernel keeps its
+lengthscale in cells (the env's unit), so on a finer grid a sample covers less of the lake and U is not
+comparable across maps; the ranking of the policies on one map and their costs are.
+
+Per map and model, ``MISSIONS`` missions drawn by ``evaluation.scenarios.default_scenarios`` (seed
+``SEED``) play every policy of ``POLICIES`` (``sa60``, the long run of the optimiser, stands in for the best
+known plans on maps without a floor file); the network (``drl:pretrained`` / ``drl:pretrained-legacy``) plays
+on the 58x38 map only, the one lake its input layer takes. Rows: map, water cells, budget, policy, mean U,
+its gap to the best policy of the row's map and model (percent, ratio of means), CPU seconds a mission (the
+policy's own, one thread). The figure (``runs/bench/scale-<model>.png``) draws seconds against water cells,
+log-log. ``--quick``: one mission, the legacy model, ``sa1`` in place of ``sa`` and ``sa60``, no ``rh10``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+MAPS = ("ypacarai_58x38", "ypacarai_75x60", "ypacarai_150x121")
+POLICIES = ("greedy", "lawnmower", "rh10", "sa", "sa60")
+NETWORK = {"gp": "drl:pretrained", "legacy": "drl:pretrained-legacy"}
+MISSIONS = 3
+SEED = 4242
+BASE_BUDGET = 100.0  # cells of the 58x38 grid: the default distance budget
+
+
+def budget(map_name: str) -> float:
+    """The distance budget (cells of ``map_name``) that is ``BASE_BUDGET`` cells of the 58x38 grid in metres."""
+    from common.lake.maps import load_map
+
+    return BASE_BUDGET * math.sqrt(int(load_map(map_name).sum()) / int(load_map(MAPS[0]).sum()))
+
+
+def run(quick: bool = False, out: str | Path = "runs/bench", workers: int = 2) -> dict[str, list[dict[str, Any]]]:
+    from common.config import env_settings
+    from common.lake.maps import load_map
+    from evaluation.harness import run_missions
+    from evaluation.scenarios import default_scenarios
+
+    models = ("legacy",) if quick else ("legacy", "gp")
+    missions = 1 if quick else MISSIONS
+    tables: dict[str, list[dict[str, Any]]] = {}
+    for model in models:
+        rows: list[dict[str, Any]] = []
+        for map_name in MAPS:
+            settings = env_settings(map=map_name, model=model, distance_budget=round(budget(map_name), 1))
+            policies = ["greedy", "lawnmower", "sa1"] if quick else list(POLICIES)
+            if map_name == MAPS[0] and not quick:
+                policies.append(NETWORK[model])
+            scenarios = default_scenarios(missions, SEED, map_name, settings.n_agents)["scenarios"]
+            tasks = [{"policy": spec, "index": k, "scenario": scenario, "settings": dataclasses.asdict(settings),
+                      "offline_ga": {}, "receding_ga": {}}
+                     for spec in policies for k, scenario in enumerate(scenarios)]
+            results = run_missions(tasks, workers, progress=False)
+            n_water = int(load_map(map_name).sum())
+            means = {spec: float(np.mean([r["uncertainty"] for r in results if r["spec"] == spec]))
+                     for spec in policies}
+            best = min(means.values())
+            for spec in policies:
+                mine = [r for r in results if r["spec"] == spec]
+                rows.append({"map": map_name, "water cells": n_water, "budget cells": settings.distance_budget,
+                             "policy": spec, "U": means[spec], "gap to best %": 100.0 * (means[spec] / best - 1.0),
+                             "s / mission": float(np.mean([r["seconds"] for r in mine])),
+                             "collisions": float(np.mean([r["collisions"] for r in mine])), "missions": len(mine)})
+        tables[f"{model} model, 4 boats, {missions} missions a map, the same budget in metres"] = rows
+        _figure(rows, Path(out) / f"scale-{model}.png", model)
+    return tables
+
+
+def _figure(rows: list[dict[str, Any]], path: Path, model: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    for policy in dict.fromkeys(r["policy"] for r in rows):
+        mine = [r for r in rows if r["policy"] == policy]
+        ax.loglog([r["water cells"] for r in mine], [max(r["s / mission"], 1e-4) for r in mine], "o-", label=policy)
+    ax.set_xlabel("water cells")
+    ax.set_ylabel("CPU seconds a mission (one thread)")
+    ax.set_title(f"cost as the lake grows ({model} model, 4 boats, same budget in metres)", fontsize=9)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
