@@ -65,7 +65,7 @@ SUMMARY_COLUMNS = ("policy", "aer_mean", "aer_std", "uncertainty_mean", "uncerta
                    "collisions_std", "wall_seconds_mean", "mission_seconds_mean", "water_uncertainty_mean",
                    "missions", "floor_uncertainty_mean", "gap_pct")
 MISSION_METRICS = ("aer", "uncertainty", "distance", "rmse", "collisions", "seconds")
-DEFAULT_POLICIES = "rss,rw,ga,rh5,rh10,greedy"
+DEFAULT_POLICIES = "rss,rw,ga,rh5,rh10,greedy,lawnmower,sa"
 COST = {"ga": 10.0, "rh10": 8.0, "rh5": 4.0, "lawnmower": 0.5}  # rough relative cost: long missions first
 SA_SECONDS = 10.0  # ``sa`` without a budget
 
@@ -383,8 +383,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from evaluation.genetic import DEFAULT_OFFLINE_GA, DEFAULT_RECEDING_GA
 
     parser.add_argument("--policies", default=DEFAULT_POLICIES,
-                        help=f"comma-separated: rss, rw, ga, rhH (e.g. rh5), greedy, drl:PATH "
-                             f"(default {DEFAULT_POLICIES})")
+                        help=f"comma-separated: rss, rw, ga, rhH (e.g. rh5), greedy, lawnmower, sa, saN (e.g. "
+                             f"sa60), drl:PATH, drlH:PATH (default {DEFAULT_POLICIES})")
     parser.add_argument("--scenarios", default=None, help="scenario file (default: the 10 shipped missions)")
     parser.add_argument("--out", required=True, help="output directory")
     parser.add_argument("--workers", type=int, default=1, help="missions in parallel (processes; default 1)")
