@@ -49,55 +49,57 @@ class GreedyTeacher:
         return lakes.greedy_headings()
 
 
-class RecedingHorizonTeacher:
+class MirroredTeacher:
+    """A planner of the evaluation on each lake of a batch, through a mirror ``LakeEnv`` per lake: one planner
+    (and what it keeps between steps) per lake, reset when its lake starts a new episode. Subclasses set
+    ``name`` and build ``planners`` (``reset(env, rng)``, ``act(env, obs)``)."""
+
+    replans_every_step = True  # plan_searches counts every step's search (else one a new episode)
+
+    def __init__(self, lakes: LakeBatch, planners: list, seed: int) -> None:
+        settings = dataclasses.replace(lakes.settings, track_rmse=False)
+        self.planners = planners
+        self.mirrors = [LakeEnv(settings=settings) for _ in range(lakes.n_lakes)]
+        self.rngs = [np.random.default_rng([seed, b]) for b in range(lakes.n_lakes)]
+        self.plan_searches = 0
+
+    def headings(self, lakes: LakeBatch) -> np.ndarray:
+        out = np.zeros((lakes.n_lakes, lakes.n_agents), dtype=np.int64)
+        for b, (planner, mirror) in enumerate(zip(self.planners, self.mirrors, strict=True)):
+            mirror.state.restore(0, lakes.state.snapshot(b))
+            fresh = mirror.steps == 0  # a new episode (the batch resets a finished lake in the same step)
+            if fresh:
+                planner.reset(mirror, self.rngs[b])
+            out[b] = planner.act(mirror, None)
+            self.plan_searches += 1 if (self.replans_every_step or fresh) else 0
+        return out
+
+
+class RecedingHorizonTeacher(MirroredTeacher):
     """``rhH`` on each lake of a batch: one planner (and its plan of the previous step) per lake, restarted
     when its lake starts a new episode."""
 
     def __init__(self, lakes: LakeBatch, horizon: int, seed: int) -> None:
         from evaluation.policies import RecedingHorizon  # the planner and its GA (DEAP) only where asked for
 
-        settings = dataclasses.replace(lakes.settings, track_rmse=False)
         self.name = f"rh{horizon}"
-        self.planners = [RecedingHorizon(settings, horizon) for _ in range(lakes.n_lakes)]
-        self.mirrors = [LakeEnv(settings=settings) for _ in range(lakes.n_lakes)]
-        self.rngs = [np.random.default_rng([seed, b]) for b in range(lakes.n_lakes)]
-        self.plan_searches = 0
-
-    def headings(self, lakes: LakeBatch) -> np.ndarray:
-        out = np.zeros((lakes.n_lakes, lakes.n_agents), dtype=np.int64)
-        for b, (planner, mirror) in enumerate(zip(self.planners, self.mirrors, strict=True)):
-            mirror.state.restore(0, lakes.state.snapshot(b))
-            if mirror.steps == 0:  # a new episode (the batch resets a finished lake in the same step)
-                planner.reset(mirror, self.rngs[b])
-            out[b] = planner.act(mirror, None)
-            self.plan_searches += 1
-        return out
+        settings = dataclasses.replace(lakes.settings, track_rmse=False)
+        super().__init__(lakes, [RecedingHorizon(settings, horizon) for _ in range(lakes.n_lakes)], seed)
 
 
-class PlanTeacher:
+class PlanTeacher(MirroredTeacher):
     """``sa`` / ``saN`` on each lake of a batch: when its lake starts an episode, the offline optimiser
     (``evaluation.policies.OfflineAnnealer``, N seconds' worth of moves) plans the whole episode from the
     starts, and the lake follows that plan to the end."""
 
+    replans_every_step = False
+
     def __init__(self, lakes: LakeBatch, seconds: int, seed: int) -> None:
         from evaluation.policies import OfflineAnnealer  # the optimiser only where asked for
 
-        settings = dataclasses.replace(lakes.settings, track_rmse=False)
         self.name = "sa" if seconds == 10 else f"sa{seconds}"
-        self.planners = [OfflineAnnealer(settings, seconds) for _ in range(lakes.n_lakes)]
-        self.mirrors = [LakeEnv(settings=settings) for _ in range(lakes.n_lakes)]
-        self.rngs = [np.random.default_rng([seed, b]) for b in range(lakes.n_lakes)]
-        self.plan_searches = 0
-
-    def headings(self, lakes: LakeBatch) -> np.ndarray:
-        out = np.zeros((lakes.n_lakes, lakes.n_agents), dtype=np.int64)
-        for b, (planner, mirror) in enumerate(zip(self.planners, self.mirrors, strict=True)):
-            mirror.state.restore(0, lakes.state.snapshot(b))
-            if mirror.steps == 0:  # a new episode: plan it whole
-                planner.reset(mirror, self.rngs[b])
-                self.plan_searches += 1
-            out[b] = planner.act(mirror, None)
-        return out
+        settings = dataclasses.replace(lakes.settings, track_rmse=False)
+        super().__init__(lakes, [OfflineAnnealer(settings, seconds) for _ in range(lakes.n_lakes)], seed)
 
 
 def make_teacher(spec: str, lakes: LakeBatch, seed: int = 0) -> Teacher:

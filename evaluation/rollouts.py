@@ -157,14 +157,20 @@ class PlanEvaluator:
         self.fleet_steps = 0
 
     def fitness(self, env: LakeEnv, plans: np.ndarray) -> np.ndarray:
+        return self._in_chunks(env, plans, self._fitness_chunk)
+
+    def _in_chunks(self, env: LakeEnv, plans: np.ndarray, score) -> np.ndarray:
+        """``score(env, chunk)`` over chunks of at most ``capacity`` plans, after checking their shape."""
         plans = np.asarray(plans, dtype=np.int64)
-        n_plans, n_agents, horizon = plans.shape
+        if plans.ndim != 3 or plans.shape[1] != self.settings.n_agents:
+            raise ValueError(f"plans: expected shape (P, {self.settings.n_agents}, H), got {plans.shape}")
+        n_plans, _, horizon = plans.shape
         left = self.settings.max_steps - env.steps
         if horizon > left:  # the GP factor has room for the episode's samples only
             raise ValueError(f"plans: {horizon} steps, but the episode has {left} left")
         out = np.empty(n_plans)
         for lo in range(0, n_plans, self.capacity):
-            out[lo : lo + self.capacity] = self._fitness_chunk(env, plans[lo : lo + self.capacity])
+            out[lo : lo + self.capacity] = score(env, plans[lo : lo + self.capacity])
         return out
 
     def _fitness_chunk(self, env: LakeEnv, plans: np.ndarray) -> np.ndarray:
@@ -194,17 +200,7 @@ class PlanEvaluator:
         stepped on (a blocked boat stays put and samples again), and stops, as the env's episode does, at the
         step where the fleet's collisions exceed ``max_collisions``; its U is the map's then. ``H`` must not
         exceed the steps the episode has left."""
-        plans = np.asarray(plans, dtype=np.int64)
-        if plans.ndim != 3 or plans.shape[1] != self.settings.n_agents:
-            raise ValueError(f"plans: expected shape (P, {self.settings.n_agents}, H), got {plans.shape}")
-        n_plans, _, horizon = plans.shape
-        left = self.settings.max_steps - env.steps
-        if horizon > left:
-            raise ValueError(f"plans: {horizon} steps, but the episode has {left} left")
-        out = np.empty(n_plans)
-        for lo in range(0, n_plans, self.capacity):
-            out[lo : lo + self.capacity] = self._uncertainty_chunk(env, plans[lo : lo + self.capacity])
-        return out
+        return self._in_chunks(env, plans, self._uncertainty_chunk)
 
     def _uncertainty_chunk(self, env: LakeEnv, plans: np.ndarray) -> np.ndarray:
         n_plans, n_agents, horizon = plans.shape

@@ -19,22 +19,23 @@ from evaluation.policies import RecedingHorizon
 from tests.test_actor import GAMMA, LoggedLakes, lake_map, run_actor
 
 
-def test_receding_horizon_teacher_plays_what_the_evaluation_planner_plays(tmp_path):
-    """The reference is the evaluation's planner as the evaluation harness runs it: on a ``LakeEnv`` of its own
-    that it steps itself, reset at each episode's start, with the generator the teacher gives that lake."""
-    settings = {"map": lake_map(tmp_path), "n_agents": 2, "distance_budget": 6.0}
+def _replay_against_reference(tmp_path, spec: str, make_planner, steps: int, **extra):
+    """Run an actor whose teacher lakes follow ``spec`` for ``steps`` fleet steps, and replay its lakes with the
+    evaluation's planner as the evaluation harness runs it (the reference): on a ``LakeEnv`` of its own that it
+    steps itself, reset at each episode's start, with the generator the teacher gives that lake. Returns the
+    teacher, the actor's batch and the reference's finished episodes."""
+    settings = {"map": lake_map(tmp_path), "n_agents": 2, "distance_budget": 6.0, **extra}
     lakes = LoggedLakes(2, **settings)
-    teacher = make_teacher("rh3", lakes, seed=5)
-    assert isinstance(teacher, RecedingHorizonTeacher)
+    teacher = make_teacher(spec, lakes, seed=5)
     net = build_network(NetworkConfig(kind="ego"), (4, 9, 8))
     actor = FleetActor(lakes, net, gamma=GAMMA, n_step=2, mask_unsafe=True, seed=3, teacher=teacher)
     envs = [LakeEnv(**settings) for _ in range(2)]
     for b, env in enumerate(envs):
         env.reset(seed=3 + b)  # what the actor's reset(seed=3) gives lake b
     planner_settings = dataclasses.replace(envs[0].settings, track_rmse=False)
-    planners = [RecedingHorizon(planner_settings, 3) for _ in range(2)]
+    planners = [make_planner(planner_settings) for _ in range(2)]
     rngs = [np.random.default_rng([5, b]) for b in range(2)]
-    batch, _ = run_actor(actor, 30)
+    batch, _ = run_actor(actor, steps)
     episodes = 0
     for record in lakes.log:
         for b, env in enumerate(envs):
@@ -47,9 +48,32 @@ def test_receding_horizon_teacher_plays_what_the_evaluation_planner_plays(tmp_pa
             if env.done:
                 episodes += 1
                 env.reset()  # the lake's own generator goes on, as the batch's does
+    return teacher, batch, envs, episodes
+
+
+def test_receding_horizon_teacher_plays_what_the_evaluation_planner_plays(tmp_path):
+    teacher, batch, _, episodes = _replay_against_reference(tmp_path, "rh3", lambda s: RecedingHorizon(s, 3), 30)
+    assert isinstance(teacher, RecedingHorizonTeacher)
     assert episodes >= 4  # both lakes ran through episode ends: the planners restarted with them
     assert teacher.plan_searches == 30 * 2
     assert len(batch) > 0 and batch.demo.all()
+
+
+def test_plan_teacher_plays_the_offline_optimisers_plan_episode_after_episode(tmp_path):
+    """``sa1`` teacher lakes: each episode plays the plan the evaluation's optimiser makes for its starts."""
+    from actors.teachers import PlanTeacher
+    from evaluation.policies import OfflineAnnealer
+
+    teacher, batch, envs, episodes = _replay_against_reference(tmp_path, "sa1", lambda s: OfflineAnnealer(s, 1),
+                                                               24, model="legacy")
+    assert isinstance(teacher, PlanTeacher)
+    assert episodes >= 4
+    assert all(int(env.state.collisions[0].sum()) == 0 for env in envs)  # the optimiser's plans never hit land
+    started = episodes + sum(env.steps > 0 for env in envs)  # one plan per episode begun
+    assert teacher.plan_searches == started
+    assert len(batch) > 0 and batch.demo.all()
+    with pytest.raises(ValueError, match="teacher"):
+        make_teacher("sa0", LakeBatch(1, n_agents=2))
 
 
 def test_greedy_teacher_is_the_default_and_specs_are_checked():
@@ -147,40 +171,3 @@ def test_in_process_trainer_steps_a_receding_horizon_teacher_within_its_share(tm
     slack = loops["longest"] + 0.1
     assert share * elapsed - slack <= clock.spent <= share * elapsed + slack, (clock.spent, elapsed, slack)
 
-
-def test_plan_teacher_plays_the_offline_optimisers_plan_episode_after_episode(tmp_path):
-    """``sa1`` teacher lakes: each episode plays the plan the evaluation's optimiser makes for that episode's
-    starts on a LakeEnv of its own (the reference), with the generator the teacher gives that lake."""
-    from actors.teachers import PlanTeacher
-    from evaluation.policies import OfflineAnnealer
-
-    settings = {"map": lake_map(tmp_path), "n_agents": 2, "distance_budget": 6.0, "model": "legacy"}
-    lakes = LoggedLakes(2, **settings)
-    teacher = make_teacher("sa1", lakes, seed=5)
-    assert isinstance(teacher, PlanTeacher)
-    net = build_network(NetworkConfig(kind="ego"), (4, 9, 8))
-    actor = FleetActor(lakes, net, gamma=GAMMA, n_step=2, mask_unsafe=True, seed=3, teacher=teacher)
-    envs = [LakeEnv(**settings) for _ in range(2)]
-    for b, env in enumerate(envs):
-        env.reset(seed=3 + b)
-    planner_settings = dataclasses.replace(envs[0].settings, track_rmse=False)
-    planners = [OfflineAnnealer(planner_settings, 1) for _ in range(2)]
-    rngs = [np.random.default_rng([5, b]) for b in range(2)]
-    batch, _ = run_actor(actor, 24)
-    episodes = 0
-    for record in lakes.log:
-        for b, env in enumerate(envs):
-            np.testing.assert_array_equal(env.cells, record["before"]["cells"][b])
-            if env.steps == 0:
-                planners[b].reset(env, rngs[b])
-            headings = planners[b].act(env, None)
-            np.testing.assert_array_equal(record["before"]["actions"][b], headings)
-            env.step(headings)
-            assert int(env.state.collisions[0].sum()) == 0  # the optimiser's plans never hit land
-            if env.done:
-                episodes += 1
-                env.reset()
-    assert episodes >= 4 and teacher.plan_searches == episodes + 2 - sum(env.steps == 0 for env in envs)
-    assert len(batch) > 0 and batch.demo.all()
-    with pytest.raises(ValueError, match="teacher"):
-        make_teacher("sa0", lakes)
