@@ -30,7 +30,7 @@ import numpy as np
 MAPS = ("ypacarai_58x38", "ypacarai_75x60", "ypacarai_150x121")
 POLICIES = ("greedy", "lawnmower", "rh10", "sa", "sa60")
 NETWORK = {"gp": "drl:pretrained", "legacy": "drl:pretrained-legacy"}
-MISSIONS = 3
+MISSIONS = 2
 SEED = 4242
 BASE_BUDGET = 100.0  # cells of the 58x38 grid: the default distance budget
 
