@@ -60,13 +60,16 @@ GP_RADIUS = 4.0  # lengthscales (3 cells)
 SWAP_REACH = 8
 WINDOW = 12
 REDRAW = 4
-# move kinds and their probabilities
+# move kinds, and their probabilities per model
 MOVES = ("change", "swap", "reverse", "rotate", "bump", "redraw")
-MOVE_WEIGHTS = np.array([0.06, 0.26, 0.18, 0.2, 0.24, 0.06])
+# The two moves that translate the rest of a path (change, redraw) touch some 50 samples where the others
+# touch a few: the gp objective, dearer a sample, spends fewer of its proposals on them.
+MOVE_WEIGHTS = {"legacy": np.array([0.06, 0.26, 0.18, 0.2, 0.24, 0.06]),
+                "gp": np.array([0.02, 0.28, 0.2, 0.22, 0.26, 0.02])}
 CALIBRATION_MOVES = 400
 START_TEMPERATURE = 0.3
 COOLING_END = 1e-3
-MOVES_PER_SECOND = {"legacy": 60_000, "gp": 11_000}  # the budget's unit: moves a "second" of ``saN``
+MOVES_PER_SECOND = {"legacy": 60_000, "gp": 14_000}  # the budget's unit: moves a "second" of ``saN``
 TABLE_STEP = 4.5e-4  # squared lengthscales: the gp objective reads the kernel from a table at these steps
 GP_NEAREST = 12  # a cell's local GP conditions on at most its 12 nearest samples
 GP_MAX_NEAR = 160  # samples a local solve may take; a move that would exceed it is refused
@@ -610,7 +613,8 @@ class PlanObjective:
         best_plan = plan.copy()
         deltas = np.full(calibrate, np.nan)
         stats = np.zeros((len(MOVES), 4), dtype=np.int64)
-        cumulative = np.cumsum(MOVE_WEIGHTS / MOVE_WEIGHTS.sum())
+        weights = MOVE_WEIGHTS[self.model]
+        cumulative = np.cumsum(weights / weights.sum())
         _seed(int(seed) % (2**32))
         best = _chain(self.kind, plan, pos, self.nav, self.cell_index, self.water_rc, self.headings, self.step,
                       self.nu, self.lengthscale, self.noise, self.radius, self.table, cumulative,
