@@ -11,8 +11,9 @@ comparable across maps; the ranking of the policies on one map and their costs a
 
 Per map and model, ``MISSIONS`` missions drawn by ``evaluation.scenarios.default_scenarios`` (seed
 ``SEED``) play every policy of ``POLICIES`` (``sa60``, the long run of the optimiser, stands in for the best
-known plans on maps without a floor file); the network (``drl:pretrained`` / ``drl:pretrained-legacy``) plays
-on the 58x38 map only, the one lake its input layer takes. Rows: map, water cells, budget, policy, mean U,
+known plans on maps without a floor file; ``rh10`` plays only up to ``RH10_UP_TO`` water cells); the
+network (``drl:pretrained`` / ``drl:pretrained-legacy``) plays on the 58x38 map only, the one lake its input
+layer takes. Rows: map, water cells, budget, policy, mean U,
 its gap to the best policy of the row's map and model (percent, ratio of means), CPU seconds a mission (the
 policy's own, one thread). The figure (``runs/bench/scale-<model>.png``) draws seconds against water cells,
 log-log. ``--quick``: one mission, the legacy model, ``sa1`` in place of ``sa`` and ``sa60``, no ``rh10``.
@@ -32,6 +33,9 @@ POLICIES = ("greedy", "lawnmower", "rh10", "sa", "sa60")
 NETWORK = {"gp": "drl:pretrained", "legacy": "drl:pretrained-legacy"}
 MISSIONS = 2
 SEED = 4242
+# rh10 (its GA per step as evaluate runs it) plays only on grids up to this many water cells: its cost grows with
+# the grid and the budget, and on the finest grid a few missions would take the better part of an hour
+RH10_UP_TO = {"legacy": 1723, "gp": 1723}
 BASE_BUDGET = 100.0  # cells of the 58x38 grid: the default distance budget
 
 
@@ -45,7 +49,7 @@ def budget(map_name: str) -> float:
 def run(quick: bool = False, out: str | Path = "runs/bench", workers: int = 2) -> dict[str, list[dict[str, Any]]]:
     from common.config import env_settings
     from common.lake.maps import load_map
-    from evaluation.harness import run_missions
+    from evaluation.harness import planner_budgets, run_missions
     from evaluation.scenarios import default_scenarios
 
     models = ("legacy",) if quick else ("legacy", "gp")
@@ -56,14 +60,16 @@ def run(quick: bool = False, out: str | Path = "runs/bench", workers: int = 2) -
         for map_name in MAPS:
             settings = env_settings(map=map_name, model=model, distance_budget=round(budget(map_name), 1))
             policies = ["greedy", "lawnmower", "sa1"] if quick else list(POLICIES)
+            n_water = int(load_map(map_name).sum())
+            if n_water > RH10_UP_TO[model]:  # beyond, a mission of rh10 costs many minutes
+                policies = [p for p in policies if p != "rh10"]
             if map_name == MAPS[0] and not quick:
                 policies.append(NETWORK[model])
             scenarios = default_scenarios(missions, SEED, map_name, settings.n_agents)["scenarios"]
             tasks = [{"policy": spec, "index": k, "scenario": scenario, "settings": dataclasses.asdict(settings),
-                      "offline_ga": {}, "receding_ga": {}}
+                      **planner_budgets()}
                      for spec in policies for k, scenario in enumerate(scenarios)]
             results = run_missions(tasks, workers, progress=False)
-            n_water = int(load_map(map_name).sum())
             means = {spec: float(np.mean([r["uncertainty"] for r in results if r["spec"] == spec]))
                      for spec in policies}
             best = min(means.values())

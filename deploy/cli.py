@@ -53,8 +53,8 @@ def _demo(args: argparse.Namespace) -> int:
         print(f"{spec}: {args.agents} boats on {args.map}, model {args.model}")
         for k, mission in enumerate(missions):
             result = harness.run_mission({"policy": spec, "index": k, "scenario": mission,
-                                          "settings": dataclasses.asdict(settings), "offline_ga": {},
-                                          "receding_ga": {}, "rerun": bool(recorder)})
+                                          "settings": dataclasses.asdict(settings), **harness.planner_budgets(),
+                                          "rerun": bool(recorder)})
             result["policy"] = label
             if recorder:
                 if nav is None:

@@ -78,6 +78,15 @@ def mission_cost(spec: str) -> float:
     return COST.get(spec, 1.0)
 
 
+def planner_budgets() -> dict[str, dict[str, Any]]:
+    """The ``offline_ga`` / ``receding_ga`` entries of a mission task at the evaluation's default GA budgets
+    (``evaluation.genetic.DEFAULT_OFFLINE_GA``, ``DEFAULT_RECEDING_GA``)."""
+    from evaluation.genetic import DEFAULT_OFFLINE_GA, DEFAULT_RECEDING_GA
+
+    return {"offline_ga": dataclasses.asdict(DEFAULT_OFFLINE_GA),
+            "receding_ga": dataclasses.asdict(DEFAULT_RECEDING_GA)}
+
+
 def mission_seed(policy: str, index: int) -> int:
     """A stable seed for (policy, scenario index): CRC32 of ``"policy/index"``."""
     return zlib.crc32(f"{policy}/{index}".encode())
@@ -539,7 +548,7 @@ def baseline_levels(settings: EnvSettings, missions: int = 3, policies: tuple[st
         starts = [s.to_dict() for s in load_scenarios(None).scenarios[:missions]]
     else:
         starts = default_scenarios(missions, seed, values["map"], values["n_agents"])["scenarios"]
-    ga = {"offline_ga": {}, "receding_ga": {}}
+    ga = planner_budgets()
     out: dict[str, Any] = {"missions": len(starts)}
     for policy in policies:
         results = [run_mission({"policy": policy, "index": k, "scenario": start, "settings": values, **ga})
