@@ -97,9 +97,9 @@ class PlanTeacher(MirroredTeacher):
     def __init__(self, lakes: LakeBatch, seconds: int, seed: int) -> None:
         from evaluation.policies import OfflineAnnealer  # the optimiser only where asked for
 
-        self.name = "sa" if seconds == 10 else f"sa{seconds}"
         settings = dataclasses.replace(lakes.settings, track_rmse=False)
         super().__init__(lakes, [OfflineAnnealer(settings, seconds) for _ in range(lakes.n_lakes)], seed)
+        self.name = self.planners[0].name
 
 
 def make_teacher(spec: str, lakes: LakeBatch, seed: int = 0) -> Teacher:
@@ -109,7 +109,9 @@ def make_teacher(spec: str, lakes: LakeBatch, seed: int = 0) -> Teacher:
     if match is None:
         raise ValueError(f"teacher: {TEACHER_RULE} (got {spec!r})")
     if spec.startswith("sa"):
-        return PlanTeacher(lakes, int(match.group(2) or 10), seed)
+        from evaluation.policies import annealer_seconds
+
+        return PlanTeacher(lakes, annealer_seconds(spec), seed)
     if match.group(1) is None:
         return GreedyTeacher()
     return RecedingHorizonTeacher(lakes, int(match.group(1)), seed)

@@ -21,7 +21,6 @@ log-log. ``--quick``: one mission, the legacy model, ``sa1`` in place of ``sa`` 
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from pathlib import Path
 from typing import Any
@@ -49,8 +48,9 @@ def budget(map_name: str) -> float:
 def run(quick: bool = False, out: str | Path = "runs/bench", workers: int = 2) -> dict[str, list[dict[str, Any]]]:
     from common.config import env_settings
     from common.lake.maps import load_map
-    from evaluation.harness import planner_budgets, run_missions
-    from evaluation.scenarios import default_scenarios
+    from evaluation.genetic import DEFAULT_OFFLINE_GA, DEFAULT_RECEDING_GA
+    from evaluation.harness import mission_tasks, run_missions
+    from evaluation.scenarios import default_scenarios, parse_scenarios
 
     models = ("legacy",) if quick else ("legacy", "gp")
     missions = 1 if quick else MISSIONS
@@ -65,10 +65,8 @@ def run(quick: bool = False, out: str | Path = "runs/bench", workers: int = 2) -
                 policies = [p for p in policies if p != "rh10"]
             if map_name == MAPS[0] and not quick:
                 policies.append(NETWORK[model])
-            scenarios = default_scenarios(missions, SEED, map_name, settings.n_agents)["scenarios"]
-            tasks = [{"policy": spec, "index": k, "scenario": scenario, "settings": dataclasses.asdict(settings),
-                      **planner_budgets()}
-                     for spec in policies for k, scenario in enumerate(scenarios)]
+            scenarios = parse_scenarios(default_scenarios(missions, SEED, map_name, settings.n_agents)).scenarios
+            tasks = mission_tasks(policies, policies, scenarios, settings, DEFAULT_OFFLINE_GA, DEFAULT_RECEDING_GA)
             results = run_missions(tasks, workers, progress=False)
             means = {spec: float(np.mean([r["uncertainty"] for r in results if r["spec"] == spec]))
                      for spec in policies}

@@ -72,7 +72,6 @@ COOLING_END = 1e-3
 MOVES_PER_SECOND = {"legacy": 60_000, "gp": 14_000}  # the budget's unit: moves a "second" of ``saN``
 TABLE_STEP = 4.5e-4  # squared lengthscales: the gp objective reads the kernel from a table at these steps
 GP_NEAREST = 12  # a cell's local GP conditions on at most its 12 nearest samples
-GP_MAX_NEAR = 160  # samples a local solve may take; a move that would exceed it is refused
 REVERSE = np.array([(h + N_HEADINGS // 2) % N_HEADINGS for h in range(N_HEADINGS)], dtype=np.int64)
 OBJ_LEGACY = 1
 OBJ_GP = 0
@@ -180,8 +179,8 @@ def _local_variance(a0: float, a1: float, radius: float, table: np.ndarray, per_
                     flat: np.ndarray, head: np.ndarray, nxt: np.ndarray, width: int, height: int,
                     near: np.ndarray, K: np.ndarray, kv: np.ndarray) -> float:
     """Posterior variance at the point ``(a0, a1)`` given the samples within ``radius`` of it (found through
-    the per-cell lists ``head``/``nxt`` over ``flat (N, 2)`` sample positions); ``-1`` when more than
-    ``len(near)`` samples are near."""
+    the per-cell lists ``head``/``nxt`` over ``flat (N, 2)`` sample positions), its ``GP_NEAREST`` nearest
+    where there are more; ``near`` and ``kv`` hold ``N`` entries, ``K`` ``GP_NEAREST`` squared."""
     n = 0
     r_lo = max(0, int(math.floor(a0 - radius)))
     r_hi = min(height - 1, int(math.floor(a0 + radius)))
@@ -193,8 +192,6 @@ def _local_variance(a0: float, a1: float, radius: float, table: np.ndarray, per_
             while s >= 0:
                 d2 = (flat[s, 0] - a0) ** 2 + (flat[s, 1] - a1) ** 2
                 if d2 <= radius * radius:
-                    if n == near.shape[0]:
-                        return -1.0
                     near[n] = s
                     kv[n] = _k2(d2, table, per_step)
                     n += 1
@@ -384,9 +381,9 @@ def _chain(objective: int, plan: np.ndarray, pos: np.ndarray, nav: np.ndarray, c
     head = np.full(height * width, -1, dtype=np.int64)
     nxt = np.full(n_samples, -1, dtype=np.int64)
     prv = np.full(n_samples, -1, dtype=np.int64)
-    near = np.zeros(GP_MAX_NEAR, dtype=np.int64)
-    K = np.zeros((GP_MAX_NEAR, GP_MAX_NEAR))
-    kv = np.zeros(GP_MAX_NEAR)
+    near = np.zeros(n_samples, dtype=np.int64)
+    K = np.zeros((GP_NEAREST, GP_NEAREST))
+    kv = np.zeros(n_samples)
     mark = 1
     current = 0.0
     if objective == OBJ_LEGACY:
@@ -481,9 +478,6 @@ def _chain(objective: int, plan: np.ndarray, pos: np.ndarray, nav: np.ndarray, c
                 a = touched[w]
                 v = _local_variance(water_rc[a, 0], water_rc[a, 1], radius, table, per_step, noise, flat, head,
                                     nxt, width, height, near, K, kv)
-                if v < 0.0:
-                    delta = np.inf
-                    break
                 fresh[w] = v
                 delta += v - var[a]
         if it < n_cal:
@@ -524,43 +518,6 @@ def _chain(objective: int, plan: np.ndarray, pos: np.ndarray, nav: np.ndarray, c
     return best
 
 
-@njit(cache=True)
-def _objective(objective: int, pos: np.ndarray, nav: np.ndarray, cell_index: np.ndarray, water_rc: np.ndarray,
-               nu: float, lengthscale: float, noise: float, radius: float, table: np.ndarray) -> float:
-    """The objective of positions ``pos (A, T + 1, 2)`` computed from scratch."""
-    n_agents, n_pos = pos.shape[0], pos.shape[1]
-    n_samples = n_agents * n_pos
-    flat = pos.reshape(n_samples, 2)
-    n_water = water_rc.shape[0]
-    height, width = nav.shape
-    per_step = 1.0 / (TABLE_STEP * lengthscale * lengthscale)
-    total = 0.0
-    if objective == OBJ_LEGACY:
-        S = np.zeros(n_water)
-        stamp = np.zeros(n_water, dtype=np.int64)
-        touched = np.zeros(n_water, dtype=np.int64)
-        saved = np.zeros(n_water)
-        for s in range(n_samples):
-            _legacy_patch(flat[s, 0], flat[s, 1], 1.0, radius, nu, lengthscale, cell_index, S, stamp, s + 1, touched,
-                          0, saved)
-        for a in range(n_water):
-            total += _legacy_value(S[a])
-        return total
-    head = np.full(height * width, -1, dtype=np.int64)
-    nxt = np.full(n_samples, -1, dtype=np.int64)
-    prv = np.full(n_samples, -1, dtype=np.int64)
-    for s in range(n_samples):
-        _list_insert(s, _cell_of(flat[s, 0], flat[s, 1], width), head, nxt, prv)
-    near = np.zeros(GP_MAX_NEAR, dtype=np.int64)
-    K = np.zeros((GP_MAX_NEAR, GP_MAX_NEAR))
-    kv = np.zeros(GP_MAX_NEAR)
-    for a in range(n_water):
-        v = _local_variance(water_rc[a, 0], water_rc[a, 1], radius, table, per_step, noise, flat, head, nxt,
-                            width, height, near, K, kv)
-        total += v if v >= 0.0 else np.inf
-    return total
-
-
 # ----------------------------------------------------------------------------------------------------------
 # The planner over plain arrays.
 
@@ -599,9 +556,9 @@ class PlanObjective:
         return bool(inside.all() and (self.nav[cells[..., 0], cells[..., 1]] == 1).all())
 
     def value(self, start: np.ndarray, plan: np.ndarray) -> float:
-        """The objective (sum over water cells of the final uncertainty proxy) of a joint plan."""
-        return float(_objective(self.kind, self.positions(start, plan), self.nav, self.cell_index, self.water_rc,
-                                self.nu, self.lengthscale, self.noise, self.radius, self.table))
+        """The objective (sum over water cells of the final uncertainty proxy) of a collision-free joint plan,
+        computed from scratch (a chain of no moves)."""
+        return self.chain(start, plan, 0, 1.0, 1.0, seed=0)[1]
 
     def chain(self, start: np.ndarray, plan: np.ndarray, iterations: int, t_start: float, t_end: float,
               seed: int, calibrate: int = 0) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:

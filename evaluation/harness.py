@@ -45,7 +45,6 @@ import dataclasses
 import json
 import math
 import os
-import re
 import sys
 import time
 import zlib
@@ -67,15 +66,14 @@ SUMMARY_COLUMNS = ("policy", "aer_mean", "aer_std", "uncertainty_mean", "uncerta
 MISSION_METRICS = ("aer", "uncertainty", "distance", "rmse", "collisions", "seconds")
 DEFAULT_POLICIES = "rss,rw,ga,rh5,rh10,greedy,lawnmower,sa"
 COST = {"ga": 10.0, "rh10": 8.0, "rh5": 4.0, "lawnmower": 0.5}  # rough relative cost: long missions first
-SA_SECONDS = 10.0  # ``sa`` without a budget
 
 
 def mission_cost(spec: str) -> float:
     """A rough relative cost of one mission of ``spec`` (``saN``: about N, its budget in seconds)."""
-    match = re.fullmatch(r"sa(\d*)", spec)
-    if match:
-        return float(match.group(1)) if match.group(1) else SA_SECONDS
-    return COST.get(spec, 1.0)
+    from evaluation.policies import annealer_seconds
+
+    seconds = annealer_seconds(spec)
+    return float(seconds) if seconds is not None else COST.get(spec, 1.0)
 
 
 def planner_budgets() -> dict[str, dict[str, Any]]:

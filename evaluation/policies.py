@@ -66,6 +66,13 @@ from evaluation.rollouts import (
 
 BASELINES = ("rss", "rw", "ga", "rh5", "rh10", "greedy", "lawnmower", "sa")
 ANNEALER_SPEC = re.compile(r"sa([1-9]\d*)?")  # sa, or saN with a budget of N seconds
+ANNEALER_SECONDS = 10  # the budget of ``sa``
+
+
+def annealer_seconds(spec: str) -> int | None:
+    """The budget in seconds of an ``sa`` / ``saN`` spec; ``None`` for other specs."""
+    match = ANNEALER_SPEC.fullmatch(spec)
+    return None if match is None else int(match.group(1) or ANNEALER_SECONDS)
 
 
 class Policy(Protocol):
@@ -197,20 +204,18 @@ class OfflineAnnealer:
     seed. ``seconds`` sets the budget (``MOVES_PER_SECOND[model]`` moves a second); from 30 seconds on the
     moves split over three chains (the three best seeds) and a reheated chain from the best of them."""
 
-    def __init__(self, settings: EnvSettings, seconds: int = 10) -> None:
+    def __init__(self, settings: EnvSettings, seconds: int = ANNEALER_SECONDS) -> None:
         from evaluation.annealing import MOVES_PER_SECOND, AnnealSettings
         from evaluation.lawnmower import Lawnmower
 
         if seconds < 1:
             raise ValueError(f"sa{seconds}: the budget must be at least 1 second")
-        self.name = "sa" if seconds == 10 else f"sa{seconds}"
-        self.seconds = int(seconds)
-        self.settings = settings
+        self.name = "sa" if seconds == ANNEALER_SECONDS else f"sa{seconds}"
         self.lawnmower = Lawnmower(settings)
         several = seconds >= 30
         self.anneal = AnnealSettings(moves=int(seconds * MOVES_PER_SECOND[settings.model]),
                                      starts=3 if several else 1, reheat=0.25 if several else 0.0)
-        self.evaluator = PlanEvaluator(settings, 2, kernel_cutoff=None)
+        self.evaluator = PlanEvaluator(settings, 1, kernel_cutoff=None)
         self.objective = None
 
     def reset(self, env: LakeEnv, rng: np.random.Generator) -> None:
@@ -223,9 +228,10 @@ class OfflineAnnealer:
         order = np.argsort(self.lawnmower.scores, kind="stable")
         seeds = [self.lawnmower.plans[k] for k in order]
         plan, self.result = anneal(self.objective, env.positions, seeds, self.anneal, int(rng.integers(2**31)))
-        scores = self.evaluator.uncertainty(env, np.stack([plan, seeds[0]]))
-        self.plan = plan if scores[0] <= scores[1] else seeds[0]
-        self.result.update(uncertainty=float(scores.min()), seed_uncertainty=float(scores[1]))
+        found = float(self.evaluator.uncertainty(env, plan[None])[0])
+        seeded = float(self.lawnmower.scores[order[0]])  # the lawnmower replayed its variants exactly
+        self.plan = plan if found <= seeded else seeds[0]
+        self.result.update(uncertainty=min(found, seeded), seed_uncertainty=seeded)
         self.first_step = env.steps
 
     def act(self, env: LakeEnv, observation: np.ndarray) -> np.ndarray:
@@ -479,9 +485,9 @@ def make_policy(spec: str, settings: EnvSettings, offline_ga: GASettings = DEFAU
         from evaluation.lawnmower import Lawnmower
 
         return Lawnmower(settings)
-    annealer = ANNEALER_SPEC.fullmatch(spec)
-    if annealer:
-        return OfflineAnnealer(settings, int(annealer.group(1) or 10))
+    seconds = annealer_seconds(spec)
+    if seconds is not None:
+        return OfflineAnnealer(settings, seconds)
     if spec.startswith("rh"):
         return RecedingHorizon(settings, int(spec[2:]), receding_ga)
     horizon, name = network_spec(spec)  # type: ignore[misc]

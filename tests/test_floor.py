@@ -234,7 +234,7 @@ def test_floor_improve_creates_then_never_worsens_a_floor(small_file, tmp_path, 
 
 
 def test_mission_cost_starts_the_long_planners_first():
-    assert harness.mission_cost("sa120") == 120.0 and harness.mission_cost("sa") == harness.SA_SECONDS
+    assert harness.mission_cost("sa120") == 120.0 and harness.mission_cost("sa") == 10.0  # sa is sa10
     assert harness.mission_cost("lawnmower") < harness.mission_cost("rss") < harness.mission_cost("ga")
 
 
