@@ -39,8 +39,8 @@ def _check(cond: bool, field: str, value: Any, why: str) -> None:
 class EnvSettings:
     """Settings of the lake environment. Distances are in cells."""
 
-    map: str = "ypacarai_58x38"
-    n_agents: int = 4
+    map: str = "ypacarai_58x38"  # a built-in map (common.lake.maps) or the path of a map file
+    n_agents: int = 4  # boats in the fleet
     model: str = "gp"  # "gp": exact GP posterior variance (Eq. 4); "legacy": the public code's shortcut
     nu: float = 1.5  # Matérn smoothness, one of 0.5, 1.5, 2.5
     lengthscale: float = 0.75  # Matérn lengthscale, cells
@@ -51,11 +51,11 @@ class EnvSettings:
     distance_budget: float = 100.0  # the episode is truncated when the fleet's mean distance exceeds it
     max_collisions: int = 5  # terminated when the fleet's total collisions exceed it
     reward: str = "decoupled"  # or "coupled" (the paper's ablation)
-    distance_weight: float = 0.25
-    d_min: float = 2.0
-    d_max: float = 5.0
-    collision_reward: float = -1.0
-    track_rmse: bool = False
+    distance_weight: float = 0.25  # weight of the crowding penalty in a boat's reward
+    d_min: float = 2.0  # crowding: the full penalty at this distance to another boat or closer ...
+    d_max: float = 5.0  # ... and none from this distance on
+    collision_reward: float = -1.0  # a boat's reward in a step where it collides
+    track_rmse: bool = False  # also compute the RMSE metric every step (below; not part of the reward)
     # GP regression used for the RMSE metric: same Matérn family (nu above), unit amplitude (the field is
     # z-scored), this fixed lengthscale in cells, noise variance `noise`. Fixed, not fitted, so the metric
     # is deterministic and cheap; 5 cells is close to the width of a Shekel peak on the 58x38 lake.
@@ -256,21 +256,20 @@ class NetworkConfig:
     """The Q-network (``common.network``): ``ego`` (the default: the lake as seen from the observing boat, near
     and coarse), ``paper`` (Fig. 9 of the paper), ``compact`` (strided convolutions over the whole map)."""
 
-    kind: str = "ego"
+    kind: str = "ego"  # "ego", "paper" or "compact" (see above)
     noisy: bool = True  # noisy dense layers (Fortunato et al.); False: plain layers + epsilon-greedy
     sigma0: float = 0.5  # factorised-noise initial scale
     # which dense layers are noisy (with ``noisy``): "output" (the default: the two output layers only),
     # "streams" (the value and advantage streams; the views' and the trunk's layers plain) or "all" (every
-    # one, the paper's). Under Adam the hidden layers' sigmas grow with their mus (~0.08 -> ~0.14 over minutes
-    # 10-50 of a legacy run, as large as the mus), so "all" acts and learns through hidden features about half
-    # noise; "output" halves the learned parameters and learns at least as well per minute (README, "What
-    # learns")
+    # one, the paper's). Under Adam the hidden layers' sigmas grow with their mus until they are as large, so
+    # "all" acts and learns through hidden features about half noise; "output" halves the learned parameters
+    # and learns at least as well per minute (docs/experiments/2026-12-24-noise-in-output.md)
     noise_in: str = "output"
     hidden: int = 256  # width of the dense layers
     # ego: side (odd, cells) of the full-resolution window around the observing boat, and of the blocks (odd,
     # cells) of its coarse whole-lake view (``common.network``)
     ego_window: int = 9
-    ego_block: int = 5
+    ego_block: int = 5  # the coarse view's block side (odd, cells)
     negative_slope: float = 0.01  # Leaky-ReLU
     # The policy picks only headings that keep the boat on water (acting, evaluation and the target's max);
     # False: every heading, collisions are learned from their penalty as in the paper.
@@ -337,13 +336,13 @@ class ReplayConfig:
 
 @dataclasses.dataclass(frozen=True)
 class LearnerConfig:
-    """The DQN update. Defaults: what learned fastest on a 2-core CPU (README, "What learns"); the paper's
-    Table 2 values (lr 1e-4, gamma 0.99, 1-step, target copy every 1000) are in ``deploy/paper.toml``."""
+    """The DQN update. Defaults: what learned fastest per minute of a CPU learner (docs/experiments/README.md);
+    the paper's Table 2 values (lr 1e-4, gamma 0.99, 1-step, target copy every 1000) are in ``deploy/paper.toml``."""
 
-    lr: float = 1e-3
-    batch_size: int = 64
-    gamma: float = 0.9
-    n_step: int = 3
+    lr: float = 1e-3  # Adam's learning rate (the start of lr_decay's schedule)
+    batch_size: int = 64  # transitions per update
+    gamma: float = 0.9  # discount factor
+    n_step: int = 3  # steps of the n-step return
     target_update: int = 250  # hard copy of the online net into the target net every this many updates
     double_dqn: bool = True  # False: the public code's plain max target
     loss: str = "mse"  # or "huber"
@@ -355,14 +354,15 @@ class LearnerConfig:
     demo_decay: int = 0
     # learner updates over which the learning rate falls linearly from lr to lr_end, then stays (0 = constant
     # lr): a constant step size leaves the weights in a noise ball around the fixed point; a falling one
-    # shrinks it. 120,000 is about 40-55 minutes of a 2-core CPU learner (README, "What learns"); a CUDA
-    # learner gets there sooner, as the schedule follows updates, not minutes
+    # shrinks it. 120,000 ends the fall within the first hour of a CPU learner
+    # (docs/experiments/2026-12-22-falling-learning-rate.md); a CUDA learner gets there sooner, as the
+    # schedule follows updates, not minutes
     lr_decay: int = 120_000
-    lr_end: float = 1e-4
+    lr_end: float = 1e-4  # the learning rate at the end of lr_decay
     # updates an exponential moving average of the online weights spans (step max(1/N, 1/updates); 0 = off):
     # the kept policies, the policy files and a checkpoint's acting weights are then that average, where
     # the online weights wander between checkpoints; the actors still act (explore) with the online weights.
-    # 20,000 won over the online weights in two paired 60-minute runs (README, "What learns")
+    # 20,000 acted better than the online weights (docs/experiments/2026-12-22-averaged-weights.md)
     average_horizon: int = 20_000
     # Munchausen targets (Vieillard et al. 2020; 0 = off, the plain double-DQN target): the target network's
     # softmax policy pi = softmax(Q_target / munchausen_tau) over the safe headings replaces the max at s'
@@ -370,12 +370,12 @@ class LearnerConfig:
     # implicit KL penalty between successive policies, which widens the action gaps. The paper's values are
     # alpha 0.9, tau 0.03, clip -1 (learner.update)
     munchausen: float = 0.0
-    munchausen_tau: float = 0.03
-    munchausen_clip: float = -1.0
+    munchausen_tau: float = 0.03  # the softmax temperature tau
+    munchausen_clip: float = -1.0  # the lower clip of tau * log pi
     epsilon_start: float = 1.0  # epsilon-greedy (only when network.noisy is False) ...
-    epsilon_end: float = 0.05
+    epsilon_end: float = 0.05  # ... to this value ...
     epsilon_fraction: float = 0.33  # ... annealed over this fraction of training
-    device: str = "cpu"
+    device: str = "cpu"  # the learner's torch device: "cpu", "cuda" or "cuda:N"
 
     def __post_init__(self) -> None:
         _check(_is_pos(self.lr), "lr", self.lr, "must be a number > 0")
@@ -425,7 +425,7 @@ class DistributedConfig:
     status_period_s: float = 2.0  # every process reports its rates this often
     checkpoint_every: int = 2000  # learner updates between checkpoints
     # seconds between replay-shard snapshots (0 = only on shutdown); a full 5e5-transition shard writes ~1.7 GB,
-    # which took ~30 s on this 2-core machine under load, so the default trades a 5-minute loss bound for that
+    # tens of seconds of a busy CPU, so the default trades a 5-minute loss bound for writing it less often
     shard_snapshot_s: float = 300.0
     port: int = 0  # the learner's (seed) port on 127.0.0.1; 0 = pick a free one at launch
     ape_x_epsilon: float = 0.4  # epsilon mode: actor i of N explores with 0.4 ** (1 + 7 i / (N - 1))
@@ -456,22 +456,24 @@ class TrainConfig:
     replay: ReplayConfig = dataclasses.field(default_factory=ReplayConfig)
     learner: LearnerConfig = dataclasses.field(default_factory=LearnerConfig)
     distributed: DistributedConfig = dataclasses.field(default_factory=DistributedConfig)
+    # a run's length in episodes: the in-process trainer stops there, and the annealed values (replay's beta,
+    # epsilon) reach their end there (`lakefleet up` itself runs until --duration or Ctrl-C)
     episodes: int = 50_000
     lakes: int = 4  # lakes each actor steps at once (one forward pass serves them all)
     # lakes each actor (and the in-process trainer) also steps with a planner as a teacher: their
     # transitions are demonstrations (the learner's large-margin loss); 0 = no teacher
     teacher_lakes: int = 1
     # the planner they follow (actors.teachers): "greedy" (the compiled greedy rule) or "rhH" (receding
-    # horizon over H steps, e.g. "rh10": a GA plan search every fleet step, ~200-300x greedy's cost)
+    # horizon over H steps, e.g. "rh10": a GA plan search every fleet step, hundreds of times greedy's cost)
     teacher: str = "greedy"
     # share of an actor's stepping time the teacher lakes may take: 0 = they step with every step of its
     # own lakes (right for greedy); in (0, 1) they step only while their time stays within that share (an rhH
-    # teacher; README, "What learns")
+    # teacher; docs/experiments/2026-12-23-rh10-teacher.md)
     teacher_share: float = 0.0
     updates_per_step: float = 1.0  # learner updates per fleet step (in-process trainer)
-    seed: int = 0
+    seed: int = 0  # seeds the networks, the lakes and the sampling (each process derives its own)
     checkpoint_every: int = 500  # episodes between checkpoints (in-process trainer)
-    keep_checkpoints: int = 3
+    keep_checkpoints: int = 3  # the newest checkpoints kept; older ones are deleted
     # also keep the policy (online network, float16, ~3 MB) at every multiple of this many minutes of
     # training, never pruned: RUN/policies/minute-MMM.pt, a run's learning curve (0 = off)
     keep_every_minutes: float = 5.0
