@@ -8,10 +8,9 @@
   receding horizon ``rhH``; ``actors.teachers``); their transitions go out flagged as demonstrations (same
   messages, same shards), their episodes are counted, not reported. With ``teacher_share`` > 0 they step
   only while they have taken at most that share of the actor's time (an expensive planner).
-- Transitions are grouped into messages of ``distributed.message_size`` and sent round-robin over the
-  shards through BLOCK publishers: when a shard is full of work the put blocks (backpressure), nothing is
-  dropped; while no shard subscribes to the key (not up yet, or its link is down) the actor waits too, since
-  a put would go nowhere.
+- Transitions are grouped into messages of ``distributed.message_size`` and sent round-robin to the shards
+  whose flow signal accepts, through BLOCK publishers; the actor waits (drops nothing) while none accepts or
+  none subscribes (docs/architecture.md#flow-control).
 - Weights: the learner announces each version (``weights/version``). A background thread notices a newer
   version and downloads it from ``weights/latest``; the stepping loop looks every
   ``distributed.weights_check_every`` steps and swaps the new weights in if they arrived — it never waits for

@@ -3,14 +3,12 @@
 A teacher lake is stepped by a planner instead of the policy; its transitions are flagged as demonstrations,
 which the learner's large-margin loss pulls the policy towards (``learner.demo_weight``). Three planners:
 
-- ``greedy`` (the default): the lake's compiled greedy rule (``LakeBatch.greedy_headings``), ~0.6 ms a fleet
-  step on the legacy model and ~2.6 ms on the gp model (the evaluation's seconds per mission over its 101
-  steps), so it steps with every step of the actor's own lakes.
+- ``greedy`` (the default): the lake's compiled greedy rule (``LakeBatch.greedy_headings``), cheap enough to
+  step with every step of the actor's own lakes.
 - ``rhH`` (``rh5``, ``rh10``, ...): the receding-horizon GA planner of the evaluation (``evaluation.policies``,
-  ``DEFAULT_RECEDING_GA``) on each teacher lake, one plan search per fleet step: ~0.2 s for ``rh10`` on the
-  legacy model, ~0.5 s on the gp model (one EPYC core), some 200-300 times greedy's cost. It plays far better
-  than greedy (legacy: 0.038 against 0.061), but in lockstep it would slow an actor (~7 ms a step of its four
-  lakes) some 30-fold; an actor gives it a share of its time instead (``TeacherClock``).
+  ``DEFAULT_RECEDING_GA``) on each teacher lake, one plan search per fleet step, some hundreds of times
+  greedy's cost (each planner's seconds a mission: docs/results.md). It plays far better than greedy, but in
+  lockstep it would slow an actor many-fold; an actor gives it a share of its time instead (``TeacherClock``).
 
 - ``saN`` (``sa`` = ``sa10``): the offline optimiser of the evaluation (``evaluation.annealing``), one
   plan of the whole episode when the lake starts one (N seconds' worth of moves), then followed; give it a

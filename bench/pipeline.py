@@ -12,7 +12,7 @@
 4. bytes per transition on the wire (f16 and u8 uncertainty), weights broadcast (encode + query) for the
    compact and paper networks.
 5. CPU share of each role in a short ``lakefleet up`` on the default lake (not with ``--quick``: the
-   stack's start-up is most of its ~30 s there, and the test suite starts that same stack in its own tests).
+   stack's start-up would be most of that run, and the test suite starts that same stack in its own tests).
 
 ``--quick`` (the test suite's run) also shortens the timing windows: its figures say that each part runs.
 """
@@ -168,9 +168,9 @@ def _insert_rates(config: TrainConfig, shape: wire.BatchShape, seconds: float, k
     return rows
 
 
-# Local and zenoh-fed updates alternate in rounds of about this many updates (~1 s each): the machine's drift
-# falls on both sides alike. In rounds of 50 (3 rounds of 150 updates) the ratio spread 0.87-1.10 over 11 runs
-# on the 2-core VM; in rounds of 25 (12 of 300) 0.95-0.99 over 4.
+# Local and zenoh-fed updates alternate in rounds of about this many updates (about a second each): the
+# machine's drift falls on both sides alike, and the shorter the rounds, the less the ratio spreads between
+# repeated runs (rounds of 50 spread it several times more than rounds of 25).
 FEED_ROUND_UPDATES = 25
 
 

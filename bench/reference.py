@@ -100,8 +100,8 @@ def run(directory: Path, python: str | None = None, seconds: float = 20.0, round
     """The reference's fleet-steps/s and ours (legacy and exact gp models, 1 and 16 lakes) in one run, each
     for ``seconds`` in all, with each of ours as a multiple of the reference's. The rows take turns in
     ``rounds`` rounds (reference, ours, ..., reference, ours, ...), each row's lakes continuing their
-    episodes, so that the machine's drift over the minutes of the run falls on every row alike (one row of 20 s
-    after the other: the reference measured 935 and 1,272 fleet-steps/s in two 10-s runs a minute apart)."""
+    episodes, so that the machine's drift over the minutes of the run falls on every row alike (rows timed one
+    after the other carry that drift into the ratios: docs/benchmarks.md)."""
     from threadpoolctl import threadpool_limits
 
     from bench.env import Stepper

@@ -4,7 +4,7 @@ Importing it first drops numba's on-disk caches of the project's compiled kernel
 source files changed since they were written. numba keys a cached function on its own file only, so a
 kernel that calls one from another file (``fleet.sample_fleet`` -> ``gp.gp_conditional``, the replay store
 -> the protocol's check kernels) would otherwise keep running the old callee after that file changed
-(found when a faster ``gp_conditional`` measured as fast as the old one).
+(a faster ``gp_conditional`` once seemed to change nothing for that reason).
 """
 
 from __future__ import annotations

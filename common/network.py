@@ -12,8 +12,8 @@ Three variants, chosen by ``NetworkConfig.kind``:
     concatenated into one more (512 -> 256), then the dueling head. No convolution: both views are already
     small, and being centred on the boat they read the same wherever it is (unvisited water two blocks to the
     north-east is one input pattern anywhere on the lake), which the strided and valid convolutions of the
-    other two, over absolute positions, must learn cell by cell. On a 2-core CPU under the same settings for
-    12 minutes it reached 0.175 final uncertainty where ``compact`` stayed at 0.216.
+    other two, over absolute positions, must learn cell by cell; under the same settings it learns sooner
+    than ``compact``, hence the default.
 
 ``paper`` (Fig. 9 of the paper)
     Three 3x3 convolutions of 64, 32 and 16 filters, stride 1, no padding ("valid": every lake map has a
@@ -33,9 +33,8 @@ Three variants, chosen by ``NetworkConfig.kind``:
     of ``hidden`` units whose output is added to the shared layer's. What a heading earns next depends
     mostly on the cells around the boat; seen through the strided path alone, the network must learn that
     separately for every cell of the lake, seen in the window it is the same pattern wherever the boat is
-    (12x10 lake, 2 boats, 700 episodes in about a minute, ``tests/test_learning.py``: greedy final water
-    uncertainty 0.19-0.40 over 7 seeds with the window, 0.28-0.46 over 5 seeds without; random safe search
-    0.665).
+    (on ``tests/test_learning.py``'s small lake the network learns to a lower final uncertainty with the
+    window than without).
 
 Sizes on the 58x38 lake (noisy layers count mu and sigma; ``noisy=False`` halves the dense part):
 
@@ -44,18 +43,16 @@ Sizes on the 58x38 lake (noisy layers count mu and sigma; ``noisy=False`` halves
     compact     2,400    1,607,826 /   808,841         2.50 M  (the boat window: 100,864 / 50,432; 50 k)
     ego         1,700    1,567,762 /   783,881         0.78 M  (``flatten``: the coarse view, 4 x 25 x 17)
 
-On the 2-core development machine (1 thread) a batch-64 double-DQN update takes ~0.7-0.8 s with ``paper``,
-~30-35 ms with ``compact`` and ~25-27 ms with ``ego`` (which is overhead-bound: ~12% of what one thread
-reaches on a large float32 matrix product, ``lakefleet bench agent``); a fleet step's forward (batch 4,
-fresh noise) ~15-18 ms and ~1.2-1.5 ms for the first two. The layers read ``inputs(obs)``, everything
-computed from the observation that holds no parameter (``ego``: its two views; ``compact``: the map and the
-boat window), so an update computes them once per state for both networks; the learner builds ``ego``'s
-straight from a sampled batch's compact transitions (``inputs_from_compact``,
-``common.lake.obs.build_ego_views``) instead of the full maps. On the AMD EPYC VM that took an ``ego`` update
-from a sampled batch from ~26 to ~40 per second (1.48x, the code before and after timed back to back;
-``lakefleet bench agent`` reports the path as ``batch_updates_per_s``). The
-boat window costs ~7% of a compact update and ~0.3 ms of a forward (44 -> 47 ms and 1.1 -> 1.4 ms, measured
-side by side on a loaded machine).
+``lakefleet bench agent`` measures each kind's batch-64 double-DQN update and a fleet step's forward (batch 4,
+fresh noise) on one thread, and how much of one thread's matrix-product rate they reach (docs/benchmarks.md):
+``paper`` costs more than ``compact`` about as its multiply-adds say, while ``ego``, with the fewest, is
+bound by overhead rather than arithmetic. The layers read ``inputs(obs)``, everything computed from the observation
+that holds no parameter (``ego``: its two views; ``compact``: the map and the boat window), so an update
+computes them once per state for both networks; the learner builds ``ego``'s straight from a sampled batch's
+compact transitions (``inputs_from_compact``, ``common.lake.obs.build_ego_views``) instead of the full maps,
+which makes more updates a second (docs/experiments/2026-12-21-faster-learner.md; ``lakefleet bench agent``
+reports this path as ``batch_updates_per_s``). The boat window adds a small share to a compact update and
+to a forward.
 
 Every activation is a Leaky-ReLU. The dueling head combines the streams as ``Q = V + A - mean_a(A)``.
 With ``quantiles`` N > 0 the head is distributional (QR-DQN): each stream has N outputs per heading, the same
@@ -151,7 +148,8 @@ class NoisyLinear(nn.Module):
         bias = torch.addcmul(self.bias_mu, self.bias_sigma, self.eps_out)  # mu_b + sigma_b * eps_out
         if x.shape[0] < SMALL_BATCH:
             # Acting: (mu_w + sigma_w * eps_out eps_in^T) x = mu_w x + eps_out * (sigma_w (eps_in * x)), with
-            # no (out, in) temporary; 2-6x faster at batch 1-4 on the paper net's 26,624 x 256 layer.
+            # no (out, in) temporary, which at a few rows costs more than the products (the paper net's
+            # 26,624 x 256 layer most of all).
             noise = F.linear(x * self.eps_in, self.weight_sigma) * self.eps_out
             return F.linear(x, self.weight_mu, bias) + noise
         # Learning: forming the noisy weight once is cheaper than the second matmul (forward and backward).

@@ -78,7 +78,7 @@ class GASettings:
                "must be an integer in [0, population)")
 
 
-# the product's two GA budgets (``evaluation.policies``; measured costs in ``evaluation/README.md``)
+# the product's two GA budgets (``evaluation.policies``; what they cost: docs/evaluation.md)
 DEFAULT_OFFLINE_GA = GASettings(population=100, generations=120, cxpb=0.7, mutpb=0.9, gene_mutation=0.5,
                                 swap_mutation=3.0, shuffle_length=4, tournament=3, elite=2)
 DEFAULT_RECEDING_GA = GASettings(population=32, generations=16, cxpb=0.7, mutpb=0.9, gene_mutation=0.5,

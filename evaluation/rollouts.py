@@ -27,8 +27,8 @@ from common.lake.fleet import N_HEADINGS, POSITION_DECIMALS, safe_headings
 
 DEATH_PENALTY = -1000.0  # fitness of a plan in which any boat hits land
 # Rollouts drop kernel values below this (the env's default is 1e-9): at nu 1.5, l 0.75 the GP's locality
-# radius shrinks from 10.4 to 7.2 cells and a rollout runs ~2.9x faster, while a 101-step return moves by
-# less than 1e-8 (measured on the default scenarios); plans are ranked as the exact env would rank them.
+# radius shrinks from 10.4 to 7.2 cells, so a rollout touches about half the cells, while a 101-step return
+# moves far too little to reorder plans (checked on the default scenarios): they rank as in the exact env.
 ROLLOUT_KERNEL_CUTOFF = 9.9e-7
 REVERSE = (np.arange(N_HEADINGS) + N_HEADINGS // 2) % N_HEADINGS  # heading index -> opposite heading
 

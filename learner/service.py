@@ -51,7 +51,7 @@ from learner.sampling import ShardedBatch, combine, plan_counts
 from learner.update import DQNLearner
 
 log = logging.getLogger("lakefleet.learner")
-RERUN_EVERY = 10  # updates between two logged losses (a log call costs ~0.1 ms; an update ~10 ms on a CPU)
+RERUN_EVERY = 10  # updates between two logged losses (a log call is small beside an update, not free)
 PROBE_PERIOD_S = 0.5  # how often the prefetcher asks a not-ready shard again
 
 

@@ -21,7 +21,7 @@ loss is the quantile Huber loss (kappa 1, whatever ``loss`` says)
 
 weighted by ``w`` as before. The priorities are ``|td|`` with ``td = Q(s, a) - mean_k y_k``, and the large-margin
 term is ``J_E`` of the means, with ``demo_weight`` as it is. (Scaling it by N, to match the quantile loss's sum
-over N outputs, pinned the legacy policy near its greedy teacher: 0.057 at minute 30, README.) Munchausen
+over N outputs, held the policy near its greedy teacher: docs/experiments/2026-12-23-quantile-regression.md.) Munchausen
 targets are not defined for it here (refused).
 
 With ``munchausen`` (alpha) > 0 the target is Munchausen DQN's instead (``_munchausen_target``: the target
@@ -115,7 +115,7 @@ class DQNLearner:
         if learner_config.average_horizon > 0:
             self.averaged = copy.deepcopy(self.online)
             self.averaged.requires_grad_(False)
-        # fused: one kernel for all parameters; ~2 ms of a ~35 ms compact update on one CPU thread
+        # fused: one kernel steps all parameters, where the default CPU path loops over the tensors
         self.optimizer = torch.optim.Adam(self.online.parameters(), lr=learner_config.lr, fused=True)
         self.generator = torch.Generator(device=self.device)
         self.generator.manual_seed(seed)

@@ -12,23 +12,9 @@ limiter), declared by ``ReplayConfig``. Rate control (Reverb's sample-to-insert 
 the actors lag (the learner waits rather than overfit). Below ``min_fill`` (this shard's share) it inserts
 freely and refuses samples.
 
-Flow control: insert messages are not handed to a callback on zenoh's threads; zenoh queues them
-(``transport.Inbound``, a FIFO as long as the inbox's hard bound) and the shard's own thread takes them into
-its inbox between inserts and while it waits. So one thread holds the GIL for a message's whole work (a
-callback thread taking it for every message, and the shard's thread waiting to get it back, cost ~20% of
-the insert path's rate: ``bench pipeline``). The shard publishes ``replay/<k>/flow`` (``accepting`` = its
-inbox is below ``queue_messages``) every 20 ms and on every change; actors send only to shards that accept
-and wait when none does (backpressure, nothing dropped). The inbox is bounded by that signal plus what is
-in flight; a peer ignoring it meets a hard bound 8x higher: past it the messages stay in zenoh's queue, and
-once that is full the peer's puts block (while a snapshot is written, too). A shard held by its rate limiter
-must not leave zenoh's receiving threads held, since the learner's sample queries that would free it need
-them (a rate-limited shard fed by two actors deadlocked that way once): while it waits it takes all that
-arrives, and past the bound it refuses and counts as a last resort. It refuses only a sender that holds its
-share of the inbox (``queue_messages``) already, so a flooder does not get a sender that follows the signal
-refused; past twice the bound everyone is refused. A stopping shard first ``settle``s: its flow signal says
-stop, and it goes on inserting what still arrives until nothing has come for 0.5 s (at most 10 s), so the
-messages a sender had in flight, or a flood left in the sockets, are counted rather than lost with the
-subscription.
+Flow control: the shard's own thread takes insert messages from zenoh's queue (``transport.Inbound``), never a
+zenoh callback; it publishes ``replay/<k>/flow`` (``accepting``: its inbox is below ``queue_messages``), refuses
+and counts only past the inbox's bounds, and ``settle``s before it stops (docs/architecture.md#flow-control).
 
 Every message is decoded and validated as it is taken, before it is queued or refused
 (``common.protocol.wire``); a bad one is dropped, counted (as bad input, never as refused) and logged at a
@@ -225,8 +211,8 @@ class ShardServer:
         """Insert queued messages (waiting on the rate limiter); returns transitions inserted.
 
         What is queued when a message is taken goes in with it, up to ``GROUP_MESSAGES`` (each was decoded
-        and checked as it arrived: a bad one was rejected alone), inserted as one batch (a store insert costs
-        ~45 µs a call whatever its size up to a few hundred transitions, and under load the inbox holds
+        and checked as it arrived: a bad one was rejected alone), inserted as one batch (a store insert's cost
+        hardly grows with its size up to a few hundred transitions, and under load the inbox holds
         several). The store ends up as it would have after inserting them one at a time (the tests compare
         the two)."""
         inserted = 0
@@ -250,8 +236,8 @@ class ShardServer:
     def _next(self, deadline: float) -> tuple[int, wire.Transitions] | None:
         """The oldest message in the inbox, waiting for one until ``deadline``; None when none came. With
         zenoh's queue (``serve``) it is looked at again after 0.2 ms, then, while nothing comes, twice as
-        long each time up to 20 ms (``_nap``, kept across calls: a wake-up costs ~20-50 µs of CPU on a VM,
-        so an idle shard wakes ~50 times a second); a message resets it. Without it (a shard fed by
+        long each time up to 20 ms (``_nap``, kept across calls, so an idle shard wakes a few tens of times a
+        second instead of spinning on the CPU the other roles need); a message resets it. Without it (a shard fed by
         ``receive`` calls) nothing can come while it waits: None at once."""
         while True:
             self._pull()

@@ -4,8 +4,8 @@ The three trees share one layout: ``leaves`` (the smallest power of two >= capac
 ``leaves .. 2*leaves - 1`` of a flat array, node ``i`` has children ``2i`` and ``2i + 1``, the root is node 1.
 A leaf holds a slot's scaled priority ``p**alpha`` (an empty slot: 0 in the sum tree, +inf in the min tree,
 0 in the max tree). Updates walk each written leaf's path to the root and prefix-sum searches walk from the
-root down, in numba kernels (a batch of 64 costs microseconds, where a numpy loop over the levels costs
-~100 µs); ``set_reference`` and ``find_reference`` are the vectorised numpy twins the tests hold them to.
+root down, in numba kernels (far cheaper for a batch than a numpy loop over the levels); ``set_reference``
+and ``find_reference`` are the vectorised numpy twins the tests hold them to.
 
 Inner nodes are always recomputed from their two children, never adjusted by a difference, so the sum tree
 does not drift however many updates it sees.

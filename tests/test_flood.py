@@ -247,7 +247,7 @@ def test_flood_with_a_stalled_shard_blocks_the_senders_and_loses_nothing(tmp_pat
 # ----------------------------------------------------------------------------------------------------------
 # A rate-limited shard under many senders
 
-RATE_LIMITED_SENDERS = 3  # one alone keeps going (50k inserts in 6 s measured); two already deadlock
+RATE_LIMITED_SENDERS = 3  # one alone keeps the shard going; two are already enough to deadlock it
 
 SHARD_HOST = r"""
 import json, sys, threading, time

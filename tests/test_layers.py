@@ -1,4 +1,4 @@
-"""The code's layers, as the README draws them, hold: every import points down (or stays in its package).
+"""The code's layers, as docs/architecture.md draws them, hold: every import points down (or stays in its package).
 
     common.config            settings, no project imports
     common.lake              the lake: maps, GP, fleet rules, observations, the Gymnasium envs (numpy/scipy)

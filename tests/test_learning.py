@@ -26,16 +26,13 @@ DISTANCE_BUDGET = 30.0
 EVAL_EPISODES = 20
 EVAL_SEED = 10_000  # evaluation episode k resets with seed EVAL_SEED + k (start cells and ground truth)
 
-# What the test trains with, measured on the 2-core development machine (one torch thread). No teacher
-# (teacher_lakes=0): this test is the proof that reinforcement learning alone learns, where the distributed
-# test below runs the defaults (a greedy teacher's demonstrations among them). The paper's lr 1e-4, gamma
-# 0.99 and target copy every 1000 updates learn too little in a minute (greedy 0.60 vs 0.665 for random safe
-# search); a higher lr, a shorter horizon (gamma 0.9: the reward of a heading comes almost at once), a target
-# copy every 250 updates and one update per 4 lake steps (data is cheap, updates are not) reached 0.19-0.40
-# after 700 episodes over seeds 0-6 (seed 0: 0.32) and 0.33-0.41 after 300 on a faster CPU. On the 2.0 GHz
-# Xeon of the last sessions MAX_TRAIN_SECONDS stops it first: 224 episodes (1,708 updates) in 60 s gave 0.438,
-# 256 episodes (1,932 updates) in 75 s 0.426, 240 episodes (1,798 updates) in 65 s 0.430, against the bar of
-# 0.75 x 0.655 = 0.49.
+# What the test trains with (one torch thread). No teacher (teacher_lakes=0): this test is the proof that
+# reinforcement learning alone learns, where the distributed test below runs the defaults (a greedy teacher's
+# demonstrations among them). The paper's lr 1e-4, gamma 0.99 and target copy every 1000 updates learn too
+# little in a minute to clear the bar; a higher lr, a shorter horizon (gamma 0.9: the reward of a heading
+# comes almost at once), a target copy every 250 updates and one update per 4 lake steps (data is cheap,
+# updates are not) clear it on every seed tried. On a slow CPU MAX_TRAIN_SECONDS ends the training before its
+# episodes do, and what it has learnt by then still clears the bar (0.75 x random safe search).
 TRAIN_SETTINGS = [
     "network.kind='compact'",
     f"env.n_agents={N_AGENTS}",
@@ -118,15 +115,15 @@ def test_compact_network_learns_to_beat_random_safe_search(tmp_path: Path, one_t
     summary = (f"greedy DRL {drl.mean():.3f} vs random safe search {rss.mean():.3f} mean final water "
                f"uncertainty; DRL collisions {drl_collisions.tolist()} ({trained})")
     print(summary)  # shown with pytest -rP or -s
-    # the worst of seeds 0-6 reached 0.60 x random safe search; 0.75 leaves room for another CPU's arithmetic
+    # 0.75 sits above the worst seed tried, with room for another CPU's arithmetic
     assert drl.mean() <= 0.75 * rss.mean(), summary
     assert drl_collisions.sum() <= EVAL_EPISODES // 2, summary  # rare: < 1% of the 62 moves of an episode
 
 
 # The distributed stack, as `lakefleet up` starts it with its defaults (ego network, masks, n-step, teacher):
 # the same small lake, real processes (learner, one shard, one actor) for DISTRIBUTED_SECONDS, then its final
-# checkpoint against random safe search from the same starts. On the 2-core development machine it cleared
-# the bar after about 40 s of training; 60 s of it (1,253 updates) gave 0.192 against 0.655, so 45 s.
+# checkpoint against random safe search from the same starts. DISTRIBUTED_SECONDS is a little more training
+# than the stack needed to clear the bar on a small CPU.
 DISTRIBUTED_SECONDS = 45
 
 

@@ -28,7 +28,8 @@ def final_uncertainty(spec: str, model: str, count: int = 3) -> np.ndarray:
 @pytest.mark.parametrize("name", sorted(PRETRAINED))
 def test_shipped_policy_is_current_and_beats_greedy_on_three_default_scenarios(name: str) -> None:
     reason = stale_reason(name)
-    assert reason is None, f"drl:{name} is stale ({reason}): re-make it as the README's 'Pretrained policies' says"
+    assert reason is None, (f"drl:{name} is stale ({reason}): "
+                            "re-make it as docs/experiments/2026-12-24-shipped-policies.md says")
     model = PRETRAINED[name]
     drl = final_uncertainty(f"drl:{name}", model)
     greedy = final_uncertainty("greedy", model)
@@ -38,8 +39,8 @@ def test_shipped_policy_is_current_and_beats_greedy_on_three_default_scenarios(n
 @pytest.mark.parametrize("name", sorted(PRETRAINED))
 def test_a_five_step_look_ahead_improves_the_shipped_policy(name: str) -> None:
     """``drl5:NAME`` (the network's headings searched five steps ahead) leaves less uncertainty than the network
-    alone on the same two missions (README, "Searching with the network": 0.0363 against 0.0409 legacy,
-    0.1632 against 0.1667 gp over the ten; two missions keep it to ~10 s a model)."""
+    alone on the same two missions (as it does over the ten: docs/experiments/2026-12-25-network-search.md;
+    two missions keep the test short)."""
     model = PRETRAINED[name]
     alone = final_uncertainty(f"drl:{name}", model, count=2)
     searched = final_uncertainty(f"drl5:{name}", model, count=2)

@@ -21,8 +21,7 @@ With samples ``D`` and ``K = k(D, D) + noise * I = L L^T`` the posterior varianc
 Row ``j`` of ``W`` is the posterior covariance of sample ``j`` with the map (given the earlier samples),
 scaled; like the kernel it vanishes beyond a few lengthscales. We use that: every quantity is computed
 only within ``radius`` of the new sample, the distance beyond which the kernel is below
-``kernel_cutoff`` (1e-9 by default: 10.2 cells at nu 1.5, l 0.75; measured errors against the dense solve
-stay below 1e-11). Entries outside are exact zeros of the
+``kernel_cutoff`` (1e-9 by default: 10.2 cells at nu 1.5, l 0.75). Entries outside are exact zeros of the
 stored rows, so the cost of a sample is O(samples near x * cells near x), independent of the map's size
 and growing at most linearly with the number of samples taken. Tests check the result against a direct
 dense solve of Eq. 4 to 1e-8 on random trajectories (``posterior_variance_dense``).

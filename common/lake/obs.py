@@ -119,7 +119,7 @@ def fill_observations(nav: np.ndarray, water_flat: np.ndarray, uncertainty: np.n
     cells_per_plane = height * width
     nav_flat = nav.ravel()
     for b in range(uncertainty.shape[0]):
-        planes = out[b].reshape(N_CHANNELS, cells_per_plane)  # one plane at a time, contiguous: ~3x faster
+        planes = out[b].reshape(N_CHANNELS, cells_per_plane)  # one plane at a time: contiguous writes
         navigation, unc, own, others = planes[CH_NAV], planes[CH_UNCERTAINTY], planes[CH_OWN], planes[CH_OTHERS]
         for f in range(cells_per_plane):
             navigation[f] = nav_flat[f]
@@ -148,8 +148,9 @@ def ego_view_shape(shape: tuple[int, int], block: int) -> tuple[int, int]:
 def build_ego_views(geometry: LakeGeometry, uncertainty: np.ndarray, cells: np.ndarray, agent: np.ndarray,
                     window: int, block: int) -> tuple[np.ndarray, np.ndarray]:
     """The two egocentric views of the ``ego`` network straight from compact observations, without the full
-    ``(B, 4, H, W)`` maps (what the learner does with a sampled batch; on the EPYC VM, 1 thread, ~0.8 ms for
-    64 against ~5 ms for the full maps' gathers and integral images in torch, which an update did three times).
+    ``(B, 4, H, W)`` maps (what the learner does with a sampled batch: cheaper than building the full maps and
+    taking the views from them in torch, which an update would do three times:
+    docs/experiments/2026-12-21-faster-learner.md).
 
     Equals ``common.network.boat_window`` and ``ego_coarse_view`` of ``build_observations(...)``, flattened:
     ``near (B, 4 * window**2)``, the ``window x window`` (odd) cells of every channel centred on the observing

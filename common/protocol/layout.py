@@ -1,6 +1,6 @@
 """A compiled reader of one msgpack layout: where a message's arrays and integers lie, in one pass.
 
-``wire.decode`` of a shard's insert message spent most of its ~85 µs in Python walking the unpacked map
+``wire.decode`` of a shard's insert message spent most of its time in Python walking the unpacked map
 (thirteen array maps, each a dict with a dtype string, a shape list and a bytes object). The messages that
 ``wire.encode`` writes all have the same layout, so this module checks a payload against that layout in a
 compiled loop over its bytes and returns where each value lies; ``wire`` then builds the arrays as views of

@@ -231,12 +231,11 @@ _CHECKED = tuple((name, "map" if name in MAP_FIELDS else "cells" if name.endswit
                   np.dtype(TransitionBatch.DTYPES[name])) for name in _FIELD_NAMES)
 
 
-# The two element-wise checks of ``validate`` as one-pass kernels (every shard runs them on every message:
-# numpy's several passes and temporaries cost ~80 µs a 64-transition batch). Each has its numpy twin below,
-# which the tests hold it to. They keep the GIL (no ``nogil``): each runs for a few µs, too short for another
-# thread to use the time, and each release lets a waiting thread (a zenoh callback) take the GIL, which the
-# caller then waits to get back (``bench pipeline``, measured while a shard still took its inserts in a
-# callback: ~10% of its insert rate).
+# The two element-wise checks of ``validate`` as one-pass kernels (every shard runs them on every message,
+# where numpy would make several passes and temporaries). Each has its numpy twin below, which the tests hold
+# it to. They keep the GIL (no ``nogil``): each is too short for another thread to use the time, and each
+# release lets a waiting thread (a zenoh callback) take the GIL, which the caller then waits to get back
+# (it slowed a shard's inserts, in ``lakefleet bench pipeline``, while they still ran in a zenoh callback).
 
 
 def unit_f16(values: np.ndarray) -> bool:
@@ -322,8 +321,8 @@ def _cells_in(cells, rows, cols):  # pragma: no cover - compiled
 @njit(cache=True)
 def _value_problem(reward, discount, action, agent, demo, cells, next_cells, n_headings, n_agents, rows,
                    cols):  # pragma: no cover - compiled
-    # every value check of ``validate`` but the maps' in one pass (numpy's passes and temporaries cost
-    # ~40 µs a 64-transition message); rows < 0: no grid to check the cells against
+    # every value check of ``validate`` but the maps' in one pass (no numpy passes and temporaries, on every
+    # message a shard takes); rows < 0: no grid to check the cells against
     for k in range(reward.shape[0]):
         r, d = reward[k], discount[k]
         if not (np.isfinite(r) and d >= 0 and d <= 1):  # NaN fails the comparisons

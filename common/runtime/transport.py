@@ -37,21 +37,19 @@ Data goes out with ``CongestionControl.BLOCK`` and reliable reliability: zenoh's
 throws away messages when a queue is full, which large puts hit first. Queries (``query_one``) ask for BLOCK
 too, and the replies follow the query's QoS. A BLOCK put that waits longer than zenoh's ``wait_before_close``
 closes the link, and what was queued on it is lost. Zenoh's default, 5 s, is shorter than a shard may
-take no inserts (a snapshot of a big store, a stalled learner holding a rate-limited shard): with it, a
-flood against a shard stalled for 7 s closed the senders' links and lost most of what they had sent. So it is
+take no inserts (a snapshot of a big store, a stalled learner holding a rate-limited shard), and a flood
+against a shard stalled past it loses what the senders had queued (``tests/test_flood.py``). So it is
 ``BLOCK_WAIT_BEFORE_CLOSE_S`` here. The price: zenoh 1.10 does not wake a put blocked on a link that died
-(lease expiry after a network cut longer than 10 s) before that time is up: after a 12 s cut between two
-hosts the actor's blocked put returned 51 s after the link was back. Peers learnt by gossip are not
-re-dialled after their link closed (measured: never, in 10 s); endpoints in ``connect`` are retried for
-ever, so on other hosts list the shards there too (deploy/README.md).
+(lease expiry after a network cut longer than the 10 s lease) before that time is up, so a blocked sender
+may go on waiting after the link is back. Peers learnt by gossip are not re-dialled after their link closed;
+endpoints in ``connect`` are retried for ever, so on other hosts list the shards there too (deploy/README.md).
 
 Bytes: ``ZBytes`` does not expose the buffer protocol, so getting Python bytes costs one copy;
-``payload_bytes`` uses ``ZBytes.to_bytes``, a memcpy (``bytes(zbytes)`` took 15 us for 35 KB, ``to_bytes``
-1 us). Pass Python ``bytes`` to ``put`` (one copy into zenoh). Zenoh's shared-memory transport is OFF
-(``SHARED_MEMORY``), although between processes of one machine it carried 35 KB puts about 4x faster than
-TCP alone on an idle machine: on a loaded one (2 cores, load 9-13) its watchdog overran ("Watchdog
-Confirmator: timer overrun") and messages went missing without any error at the API (79 of 530k 17 KB puts
-in one run; 1673 missing and 26 spurious deliveries in a flood test), while TCP alone delivered every one.
+``payload_bytes`` uses ``ZBytes.to_bytes``, a memcpy, many times faster than ``bytes(zbytes)``. Pass
+Python ``bytes`` to ``put`` (one copy into zenoh). Zenoh's shared-memory transport is OFF (``SHARED_MEMORY``):
+between processes of one idle machine it is faster than TCP, but on a machine whose cores are oversubscribed
+its watchdog overran ("Watchdog Confirmator: timer overrun") and messages went missing without any error at
+the API, while TCP alone delivered every one.
 """
 
 from __future__ import annotations
@@ -307,7 +305,7 @@ def subscribe(
 class Inbound:
     """The samples on a key, queued by zenoh in a FIFO of ``capacity`` for the process's own thread to
     ``take``: no Python callback runs on zenoh's threads, so the taking thread never waits for the GIL to
-    come back from one (a shard's whole insert load: ~8,000 messages a second on two cores). A full FIFO
+    come back from one (a shard's whole insert load, thousands of messages a second). A full FIFO
     holds zenoh's receiving thread for that link (backpressure to its senders, nothing dropped), so the
     process must take often, above all while it waits for something else."""
 

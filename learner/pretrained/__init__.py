@@ -1,8 +1,8 @@
 """The policies shipped with the package: ``drl:pretrained`` (gp model) and ``drl:pretrained-legacy``.
 
 Each is a policy file (``learner.checkpoint.save_policy``: the online network in float16) with, beside it,
-the resolved config of the run that trained it (``<name>.toml``) and how it was made (the top-level README's
-"Shipped policies"). ``stale_reason`` says why a shipped policy no longer fits the code:
+the resolved config of the run that trained it (``<name>.toml``); how they were made and re-made:
+docs/experiments/2026-12-24-shipped-policies.md. ``stale_reason`` says why a shipped policy no longer fits the code:
 its lake or network settings differ from today's defaults of the same model, or its weights do not fit the
 network those settings build. A test refuses a stale one, so they are re-made when the lake or the network
 changes.
