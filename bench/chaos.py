@@ -44,12 +44,15 @@ MEMORY_PERIOD_S = 2.0
 def add_arguments(parser) -> None:
     """The options ``lakefleet bench chaos`` takes (the other benchmarks ignore them)."""
     group = parser.add_argument_group("chaos (lakefleet bench chaos)")
-    group.add_argument("--duration", type=float, default=1800.0, help="seconds the stack runs under faults (1800)")
-    group.add_argument("--kill-every", type=float, default=60.0, help="mean seconds between SIGKILLs (60)")
-    group.add_argument("--freeze-every", type=float, default=300.0, help="mean seconds between link cuts (300)")
-    group.add_argument("--freeze-s", type=float, default=15.0, help="how long a cut lasts (15 s, past the lease)")
-    group.add_argument("--spray-every", type=float, default=20.0, help="mean seconds between bad-message sprays")
-    group.add_argument("--seed", type=int, default=0, help="seed of the fault schedule (0)")
+    group.add_argument("--duration", type=float, default=1800.0, metavar="S",
+                       help="seconds the stack runs under faults")
+    group.add_argument("--kill-every", type=float, default=60.0, metavar="S", help="mean seconds between SIGKILLs")
+    group.add_argument("--freeze-every", type=float, default=300.0, metavar="S", help="mean seconds between link cuts")
+    group.add_argument("--freeze-s", type=float, default=15.0, metavar="S",
+                       help="seconds a cut lasts (the default outlasts the lease)")
+    group.add_argument("--spray-every", type=float, default=20.0, metavar="S",
+                       help="mean seconds between bad-message sprays")
+    group.add_argument("--seed", type=int, default=0, metavar="N", help="seed of the fault schedule")
 
 
 def _note_rejects(rejects: dict[tuple[str, int], float], status: dict[str, dict[str, Any]]) -> None:

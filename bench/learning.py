@@ -49,15 +49,18 @@ BASELINE_STYLE = {"greedy": ("tab:red", "--"), "rss": ("tab:gray", ":"), "rw": (
 def add_arguments(parser) -> None:
     """The options ``lakefleet bench learning`` takes (the others benchmarks ignore them)."""
     group = parser.add_argument_group("learning (lakefleet bench learning)")
-    group.add_argument("--minutes", type=float, default=60.0, help="training budget, wall-clock minutes (60)")
-    group.add_argument("--every", type=float, default=5.0, help="minutes between evaluated policies (5)")
+    group.add_argument("--minutes", type=float, default=60.0, metavar="M", help="training budget, wall-clock minutes")
+    group.add_argument("--every", type=float, default=5.0, metavar="M", help="minutes between evaluated policies")
     group.add_argument("--local", action="store_true", help="train in one process instead of `lakefleet up`")
-    group.add_argument("--threads", type=int, default=2, help="torch threads of the in-process trainer (2)")
-    group.add_argument("--config", help="TOML file of settings for the run")
-    group.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a setting")
-    group.add_argument("--out", help="output directory (default runs/bench/learning-TIME)")
-    group.add_argument("--scenarios", help="scenario file of the evaluation (default: the 10 shipped missions)")
-    group.add_argument("--baselines", help="a `lakefleet evaluate` summary.csv on the same scenarios: ga/rh lines")
+    group.add_argument("--threads", type=int, default=2, metavar="N", help="torch threads of the in-process trainer")
+    group.add_argument("--config", metavar="FILE", help="TOML file of settings for the run (default: none)")
+    group.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                       help="override a setting of the run, repeatable (default: none)")
+    group.add_argument("--out", metavar="DIR", help="output directory (default: runs/bench/learning-TIME)")
+    group.add_argument("--scenarios", metavar="default|validation|FILE",
+                       help="the missions of the evaluation (default: default, the 10 shipped ones)")
+    group.add_argument("--baselines", metavar="CSV",
+                       help="a `lakefleet evaluate` summary.csv on the same missions: ga/rh lines (default: none)")
     group.add_argument("--label", default="drl", help="the network's name in the table and figure")
     group.add_argument("--skip-training", action="store_true", help="evaluate the policies already in OUT/run")
     group.add_argument("--search", type=int, default=0, metavar="H",

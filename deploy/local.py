@@ -200,8 +200,8 @@ class _Progress:
 
 
 def configure_threads(threads: int | None = None) -> None:
-    """Torch threads as asked (default 1: with other busy processes on the cores, OpenMP spin-waits made a
-    2-thread compact update 6x slower than 1 thread here), BLAS pinned to one thread."""
+    """Torch threads as asked (default 1: with other busy processes on the cores, OpenMP spin-waits make a
+    2-thread update much slower than a 1-thread one), BLAS pinned to one thread."""
     from threadpoolctl import threadpool_limits
 
     threadpool_limits(limits=1)

@@ -5,7 +5,10 @@ shards, N actors), and runs ``supervisord`` in the foreground (the ``supervisor`
 restarts a process that dies. Ctrl-C or SIGTERM (or ``--duration``) stops everything: supervisord sends
 SIGTERM to every process group and waits for them; ``up`` returns when supervisord has exited, so nothing is
 left behind. While running, one progress line every few seconds shows the rates from the processes' own
-reports (``RUN/status/*.json``) and the recent episodes from ``RUN/metrics.csv``.
+reports (``RUN/status/*.json``) and the recent episodes from ``RUN/metrics.csv``, beside greedy's and random
+safe search's levels on the run's lake (``RUN/baselines.json``, computed at start); every minute, and once
+more at the end, ``RUN/curve.png`` is redrawn: the episodes' final uncertainty against the run's minutes, with
+greedy and the floor (where one exists for the run's missions) as lines (``RunCurve``).
 
 Rerun (``--rerun``, ``deploy.viewer.plan_stack``): by default every learner and actor writes
 ``RUN/rerun/<role>-<index>.rrd`` (``lakefleet view RUN``); with ``serve`` a supervisord program ``rerun`` runs
@@ -65,7 +68,7 @@ def resolve_config(args: Any) -> TrainConfig:
     if "learner.device" not in overrides and not getattr(args, "config", None):
         import torch  # (after the settings are checked: importing torch takes seconds)
 
-        # the same network and settings either way (see README, "Defaults"); only the learner's device moves
+        # the same network and settings either way (docs/agent.md, "The update"); only the learner's device moves
         device = "cuda" if torch.cuda.is_available() else "cpu"
         config = dataclasses.replace(config, learner=dataclasses.replace(config.learner, device=device))
     if config.distributed.actors == 0:
@@ -355,15 +358,149 @@ class WaitHistory:
 
 
 def write_baselines(run_dir: Path, env: EnvSettings) -> None:
-    """Compute what greedy and random safe search reach on the run's lake and write ``baselines.json``
-    (``lakefleet up`` runs it in a thread at start; a failure is one log line, the run goes on)."""
+    """Compute what greedy and random safe search reach on the run's lake and write ``baselines.json``, with
+    the floor over the same missions where one exists (``evaluation.harness.floor_level``) (``lakefleet up``
+    runs it in a thread at start; a failure is one log line, the run goes on)."""
     try:
-        from evaluation.harness import baseline_levels
+        from evaluation.harness import baseline_levels, floor_level
 
         levels = baseline_levels(env)
+        try:
+            floor = floor_level(env, missions=levels["missions"])
+        except (OSError, ValueError) as err:  # a damaged floor file: the run goes on without the line
+            print(f"lakefleet up: no floor line ({type(err).__name__}: {err})", flush=True)
+            floor = None
+        if floor is not None:
+            levels["floor"] = floor
         (run_dir / BASELINES_FILE).write_text(json.dumps(levels))
     except (OSError, ValueError, RuntimeError) as err:
         print(f"lakefleet up: baselines not computed ({type(err).__name__}: {err})", flush=True)
+
+
+CURVE_FILE = "curve.png"  # in the run directory: the run's learning curve, redrawn as it goes
+CURVE_EVERY_S = 60.0
+CURVE_MAX_DOTS = 20_000  # the faint per-episode dots drawn at most (the window means use every episode)
+
+
+class RunCurve:
+    """``RUN/curve.png``: the final uncertainty of every finished episode (``RUN/metrics.csv``) against the
+    run's minutes, its mean per window, and greedy's level and the floor (``RUN/baselines.json``) as
+    horizontal lines. ``update`` reads only the rows appended since the last call, then redraws the picture
+    (matplotlib's Agg canvas, no pyplot: safe off the main thread) and replaces the file whole."""
+
+    def __init__(self, run_dir: Path) -> None:
+        self.run_dir = Path(run_dir)
+        self._reset()
+
+    def _reset(self) -> None:
+        self.offset = 0
+        self.columns: tuple[int, int] | None = None  # wall_seconds' and final_uncertainty's positions
+        self.t: list[float] = []
+        self.y: list[float] = []
+
+    def _read(self) -> None:
+        path = self.run_dir / "metrics.csv"
+        if not path.is_file():
+            return
+        with path.open("rb") as f:
+            if f.seek(0, os.SEEK_END) < self.offset:  # a file shorter than what was read: another one, from the top
+                self._reset()
+            f.seek(self.offset)
+            data = f.read()
+        end = data.rfind(b"\n") + 1  # a row being written is read next time
+        lines = data[:end].decode(errors="replace").splitlines()
+        if self.columns is None and lines:
+            header = next(csv.reader([lines.pop(0)]))
+            if "wall_seconds" not in header or "final_uncertainty" not in header:
+                raise ValueError(f"{path}: no wall_seconds or final_uncertainty column")
+            self.columns = (header.index("wall_seconds"), header.index("final_uncertainty"))
+        self.offset += end
+        if self.columns is None:
+            return
+        for row in csv.reader(lines):
+            try:
+                t, y = float(row[self.columns[0]]), float(row[self.columns[1]])
+            except (IndexError, ValueError):  # a row cut short by a crash: left out
+                continue
+            self.t.append(t)
+            self.y.append(y)
+
+    def update(self) -> Path | None:
+        """Read the new episodes and redraw; the file written, or None before the first episode."""
+        self._read()
+        if not self.t:
+            return None
+        import numpy as np
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+
+        from learner.metrics import windowed
+
+        t, y = np.asarray(self.t), np.asarray(self.y)
+        minutes = t / 60.0
+        window_s = 60.0 * max(1, int(np.ceil(t.max() / 3600.0)))  # at most ~60 windows an hour
+        fig = Figure(figsize=(8, 4.5))
+        FigureCanvasAgg(fig)
+        ax = fig.add_subplot()
+        stride = max(1, len(t) // CURVE_MAX_DOTS)
+        ax.plot(minutes[::stride], y[::stride], ".", ms=2, alpha=0.25, color="C0",
+                label=f"an episode ({len(t):,}{', every ' + str(stride) + 'th drawn' if stride > 1 else ''})")
+        means = windowed(t, y, window_s)
+        ax.plot([(w["start_s"] + w["end_s"]) / 120.0 for w in means], [w["mean"] for w in means], "-", lw=2,
+                color="C0", label=f"mean per {window_s / 60:g} min")
+        levels = read_baselines(self.run_dir)
+        on = f"on {levels.get('missions', '?')} default mission{'s' if levels.get('missions') != 1 else ''}"
+        for name, colour, style in (("greedy", "C3", "--"), ("floor", "k", ":")):
+            if isinstance(levels.get(name), (int, float)):
+                what = "the floor (best-known plans)" if name == "floor" else name
+                ax.axhline(levels[name], color=colour, ls=style, lw=1.5, label=f"{what} {on}: {levels[name]:.4f}")
+        ax.set_xlabel("minutes of training")
+        ax.set_ylabel("final mean uncertainty of an episode")
+        ax.set_title(f"{self.run_dir.name}: learning curve (lower is better)", fontsize=10)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, loc="upper right")
+        fig.tight_layout()
+        path = self.run_dir / CURVE_FILE
+        partial = path.with_name(f".{CURVE_FILE}.partial")
+        fig.savefig(partial, dpi=100, format="png")
+        os.replace(partial, path)  # a reader never sees half a picture
+        return path
+
+
+class CurveUpdates:
+    """``RunCurve`` redrawn every ``CURVE_EVERY_S`` in a thread of its own (the progress lines never wait on
+    matplotlib); a failure is one log line (again only when it changes), never the launcher's end."""
+
+    def __init__(self, run_dir: Path, every_s: float = CURVE_EVERY_S) -> None:
+        self.curve = RunCurve(run_dir)
+        self.every_s = every_s
+        self.next = time.monotonic() + every_s
+        self.thread: threading.Thread | None = None
+        self.lock = threading.Lock()
+        self.said = ""
+
+    def _update(self) -> None:
+        with self.lock:
+            try:
+                self.curve.update()
+            except Exception as err:  # noqa: BLE001 - a picture must never stop the run
+                line = f"lakefleet up: {CURVE_FILE} not updated ({type(err).__name__}: {err})"
+                if line != self.said:
+                    print(line, flush=True)
+                    self.said = line
+
+    def tick(self, now: float) -> None:
+        if now < self.next or (self.thread is not None and self.thread.is_alive()):
+            return
+        self.next = now + self.every_s
+        self.thread = threading.Thread(target=self._update, name="curve", daemon=True)
+        self.thread.start()
+
+    def final(self, timeout_s: float = 60.0) -> None:
+        """The last picture, with every episode of the run (after its processes stopped)."""
+        if self.thread is not None:
+            self.thread.join(timeout_s)
+        self._update()
 
 
 def read_baselines(run_dir: Path) -> dict[str, Any]:
@@ -394,8 +531,9 @@ def progress_line(run_dir: Path, fresh: dict[str, dict[str, Any]] | None = None)
 
 def _baselines_note(run_dir: Path) -> str:
     levels = read_baselines(run_dir)
-    shown = [f"{name} {levels[name]:.4f}" for name in ("greedy", "rss") if name in levels]
-    return f" ({', '.join(shown)} on {levels.get('missions', '?')} missions)" if shown else ""
+    shown = [f"{name} {levels[name]:.4f}" for name in ("greedy", "rss", "floor") if name in levels]
+    missions = levels.get("missions", "?")
+    return f" ({', '.join(shown)} on {missions} mission{'' if missions == 1 else 's'})" if shown else ""
 
 
 LEARNER_GONE_S = 60.0  # a joining host stops when the learner's liveliness token has been gone this long
@@ -577,6 +715,7 @@ def _supervise(run_dir: Path, conf: Path, config: TrainConfig, plan: HostPlan, d
     period = max(2.0, config.distributed.status_period_s)
     next_line, next_bottleneck = started + period, started + BOTTLENECK_EVERY_S
     waits = WaitHistory(BOTTLENECK_EVERY_S)
+    curve = CurveUpdates(run_dir)
     try:
         while proc.poll() is None:
             time.sleep(0.2)
@@ -596,6 +735,8 @@ def _supervise(run_dir: Path, conf: Path, config: TrainConfig, plan: HostPlan, d
                 if now >= next_bottleneck:
                     print(f"[{now - started:6.0f} s] {waits.line()}", flush=True)
                     next_bottleneck = now + BOTTLENECK_EVERY_S
+            if not stopping["flag"]:
+                curve.tick(now)
         code = proc.wait()
     finally:
         if proc.poll() is None:
@@ -608,7 +749,10 @@ def _supervise(run_dir: Path, conf: Path, config: TrainConfig, plan: HostPlan, d
             signal.signal(sig, handler)
         if link is not None:
             link.close()
+    curve.final()
     print(f"stopped; {progress_line(run_dir)}")
+    if (run_dir / CURVE_FILE).is_file():
+        print(f"learning curve: {run_dir / CURVE_FILE}")
     return 0 if code in (0, -signal.SIGTERM) else code
 
 

@@ -553,12 +553,14 @@ def add_arguments(parser: Any, command: str) -> None:
                                 help="the planner: sa, saN (N seconds a mission), ga, greedy, ... "
                                      "(evaluation.policies.make_policy)")
         parser.add_argument("--scenarios", default=None, metavar="default|validation|FILE",
-                            help="the mission set (default: the 10 shipped missions)")
+                            help="the mission set: default (the 10 shipped missions), validation (20 shipped ones "
+                                 "nothing was tuned on) or a scenario file (default: default)")
         parser.add_argument("--model", choices=("gp", "legacy"), default=None,
-                            help="the uncertainty model (default: the file's)")
+                            help="the uncertainty model (default: the scenario file's)")
         if command == "improve":
-            parser.add_argument("--workers", type=int, default=1, help="missions in parallel (processes; 1)")
-            parser.add_argument("--limit", type=int, default=None, help="only the first N missions")
+            parser.add_argument("--workers", type=int, default=1, metavar="N", help="missions in parallel (processes)")
+            parser.add_argument("--limit", type=int, default=None, metavar="N",
+                                help="only the first N missions (default: all of them)")
             parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.add_argument("--floors", metavar="DIR", default=None,
                         help=f"floor directory (default: ${FLOORS_ENV}, else evaluation/floors)")
@@ -577,7 +579,8 @@ def show(args: Any) -> int:
     floor = load_floor(missions, floors=args.floors)
     where = floors_dir(args.floors)
     if floor is None:
-        print(f"no floor for {missions.name} ({missions.model} model, {len(missions.starts)} missions, "
+        count = f"{len(missions.starts)} mission{'' if len(missions.starts) == 1 else 's'}"
+        print(f"no floor for {missions.name} ({missions.model} model, {count}, "
               f"{missions.digest[:19]}) in {where}; make one: lakefleet floor improve --policy SPEC "
               f"--scenarios {args.scenarios or 'default'} --model {missions.model}")
         return 0
@@ -591,7 +594,7 @@ def show(args: Any) -> int:
             print(f"{k:>7}  {scenario.name:<14} {plan.uncertainty:>10.6f}  {plan.found_by:<16} {plan.date}")
     covered = sorted(floor.plans)
     if len(covered) == len(missions.starts):
-        print(f"mean U(t=T) {floor.mean():.6f} over {len(covered)} missions")
+        print(f"mean U(t=T) {floor.mean():.6f} over {len(covered)} mission{'' if len(covered) == 1 else 's'}")
     else:
         print(f"mean U(t=T) {floor.mean(covered):.6f} over the {len(covered)} of {len(missions.starts)} "
               f"missions with a plan" if covered else "no mission has a plan")

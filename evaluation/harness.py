@@ -4,22 +4,27 @@
     python -m evaluation.harness ...        (the same)
 
 A mission is one policy on one scenario, run to the end of the episode in a ``LakeEnv`` with
-``track_rmse=True``. Missions run in parallel over ``--workers`` processes (spawn context; one BLAS, numba
-and torch thread each). Each mission's generator is seeded from the policy's name and the scenario's index
-(``mission_seed``), so the same file gives the same numbers whatever the number of workers.
+``track_rmse=True``, on one thread (one BLAS, OpenMP and torch thread: in this process with ``--workers 1``,
+the default, and in each of ``--workers`` processes, spawn context, otherwise). Each mission's generator is
+seeded from the policy's name and the scenario's index (``mission_seed``), so the same file gives the same
+numbers whatever the number of workers.
 
 Written to ``--out``:
 
-``steps.csv``     one row per (policy, scenario, step), the columns of the paper's public results:
-                  ``Algorithm,Run,Step,Mean Reward,Uncertainty,Distance,Collisions,RMSE`` = policy, scenario
-                  index, step (0 = after reset), accumulated reward (sum of the env's scalar reward, the mean
-                  over boats), mean uncertainty over the whole grid (the paper's U), mean inter-boat
-                  distance, the fleet's collisions so far, RMSE of the GP regression of the field.
-``paths.csv``     ``Algorithm,Run,Step,Boat,Row,Col``: every boat's position at every step.
+``steps.csv``     one row per (policy, scenario, step), the quantities of the paper's public results:
+                  ``policy,mission,step,cumulative_reward,uncertainty,distance,collisions,rmse`` = policy,
+                  scenario index, step (0 = after reset), the return so far (sum of the env's scalar reward,
+                  the mean over boats, up to this step: at the last step the mission's AER), mean uncertainty
+                  over the whole grid (the paper's U), mean inter-boat distance (cells), the fleet's
+                  collisions so far, RMSE of the GP regression of the field.
+``paths.csv``     ``policy,mission,step,boat,row,col``: every boat's position at every step, continuous, in
+                  cells of the map (``row`` from the top, ``col`` from the left; the boat samples cell
+                  ``(floor(row), floor(col))``). The maps carry no scale in metres, so neither does this.
 ``summary.csv``   per policy, over the scenarios: mean and std (sample, ddof 1) of AER (the episode's return),
                   final uncertainty, distance (the episode's mean over its steps), final RMSE, collisions (per
                   mission) and seconds of compute per mission (the policy's own CPU time, planning and
-                  acting, one thread; ``wall_seconds_mean``: the same in wall-clock time;
+                  acting, on the one thread that plays the mission: ``time.thread_time``, whatever
+                  ``--workers``; ``wall_seconds_mean``: the same in wall-clock time;
                   ``mission_seconds_mean``: the whole mission's wall time, env steps and RMSE included).
                   Where a floor exists for the run's missions and model: ``floor_uncertainty_mean`` (the
                   floor's mean U over the missions the policy played) and ``gap_pct`` = 100 * (U mean / floor
@@ -40,6 +45,7 @@ Written to ``--out``:
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import dataclasses
 import json
@@ -57,15 +63,26 @@ import numpy as np
 from common.config import EnvSettings
 from common.runtime import recording as viz
 
-STEP_COLUMNS = ("Algorithm", "Run", "Step", "Mean Reward", "Uncertainty", "Distance", "Collisions", "RMSE")
-PATH_COLUMNS = ("Algorithm", "Run", "Step", "Boat", "Row", "Col")
+STEP_COLUMNS = ("policy", "mission", "step", "cumulative_reward", "uncertainty", "distance", "collisions", "rmse")
+PATH_COLUMNS = ("policy", "mission", "step", "boat", "row", "col")
 SUMMARY_COLUMNS = ("policy", "aer_mean", "aer_std", "uncertainty_mean", "uncertainty_std", "distance_mean",
                    "distance_std", "rmse_mean", "rmse_std", "collisions_mean", "seconds_mean", "seconds_std",
                    "collisions_std", "wall_seconds_mean", "mission_seconds_mean", "water_uncertainty_mean",
                    "missions", "floor_uncertainty_mean", "gap_pct")
 MISSION_METRICS = ("aer", "uncertainty", "distance", "rmse", "collisions", "seconds")
 DEFAULT_POLICIES = "rss,rw,ga,rh5,rh10,greedy,lawnmower,sa"
+# the policy specs (evaluation.policies.make_policy), as the commands' help lists them
+POLICY_SPECS = ("rss, rw, ga, rhH (e.g. rh5, rh10), greedy, lawnmower, sa, saN (e.g. sa60), drl:PATH (a checkpoint "
+                "or policy file), drl:pretrained (the shipped policy of the gp model), drl:pretrained-legacy (of "
+                "the legacy model), drlH:SPEC (a drl: policy searched H steps ahead, e.g. drl5:pretrained)")
+SCENARIOS_HELP = ("the missions: default (the 10 shipped ones), validation (20 shipped ones nothing was tuned on) "
+                  "or a scenario file (JSON)")
 COST = {"ga": 10.0, "rh10": 8.0, "rh5": 4.0, "lawnmower": 0.5}  # rough relative cost: long missions first
+
+
+def plural(n: int, noun: str, plural_form: str | None = None) -> str:
+    """``"1 mission"``, ``"3 missions"``: a count and its noun, for printed lines."""
+    return f"{n} {noun if n == 1 else plural_form or noun + 's'}"
 
 
 def mission_cost(spec: str) -> float:
@@ -95,9 +112,18 @@ def mission_seed(policy: str, index: int) -> int:
 
 
 def run_mission(task: dict[str, Any]) -> dict[str, Any]:
-    """Run ``task["policy"]`` on one scenario. ``task``: policy spec, scenario index and dict, env settings
-    dict, offline and receding GA settings dicts. The result's ``headings`` are the headings played,
-    ``n_agents x n_steps`` ints (the layout of a floor file's plans and of the offline GA's plan)."""
+    """Run ``task["policy"]`` on one scenario, on one thread (``evaluation.policies.one_thread``). ``task``:
+    policy spec, scenario index and dict, env settings dict, offline and receding GA settings dicts. The
+    result's ``headings`` are the headings played, ``n_agents x n_steps`` ints (the layout of a floor file's
+    plans and of the offline GA's plan); ``uncertainty_map`` the lake's uncertainty at the end ``(H, W)``."""
+    from evaluation.policies import one_thread
+
+    with contextlib.ExitStack() as scope:
+        scope.enter_context(one_thread())
+        return _play_mission(task, lambda: scope.enter_context(one_thread()))
+
+
+def _play_mission(task: dict[str, Any], pin_torch: Callable[[], None]) -> dict[str, Any]:
     from common.config import env_settings
     from common.lake.env import LakeEnv
     from evaluation.genetic import GASettings
@@ -112,11 +138,13 @@ def run_mission(task: dict[str, Any]) -> dict[str, Any]:
     env = LakeEnv(settings=settings)
     obs, info = env.reset(seed=seed, options={"start": scenario["start"],
                                               "ground_truth_seed": scenario["ground_truth_seed"]})
-    # the policy's compute: CPU seconds of this process (robust to other processes sharing the cores)
-    cpu, wall = time.process_time(), time.perf_counter()
+    # the policy's compute: CPU seconds of this thread, which plays it on one thread (robust to other
+    # processes sharing the cores, and to this process's other threads: a recording's, a progress bar's)
+    cpu, wall = time.thread_time(), time.perf_counter()
     policy = make_policy(spec, settings, GASettings(**task["offline_ga"]), GASettings(**task["receding_ga"]))
+    pin_torch()  # a network policy may have imported torch just now: one thread for it too
     policy.reset(env, rng)
-    seconds, wall_seconds = time.process_time() - cpu, time.perf_counter() - wall
+    seconds, wall_seconds = time.thread_time() - cpu, time.perf_counter() - wall
     log: dict[str, list] = {"reward": [0.0], "uncertainty": [info["mean_uncertainty"]],
                             "water_uncertainty": [info["water_uncertainty"]], "distance": [info["distance"]],
                             "collisions": [int(info["collisions"].sum())], "rmse": [info.get("rmse", np.nan)]}
@@ -127,9 +155,9 @@ def run_mission(task: dict[str, Any]) -> dict[str, Any]:
     total = 0.0
     played: list[list[int]] = []
     while True:
-        cpu, wall = time.process_time(), time.perf_counter()
+        cpu, wall = time.thread_time(), time.perf_counter()
         headings = policy.act(env, obs)
-        seconds += time.process_time() - cpu
+        seconds += time.thread_time() - cpu
         wall_seconds += time.perf_counter() - wall
         played.append([int(h) for h in np.asarray(headings).reshape(-1)])
         obs, reward, terminated, truncated, info = env.step(headings)
@@ -153,20 +181,15 @@ def run_mission(task: dict[str, Any]) -> dict[str, Any]:
         "collisions": log["collisions"][-1], "steps": len(log["reward"]) - 1, "terminated": bool(terminated),
         "seconds": seconds, "wall_seconds": wall_seconds, "mission_seconds": time.perf_counter() - started,
         "log": log, "positions": positions, "report": policy.report(), "frames": frames,
+        "uncertainty_map": env.uncertainty.astype(np.float32),
         "headings": [list(boat) for boat in zip(*played, strict=True)],
     }
 
 
 def _init_worker() -> None:
-    from threadpoolctl import threadpool_limits
+    from evaluation.policies import pin_one_thread
 
-    threadpool_limits(1)
-    try:
-        import torch
-
-        torch.set_num_threads(1)
-    except ImportError:
-        pass
+    pin_one_thread()
 
 
 _SINGLE_THREAD = {"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
@@ -175,8 +198,8 @@ _SINGLE_THREAD = {"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "OPENBLAS_NU
 
 def run_missions(tasks: list[dict[str, Any]], workers: int, progress: bool = True,
                  on_result: Callable[[dict[str, Any]], None] | None = None) -> list[dict[str, Any]]:
-    """Run the missions, longest first, over ``workers`` processes (1: in this process), with a progress
-    bar; ``on_result`` sees each result as it arrives."""
+    """Run the missions, longest first, over ``workers`` processes (1: in this process), each on one thread,
+    with a progress bar; ``on_result`` sees each result as it arrives."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     order = sorted(range(len(tasks)), key=lambda k: -mission_cost(tasks[k]["policy"]))
@@ -198,8 +221,11 @@ def run_missions(tasks: list[dict[str, Any]], workers: int, progress: bool = Tru
                 print(f"[{len(results)}/{len(tasks)}] {line}", flush=True)
 
         if workers <= 1:
-            for task in ordered:
-                done(run_mission(task))
+            from evaluation.policies import one_thread
+
+            with one_thread():  # as a worker process is: one thread (and one scan of the BLAS pools)
+                for task in ordered:
+                    done(run_mission(task))
         else:
             import multiprocessing
 
@@ -334,12 +360,14 @@ def write_outputs(out: Path, results: list[dict[str, Any]], policies: list[str],
     _write_csv(out / "summary.csv", SUMMARY_COLUMNS, summary_rows)
     on_top = floor_row(floor, sorted({r["index"] for r in results}))
     (out / "summary.md").write_text(summary_markdown(summary, on_top) + "\n")
-    missions = [{k: v for k, v in r.items() if k not in ("log", "positions", "frames", "headings")}
+    missions = [{k: v for k, v in r.items() if k not in ("log", "positions", "frames", "headings", "uncertainty_map")}
                 for r in results]
     (out / "missions.json").write_text(json.dumps(missions, indent=1) + "\n")
-    on_scenario = {r["policy"]: np.asarray(r["positions"]) for r in results if r["index"] == figure_scenario}
-    if on_scenario:
-        plot_paths(nav, on_scenario, out / "paths.png", title=f"{title}: scenario {figure_scenario}")
+    shown = [r for r in results if r["index"] == figure_scenario]
+    if shown:
+        plot_paths(nav, {r["policy"]: np.asarray(r["positions"]) for r in shown}, out / "paths.png",
+                   title=f"{title}: scenario {figure_scenario}",
+                   uncertainty={r["policy"]: r["uncertainty_map"] for r in shown if "uncertainty_map" in r})
     curves = {p: {key: np.array([r["log"][key] for r in results if r["policy"] == p]) for key in
                   ("uncertainty", "rmse")} for p in policies if any(r["policy"] == p for r in results)}
     curves = {p: c for p, c in curves.items() if len({len(x) for x in c["uncertainty"]}) == 1}
@@ -389,22 +417,28 @@ def paper_markdown(rows: list[dict[str, Any]]) -> str:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from evaluation.genetic import DEFAULT_OFFLINE_GA, DEFAULT_RECEDING_GA
 
-    parser.add_argument("--policies", default=DEFAULT_POLICIES,
-                        help=f"comma-separated: rss, rw, ga, rhH (e.g. rh5), greedy, lawnmower, sa, saN (e.g. "
-                             f"sa60), drl:PATH, drlH:PATH (default {DEFAULT_POLICIES})")
-    parser.add_argument("--scenarios", default=None, help="scenario file (default: the 10 shipped missions)")
-    parser.add_argument("--out", required=True, help="output directory")
-    parser.add_argument("--workers", type=int, default=1, help="missions in parallel (processes; default 1)")
+    parser.add_argument("--policies", default=DEFAULT_POLICIES, metavar="SPEC,...",
+                        help=f"comma-separated policies: {POLICY_SPECS}")
+    parser.add_argument("--scenarios", default=None, metavar="default|validation|FILE",
+                        help=f"{SCENARIOS_HELP} (default: default)")
+    parser.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    parser.add_argument("--workers", type=int, default=1, help="missions in parallel (processes)")
     parser.add_argument("--model", choices=("gp", "legacy"), default=None,
-                        help="override the file's uncertainty model")
+                        help="the uncertainty model (default: the scenario file's)")
     parser.add_argument("--paper", action="store_true",
                         help="print (and write paper.md) the paper's Table 3 beside ours")
-    parser.add_argument("--limit", type=int, default=None, help="only the first N scenarios")
-    parser.add_argument("--figure-scenario", type=int, default=0, help="scenario of the paths figure")
-    parser.add_argument("--ga-population", type=int, default=DEFAULT_OFFLINE_GA.population)
-    parser.add_argument("--ga-generations", type=int, default=DEFAULT_OFFLINE_GA.generations)
-    parser.add_argument("--rh-population", type=int, default=DEFAULT_RECEDING_GA.population)
-    parser.add_argument("--rh-generations", type=int, default=DEFAULT_RECEDING_GA.generations)
+    parser.add_argument("--limit", type=int, default=None, metavar="N",
+                        help="only the first N missions (default: all of them)")
+    parser.add_argument("--figure-scenario", type=int, default=0, metavar="K",
+                        help="the mission paths.png draws: an index among the missions played")
+    parser.add_argument("--ga-population", type=int, default=DEFAULT_OFFLINE_GA.population,
+                        help="population of the offline GA (ga)")
+    parser.add_argument("--ga-generations", type=int, default=DEFAULT_OFFLINE_GA.generations,
+                        help="generations of the offline GA (ga)")
+    parser.add_argument("--rh-population", type=int, default=DEFAULT_RECEDING_GA.population,
+                        help="population of the receding-horizon GA (rhH), every step")
+    parser.add_argument("--rh-generations", type=int, default=DEFAULT_RECEDING_GA.generations,
+                        help="generations of the receding-horizon GA (rhH), every step")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.add_argument("--floors", metavar="DIR", default=None,
                         help="floor directory (default: $LAKEFLEET_FLOORS, else evaluation/floors): the gap to "
@@ -440,6 +474,9 @@ def run(args: argparse.Namespace) -> int:
         if args.limit < 1:
             raise ValueError(f"limit: must be >= 1 (got {args.limit})")
         scenarios = scenarios[: args.limit]
+    if not 0 <= args.figure_scenario < len(scenarios):  # else no paths.png, and no word of why
+        raise ValueError(f"--figure-scenario: must be a scenario index in [0, {len(scenarios)}) of the "
+                         f"{plural(len(scenarios), 'scenario')} played, got {args.figure_scenario}")
     missions = mission_set(scenario_file, args.model, name=set_name(args.scenarios))
     floor = load_floor(missions, floors=getattr(args, "floors", None))  # a damaged floor file: refused here
     offline = dataclasses.replace(DEFAULT_OFFLINE_GA, population=args.ga_population,
@@ -464,7 +501,8 @@ def run(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     results = run_missions(tasks, args.workers, progress=not args.quiet,
                            on_result=lambda result: log_mission(recorder, result, nav))
-    title = f"{settings.model} model, {len(scenarios)} scenarios, {settings.n_agents} boats on {settings.map}"
+    title = (f"{settings.model} model, {plural(len(scenarios), 'scenario')}, {plural(settings.n_agents, 'boat')} "
+             f"on {settings.map}")
     summary = write_outputs(out, results, labels, nav, args.figure_scenario, title, floor)
     on_top = floor_row(floor, list(range(len(scenarios))))
     viz.log_summary_text(recorder, f"## {title}\n\n{summary_markdown(summary, on_top)}")
@@ -473,7 +511,7 @@ def run(args: argparse.Namespace) -> int:
         (out / "paper.md").write_text(paper_markdown(summary) + "\n")
     print_summary(summary, title, args.paper, on_top)
     write_better_plans(out, results, missions, floor, getattr(args, "command_line", None))
-    print(f"{len(results)} missions in {time.perf_counter() - start:.1f} s; wrote {out}")
+    print(f"{plural(len(results), 'mission')} in {time.perf_counter() - start:.1f} s; wrote {out}")
     return 0
 
 
@@ -500,7 +538,8 @@ def write_better_plans(out: Path, results: list[dict[str, Any]], missions: Any, 
     if not candidates:
         return None
     write_candidates(path, missions, candidates)
-    print(f"{len(candidates)} missions' plans beat the floor ({floor.path.name}): "
+    beat = "1 mission's plan beats" if len(candidates) == 1 else f"{len(candidates)} missions' plans beat"
+    print(f"{beat} the floor ({floor.path.name}): "
           f"lakefleet floor merge {path}")
     return path
 
@@ -548,8 +587,28 @@ def baseline_levels(settings: EnvSettings, missions: int = 3, policies: tuple[st
         starts = default_scenarios(missions, seed, values["map"], values["n_agents"])["scenarios"]
     ga = planner_budgets()
     out: dict[str, Any] = {"missions": len(starts)}
-    for policy in policies:
-        results = [run_mission({"policy": policy, "index": k, "scenario": start, "settings": values, **ga})
-                   for k, start in enumerate(starts)]
-        out[policy] = float(np.mean([r["uncertainty"] for r in results]))
+    from evaluation.policies import one_thread
+
+    with one_thread():
+        for policy in policies:
+            results = [run_mission({"policy": policy, "index": k, "scenario": start, "settings": values, **ga})
+                       for k, start in enumerate(starts)]
+            out[policy] = float(np.mean([r["uncertainty"] for r in results]))
     return out
+
+
+def floor_level(settings: EnvSettings, missions: int = 3, floors: str | Path | None = None) -> float | None:
+    """The floor's mean final uncertainty (``evaluation.floor``: the best-known plans) over the first
+    ``missions`` of the shipped default missions, the ones ``baseline_levels`` plays on the default lake and
+    fleet; None where no floor file is for those missions under ``settings`` (another lake, fleet, model or
+    setting)."""
+    from evaluation.floor import load_floor, mission_digest, mission_set
+
+    default = mission_set(None, settings.model)
+    if mission_digest(settings, default.starts) != default.digest:
+        return None
+    floor = load_floor(default, floors=floors)
+    if floor is None:
+        return None
+    value = floor.mean(range(min(missions, len(floor.starts))))
+    return value if math.isfinite(value) else None

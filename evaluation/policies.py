@@ -35,16 +35,19 @@ Specs (``make_policy``):
 ``drlH:PATH`` (e.g. ``drl5:pretrained-legacy``) the same network with an ``H``-step look-ahead at every step
             (decision-time search, ``NetworkRollout``): each boat tries each of its safe headings on a copy of
             the lake, the fleet then plays the network's headings for ``H - 1`` steps, and the boat takes the
-            heading with the best discounted own reward plus the network's value at the end. No GA, 3-9 s a
-            mission on one core at H 5-10 where ``rh10`` needs 13-46 (README, "Searching with the network").
+            heading with the best discounted own reward plus the network's value at the end. No GA, and a
+            fraction of ``rh10``'s seconds a mission (docs/experiments/2026-12-25-network-search.md).
 
 GA budgets: ``DEFAULT_OFFLINE_GA`` (population 100 x 120 generations) and ``DEFAULT_RECEDING_GA``
-(population 32 x 16 generations per step); measured costs are in ``evaluation/README.md``.
+(population 32 x 16 generations per step); what they cost: docs/evaluation.md.
 """
 
 from __future__ import annotations
 
+import contextlib
 import re
+import sys
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -67,6 +70,52 @@ from evaluation.rollouts import (
 BASELINES = ("rss", "rw", "ga", "rh5", "rh10", "greedy", "lawnmower", "sa")
 ANNEALER_SPEC = re.compile(r"sa([1-9]\d*)?")  # sa, or saN with a budget of N seconds
 ANNEALER_SECONDS = 10  # the budget of ``sa``
+
+
+_ONE_THREAD = {"depth": 0}  # > 0: inside ``one_thread`` (or a process pinned to one thread, ``pin_one_thread``)
+
+
+@contextlib.contextmanager
+def one_thread() -> Iterator[None]:
+    """Run the block on one thread: torch's intra-op pool (where torch is imported) and the OpenMP / BLAS
+    pools (``threadpoolctl``), restored after. Every mission is played so (``harness.run_mission``), so the
+    seconds a mission of ``lakefleet evaluate`` are one thread's whatever ``--workers``: torch's default of a
+    thread per core spin-waits against the other processes of a busy machine. Nested blocks (and a process
+    pinned by ``pin_one_thread``) set torch's pool only: ``threadpoolctl`` scans the loaded libraries, up to
+    tens of milliseconds a call."""
+    torch = sys.modules.get("torch")
+    before = torch.get_num_threads() if torch is not None else 1
+    if before != 1:
+        torch.set_num_threads(1)
+    _ONE_THREAD["depth"] += 1
+    try:
+        if _ONE_THREAD["depth"] == 1:
+            from threadpoolctl import threadpool_limits
+
+            with threadpool_limits(limits=1):
+                yield
+        else:
+            yield
+    finally:
+        _ONE_THREAD["depth"] -= 1
+        if before != 1:
+            torch.set_num_threads(before)
+
+
+def pin_one_thread() -> None:
+    """This whole process on one thread (a worker process of the evaluation): torch, OpenMP and BLAS."""
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(limits=1)
+    torch = sys.modules.get("torch")
+    if torch is None:
+        try:
+            import torch
+        except ImportError:
+            torch = None
+    if torch is not None:
+        torch.set_num_threads(1)
+    _ONE_THREAD["depth"] += 1
 
 
 def annealer_seconds(spec: str) -> int | None:
@@ -280,6 +329,11 @@ class NetworkPolicy:
             policy = load_policy(path)
         except ValueError as err:
             raise ValueError(f"drl:{err}") from None
+        # the lake settings of the run that trained it, where the file carries them (a policy file or checkpoint
+        # of a run does; the shipped ones too, also in learner/pretrained/<model>.toml)
+        trained = policy["extra"].get("config", {}).get("env", {}).get("model")
+        if trained is not None and trained != settings.model:
+            raise ValueError(other_model(f"drl:{path}", trained, settings.model))
         obs_shape = tuple(int(x) for x in policy["obs_shape"])
         from common.lake.env import lake_geometry
 
@@ -461,6 +515,25 @@ def check_spec(spec: str) -> None:
                      "drl:pretrained, drl:pretrained-legacy, drlH:PATH e.g. drl5:pretrained)")
 
 
+def other_model(spec: str, trained: str, model: str) -> str:
+    """The refusal of a network trained on the uncertainty model ``trained`` for missions of ``model``."""
+    from learner.pretrained import PRETRAINED
+
+    shipped = next(f"drl:{name}" for name, of in PRETRAINED.items() if of == model)
+    return (f"{spec}: the network was trained on the {trained} model, the missions are of the {model} model "
+            f"(play it with --model {trained}, or play {shipped} on the {model} model)")
+
+
+def check_policy_model(name: str, model: str) -> None:
+    """Refuse ``drl:NAME`` when NAME is a shipped policy of another uncertainty model than ``model`` (the
+    missions'), before its file is loaded. (A policy file's own lake settings are checked as it is loaded.)"""
+    from learner.pretrained import PRETRAINED
+
+    trained = PRETRAINED.get(name)
+    if trained is not None and trained != model:
+        raise ValueError(other_model(f"drl:{name}", trained, model))
+
+
 def resolve_policy_path(name: str) -> Path:
     """The file behind ``drl:NAME``: a shipped policy (``pretrained``: the gp model's, ``pretrained-legacy``:
     the legacy model's; ``learner/pretrained``) or a path."""
@@ -491,6 +564,7 @@ def make_policy(spec: str, settings: EnvSettings, offline_ga: GASettings = DEFAU
     if spec.startswith("rh"):
         return RecedingHorizon(settings, int(spec[2:]), receding_ga)
     horizon, name = network_spec(spec)  # type: ignore[misc]
+    check_policy_model(name, settings.model)
     if horizon:
         return NetworkRollout(resolve_policy_path(name), settings, horizon)
     return NetworkPolicy(resolve_policy_path(name), settings)

@@ -504,6 +504,12 @@ def test_stack_end_to_end_through_the_launcher(tmp_path):
     levels = json.loads((run_dir / "baselines.json").read_text())  # greedy and rss on the run's own lake
     assert 0 < levels["greedy"] < levels["rss"] <= 1, levels
     assert f"greedy {levels['greedy']:.4f}, rss {levels['rss']:.4f}" in proc.stdout  # beside the run's own level
+    assert "floor" not in levels  # no floor for a lake of the test's own
+    from PIL import Image
+
+    with Image.open(run_dir / "curve.png") as curve:  # the run's learning curve, drawn once more at the end
+        curve.verify()
+    assert f"learning curve: {run_dir / 'curve.png'}" in proc.stdout
     shown = subprocess.run([sys.executable, "-m", "deploy.cli", "status", str(run_dir)], cwd=REPO,
                            capture_output=True, text=True, timeout=60, env={**os.environ, "COLUMNS": "200"})
     assert shown.returncode == 0, shown.stderr

@@ -428,7 +428,11 @@ def test_harness_writes_steps_summary_and_figures_that_agree(small_file, tmp_pat
     out = tmp_path / "run"
     evaluate(small_file, out, model="legacy")
     steps = read_csv(out / "steps.csv")
-    assert list(steps[0]) == list(harness.STEP_COLUMNS)
+    assert list(steps[0]) == list(harness.STEP_COLUMNS) == ["policy", "mission", "step", "cumulative_reward",
+                                                            "uncertainty", "distance", "collisions", "rmse"]
+    paths = read_csv(out / "paths.csv")
+    assert list(paths[0]) == ["policy", "mission", "step", "boat", "row", "col"]
+    assert len(paths) == 3 * len(steps)  # 3 boats at every step
     summary = {row["policy"]: row for row in read_csv(out / "summary.csv")}
     required = ["policy", "aer_mean", "aer_std", "uncertainty_mean", "uncertainty_std", "distance_mean",
                 "distance_std", "rmse_mean", "rmse_std", "collisions_mean", "seconds_mean"]
@@ -437,22 +441,29 @@ def test_harness_writes_steps_summary_and_figures_that_agree(small_file, tmp_pat
     for policy, row in summary.items():
         runs = {}
         for step in steps:
-            if step["Algorithm"] == policy:
-                runs.setdefault(step["Run"], []).append(step)
+            if step["policy"] == policy:
+                runs.setdefault(step["mission"], []).append(step)
         assert sorted(runs) == ["0", "1"]
         finals = [rows[-1] for rows in runs.values()]
-        assert all(int(r["Step"]) == 25 for r in finals) and all(len(rows) == 26 for rows in runs.values())
-        for column, metric in (("Mean Reward", "aer"), ("Uncertainty", "uncertainty"), ("RMSE", "rmse"),
-                               ("Collisions", "collisions")):
+        assert all(int(r["step"]) == 25 for r in finals) and all(len(rows) == 26 for rows in runs.values())
+        for column, metric in (("cumulative_reward", "aer"), ("uncertainty", "uncertainty"), ("rmse", "rmse"),
+                               ("collisions", "collisions")):
             values = [float(r[column]) for r in finals]
             assert float(row[f"{metric}_mean"]) == pytest.approx(np.mean(values), abs=1e-12)
             assert float(row[f"{metric}_std"]) == pytest.approx(np.std(values, ddof=1), abs=1e-12)
-        distances = [np.mean([float(r["Distance"]) for r in rows[1:]]) for rows in runs.values()]
+        distances = [np.mean([float(r["distance"]) for r in rows[1:]]) for rows in runs.values()]
         assert float(row["distance_mean"]) == pytest.approx(np.mean(distances), abs=1e-12)
         assert float(row["seconds_mean"]) > 0
     assert "| greedy |" in (out / "summary.md").read_text()
     for figure in ("paths.png", "curves.png"):
         assert (out / figure).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    import matplotlib.image
+    from matplotlib import colormaps
+
+    pixels = (matplotlib.image.imread(out / "paths.png")[..., :3] * 255).round().reshape(-1, 3)
+    for end in (0.0, 1.0):  # the uncertainty's colours (under the paths, and the colour bar's ends)
+        colour = np.array(colormaps["viridis"](end)[:3]) * 255
+        assert (np.abs(pixels - colour).max(axis=1) <= 3).sum() > 50, end
     missions = json.loads((out / "missions.json").read_text())
     assert len(missions) == 10 and {m["policy"] for m in missions} == set(summary)
 
@@ -467,6 +478,42 @@ def test_harness_is_deterministic_across_runs_and_workers(small_file, tmp_path):
     for row_a, row_b in zip(a, b, strict=True):
         for key in ("aer_mean", "uncertainty_mean", "rmse_mean", "distance_mean"):
             assert row_a[key] == row_b[key]
+
+
+def test_the_in_process_evaluation_plays_every_policy_on_one_thread(small_file, tmp_path, monkeypatch):
+    """``--workers 1`` (the default) plays in this process: a network and a planner act with torch and the
+    BLAS pools on one thread, as in a worker process, and this process's thread count is back after."""
+    import torch
+    from threadpoolctl import threadpool_info
+
+    from common.config import LearnerConfig, NetworkConfig
+    from evaluation.policies import NetworkPolicy
+    from learner import checkpoint
+    from learner.update import DQNLearner
+
+    shape = tuple(mission_env(load_scenarios(small_file)).observation_space.shape[1:])
+    network = checkpoint.save_policy(tmp_path / "net.pt", DQNLearner(NetworkConfig(kind="ego", hidden=16),
+                                                                      LearnerConfig(), shape, seed=0))
+    seen: list[tuple[str, int, int]] = []
+    for cls in (Greedy, NetworkPolicy):
+        def act(self, env, observation, original=cls.act):
+            if env.steps == 0:  # once a mission: the BLAS scan costs milliseconds
+                blas = max([pool["num_threads"] for pool in threadpool_info()] or [1])
+                seen.append((type(self).__name__, torch.get_num_threads(), blas))
+            return original(self, env, observation)
+
+        monkeypatch.setattr(cls, "act", act)
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)  # what torch takes on a 2-core machine by default
+    try:
+        evaluate(small_file, tmp_path / "out", policies=f"greedy,drl:{network}")
+        after = torch.get_num_threads()
+    finally:
+        torch.set_num_threads(before)
+    assert sorted(seen) == [("Greedy", 1, 1)] * 2 + [("NetworkPolicy", 1, 1)] * 2, seen
+    assert after == 2
+    summary = {row["policy"]: row for row in read_csv(tmp_path / "out" / "summary.csv")}
+    assert 0 < float(summary["drl"]["seconds_mean"]) <= float(summary["drl"]["wall_seconds_mean"]) * 1.05 + 1e-3
 
 
 def test_harness_compares_two_network_files_in_one_run(small_file, tmp_path):
@@ -504,6 +551,20 @@ def test_policy_labels_tell_network_files_apart():
     assert policy_labels(["greedy", "drl:runs/a/minute-0080.0.pt"]) == ["greedy", "drl"]
     assert policy_labels(["drl:pretrained", "drl:x/policy.pt", "drl:y/policy.pt", "rss"]) == [
         "drl:pretrained", "drl:policy", "drl:policy-2", "rss"]
+
+
+def test_one_mission_is_said_in_the_singular_and_a_figure_of_no_mission_is_refused(small_file, tmp_path, capsys):
+    parser = argparse.ArgumentParser()
+    harness.add_arguments(parser)
+    common = ["--policies", "rss", "--scenarios", str(small_file), "--limit", "1", "--quiet", "--rerun", "off"]
+    with pytest.raises(ValueError, match=r"--figure-scenario: must be a scenario index in \[0, 1\)"):
+        harness.run(parser.parse_args([*common, "--out", str(tmp_path / "none"), "--figure-scenario", "9"]))
+    assert not (tmp_path / "none").exists()  # refused before anything is written
+    assert harness.run(parser.parse_args([*common, "--out", str(tmp_path / "one")])) == 0
+    printed = capsys.readouterr().out
+    assert "1 mission in " in printed and "1 scenario, 3 boats" in printed, printed
+    assert (tmp_path / "one" / "paths.png").is_file()
+    assert [harness.plural(n, "mission") for n in (0, 1, 2)] == ["0 missions", "1 mission", "2 missions"]
 
 
 def test_mission_seed_depends_on_policy_and_scenario():

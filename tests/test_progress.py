@@ -60,3 +60,69 @@ def test_baseline_levels_on_a_small_lake_rank_greedy_below_random_safe_search(tm
     assert levels["missions"] == 3
     assert 0 < levels["greedy"] < levels["rss"] <= 1, levels
     assert np.isfinite([levels["greedy"], levels["rss"]]).all()
+
+
+def _valid_png(path) -> tuple[int, int]:
+    from PIL import Image
+
+    with Image.open(path) as image:
+        image.verify()  # a truncated or damaged file raises
+    with Image.open(path) as image:
+        return image.size
+
+
+def test_the_run_curve_is_drawn_from_a_real_runs_metrics_and_follows_it(tmp_path, capsys):
+    """A short real training run's metrics.csv (one process, ``LocalTrainer``, the columns ``up``'s learner
+    writes): ``RUN/curve.png`` is a valid picture after each update, which reads only the rows appended since."""
+    from common.config import TrainConfig, load_config, parse_overrides
+    from deploy.local import LocalTrainer, configure_threads
+    from deploy.up import CURVE_FILE, CurveUpdates, RunCurve
+    from learner.metrics import read_series
+    from tests.test_fuzz import tiny_settings
+
+    lake = tiny_lake(tmp_path, (9, 8))
+    config = load_config(TrainConfig, None, parse_overrides([*tiny_settings(lake), "episodes=6", "teacher_lakes=0",
+                                                             "checkpoint_every=100000"]))
+    configure_threads(1)
+    run = tmp_path / "run"
+    LocalTrainer(config, run, rerun="off").run(max_seconds=120, show_progress=False)
+    t, _ = read_series(run / "metrics.csv")
+    assert len(t) >= 2
+    curve = RunCurve(run)
+    assert curve.update() == run / CURVE_FILE
+    assert _valid_png(run / CURVE_FILE)[0] > 100 and len(curve.t) == len(t)
+    (run / "baselines.json").write_text('{"missions": 3, "greedy": 0.1845, "rss": 0.3043, "floor": 0.15}')
+    lines = (run / "metrics.csv").read_text().splitlines()
+    with (run / "metrics.csv").open("a") as f:  # the run goes on: two more episodes, the second half written
+        f.write(lines[-1] + "\n" + lines[-1][: len(lines[-1]) // 2])
+    curve.update()
+    assert len(curve.t) == len(t) + 1  # the row being written waits for its end
+    assert _valid_png(run / CURVE_FILE)
+    assert not list(run.glob(".*partial"))
+    # a broken metrics file: one line, and the launcher goes on
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    (broken / "metrics.csv").write_text("episode,reward\n1,0.5\n")
+    updates = CurveUpdates(broken, every_s=0.0)
+    updates.final()
+    updates.final()
+    said = [line for line in capsys.readouterr().out.splitlines() if CURVE_FILE in line]
+    assert len(said) == 1 and "no wall_seconds or final_uncertainty column" in said[0], said
+    assert not (broken / CURVE_FILE).exists()
+
+
+def test_the_progress_line_shows_the_floor_and_counts_missions_right(tmp_path):
+    (tmp_path / "status").mkdir()
+    (tmp_path / "baselines.json").write_text('{"missions": 1, "greedy": 0.1845, "floor": 0.1544}')
+    assert progress_line(tmp_path).endswith("(greedy 0.1845, floor 0.1544 on 1 mission)")
+
+
+def test_the_floor_level_is_the_default_missions_floor_where_the_settings_are_the_defaults():
+    from common.config import EnvSettings
+    from evaluation.floor import load_floor
+    from evaluation.harness import floor_level
+
+    floor = load_floor(None, "gp")
+    assert floor is not None  # shipped with the package
+    assert floor_level(EnvSettings(model="gp"), missions=3) == floor.mean(range(3))
+    assert floor_level(EnvSettings(model="gp", distance_budget=50.0)) is None  # other missions than the floor's
