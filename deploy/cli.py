@@ -180,15 +180,17 @@ def _train(args: argparse.Namespace) -> int:
         overrides["learner.device"] = args.device
     config = load_config(TrainConfig, args.config, overrides)
     from deploy.local import LocalTrainer, configure_threads
+    from evaluation.harness import plural
 
     configure_threads(args.threads)
     out = args.out or _default_run_dir("local")
-    print(f"training in one process: network {config.network.kind}, {config.episodes} episodes, run directory {out}")
+    print(f"training in one process: network {config.network.kind}, {plural(config.episodes, 'episode')}, "
+          f"run directory {out}")
     trainer = LocalTrainer(config, out, rerun=args.rerun, rerun_every=args.rerun_every)
     print(trainer.recorder.describe())
     result = trainer.run(max_seconds=args.max_seconds)
-    print(f"done: {result['episodes']} episodes, {result['updates']} updates, {result['env_steps']} fleet steps "
-          f"in {result['seconds']:.0f} s; checkpoint {result['checkpoint']}")
+    print(f"done: {plural(result['episodes'], 'episode')}, {result['updates']} updates, "
+          f"{result['env_steps']} fleet steps in {result['seconds']:.0f} s; checkpoint {result['checkpoint']}")
     return 0
 
 

@@ -109,7 +109,7 @@ def plot_comparison(series: dict[str, tuple[np.ndarray, np.ndarray]], png: Path,
         ax.plot(t / 60.0, y, ".", ms=1.5, alpha=0.15, color=colour)
         means = windowed(t, y, window_s)
         ax.plot([(w["start_s"] + w["end_s"]) / 120.0 for w in means], [w["mean"] for w in means], "-o",
-                lw=2, color=colour, label=f"{label} ({len(t):,} episodes)")
+                lw=2, color=colour, label=f"{label} ({len(t):,} episode{'' if len(t) == 1 else 's'})")
     ax.set_xlabel("wall-clock time (minutes)")
     ax.set_ylabel(key.replace("_", " ") + f" (bold: mean per {window_s / 60:g} min)")
     ax.grid(alpha=0.3)
