@@ -9,7 +9,7 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
+import matplotlib.pyplot as plt
 
 HERE = Path(__file__).parent
 ARMS = {"default": ("decoupled reward, noisy layers (defaults)", "tab:blue"),
@@ -35,8 +35,9 @@ for r, missions in enumerate(("default", "validation")):
             mean = [float(d["uncertainty_mean"]) for d in data]
             std = [float(d["uncertainty_std"]) for d in data]
             ax.plot(xs, mean, "o-", color=colour, label=label)
-            ax.fill_between(xs, [m - s for m, s in zip(mean, std)], [m + s for m, s in zip(mean, std)],
-                            color=colour, alpha=0.15)
+            low = [m - s for m, s in zip(mean, std, strict=True)]
+            high = [m + s for m, s in zip(mean, std, strict=True)]
+            ax.fill_between(xs, low, high, color=colour, alpha=0.15)
         for d in rows(HERE / f"default{suffix}.csv"):
             if d["policy"] in LINES:
                 colour, style = LINES[d["policy"]]
