@@ -159,6 +159,18 @@ class FleetActor:
             return None, None, finished
         return batch, td, finished
 
+    def finish(self) -> tuple[TransitionBatch | None, np.ndarray | None, int]:
+        """When the actor stops: the transitions completed by the last step (they wait for the max Q at the
+        lakes' current states: one more forward pass gives it) and the number of transitions dropped, those of
+        the last ``n_step - 1`` steps at most of each lake, whose n-step return is not complete
+        (``NStepAdder.unfinished``). Returns ``(transitions, initial priorities |TD|, dropped)``."""
+        if self.adder.waiting:
+            shape = self.obs.shape
+            q = self._q_values(self.obs.reshape(-1, *shape[2:])).reshape(shape[0], shape[1], -1)
+            self.adder.bootstrap(self._masked(q, self.lakes.safe_headings()).max(axis=2))
+        batch, td = self.adder.take()
+        return batch, td, self.adder.unfinished()
+
     def _explore(self, actions: np.ndarray, safe: np.ndarray) -> None:
         """Epsilon-greedy (plain network): replace headings by uniformly random (safe, when masking) ones."""
         allowed = (safe | ~safe.any(axis=-1, keepdims=True)) if self.mask_unsafe else np.ones_like(safe)

@@ -23,6 +23,9 @@ Usage, once per fleet step of the actor::
     adder.end_episode(lake, final, terminated, q_final_max)        # the lakes whose episode ended
     adder.advance(lake, next_state)                                # the others
     batch, priorities = adder.take()
+
+and once when the actor stops: ``bootstrap`` at the lakes' current states, ``take`` (the complete steps go
+out), ``unfinished()`` (the steps still short of n, which are dropped and counted).
 """
 
 from __future__ import annotations
@@ -129,6 +132,16 @@ class NStepAdder:
         q_next = np.concatenate([item[4] for item in items])
         td = batch.reward.astype(np.float64) + batch.discount.astype(np.float64) * q_next - q_taken
         return batch, np.abs(td)
+
+    @property
+    def waiting(self) -> int:
+        """Complete steps waiting for ``bootstrap`` (one per lake whose last ``advance`` completed one)."""
+        return len(self._waiting)
+
+    def unfinished(self) -> int:
+        """The transitions (one per boat) of the steps that have no n-step return yet: at most ``n - 1`` per
+        lake, the last steps of its episode. An actor that stops drops them (their return is not known)."""
+        return sum(len(queue) for queue in self._pending) * self.n_agents
 
     def _n_step_return(self, queue: deque[_Step]) -> tuple[np.ndarray, int]:
         ret = np.zeros(self.n_agents)

@@ -17,6 +17,11 @@
   them. At start it fetches the current weights before acting (so a restarted actor acts with the current
   policy). The version it acts with goes into every message and status report.
 - Each finished episode is reported on ``lakefleet/<run>/episodes/<id>``.
+- Counted, so a lost transition shows (docs/architecture.md#flow-control): ``produced`` (the transitions its
+  adders completed, policy and teacher lakes), ``sent`` and ``unsent`` (stopping while no shard takes them):
+  produced = sent + unsent. On close the transitions the last step completed go out too, and those of each
+  lake's last ``n_step - 1`` steps at most, whose n-step return is not complete, are dropped and counted as
+  ``unfinished``: boats x (``env_steps`` + ``demo_steps``) = produced + unfinished.
 - Rerun (``--rerun``, ``common.runtime.recording``): one episode in every ``--rerun-every`` of lake 0 is logged under
   ``actors/<id>/episode`` (``RUN/rerun/actor-<id>.rrd``, and live when the run serves).
 """
@@ -45,6 +50,9 @@ from common.runtime.shards import ShardSet
 
 log = logging.getLogger("lakefleet.actor")
 FLOW_STALE_S = 2.0
+# stopping, an actor waits this long in all for a shard to accept its last messages (a shard full for a moment
+# takes them; a settling one never does), then counts the rest as unsent
+STOP_WAIT_S = 5.0
 
 
 def ape_x_epsilon(index: int, n_actors: int, base: float) -> float:
@@ -82,11 +90,19 @@ class WeightsFetcher(threading.Thread):
             self._wake.set()
 
     def fetch(self, timeout: float = 10.0) -> wire.Weights | None:
+        """The learner's current weights, or None: no answer, or one refused and counted as bad input (it does
+        not decode, or it is another network's: its signature is not this actor's)."""
         try:
             raw = transport.query_one(self.session, transport.keys.weights_latest(self.run_name), b"", timeout)
-            message = wire.decode(raw, wire.Weights)
-        except (TimeoutError, transport.QueryError, wire.WireError) as err:
+        except (TimeoutError, transport.QueryError) as err:
             log.debug("weights fetch failed: %s", err)
+            return None
+        try:
+            message = wire.decode(raw, wire.Weights)
+            if self.signature is not None and message.signature != self.signature:
+                raise wire.WireError("weights.signature", "does not match this actor's network")
+        except wire.WireError as err:
+            self.bad_input.reject(err)
             return None
         self.rates.add("weights_downloads")
         self.rates.add("weights_bytes", len(raw))
@@ -144,6 +160,7 @@ class ActorNode:
         self.pending_count = 0
         self.seq: dict[int, int] = {}  # per shard, so a shard can spot a lost message
         self.steps = 0
+        self.give_up_at: float | None = None  # stopping: when ``_pick_shard`` stops waiting (``STOP_WAIT_S``)
         self.turn = index  # round robin over the shards in rotation, each actor starting elsewhere
         service.extra_status = self.status
 
@@ -190,6 +207,7 @@ class ActorNode:
         if batch is not None:
             self.pending.append((batch, priorities))
             self.pending_count += len(batch)
+            self.service.rates.add("produced", len(batch))
 
     def on_flow(self, _key: str, payload: bytes) -> None:
         try:
@@ -222,7 +240,8 @@ class ActorNode:
             self.flow.pop(k, None)
 
     def _pick_shard(self) -> int | None:
-        """The next shard (round robin) that accepts; waits while none does. None when stopping."""
+        """The next shard (round robin) that accepts; waits while none does. None when stopping and none
+        accepted within ``STOP_WAIT_S`` of the stop."""
         started = time.monotonic()
         while True:
             self._follow_shards()
@@ -235,7 +254,10 @@ class ActorNode:
                         self.service.rates.add("flow_wait_s", time.monotonic() - started)
                     return shard
             if self.service.stop.is_set():
-                return None
+                if self.give_up_at is None:
+                    self.give_up_at = time.monotonic() + STOP_WAIT_S
+                if time.monotonic() >= self.give_up_at:
+                    return None
             time.sleep(0.002)
 
     def flush(self, everything: bool = False) -> None:
@@ -256,7 +278,7 @@ class ActorNode:
             while True:  # until a shard takes it, or stopping
                 shard = self._pick_shard()
                 if shard is None:
-                    self.service.rates.add("unsent", len(part))  # stopping while every shard is full
+                    self.service.rates.add("unsent", len(part))  # stopping while every shard stayed full
                     break
                 if not self._wait_for_shard(shard):
                     if self.service.stop.is_set():
@@ -299,6 +321,12 @@ class ActorNode:
                 "epsilon": self.actor.epsilon, "shards_in_rotation": len(self.shards)}
 
     def close(self) -> None:
+        """The last transitions out (see the module docstring: what is dropped is counted), then leave."""
+        for actor in (self.actor, self.teacher.actor if self.teacher is not None else None):
+            if actor is not None:
+                batch, priorities, unfinished = actor.finish()
+                self._queue(batch, priorities)
+                self.service.rates.add("unfinished", unfinished)
         self.flush(everything=True)
         self.shards.close()
         for entity in (*self.publishers.values(), self.episode_pub, self.fetcher.subscriber, *self.flow_subs.values()):

@@ -221,8 +221,8 @@ class Service:
 
 _SHOWN = ("size", "weights_version", "updates", "episodes", "rejected")
 # totals a restarted process carries on from its last report (rates would restart from zero otherwise)
-_PERSISTENT_COUNTERS = ("env_steps", "sent", "sent_messages", "episodes", "inserts", "samples", "priority_updates",
-                        "stale_updates", "weights_downloads", "updates")
+_PERSISTENT_COUNTERS = ("env_steps", "produced", "sent", "sent_messages", "unsent", "episodes", "inserts", "samples",
+                        "priority_updates", "stale_updates", "weights_downloads", "updates")
 
 
 def _finite(v: float) -> bool:
