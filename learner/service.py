@@ -181,6 +181,24 @@ def resume_report(learner: DQNLearner, path: Path) -> dict[str, float]:
             "resumed_rng_digest": digest({"torch": state["torch_rng"].numpy(),
                                           "numpy": np.frombuffer(state["numpy_rng"].encode(), dtype=np.uint8)})}
 
+
+def state_digests(learner: DQNLearner) -> dict[str, float]:
+    """Digests (``digest``) of the learner's own state, what its next update starts from: ``online``,
+    ``target`` and (when kept) ``averaged`` (each network's weights, by parameter name), ``optimizer`` (Adam's
+    moments and steps, named ``<parameter index>.<exp_avg|exp_avg_sq|step>``), ``rng`` (as in
+    ``resume_report``). The same digests of a checkpoint file's ``"learner"`` entry are equal when the learner
+    holds what that file holds; the status reports them as taken before this process's first update
+    (``first_update_<name>_digest``, with ``first_update_from``, the update count it started from)."""
+    state = learner.state_dict()
+    out = {name: digest({k: v.cpu().numpy() for k, v in state[name].items()})
+           for name in ("online", "target", "averaged") if name in state}
+    out["optimizer"] = digest({f"{index}.{key}": value.cpu().numpy()
+                               for index, entry in state["optimizer"]["state"].items() for key, value in entry.items()})
+    out["rng"] = digest({"torch": state["torch_rng"].numpy(),
+                         "numpy": np.frombuffer(state["numpy_rng"].encode(), dtype=np.uint8)})
+    return out
+
+
 class WeightsServer:
     """Publishes versioned weights: the encoded ``wire.Weights`` (float16 by default) becomes the answer of
     the queryable ``weights/latest`` and a small ``WeightsVersion`` announcement goes out, so actors download
@@ -347,6 +365,9 @@ class LearnerNode:
         self.keeper = PolicyKeeper(service.run_dir / "policies", config.keep_every_minutes, self.started)
         self.checkpoints = Checkpointer(service, config.keep_checkpoints)
         self.learner, extra = self.checkpoints.restore(fresh(), fresh)
+        # digests of the state this process's first update starts from (``state_digests``), taken on the learner
+        # that makes it: what a resume is proven by, beside what it loaded (``Checkpointer.resumed``)
+        self.first_update: dict[str, float] = {}
         # After a crash the model resumes from its last checkpoint, but the update count and the weights
         # version it reports and publishes continue from the last report: they never go backwards.
         previous = service.previous
@@ -424,7 +445,11 @@ class LearnerNode:
             return
         finally:  # batch_wait_s_per_s: the share of the learner's time spent waiting for a batch
             self.service.rates.add("batch_wait_s", time.monotonic() - started)
-        result = self.learner.update_from_batch(self.geometry, batch.transitions, batch.weights)
+        learner = self.learner
+        if not self.first_update:
+            self.first_update = {f"first_update_{k}_digest": v for k, v in state_digests(learner).items()}
+            self.first_update["first_update_from"] = float(learner.updates)
+        result = learner.update_from_batch(self.geometry, batch.transitions, batch.weights)
         self.last = result
         self.service.rates.add("updates")
         self.priorities.send(batch, result.abs_td)
@@ -462,6 +487,7 @@ class LearnerNode:
         if self.last is not None:
             values.update(loss=self.last.loss, mean_q=self.last.mean_q, mean_abs_td=self.last.mean_abs_td)
         values.update(self.checkpoints.resumed)
+        values.update(self.first_update)
         capacity = self.config.replay.capacity / self.config.replay.shards
         self.training.log(self.updates, now - self.started,
                           {"updates_per_s": updates_rate, "weights_version": self.weights.version,

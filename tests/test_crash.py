@@ -138,46 +138,82 @@ def test_kill_each_role_and_training_goes_on(tmp_path):
 
 @pytest.mark.slow
 def test_up_resume_continues_a_stopped_run(tmp_path):
+    """``up --resume`` trains on from the state the first run stopped with: the learner's first update starts
+    from the newest checkpoint's networks, Adam moments and generators (digests the learner takes of the state
+    that update uses, against digests computed here from the file), each shard serves its snapshot's contents
+    (as loaded, and still the oldest part of what it holds when the second run stops)."""
+    from tests.test_resume import Up, checkpoint_digests, reported_digests, wait_for
+
     tiny_lake(tmp_path, (9, 9))
     run_dir = tmp_path / "run"
     settings = [f'env.map="{tmp_path / "lake.npy"}"', "env.n_agents=2", "env.distance_budget=15", "lakes=2",
-                "replay.min_fill=100", "distributed.weights_every=10", "distributed.status_period_s=0.5"]
-    first = [sys.executable, "-m", "deploy.cli", "up", "--out", str(run_dir), "--duration", "18", "--network",
-             "compact", "--actors", "1"]
-    for s in settings:
-        first += ["--set", s]
-    assert subprocess.run(first, cwd=REPO, capture_output=True, timeout=120).returncode == 0
+                "replay.min_fill=100", "replay.capacity=200000", "distributed.weights_every=10",
+                "distributed.checkpoint_every=10", "distributed.status_period_s=0.5"]
+    sets = [arg for s in settings for arg in ("--set", s)]
+    checkpoints = run_dir / "checkpoints"
+
+    def newest() -> Path | None:
+        found = sorted(checkpoints.glob("checkpoint_*.pt"))  # zero-padded names: the last is the newest
+        return found[-1] if found else None
+
+    # the first run: stopped (as Ctrl-C does) once it checkpointed 20 updates and both shards hold data
+    first = Up("--out", str(run_dir), "--network", "compact", "--actors", "1", *sets, log=tmp_path / "first.out")
+    try:
+        wait_for(lambda: newest() is not None and int(newest().stem.split("_")[1]) >= 20
+                 and all(value(read_status(run_dir), f"replay-{k}", "size") > 0 for k in range(2)),
+                 "the first run to checkpoint 20 updates", first.alive)
+    finally:
+        assert first.stop() == 0
     before = read_status(run_dir)
-    updates = value(before, "learner-0", "updates")
-    sizes = [value(before, f"replay-{k}", "size") for k in range(2)]
-    assert updates > 0 and list((run_dir / "checkpoints").glob("*.pt"))
     # the oracles, read from the files before the second run: the newest checkpoint, the shards' snapshots
-    newest = max((run_dir / "checkpoints").glob("checkpoint_*.pt"))  # zero-padded names: max is the newest
-    saved = torch.load(newest, map_location="cpu", weights_only=True)["learner"]
+    saved_path = newest()
+    saved = torch.load(saved_path, map_location="cpu", weights_only=True)["learner"]
+    assert saved["updates"] == value(before, "learner-0", "updates") >= 20  # the shutdown checkpoint
+    expected = checkpoint_digests(saved)
     snapshots = []
     for k in range(2):
         with np.load(run_dir / "replay" / f"shard-{k}.npz") as data:
             snapshots.append({name: data[name] for name in data.files if data[name].ndim > 0})
-    second = [sys.executable, "-m", "deploy.cli", "up", "--resume", str(run_dir), "--duration", "18"]
-    assert subprocess.run(second, cwd=REPO, capture_output=True, timeout=120).returncode == 0
+    # positive control: the first run's own first update started elsewhere (a fresh learner), so a second run
+    # that trained fresh weights would not match
+    assert reported_digests(before["learner-0"]["values"])["online"] != expected["online"]
+
+    second = Up("--resume", str(run_dir), log=tmp_path / "second.out")
+    try:
+        def trained_on() -> bool:
+            status = read_status(run_dir)
+            fresh = all(status[n]["pid"] != before[n]["pid"] for n in ("learner-0", "replay-0", "replay-1"))
+            return fresh and "first_update_online_digest" in status["learner-0"]["values"] \
+                and value(status, "learner-0", "updates") >= saved["updates"] + 10 \
+                and value(status, "learner-0", "episodes") > value(before, "learner-0", "episodes") \
+                and all("restored_digest" in status[f"replay-{k}"]["values"]
+                        and value(status, f"replay-{k}", "size") > len(snapshots[k]["reward"]) for k in range(2))
+
+        wait_for(trained_on, "the resumed run to train 10 updates and take new transitions", second.alive)
+    finally:
+        assert second.stop() == 0
     after = read_status(run_dir)
-    # restore proven by state, not by counters that carry over: weights, optimizer step, random generators
     resumed = after["learner-0"]["values"]
-    assert resumed["resumed_checkpoint"] == int(newest.stem.split("_")[1])
-    assert resumed["resumed_updates"] == saved["updates"]
-    assert resumed["resumed_weights_digest"] == fingerprint({k: v.numpy() for k, v in saved["online"].items()})
-    assert resumed["resumed_target_digest"] == fingerprint({k: v.numpy() for k, v in saved["target"].items()})
-    assert resumed["resumed_optimizer_step"] == max(float(s["step"]) for s in saved["optimizer"]["state"].values())
-    assert resumed["resumed_rng_digest"] == fingerprint(
-        {"torch": saved["torch_rng"].numpy(), "numpy": np.frombuffer(saved["numpy_rng"].encode(), dtype=np.uint8)})
+    # restore proven on the state the learner trained on: its first update started from the checkpoint's
+    assert resumed["resumed_checkpoint"] == int(saved_path.stem.split("_")[1])
+    assert resumed["first_update_from"] == saved["updates"]
+    assert set(expected) == {"online", "target", "averaged", "optimizer", "rng"}
+    assert reported_digests(resumed) == expected
     changed = {k: v.numpy() + (1.0 if i == 0 else 0.0) for i, (k, v) in enumerate(saved["online"].items())}
-    assert resumed["resumed_weights_digest"] != fingerprint(changed)  # positive control: the digest can differ
-    for k in range(2):  # each shard's contents as loaded equal its snapshot file
+    assert expected["online"] != fingerprint(changed)  # positive control: the digest can differ
+    for k in range(2):
         shard = after[f"replay-{k}"]["values"]
+        # each shard's contents as loaded equal its snapshot file
         assert shard["restored_size"] == len(snapshots[k]["reward"]) > 0  # one reward per stored item
         assert shard["restored_digest"] == fingerprint(snapshots[k])
-    assert value(after, "learner-0", "updates") > updates
+        # and they are what it went on serving: the oldest items of the store it snapshotted when stopped
+        # (nothing was evicted: the store is far from full), all but their priorities, which the learner moved
+        with np.load(run_dir / "replay" / f"shard-{k}.npz") as data:
+            final = {name: data[name] for name in data.files}
+        assert int(final["size"]) < int(final["capacity"]) and int(final["rows_written"]) <= int(final["row_capacity"])
+        assert int(final["size"]) > len(snapshots[k]["reward"])  # it took more in the second run
+        for name, old in snapshots[k].items():
+            if name not in ("writes", "priorities_alpha"):
+                np.testing.assert_array_equal(final[name][:len(old)], old, err_msg=f"shard {k}: {name}")
     assert value(after, "learner-0", "weights_version") >= value(before, "learner-0", "weights_version")
-    for k in range(2):  # replay came back from the shutdown snapshots and grew
-        assert value(after, f"replay-{k}", "size") >= sizes[k]
     assert value(after, "learner-0", "episodes") > value(before, "learner-0", "episodes")
