@@ -284,12 +284,19 @@ def test_load_arrays_names_missing_extra_and_misshapen_keys() -> None:
         load_arrays(net, wrong)
 
 
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
-def test_network_runs_on_cuda() -> None:
-    net = build_network(NetworkConfig(kind="compact"), LAKE, device="cuda")
-    net.reset_noise()
-    q = net(_obs(4, LAKE).cuda())
-    assert q.device.type == "cuda" and q.shape == (4, 8)
+# "meta" (tensors without storage, on every machine) is a device other than the default that CPU-only CI has:
+# a build that ignored its device argument would leave the network on the CPU, and fail there
+DEVICES = ["cpu", "meta"] + (["cuda"] if torch.cuda.is_available() else [])
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_network_runs_on_the_device_it_is_built_for(device: str) -> None:
+    net = build_network(NetworkConfig(kind="compact"), LAKE, device=device)
+    assert {t.device.type for t in [*net.parameters(), *net.buffers()]} == {device}
+    net.reset_noise()  # the noise is drawn on the network's device
+    assert {b.device.type for b in net.buffers()} == {device}
+    q = net(_obs(4, LAKE).to(device))
+    assert q.device.type == device and q.shape == (4, 8)
 
 
 def test_boat_window_is_centred_on_the_own_cell_and_reads_land_off_the_map() -> None:

@@ -588,13 +588,31 @@ def test_latest_and_pruning_follow_the_index(tmp_path) -> None:
     assert latest_checkpoint(tmp_path / "missing") is None
 
 
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
-def test_update_runs_on_cuda_and_loads_into_cpu() -> None:
-    gpu = _learner(device="cuda")
-    result = gpu.update(**_batch())
-    assert result.abs_td.shape == (40,)
-    cpu = DQNLearner.from_state(gpu.state_dict(), device="cpu")
-    assert cpu.updates == 1
+@pytest.mark.parametrize("device", ["cpu"] + (["cuda"] if torch.cuda.is_available() else []))
+def test_update_runs_on_its_device_and_loads_into_cpu(device: str) -> None:
+    """``learner.device`` reaches the networks, the noise generator and the update; the state it saves restores
+    onto the CPU (``from_state(device="cpu")``, a CUDA checkpoint on a CPU host) with its weights, Adam's moments
+    and its count, whatever device the state says it was saved on."""
+    learner = _learner(device=device)
+    assert learner.device.type == device and learner.generator.device.type == device
+    nets = [learner.online, learner.target] + ([learner.averaged] if learner.averaged is not None else [])
+    assert {t.device.type for net in nets for t in [*net.parameters(), *net.buffers()]} == {device}
+    result = learner.update(**_batch())
+    assert result.abs_td.shape == (40,) and np.isfinite(result.abs_td).all()
+    state = learner.state_dict()
+    # as a CUDA learner's state says it (on a CUDA host this is the state as it is): the device argument wins
+    from_cuda = {**state, "learner_config": {**state["learner_config"], "device": "cuda"}, "torch_rng_device": "cuda"}
+    for saved in (state, from_cuda):
+        cpu = DQNLearner.from_state(saved, device="cpu")
+        assert cpu.updates == 1 and cpu.device.type == "cpu" and cpu.generator.device.type == "cpu"
+        assert {p.device.type for p in cpu.online.parameters()} == {"cpu"}
+        for name, tensor in state["online"].items():
+            assert torch.equal(cpu.online.state_dict()[name], tensor.cpu()), name
+        moments = [s["exp_avg"] for s in cpu.optimizer.state_dict()["state"].values()]
+        saved_moments = [s["exp_avg"] for s in state["optimizer"]["state"].values()]
+        assert len(moments) == len(saved_moments) > 0
+        for moment, saved_moment in zip(moments, saved_moments, strict=True):
+            assert moment.device.type == "cpu" and torch.equal(moment, saved_moment.cpu())
 
 
 def test_compare_windows_and_plots_runs_against_wall_clock(tmp_path, capsys) -> None:
@@ -653,3 +671,146 @@ def test_resume_falls_back_past_damaged_checkpoints_to_the_newest_valid(tmp_path
     _assert_same_learners(fresh, older)  # the oracle: the learner that wrote it, weights and optimizer alike
     checkpoint_path(tmp_path, 1).write_bytes(b"")
     assert load_newest_valid(tmp_path, _learner(seed=9))[0] is None
+
+
+# ----------------------------------------------------------------------------------------------------------
+# The learner's real path with its masks: replay -> wire -> combine -> update_from_batch.
+
+
+def _headings_of(bits: np.ndarray) -> np.ndarray:
+    """``(N,)`` uint8 bitmasks -> ``(N, 8)`` bool, bit h = heading h (written here, not the code's unpacking)."""
+    return np.array([[(int(b) >> h) & 1 == 1 for h in range(8)] for b in bits])
+
+
+def _masked_transitions(n: int = 48, seed: int = 11) -> tuple[LakeGeometry, TransitionBatch]:
+    """Transitions on a lake with an island whose safe headings at s and s' are random bitmasks with some
+    headings unsafe: the taken heading safe at s, a few boats at s' with no safe heading at all, the
+    demonstrations half of them."""
+    nav = np.zeros(SHAPE[1:], np.uint8)
+    nav[1:-1, 1:-1] = 1
+    nav[4:7, 3:6] = 0
+    geometry = LakeGeometry.from_map(nav)
+    rng = np.random.default_rng(seed)
+    action = rng.integers(0, 8, n).astype(np.uint8)
+    safe = rng.random((n, 8)) < 0.5
+    safe[np.arange(n), action] = True
+    next_safe = rng.random((n, 8)) < 0.4
+    next_safe[:4] = False
+    weights = (1 << np.arange(8)).astype(np.uint16)
+    batch = TransitionBatch(
+        uncertainty=rng.random((n, geometry.n_water)).astype(np.float16),
+        cells=geometry.water_cells[rng.integers(0, geometry.n_water, (n, 4))].astype(np.int16),
+        agent=rng.integers(0, 4, n).astype(np.int16),
+        action=action,
+        reward=rng.normal(size=n).astype(np.float32),
+        next_uncertainty=rng.random((n, geometry.n_water)).astype(np.float16),
+        next_cells=geometry.water_cells[rng.integers(0, geometry.n_water, (n, 4))].astype(np.int16),
+        discount=np.where(rng.random(n) < 0.1, 0.0, 0.9**3).astype(np.float32),
+        safe=(safe * weights).sum(1).astype(np.uint8),
+        next_safe=(next_safe * weights).sum(1).astype(np.uint8),
+        demo=(rng.random(n) < 0.5).astype(np.uint8),
+    )
+    batch.validate(geometry.n_water, 4, geometry.shape)
+    return geometry, batch
+
+
+def _sampled_from_replay(geometry: LakeGeometry, batch: TransitionBatch, count: int):
+    """What the learner trains on: the transitions inserted into a replay table, sampled as a shard answers a
+    ``SampleRequest``, sent over the wire and joined by ``combine``; with the inserted index of every item."""
+    from common.config import ReplayConfig
+    from common.protocol import wire
+    from learner.sampling import combine
+    from replay.table import ReplayTable
+
+    shape = wire.BatchShape.of(geometry, 4)
+    table = ReplayTable(ReplayConfig(capacity=256, min_fill=1), shape, tables=1, seed=3)
+    ids = table.insert(batch, np.random.default_rng(5).uniform(0.1, 2.0, len(batch)))
+    assert table.refusal(count) is None
+    reply = wire.decode(wire.encode(table.sample(count, np.random.default_rng(6))), wire.SampleReply, shape=shape)
+    sample = combine([reply], beta=0.6)
+    index = np.array([int(np.flatnonzero(ids == i)[0]) for i in sample.ids])
+    return sample, index
+
+
+def _reference_masked_update(online: QNetwork, target: QNetwork, obs: torch.Tensor, next_obs: torch.Tensor,
+                             batch: TransitionBatch, weights: np.ndarray, config: LearnerConfig,
+                             safe: np.ndarray, next_safe: np.ndarray) -> tuple[np.ndarray, torch.Tensor]:
+    """The update's TD errors and loss from the networks' outputs, written from docs/agent.md: the target's
+    max (double DQN: the online argmax; Munchausen: the softmax) over the headings safe at s', the large-margin
+    term's max (and Munchausen's log-policy of a) over those safe at s; a boat with no safe heading: all.
+    The loss keeps its graph through ``online``'s parameters."""
+    def allowed(mask: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(mask | ~mask.any(axis=1, keepdims=True))
+
+    a = torch.from_numpy(batch.action.astype(np.int64))
+    r, d = torch.from_numpy(batch.reward), torch.from_numpy(batch.discount)
+    w, e = torch.from_numpy(weights), torch.from_numpy(batch.demo.astype(bool))
+    s_ok, next_ok = allowed(safe), allowed(next_safe)
+    q = online(obs)
+    q_a = q[torch.arange(len(a)), a]
+    with torch.no_grad():
+        q_next_target = target(next_obs)
+        if config.munchausen > 0:
+            tau = config.munchausen_tau
+            log_pi_next = torch.log_softmax((q_next_target / tau).masked_fill(~next_ok, -math.inf), dim=1)
+            soft = torch.where(next_ok, log_pi_next.exp() * (q_next_target - tau * log_pi_next), 0.0).sum(1)
+            log_pi = torch.log_softmax((target(obs) / tau).masked_fill(~s_ok, -math.inf), dim=1)
+            bonus = config.munchausen * (tau * log_pi[torch.arange(len(a)), a]).clamp(config.munchausen_clip, 0.0)
+            y = r + bonus + d * soft
+        elif config.double_dqn:
+            best = online(next_obs).masked_fill(~next_ok, -math.inf).argmax(1)
+            y = r + d * q_next_target[torch.arange(len(a)), best]
+        else:
+            y = r + d * q_next_target.masked_fill(~next_ok, -math.inf).max(1).values
+    td = q_a - y
+    margins = torch.full_like(q, config.margin)
+    margins[torch.arange(len(a)), a] = 0.0
+    j_e = (q + margins).masked_fill(~s_ok, -math.inf).max(1).values - q_a
+    loss = (w * td**2).mean() + config.demo_weight * (w * torch.where(e, j_e, 0.0)).mean()
+    return td.detach().numpy(), loss
+
+
+@pytest.mark.parametrize("target", ["double", "max", "munchausen"])
+def test_learner_path_applies_the_mask_of_s_and_of_s_prime_where_each_belongs(target: str) -> None:
+    """The learner's own path (a replay table's sample over the wire, ``combine``, ``update_from_batch``) with
+    safe headings at s and s' that differ and leave some headings out: its priorities, loss and gradient equal
+    the reference's, which takes the target's max over S(s') and the large-margin max over S(s). Positive
+    controls: the reference with the masks swapped, with S(s') ignored or with S(s) ignored gives other numbers."""
+    settings = {"double": {}, "max": {"double_dqn": False},
+                "munchausen": {"munchausen": 0.9, "munchausen_tau": 0.3, "munchausen_clip": -0.6}}[target]
+    learner = _learner(demo_weight=0.7, margin=0.8, **settings)
+    learner.update(**_batch(seed=5))  # move away from the initial weights (and the target from the online net)
+    learner.target.load_state_dict(learner.online.state_dict())
+    learner.update(**_batch(seed=6))
+    geometry, stored = _masked_transitions()
+    sample, index = _sampled_from_replay(geometry, stored, 40)
+    batch = sample.transitions
+    assert np.array_equal(batch.safe, stored.safe[index]) and np.array_equal(batch.demo, stored.demo[index])
+    safe, next_safe = _headings_of(stored.safe)[index], _headings_of(stored.next_safe)[index]
+    assert (~safe).any() and (~next_safe).any() and (safe != next_safe).any()  # masks that matter
+
+    online, target_net = _frozen_copies(learner)
+    obs = torch.from_numpy(build_observations(geometry, stored.uncertainty, stored.cells, stored.agent)[index])
+    next_obs = torch.from_numpy(build_observations(geometry, stored.next_uncertainty, stored.next_cells,
+                                                   stored.agent)[index])
+
+    def reference(s_mask: np.ndarray, next_mask: np.ndarray) -> tuple[np.ndarray, torch.Tensor]:
+        return _reference_masked_update(online, target_net, obs, next_obs, batch, sample.weights, learner.config,
+                                        s_mask, next_mask)
+
+    td, loss = reference(safe, next_safe)
+    online.zero_grad()
+    loss.backward()
+    result = learner.update_from_batch(geometry, batch, sample.weights)
+
+    np.testing.assert_allclose(result.abs_td, np.abs(td), rtol=1e-4, atol=1e-5)
+    assert result.loss == pytest.approx(float(loss), rel=1e-5)
+    gradients = dict(online.named_parameters())
+    for name, parameter in learner.online.named_parameters():
+        torch.testing.assert_close(parameter.grad, gradients[name].grad, rtol=1e-4, atol=1e-6, msg=name)
+    everything = np.ones_like(safe)
+    for wrong in ((next_safe, safe), (safe, everything), (everything, next_safe), (safe, safe),
+                  (next_safe, next_safe)):
+        other_td, other_loss = reference(*wrong)
+        assert not np.allclose(np.abs(other_td), result.abs_td, rtol=1e-3, atol=1e-4) \
+            or abs(float(other_loss) - result.loss) > 1e-3 * abs(result.loss), "a wrong mask gives the same update"
