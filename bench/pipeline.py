@@ -9,8 +9,9 @@
    shard process through the prefetcher vs sampled in-process.
 3. actor scaling: env-steps/s of 1..cores actor processes (each a ``FleetActor`` on 4 lakes, compact
    network, one thread) against N x one actor.
-4. bytes per transition on the wire (f16 and u8 uncertainty), weights broadcast (encode + query) for the
-   compact and paper networks.
+4. bytes per transition on the wire (f16 and u8 uncertainty), encode and decode transitions/s of a
+   64-transition message with its crc32 (the speed ``tests/test_wire.py`` no longer asserts), weights broadcast
+   (encode + query) for the compact and paper networks.
 5. CPU share of each role in a short ``lakefleet up`` on the default lake (not with ``--quick``: the
    stack's start-up would be most of that run, and the test suite starts that same stack in its own tests).
 
@@ -314,6 +315,29 @@ def _an_actors_message():
     return batch.take(np.arange(config.distributed.message_size)), config
 
 
+def codec_speed(batch, repeats: int = 200) -> list[dict[str, Any]]:
+    """Encode and decode transitions/s of one message of ``batch`` (with its crc32), each codec."""
+    shape = wire.BatchShape(batch.uncertainty.shape[1], batch.cells.shape[1], (58, 38))
+    message = wire.Transitions(0, 0, 0, np.ones(len(batch), dtype=np.float32), batch)
+    rows = []
+    for codec in ("f16", "u8"):
+        payload = wire.encode(message, uncertainty_codec=codec, checksum=True)
+        wire.decode(payload, wire.Transitions, shape=shape)  # compiled before it is timed
+        started = time.perf_counter()
+        for _ in range(repeats):
+            wire.encode(message, uncertainty_codec=codec, checksum=True)
+        encode_s = (time.perf_counter() - started) / repeats
+        started = time.perf_counter()
+        for _ in range(repeats):
+            wire.decode(payload, wire.Transitions, shape=shape)
+        decode_s = (time.perf_counter() - started) / repeats
+        rows.append({"what": f"encode, {len(batch)} unrelated maps ({codec}, crc32)", "value": len(batch) / encode_s,
+                     "unit": "transitions/s"})
+        rows.append({"what": f"decode, {len(batch)} unrelated maps ({codec}, crc32)", "value": len(batch) / decode_s,
+                     "unit": "transitions/s"})
+    return rows
+
+
 def wire_and_weights() -> list[dict[str, Any]]:
     from common.config import NetworkConfig
     from common.lake.env import lake_geometry
@@ -326,6 +350,7 @@ def wire_and_weights() -> list[dict[str, Any]]:
         message = wire.Transitions(0, 0, 0, np.ones(64, dtype=np.float32), batch)
         size = len(wire.encode(message, uncertainty_codec=codec))
         rows.append({"what": f"bytes per transition on the wire ({codec}, 64 unrelated maps)", "value": size / 64})
+    rows += codec_speed(batch)
     actor_batch, config = _an_actors_message()
     for codec in ("f16", "u8"):
         message = wire.Transitions(0, 0, 0, np.ones(len(actor_batch), dtype=np.float32), actor_batch)

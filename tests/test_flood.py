@@ -2,11 +2,14 @@
 
 A training run (``lakefleet up``: learner, two shards, one real actor) is flooded by four extra senders that
 put valid transitions as fast as zenoh lets them (and now and then a bad message). Halfway one shard is
-stopped outright (SIGSTOP) for a few seconds, longer than zenoh's default 5 s BLOCK ``wait_before_close``,
-then resumed. The test samples the resident memory of every process meanwhile. A shard's insert queue is
-bounded, so the backpressure must reach the senders (their puts block) instead of piling up in anyone's
+stopped outright (SIGSTOP) until every sender has been held in one put to it for longer than zenoh's default
+5 s BLOCK ``wait_before_close``, then resumed. The test samples the resident memory of every process
+meanwhile. A shard's insert queue is bounded, so the backpressure must reach the senders (their puts block,
+and the put each was held in returns only once the shard is resumed) instead of piling up in anyone's
 memory, and in the end the counters must balance exactly: transitions sent = transitions inserted, bad
-messages sent = rejects counted, no message missing from any sender's sequence.
+messages sent = rejects counted, no message missing from any sender's sequence. Every wait is on an event
+(counters, the senders' own reports of the put they are in) with a deadline that only bounds a hang: a
+loaded machine makes the test slower, not red. The flood's speed is ``lakefleet bench pipeline``'s.
 
 Past its inbox's hard bound a shard leaves the messages in zenoh's queue, and once that is full the senders'
 puts block: a shard the rate limiter does not hold refuses nothing. A rate-limited shard
@@ -38,12 +41,14 @@ from tests.test_fuzz import REPO, Stack, processes_of, tiny_lake, tiny_settings,
 N_FLOODERS = 4
 SHARDS = 2
 MESSAGE = 64  # transitions per flood message, as an actor's
-STALL_S = 6.0  # a shard is stopped this long: more than zenoh's default 5 s BLOCK wait_before_close
-PRE_WINDOW_S = 3.0  # shard 1's insert rate is measured this long before the stall, as the stall's control
-LATE_STALL_S = 3.0  # ... and in the stall's last seconds
+HELD_S = 6.0  # each sender is held in one put to the stopped shard this long: past zenoh's default 5 s
+# BLOCK wait_before_close (a lower bound on a wait: a loaded machine only waits longer)
+MEMORY_BOUND_MB = 64  # no process grows more during the flood: zenoh's queues and the inboxes are bounded
+HANG_S = 240.0  # bounds a hang; every wait returns as soon as what it waits for holds
+CONTROL_PUTS = 100  # puts a sender must complete before the stall and after it (it was not held then)
 
 FLOODER = r"""
-import json, signal, sys, time
+import json, os, signal, sys, threading, time
 import numpy as np
 sys.path.insert(0, {repo!r})
 from common.protocol import wire
@@ -59,28 +64,37 @@ for publisher in publishers:
 rng = np.random.default_rng({index})
 batches = [transitions({message}, rng) for _ in range(8)]
 priorities = np.ones({message}, dtype=np.float32)
-sent, bad, seq, puts, blocked = 0, [0] * {shards}, [0] * {shards}, 0, 0.0
-longest, started, done_at = 0.0, time.monotonic(), []
-first_second = None
+sent, bad, seq, puts = 0, [0] * {shards}, [0] * {shards}, 0
+longest, done_at = 0.0, []
+live = (0, -1, 0.0)  # (puts completed, the shard of the put in progress or -1, when that put began)
+
+
+def report():  # from its own thread (a blocked put lets it run): what the test waits on, every 0.1 s
+    while not stop:
+        with open({out!r} + ".live.tmp", "w") as f:
+            json.dump(list(live), f)  # one tuple, swapped whole by the main thread: never half updated
+        os.replace({out!r} + ".live.tmp", {out!r} + ".live")
+        time.sleep(0.1)
+
+
+threading.Thread(target=report, daemon=True).start()
 while not stop:
     shard = puts % {shards}
+    payload = wire.encode(wire.Transitions({actor_id}, seq[shard], 0, priorities, batches[puts % 8]))
+    began = time.monotonic()
+    live = (puts, shard, began)
     if puts % 97 == 0:  # now and then a bad message: it must be counted, not stored
         publishers[shard].put(b"\x93not a message")
         bad[shard] += 1
-    payload = wire.encode(wire.Transitions({actor_id}, seq[shard], 0, priorities, batches[puts % 8]))
-    began = time.monotonic()
     publishers[shard].put(payload)
-    took = time.monotonic() - began
-    longest, blocked = max(longest, took), blocked + (took if took > 0.01 else 0.0)
+    longest = max(longest, time.monotonic() - began)
     seq[shard] += 1
     sent += {message}
     puts += 1
     done_at.append(round(time.monotonic(), 3))  # the clock is the machine's: the test reads the same one
-    if first_second is None and time.monotonic() - started >= 1.0:
-        first_second = sent
+    live = (puts, -1, 0.0)
 with open({out!r}, "w") as f:
-    json.dump({{"sent": sent, "bad": bad, "puts": puts, "longest_put_s": longest, "blocked_s": blocked,
-               "first_second": first_second, "seconds": time.monotonic() - started, "done_at": done_at,
+    json.dump({{"sent": sent, "bad": bad, "puts": puts, "longest_put_s": longest, "done_at": done_at,
                "seq": seq}}, f)
 transport.close_session(session)  # its last puts leave zenoh's queue before the link closes
 """
@@ -134,43 +148,70 @@ def _start_flooders(tmp_path: Path, port: int, run: str, count: int,
     return procs, outs
 
 
+def _live(outs: list[Path]) -> list[tuple[int, int, float]] | None:
+    """Each flooder's latest report ``(puts completed, shard of the put in progress or -1, when it began)``,
+    or None while one has not reported yet."""
+    reports = []
+    for out in outs:
+        try:
+            puts, shard, began = json.loads(Path(f"{out}.live").read_text())
+        except (OSError, ValueError):
+            return None
+        reports.append((int(puts), int(shard), float(began)))
+    return reports
+
+
+def _each_put(outs: list[Path], more: int, than: list[int]) -> bool:
+    """Every flooder has completed ``more`` puts past its count in ``than``."""
+    live = _live(outs)
+    return live is not None and all(puts >= before + more for (puts, _, _), before in zip(live, than, strict=True))
+
+
+def _held(outs: list[Path], shard: int, held_s: float) -> list[int] | None:
+    """The put each flooder is in, when every one has been in a put to ``shard`` for ``held_s`` or longer."""
+    live, now = _live(outs), time.monotonic()
+    if live is None or not all(k == shard and now - began >= held_s for _, k, began in live):
+        return None
+    return [puts for puts, _, _ in live]
+
+
 @pytest.mark.slow
 def test_flood_with_a_stalled_shard_blocks_the_senders_and_loses_nothing(tmp_path):
     lake = tiny_lake(tmp_path)
     settings = tiny_settings(lake, **{"distributed.message_size": MESSAGE})
     flooders: list[subprocess.Popen] = []
     with Stack(tmp_path / "run", settings, actors=1, shards=SHARDS) as stack:
-        wait_until(lambda: stack.value("learner-0", "updates") > 0 and stack.value("actor-0", "sent") > 0, 120,
+        wait_until(lambda: stack.value("learner-0", "updates") > 0 and stack.value("actor-0", "sent") > 0, HANG_S,
                    "the stack to train")
         flooders, outs = _start_flooders(tmp_path, stack.port, stack.run_dir.name, N_FLOODERS)
         sampler = MemorySampler(stack.run_dir, [p.pid for p in flooders])
         sampler.start()
         try:
-            wait_until(lambda: all(stack.value(f"replay-{k}", "inserts") > 20_000 for k in range(SHARDS)), 60,
+            wait_until(lambda: all(stack.value(f"replay-{k}", "inserts") > 20_000 for k in range(SHARDS)), HANG_S,
                        "the flood to reach the shards")
             flood_start = time.monotonic()  # memory is compared from here on, after start-up
-            before_at, pre_window = stack.value("replay-1", "inserts"), [time.monotonic()]
-            time.sleep(PRE_WINDOW_S)
-            pre_window.append(time.monotonic())
-            stored_before = stack.value("replay-1", "inserts") - before_at  # the same shard, nothing stalled
+            # the control: unstalled, every sender completes puts (to both shards, in turn)
+            start_puts = [puts for puts, _, _ in _live(outs) or [(0, -1, 0.0)] * N_FLOODERS]
+            wait_until(lambda: _each_put(outs, CONTROL_PUTS, start_puts), HANG_S, "the senders' puts before the stall")
             shard = psutil.Process(int(stack.status()["replay-0"]["pid"]))
             shard.suspend()  # a stalled shard: it takes nothing, its queue and socket buffers fill
             try:
-                time.sleep(STALL_S - LATE_STALL_S)  # by now the buffers towards shard 0 are full
-                stalled_at, late_window = stack.value("replay-1", "inserts"), [time.monotonic()]
                 report_at = stack.status()["replay-0"]["time"]
-                time.sleep(LATE_STALL_S)
-                late_window.append(time.monotonic())
-                stored_in_stall = stack.value("replay-1", "inserts") - stalled_at  # the senders wait on shard 0
+                held: list[int] = []
+                wait_until(lambda: bool(held.extend(_held(outs, 0, HELD_S) or []) or held), HANG_S,
+                           f"every sender held in a put to the stopped shard for {HELD_S:.0f} s")
                 assert stack.status()["replay-0"]["time"] == report_at, "shard 0 went on reporting: not stopped"
+                resumed_at = time.monotonic()  # the held puts may return only after this
             finally:
                 shard.resume()
-            time.sleep(3.0)
+            # the control after: resumed, the senders go on
+            wait_until(lambda: _each_put(outs, CONTROL_PUTS, held), HANG_S, "the senders' puts after the stall")
             queues = max(stack.value(f"replay-{k}", "queue") for k in range(SHARDS))
             for proc in flooders:
                 proc.send_signal(signal.SIGTERM)
             for proc in flooders:
-                assert proc.wait(timeout=60) == 0
+                assert proc.wait(timeout=HANG_S) == 0
+            flood_end = time.monotonic()
             assert all(p.is_running() for p in processes_of(stack.run_dir))
             code = stack.stop()
         finally:
@@ -182,25 +223,22 @@ def test_flood_with_a_stalled_shard_blocks_the_senders_and_loses_nothing(tmp_pat
     floods = [json.loads(out.read_text()) for out in outs]
     assert code == 0 and stack.problems() == []
 
-    growth = {}  # process -> (RSS when the flood had started, peak after, growth), MB
+    growth = {}  # process -> (RSS when the flood had started, peak during it, growth), MB
     for pid, samples in sampler.samples.items():
-        after = [mb for t, mb in samples if t >= flood_start]
-        if len(after) >= 4:
-            growth[f"{sampler.names[pid]}:{pid}"] = (after[0], max(after), max(after) - after[0])
+        during = [mb for t, mb in samples if flood_start <= t <= flood_end]
+        if len(during) >= 4:
+            growth[f"{sampler.names[pid]}:{pid}"] = (during[0], max(during), max(during) - during[0])
     sent = final["actor-0"]["sent"] + sum(f["sent"] for f in floods)
     inserted = sum(final[f"replay-{k}"]["inserts"] for k in range(SHARDS))
     rejected = sum(final[f"replay-{k}"]["rejected"] for k in range(SHARDS))
     missing = sum(final[f"replay-{k}"].get("missing_messages", 0) for k in range(SHARDS))
     refused = sum(final[f"replay-{k}"].get("refused_inserts", 0) for k in range(SHARDS))
     bad_sent = sum(sum(f["bad"]) for f in floods)
-    print(f"\nflood: sent {sent:.0f} transitions ({sum(f['first_second'] or 0 for f in floods):.0f} by the "
-          f"flooders in their first second), inserted {inserted:.0f}, refused at the bound {refused:.0f}, "
-          f"bad sent {bad_sent}, rejected {rejected:.0f}, "
-          f"missing messages {missing:.0f}; stored by the other shard in the last {LATE_STALL_S:.0f} s of the "
-          f"{STALL_S:.0f} s stall "
-          f"{stored_in_stall:.0f} (before it, {stored_before:.0f} in {PRE_WINDOW_S:.0f} s); "
-          f"queue after {queues:.0f}; longest puts {[round(f['longest_put_s'], 1) for f in floods]} s, "
-          f"blocked {[round(f['blocked_s'], 1) for f in floods]} s")
+    released = [round(f["done_at"][p] - resumed_at, 3) for f, p in zip(floods, held, strict=True)]
+    print(f"\nflood: sent {sent:.0f} transitions, inserted {inserted:.0f}, refused at the bound {refused:.0f}, "
+          f"bad sent {bad_sent}, rejected {rejected:.0f}, missing messages {missing:.0f}; queue after {queues:.0f}; "
+          f"held puts {held} returned {released} s after the resume; longest puts "
+          f"{[round(f['longest_put_s'], 1) for f in floods]} s")
     at_start = sum(final[f"replay-{k}"].get("missing_at_start", 0) for k in range(SHARDS))
     print(f"  missing at the start of a sender's stream: {at_start:.0f}")
     lost_at_end = []  # (flooder, shard, messages it numbered after the last one the shard got)
@@ -219,23 +257,12 @@ def test_flood_with_a_stalled_shard_blocks_the_senders_and_loses_nothing(tmp_pat
     print("  final:", {name: {k: v for k, v in values.items() if not k.endswith("_per_s")}
                        for name, values in final.items()})
 
-    # backpressure: the flooders blocked in their puts while a shard was stopped (its queue is bounded by
-    # construction; what went past the bound is the refused count below)
-    assert all(f["longest_put_s"] > STALL_S / 2 for f in floods)
-    # ... so in the stall's last seconds they put (to either shard: they feed both in turn) far less than in as
-    # long a window before it (the control: they did put then). Counted where the puts return, in the senders:
-    # what the other shard stores meanwhile also drains its sockets' backlog (megabytes on loopback), so
-    # its figures, printed above, say when the flood's buffers emptied, not whether the senders waited.
-    def puts_in(window: list[float]) -> int:
-        return sum(window[0] <= t < window[1] for f in floods for t in f["done_at"])
-
-    puts_before, puts_in_stall = puts_in(pre_window), puts_in(late_window)
-    print(f"  flooders' puts: {puts_before} in the {PRE_WINDOW_S:.0f} s before the stall, {puts_in_stall} in the "
-          f"last {LATE_STALL_S:.0f} s of it")
-    assert puts_before / PRE_WINDOW_S > 1000 / MESSAGE, puts_before
-    assert puts_in_stall / LATE_STALL_S < 0.25 * puts_before / PRE_WINDOW_S, (puts_in_stall, puts_before)
-    # memory: no process grew by more than a bounded amount while the flood went on
-    assert growth and all(grew < 64 for _, _, grew in growth.values()), growth
+    # backpressure: each sender was held (above) in a put to the stopped shard, and that put returned only
+    # once the shard was resumed: the shard's resumption released it, not a closed link or a dropped message
+    assert all(f["done_at"][p] >= resumed_at for f, p in zip(floods, held, strict=True)), released
+    # memory: no process grew by more than a bounded amount while the flood went on (a queue that is not
+    # bounded grows by the flood's megabytes a second)
+    assert growth and all(grew < MEMORY_BOUND_MB for _, _, grew in growth.values()), growth
     # nothing dropped silently: every transition sent was inserted or refused and counted, every bad message
     # counted
     assert missing == 0 and at_start == 0 and lost_at_end == []
@@ -303,7 +330,7 @@ def test_rate_limited_shard_keeps_serving_many_senders(tmp_path):
                                                                       out=str(out))], cwd=REPO)
     procs = [host]
     try:
-        wait_until(out.exists, 60, "the shard to start")
+        wait_until(out.exists, HANG_S, "the shard to start")
         procs.append(subprocess.Popen([sys.executable, "-c", SAMPLER.format(repo=str(REPO), port=port, run=run)],
                                       cwd=REPO))
         flooders, _ = _start_flooders(tmp_path, port, run, RATE_LIMITED_SENDERS, shards=1)
@@ -312,16 +339,19 @@ def test_rate_limited_shard_keeps_serving_many_senders(tmp_path):
         def totals() -> dict[str, float]:
             return json.loads(out.read_text())
 
-        wait_until(lambda: totals().get("samples", 0) > 0, 60, "the first samples")
-        time.sleep(3.0)
+        wait_until(lambda: totals().get("samples", 0) > 0, HANG_S, "the first samples")
+        # the senders reach the inbox's bound: refused and counted ...
+        wait_until(lambda: totals().get("refused_inserts", 0) > 0, HANG_S, "the first refusal at the bound")
         before = totals()
-        time.sleep(4.0)
+        # ... and past it the shard goes on answering the learner's samples and taking inserts (deadlocked,
+        # its receive threads blocked in the insert callback, it answered none)
+        wait_until(lambda: all(totals().get(k, 0) >= before.get(k, 0) + more
+                               for k, more in (("samples", 20), ("inserts", 64))), HANG_S,
+                   "samples and inserts after the refusal")
         after = totals()
-        inserts, samples = (after.get(k, 0) - before.get(k, 0) for k in ("inserts", "samples"))
-        print(f"\nrate-limited shard, {RATE_LIMITED_SENDERS} senders: in 4 s {inserts:.0f} inserts, "
-              f"{samples:.0f} samples")
-        assert inserts > 0 and samples > 0
-        assert after.get("refused_inserts", 0) > 0  # the senders did reach the bound: refused and counted
+        print(f"\nrate-limited shard, {RATE_LIMITED_SENDERS} senders, after the first refusal: "
+              f"{after['inserts'] - before.get('inserts', 0):.0f} inserts, "
+              f"{after['samples'] - before.get('samples', 0):.0f} samples, {after['refused_inserts']:.0f} refused")
     finally:
         for proc in procs:
             proc.kill()

@@ -117,18 +117,27 @@ def test_teacher_clock_without_a_share_steps_the_teacher_every_time():
     assert all(clock.due(float(t)) for t in range(100))
 
 
+class _Enough(Exception):  # noqa: N818 - not an error: the end of the budget
+    """Raised from inside the trainer's loop once the test has seen the plan searches it counts on."""
+
+
+PLAN_SEARCHES = 8  # the run's budget, in the teacher's plan searches (a count, so a slow machine does as much)
+HANG_S = 900.0  # bounds only a trainer that never steps its teacher (start-up compiles for minutes under load)
+
+
 def test_in_process_trainer_steps_a_receding_horizon_teacher_within_its_share(tmp_path):
     """``lakefleet train --local`` with ``teacher="rh2"`` made expensive (each plan search sleeps 0.2 s, far
-    more than the trainer's own work per step): demonstrations reach replay, and the teacher's stepping time
-    is ``teacher_share`` of the run's, to within one teacher step plus one loop of the trainer's own work.
-    A trainer that skipped the clock would spend nearly all its time in the teacher (the upper bound fails),
-    one that never stepped the teacher none (the lower bound fails)."""
+    more than the trainer's own work per step), run for ``PLAN_SEARCHES`` plan searches: demonstrations reach
+    replay, and the teacher's stepping time is ``teacher_share`` of the run's, to within one teacher step plus
+    one loop of the trainer's own work (both measured in this run, so a loaded machine widens the slack instead
+    of failing). A trainer that skipped the clock would spend nearly all its time in the teacher (the upper
+    bound fails), one that never stepped the teacher none (the lower bound fails)."""
     from deploy.local import LocalTrainer
 
     share, sleep_s = 0.3, 0.2
     overrides = {"env.map": lake_map(tmp_path), "env.n_agents": 2, "env.distance_budget": 6.0, "lakes": 2,
                  "teacher": "rh2", "teacher_share": share, "network.kind": "ego", "replay.min_fill": 50,
-                 "checkpoint_every": 100_000, "keep_every_minutes": 0.0}
+                 "checkpoint_every": 100_000, "keep_every_minutes": 0.0, "episodes": 10**6}
     config = load_config(TrainConfig, overrides=overrides)
     trainer = LocalTrainer(config, tmp_path / "run")
     inserted = {"demo": 0, "policy": 0}
@@ -146,7 +155,7 @@ def test_in_process_trainer_steps_a_receding_horizon_teacher_within_its_share(tm
         time.sleep(sleep_s)
         return plan(lakes)
 
-    loops = {"n": 0, "refused": 0, "longest": 0.0, "last": None}
+    loops = {"n": 0, "refused": 0, "longest": 0.0, "longest_step": 0.0, "last": None}
     step = trainer.teacher.step
 
     def timed_step():  # called once a loop of the trainer: the longest loop bounds the clock's lag
@@ -156,18 +165,21 @@ def test_in_process_trainer_steps_a_receding_horizon_teacher_within_its_share(tm
         loops["last"] = at
         loops["n"] += 1
         out = step()
+        loops["longest_step"] = max(loops["longest_step"], time.perf_counter() - at)
         loops["refused"] += out is None
+        if planner.plan_searches >= PLAN_SEARCHES and inserted["demo"] > 0:
+            raise _Enough
         return out
 
     trainer.table.insert = counting_insert
     planner.headings = slow_plan
     trainer.teacher.step = timed_step
-    trainer.run(max_seconds=8.0, show_progress=False)
+    with pytest.raises(_Enough):  # the run's own end (episodes, the hang bound) does not raise
+        trainer.run(max_seconds=HANG_S, show_progress=False)
     clock = trainer.teacher.clock
-    elapsed = loops["last"] - clock.start  # to the last loop (not the run's closing save)
+    elapsed = loops["last"] - clock.start  # to the start of the last loop's teacher step
     assert inserted["demo"] > 0 and inserted["policy"] > inserted["demo"]
-    assert planner.plan_searches >= 5
+    assert planner.plan_searches >= PLAN_SEARCHES
     assert loops["refused"] > 0 and loops["n"] == loops["refused"] + planner.plan_searches
-    slack = loops["longest"] + 0.1
+    slack = max(loops["longest"], loops["longest_step"]) + 0.1
     assert share * elapsed - slack <= clock.spent <= share * elapsed + slack, (clock.spent, elapsed, slack)
-

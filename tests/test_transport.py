@@ -26,7 +26,10 @@ N_WATER, N_AGENTS, GRID = 827, 4, (58, 38)
 SHAPE = wire.BatchShape(N_WATER, N_AGENTS, GRID)
 
 
-def poll(condition: Callable[[], bool], timeout: float = 10.0) -> bool:
+HANG_S = 60.0  # every wait below returns as soon as what it waits for holds: this only bounds a hang
+
+
+def poll(condition: Callable[[], bool], timeout: float = HANG_S) -> bool:
     deadline = time.monotonic() + timeout
     while not condition():
         if time.monotonic() > deadline:
@@ -43,7 +46,7 @@ def pair() -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
     connector = None
     try:
         connector = transport.open_session(listen=[transport.endpoint(0)], connect=[transport.endpoint(port)])
-        assert transport.wait_for_peers(connector, 1, timeout=10.0)
+        assert transport.wait_for_peers(connector, 1, timeout=HANG_S)
         yield listener, connector
     finally:
         if connector is not None:
@@ -115,7 +118,8 @@ def test_blocking_puts_between_two_sessions_all_arrive_in_order(pair):
 def test_an_inbound_queue_keeps_what_arrives_until_taken_and_when_full_holds_the_sender(pair):
     """``transport.Inbound`` (a shard's insert key): samples wait in zenoh's FIFO for ``take``, oldest first,
     ``most`` at a time, and ``take`` never waits. While nobody takes, a full FIFO holds the sender's puts
-    (backpressure); once taken, every message arrives, in order: nothing was dropped."""
+    (backpressure): the sender's puts stop short of the last one, and stay stopped; once taken, every message
+    arrives, in order: nothing was dropped, and the sender finishes."""
     listener, connector = pair
     with pytest.raises(ValueError, match="capacity"):
         transport.Inbound(listener, keys.insert(RUN, 1), 0)
@@ -124,26 +128,33 @@ def test_an_inbound_queue_keeps_what_arrives_until_taken_and_when_full_holds_the
     publisher = transport.declare_data_publisher(connector, keys.insert(RUN, 0))
     assert transport.wait_matched(publisher)
     sent = [i.to_bytes(4, "little") * 8750 for i in range(1500)]  # 35 KB each: 52 MB, more than the sockets hold
-    done = threading.Event()
+    done, puts = threading.Event(), [0]
 
     def send() -> None:
         for payload in sent:
             publisher.put(payload)
+            puts[0] += 1
         done.set()
 
     sender = threading.Thread(target=send, daemon=True)
     sender.start()
-    time.sleep(1.5)
-    assert not done.is_set(), "the sender finished while nobody took: the FIFO did not hold it"
+    # wait until the sender has stopped (no put returned for a while) or finished: a held sender stops for
+    # good, an unheld one runs to the end (a pause of a loaded machine only makes the check below wait more)
+    deadline, seen, still = time.monotonic() + HANG_S, -1, 0
+    while not done.is_set() and still < 10 and time.monotonic() < deadline:
+        still = still + 1 if puts[0] == seen else 0
+        seen = puts[0]
+        time.sleep(0.1)
+    assert not done.is_set() and puts[0] < len(sent), "the sender finished while nobody took: nothing held it"
     received = inbound.take(3)
     assert received == sent[:3]  # oldest first, at most ``most``
-    deadline = time.monotonic() + 60
+    deadline = time.monotonic() + HANG_S
     while len(received) < len(sent) and time.monotonic() < deadline:
         taken = inbound.take(100)
         received += taken
         if not taken:
             time.sleep(0.001)
-    assert done.wait(10) and received == sent  # the positive control: taking let the sender finish
+    assert done.wait(HANG_S) and received == sent  # the positive control: taking let the sender finish
     inbound.undeclare()
 
 
@@ -186,24 +197,53 @@ def test_queryable_answers_a_get(pair):
     with pytest.raises(transport.QueryError, match="ValueError: too many") as failed:
         transport.query_one(connector, keys.sample(RUN, 0), wire.encode(wire.SampleRequest(2, 500, 0.4)))
     assert failed.value.code is None  # a failure, not a refusal
-    started = time.monotonic()
     with pytest.raises(TimeoutError):  # nobody answers this key
         transport.query_one(connector, keys.sample(RUN, 9), b"", timeout=0.5)
-    assert time.monotonic() - started < 2.0
     responder.undeclare()
     querier.undeclare()
 
 
-def test_query_to_a_silent_queryable_times_out(pair):
+def test_a_query_gives_up_after_its_own_timeout_and_a_longer_one_still_gets_its_late_answer(pair):
+    """Two queries to a queryable that holds them unanswered: the one with a short timeout raises TimeoutError
+    while the one with a long timeout, sent before it, still waits (each query keeps its own timeout, neither
+    the default's); answered after the first gave up, the second returns that answer. Ordered by events, not
+    measured: the only clock is the one a timeout is."""
     listener, connector = pair
-    silent = listener.declare_queryable(keys.weights_latest(RUN))  # a channel nobody reads
+    held = listener.declare_queryable(keys.weights_latest(RUN))  # queries wait in its channel until answered
     querier = connector.declare_querier(keys.weights_latest(RUN))
     assert transport.wait_matched(querier)
+    late: dict[str, object] = {}
+
+    def ask_long() -> None:
+        try:
+            late["reply"] = transport.query_one(connector, keys.weights_latest(RUN), b"long", timeout=10 * HANG_S)
+        except Exception as err:  # noqa: BLE001 - reported to the test below
+            late["error"] = err
+
+    asker = threading.Thread(target=ask_long, daemon=True)
+    asker.start()
+    queries: list[zenoh.Query] = []
+
+    def arrived() -> bool:
+        query = held.try_recv()
+        if query is not None:
+            queries.append(query)
+        return bool(queries)
+
+    assert poll(arrived)
+    assert transport.payload_bytes(queries[0].payload) == b"long"
     started = time.monotonic()
     with pytest.raises(TimeoutError, match="no reply"):
-        transport.query_one(connector, keys.weights_latest(RUN), b"", timeout=0.3)
-    assert 0.25 < time.monotonic() - started < 3.0
-    silent.undeclare()
+        transport.query_one(connector, keys.weights_latest(RUN), b"short", timeout=0.3)
+    # it waited for its timeout (a lower bound: a loaded machine only waits longer) ...
+    assert time.monotonic() - started >= 0.3 - 0.02
+    # ... while the long query still waits: the short one's timeout was its own
+    assert asker.is_alive() and late == {}
+    queries[0].reply(keys.weights_latest(RUN), b"late answer")
+    queries[0].drop()  # finalised: the querier stops waiting for more replies
+    asker.join(HANG_S)
+    assert late == {"reply": b"late answer"}
+    held.undeclare()
     querier.undeclare()
 
 
@@ -258,7 +298,7 @@ def test_open_session_refuses_in_a_forked_child(pair):
         except BaseException:  # noqa: BLE001 - the child reports any other failure by its exit code
             code = 2
         os._exit(code)
-    deadline = time.monotonic() + 10.0
+    deadline = time.monotonic() + HANG_S
     while True:
         done, status = os.waitpid(pid, os.WNOHANG)
         if done:
@@ -300,14 +340,11 @@ def run_sender(port: int, count: int) -> None:
     acked = threading.Event()
     ack = transport.subscribe(session, f"{keys.run(RUN)}/ack", lambda key, payload: acked.set())
     publisher = transport.declare_data_publisher(session, keys.insert(RUN, 0))
-    if not transport.wait_matched(publisher, timeout=20.0):
+    if not transport.wait_matched(publisher, timeout=HANG_S):
         sys.exit("sender: no subscriber")
-    payloads = [wire.encode(make_message(seq), checksum=True) for seq in range(count)]
-    started = time.perf_counter()
-    for payload in payloads:
-        publisher.put(payload)
-    print(f"sender: {count} puts in {time.perf_counter() - started:.3f} s", flush=True)
-    ok = acked.wait(30.0)
+    for seq in range(count):
+        publisher.put(wire.encode(make_message(seq), checksum=True))
+    ok = acked.wait(2 * HANG_S)
     ack.undeclare()
     session.close()
     sys.exit(0 if ok else "sender: no ack")
@@ -324,35 +361,29 @@ def receiver() -> Iterator[tuple[zenoh.Session, int]]:
 
 
 def test_second_process_sends_35kb_messages_that_all_arrive_intact(receiver):
+    """Every message a second process puts arrives once, in order, byte for byte what it built (the receiver
+    rebuilds each from its sequence number). Its speed is `lakefleet bench pipeline`'s raw Zenoh row."""
     session, port = receiver
     count = 300
-    arrivals: list[tuple[float, bytes]] = []
-    subscriber = transport.subscribe(session, keys.insert(RUN, 0),
-                                     lambda key, payload: arrivals.append((time.perf_counter(), payload)))
+    arrivals: list[bytes] = []
+    subscriber = transport.subscribe(session, keys.insert(RUN, 0), lambda key, payload: arrivals.append(payload))
     child = subprocess.Popen(
         [sys.executable, "-c", f"import test_transport; test_transport.run_sender({port}, {count})"],
         cwd=REPO, env={**os.environ, "PYTHONPATH": f"{REPO}{os.pathsep}{REPO / 'tests'}"},
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )
     try:
-        assert poll(lambda: len(arrivals) >= count or child.poll() is not None, timeout=40.0)
-        assert len(arrivals) == count, child.communicate(timeout=5)[0] if child.poll() is not None else ""
+        assert poll(lambda: len(arrivals) >= count or child.poll() is not None, timeout=2 * HANG_S)
+        assert len(arrivals) == count, child.communicate(timeout=HANG_S)[0] if child.poll() is not None else ""
         transport.put(session, f"{keys.run(RUN)}/ack", b"ok")
-        output, _ = child.communicate(timeout=20.0)
+        output, _ = child.communicate(timeout=2 * HANG_S)
         assert child.returncode == 0, output
     finally:
         if child.poll() is None:
             child.kill()
             child.wait()
         subscriber.undeclare()
-    sizes = {len(payload) for _, payload in arrivals}
-    for seq, (_, payload) in enumerate(arrivals):
+    for seq, payload in enumerate(arrivals):
         message = wire.decode(payload, wire.Transitions, shape=SHAPE)  # verifies the crc32
         assert message.seq == seq
-        expected = make_message(seq)
-        assert message.priorities.tobytes() == expected.priorities.tobytes()
-        assert message.batch.uncertainty.tobytes() == expected.batch.uncertainty.tobytes()
-    elapsed = arrivals[-1][0] - arrivals[0][0]
-    megabytes = sum(len(p) for _, p in arrivals) / 1e6
-    print(f"\n{count} messages of {min(sizes)}-{max(sizes)} bytes from a second process: "
-          f"{(count - 1) / elapsed:,.0f} messages/s, {megabytes / elapsed:.0f} MB/s ({output.strip()})")
+        assert payload == wire.encode(make_message(seq), checksum=True)  # every byte as built

@@ -4,7 +4,6 @@ that names the field."""
 from __future__ import annotations
 
 import logging
-import time
 from collections.abc import Callable
 from typing import Any
 
@@ -483,25 +482,38 @@ def test_bad_input_counter_counts_every_reject_and_logs_once_per_period(caplog):
     assert "dropped 5 bad input(s) since the last line" in lines[2]  # the 4 suppressed plus this one
 
 
-# --------------------------------------------------------------------------------------------- throughput
+# ------------------------------------------------------------------------------------------- repeated use
+# (the codec's speed is `lakefleet bench pipeline`'s "wire and weights" table, not a test's)
 
 
-def test_transitions_encode_decode_throughput():
+def test_encoding_a_message_again_gives_the_same_bytes_and_leaves_it_unchanged():
+    """An actor encodes each message once, a benchmark many times: encoding is a function of the message
+    (the same bytes every time, the message's arrays untouched, for both codecs with the crc32), and each
+    decode of one payload is the message that was sent (f16: byte for byte; u8: within half a step)."""
     message = make_transitions(64)
-    repeats = 200
+    before = {name: getattr(message.batch, name).tobytes() for name in TransitionBatch.field_names()}
+    priorities = message.priorities.tobytes()
     for codec in ("f16", "u8"):
-        payload = wire.encode(message, uncertainty_codec=codec, checksum=True)
-        started = time.perf_counter()
-        for _ in range(repeats):
-            wire.encode(message, uncertainty_codec=codec, checksum=True)
-        encode_s = (time.perf_counter() - started) / repeats
-        started = time.perf_counter()
-        for _ in range(repeats):
-            wire.decode(payload, wire.Transitions, shape=SHAPE)
-        decode_s = (time.perf_counter() - started) / repeats
-        print(f"\n{codec}: {len(payload)} bytes ({len(payload) / 64:.0f} per transition); "
-              f"encode {64 / encode_s:,.0f} transitions/s, decode {64 / decode_s:,.0f} transitions/s")
-        assert 64 / encode_s > 5_000 and 64 / decode_s > 5_000  # loose: a shared CPU core
+        payloads = {wire.encode(message, uncertainty_codec=codec, checksum=True) for _ in range(5)}
+        assert len(payloads) == 1, codec
+        assert {name: getattr(message.batch, name).tobytes() for name in before} == before, codec
+        assert message.priorities.tobytes() == priorities
+        payload = payloads.pop()
+        for _ in range(3):
+            back = wire.decode(payload, wire.Transitions, shape=SHAPE)  # checks the crc32
+            assert (back.actor_id, back.seq, back.weights_version) == (3, 17, 42)
+            assert back.priorities.tobytes() == priorities
+            if codec == "f16":
+                assert_same_batch(back.batch, message.batch)
+                continue
+            for name in ("uncertainty", "next_uncertainty"):
+                sent = getattr(message.batch, name).astype(np.float32)
+                assert np.abs(getattr(back.batch, name).astype(np.float32) - sent).max() <= 0.5 / 255 + 1e-3
+            for name in set(before) - {"uncertainty", "next_uncertainty"}:
+                assert getattr(back.batch, name).tobytes() == before[name], name
+    # positive control: a changed message encodes to other bytes
+    message.batch.reward[0] += 1.0
+    assert wire.encode(message, checksum=True) != wire.encode(make_transitions(64), checksum=True)
 
 
 def test_batch_check_kernels_match_their_numpy_twins():
