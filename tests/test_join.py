@@ -1,12 +1,19 @@
-"""The parts of ``lakefleet up --join`` that need no second host: the learner's join desk (ids handed out
-once, kept across a restart, bad requests counted), the shard rotation rule, and the joining host's plan.
-The join over a real link is ``tests/test_hosts.py``."""
+"""``lakefleet up --join``: the learner's join desk (ids handed out once, kept across a restart, bad requests
+counted), the shard rotation rule, the joining host's plan, and a real ``up --listen`` joined by a real
+``up --join`` on this machine's loopback (the config the joining host writes, byte for byte). The join across
+two network namespaces, with a cut link, is ``tests/test_hosts.py``."""
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import os
+import random
+import signal
 import socket
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
@@ -182,3 +189,106 @@ def test_endpoints_and_passwords_are_checked_before_anything_starts(tmp_path):
     insecure = HostPlan("r", "tcp/10.0.0.5:7447", auth_file=check_remote(["tcp/10.0.0.5:7447"], None, True),
                         insecure=True)
     assert insecure.remote == ("--allow-remote", "--insecure")
+
+
+# ----------------------------------------------------------------------------------------------------------
+# A real join on one machine: `up --listen` and `up --join`, both on 127.0.0.1
+
+HANG_S = 600.0  # bounds a hang only: on a 2-core machine loaded many times over a stack takes minutes to start
+
+
+def _free_ports(count: int) -> int:
+    """The first of ``count`` consecutive ports free on 127.0.0.1 a moment ago, below the ephemeral range (where
+    the processes' own port-0 sockets land), so no other socket is likely to take one before it is bound."""
+    rng = random.Random()
+    for _ in range(200):
+        first = rng.randrange(20000, 32000 - count)
+        probes = []
+        try:
+            for port in range(first, first + count):
+                probe = socket.socket()
+                probes.append(probe)
+                probe.bind(("127.0.0.1", port))
+            return first
+        except OSError:
+            continue
+        finally:
+            for probe in probes:
+                probe.close()
+    raise AssertionError("no block of free ports on 127.0.0.1")
+
+
+def _json(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return {}
+
+
+def _stop(procs: list[subprocess.Popen]) -> list[int]:
+    for proc in procs:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+    codes = []
+    for proc in procs:
+        try:
+            codes.append(proc.wait(timeout=HANG_S))
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            codes.append(proc.wait(timeout=30))
+    return codes
+
+
+@pytest.mark.slow
+def test_a_joining_host_writes_the_config_the_learner_handed_out_byte_for_byte(tmp_path):
+    """``lakefleet up --listen`` (learner, one shard, one actor) and ``lakefleet up --join`` from a second run
+    directory, both real launchers on 127.0.0.1: the joining host's ``config.toml`` is the listening host's
+    ``config.toml`` byte for byte (both read from disk, nothing recomputed), and the joined launcher is live in
+    the run (it mirrors the learner's reports into its own directory)."""
+    from tests.test_fuzz import REPO, tiny_lake, tiny_settings, wait_until
+
+    lake = tiny_lake(tmp_path)
+    settings = [arg for s in tiny_settings(lake, seed=4242) for arg in ("--set", s)]
+    run_dir, joined_dir = tmp_path / f"listen-{os.getpid()}", tmp_path / "joined"
+    first = _free_ports(5)  # the listening host's learner, launcher, shard and actor; the joining launcher
+    seed, joiner_listen = f"tcp/127.0.0.1:{first}", f"tcp/127.0.0.1:{first + 4}"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
+    out = {name: (tmp_path / f"{name}.out").open("w") for name in ("listener", "joiner")}
+
+    def said(name: str) -> str:
+        if not out[name].closed:
+            out[name].flush()
+        return (tmp_path / f"{name}.out").read_text(errors="replace")
+
+    def launch(name: str, *args: str) -> subprocess.Popen:
+        return subprocess.Popen([sys.executable, "-m", "deploy.cli", "up", "--rerun", "off", *args], cwd=REPO,
+                                stdout=out[name], stderr=subprocess.STDOUT, env=env)
+
+    procs = [launch("listener", "--listen", seed, "--out", str(run_dir), "--actors", "1", "--shards", "1",
+                    *settings)]
+    try:
+        # the learner has reported: its join desk answers (it is declared before the first report)
+        wait_until(lambda: procs[0].poll() is not None or (run_dir / "status" / "learner-0.json").exists(), HANG_S,
+                   "the listening host's learner to report")
+        assert procs[0].poll() is None, said("listener")[-3000:]
+        # a host that runs no process of its own: what it writes is the handoff alone
+        procs.append(launch("joiner", "--join", seed, "--listen", joiner_listen, "--out", str(joined_dir),
+                            "--actors", "0", "--shards", "0"))
+        wait_until(lambda: procs[1].poll() is not None or (
+            (joined_dir / "supervisord.conf").exists()
+            and _json(joined_dir / "status" / "learner-0.json").get("host") == "the learner's host"
+            and _json(run_dir / "status" / "learner-0.json").get("values", {}).get("hosts_joined") == 1), HANG_S,
+            "the joining host to join and mirror the learner's reports")
+        assert procs[1].poll() is None, said("joiner")[-3000:]
+        handed_out = (run_dir / "config.toml").read_bytes()  # what `up --listen` wrote, the learner read and sent
+        written = (joined_dir / "config.toml").read_bytes()
+    finally:
+        codes = _stop(procs[::-1])
+        for stream in out.values():
+            stream.close()
+    assert written == handed_out, (written.decode(errors="replace"), handed_out.decode(errors="replace"))
+    # the comparison has teeth: the run's config is this test's, not what any host would write by default
+    text = handed_out.decode()
+    assert str(lake) in text and "seed = 4242" in text and "n_agents = 2" in text, text
+    assert f"joined run {run_dir.name}" in said("joiner"), said("joiner")[-3000:]
+    assert codes == [0, 0], (codes, said("joiner")[-2000:], said("listener")[-2000:])
