@@ -180,3 +180,86 @@ def test_pending_transitions_go_out_as_whole_messages_and_the_remainder_waits() 
         else:
             assert all(len(p) == size for p in parts)  # only whole messages go out
             assert len(rest) == count % size and len(parts) == count // size
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Ape-X epsilons: what reaches each actor of a run, and how it acts with it
+
+
+class ActionLog:
+    """The lakes of an actor, writing down the headings each step was given."""
+
+    def __init__(self, lakes) -> None:
+        self._lakes = lakes
+        self.actions: list[np.ndarray] = []
+
+    def __getattr__(self, name: str):
+        return getattr(self._lakes, name)
+
+    def step(self, actions):
+        self.actions.append(np.array(actions))
+        return self._lakes.step(actions)
+
+
+def off_greedy(actor: FleetActor, steps: int) -> tuple[int, float, float]:
+    """Step ``actor``; returns how many headings differed from the greedy ones, and the mean and variance
+    of that count for an actor exploring with ``epsilon``: a random allowed heading (one of ``k``) differs
+    from the greedy one with probability ``epsilon (1 - 1 / k)``."""
+    log = ActionLog(actor.lakes)
+    actor.lakes = log
+    differ, mean, var = 0, 0.0, 0.0
+    for _ in range(steps):
+        obs, safe = actor.obs, log.safe_headings()
+        greedy = actor.greedy_actions(obs.reshape(-1, *obs.shape[2:]), safe.reshape(-1, safe.shape[-1]))
+        actor.step()
+        differ += int((log.actions[-1].reshape(-1) != greedy).sum())
+        allowed = (safe | ~safe.any(axis=-1, keepdims=True)).reshape(-1, safe.shape[-1]).sum(axis=1)
+        p = actor.epsilon * (1 - 1 / allowed)
+        mean, var = mean + float(p.sum()), var + float((p * (1 - p)).sum())
+    actor.lakes = log._lakes
+    return differ, mean, var
+
+
+def test_each_actor_of_a_run_explores_with_its_ape_x_epsilon(tmp_path):
+    """The actor node (``actors.service.ActorNode``, on a real session of the run) of index i of N, with a
+    plain network (``network.noisy = false``), explores with ``base ** (1 + 7 i / (N - 1))`` (Ape-X; base
+    alone for N = 1), computed here; with noisy layers with none. The actors of N = 3 are then stepped and
+    their headings off the greedy ones counted against that epsilon (the processes' own reports of it are
+    checked in ``tests/test_conservation.py``)."""
+    import argparse
+    import signal
+
+    from actors.service import ActorNode
+    from common.runtime.service import Service, add_service_arguments
+    from tests.test_conservation import LearnerSide, make_run
+
+    base = 0.4
+    handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}  # a Service takes them
+    try:
+        for noisy in (False, True):
+            run_dir = (tmp_path / f"noisy-{str(noisy).lower()}").resolve()
+            config = make_run(run_dir, **{"network.noisy": noisy, "distributed.ape_x_epsilon": base})
+            learner = LearnerSide(config, run_dir.name)
+            parser = argparse.ArgumentParser()
+            add_service_arguments(parser)
+            service = Service("actor", 0, parser.parse_args(
+                ["--run-dir", str(run_dir), "--connect", f"tcp/127.0.0.1:{config.distributed.port}"]))
+            try:
+                for n_actors in (1, 2, 3):
+                    for index in range(n_actors):
+                        node = ActorNode(service, index, n_actors)
+                        expected = 0.0 if noisy else base ** (1 + (7 * index / (n_actors - 1) if n_actors > 1 else 0))
+                        assert node.actor.epsilon == pytest.approx(expected, rel=1e-12, abs=0), (noisy, n_actors, index)
+                        if n_actors == 3 and not noisy:
+                            differ, mean, var = off_greedy(node.actor, 60)
+                            assert abs(differ - mean) <= 5 * var**0.5 + 1, (index, differ, mean, var)
+                        service.stop.set()  # as on SIGTERM: nothing stepped here is for a shard (none is up)
+                        node.close()
+                        service.stop.clear()
+            finally:
+                service.stop.set()
+                service.close()
+                learner.close()
+    finally:
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)

@@ -346,52 +346,76 @@ def test_a_stopping_shard_takes_what_still_arrives_before_it_lets_go(sessions) -
     """``settle`` (a shard's shutdown, before it undeclares its insert subscription): the flow signal says
     stop at once, and messages that still come in (a socket's backlog after a flood) are inserted until none
     has come for ``quiet_s``; a sender that never stops is given up on after ``most_s``. The messages come
-    over zenoh, into the shard as its process serves it."""
+    over zenoh, into the shard as its process serves it (the process itself: ``tests/test_conservation.py``).
+
+    Nothing here reads a clock: each sender puts its next message only once the shard holds the one before,
+    so the shard can only hold them all if it went on taking past each one; the quiet windows are generous
+    against a loaded machine's pauses, and the give-up case has a window it cannot reach."""
     import threading
 
     server_session, client, _ = sessions
-    shard = ShardServer(small_config(**{"replay.capacity": 1000}), 0, SHAPE, seed=0, queue_messages=4)
+    # room for every message below (a full shard overwrites: its size would stop counting what came in)
+    shard = ShardServer(small_config(**{"replay.capacity": 8000}), 0, SHAPE, seed=0, queue_messages=4)
+    assert shard.store.capacity >= 400 * 4
     entities = serve(server_session, shard, "t6")
     publisher = transport.declare_data_publisher(client, transport.keys.insert("t6", 0))
     assert transport.wait_matched(publisher)
+    signals: list[float] = []
+    closing = threading.Event()
+
+    def on_flow(_key: str, payload: bytes) -> None:
+        signals.append(wire.decode(payload, wire.Status).values["accepting"])
+        if not signals[-1]:
+            closing.set()
+
+    flow = transport.subscribe(client, transport.keys.flow("t6", 0), on_flow)
     rng = np.random.default_rng(6)
     messages = [wire.encode(wire.Transitions(5, seq, 0, np.ones(4, dtype=np.float32), transitions(4, rng)))
-                for seq in range(12)]
-    assert shard.accepting  # the control: a running shard accepts
+                for seq in range(400)]
+    sent = [0]
 
-    def late(batch: list[bytes], gap_s: float) -> threading.Thread:
+    def paced(count: int, until: threading.Event) -> threading.Thread:
+        """Put the next ``count`` messages (or until ``until``), each once the shard holds the one before."""
         def send() -> None:
-            for payload in batch:
-                time.sleep(gap_s)
-                publisher.put(payload)
+            for _ in range(count):
+                if until.is_set():
+                    return
+                held = shard.store.size
+                publisher.put(messages[sent[0]])
+                sent[0] += 1
+                while shard.store.size < held + 4 and not until.is_set():
+                    time.sleep(0.002)
         thread = threading.Thread(target=send)
         thread.start()
         return thread
 
+    never = threading.Event()
     try:
-        # nothing arrives: it lets go after quiet_s
-        started = time.monotonic()
-        assert shard.settle(quiet_s=0.3, most_s=10.0)
-        assert 0.3 <= time.monotonic() - started < 5.0 and not shard.accepting
-        # ten messages 0.1 s apart after the stop began: all inserted, and it waited for the last one
-        thread = late(messages[:10], 0.1)
-        started = time.monotonic()
-        assert shard.settle(quiet_s=0.3, most_s=10.0)
-        took = time.monotonic() - started
+        shard.drain(timeout=0.05)  # the control: a running shard accepts, and says so
+        assert shard.accepting
+        assert shard.settle(quiet_s=0.3, most_s=60.0)  # nothing arrives: it lets go once quiet
+        assert closing.wait(60.0) and not shard.accepting
+        assert 1.0 in signals and signals[-1] == 0.0
+        # ten messages, each sent once the one before is in: all inserted, so it went on past each arrival
+        thread = paced(10, never)
+        assert shard.settle(quiet_s=2.0, most_s=120.0)
         thread.join()
-        assert shard.store.size == 40 and took >= 1.0 + 0.3 - 0.05, took
-        # a sender that keeps going (a message every 0.2 s) past most_s: settle gives up and says so, where the
-        # same settings let go of a sender that stopped (the two messages before it, the control)
-        thread = late(messages[10:], 0.2)
-        assert shard.settle(quiet_s=0.5, most_s=3.0)
-        thread.join()
-        endless = late([messages[0]] * 15, 0.2)  # 3 s of messages (repeats: counted as gaps, stored all the same)
-        started = time.monotonic()
-        assert not shard.settle(quiet_s=0.5, most_s=1.5)
-        assert time.monotonic() - started < 2.5
+        assert shard.store.size == 40 == 4 * sent[0]
+        # a sender that keeps going: with a quiet window it cannot reach, settle gives up at most_s and says
+        # so, having taken what came meanwhile
+        stop = threading.Event()
+        endless = paced(len(messages) - sent[0], stop)
+        assert not shard.settle(quiet_s=1e6, most_s=2.0)
+        stop.set()
         endless.join()
+        assert sent[0] > 10
+        # the control: once the sender stopped, the same shard settles, with everything sent inserted
+        assert shard.settle(quiet_s=0.3, most_s=60.0)
+        assert shard.store.size == 4 * sent[0]
     finally:
+        never.set()
         shard.stop_serving(entities)
+        flow.undeclare()
         publisher.undeclare()
 
 
