@@ -8,6 +8,11 @@ It records what a new user sees, with the commands a user runs, then photographs
    (3) default missions with ``--rerun save``: a scenario tab, every policy side by side with the summary
    table (``viewer-evaluation.png``), and the evaluation's own figures (``paths.png``, ``curves.png``).
 
+The viewer opens a file at its end, where a mission's map is finished and an actor's newest episode may have
+just begun (step 0: an empty map): the actor and scenario tabs are shot from a copy cut halfway through the last
+episode the file finishes (``rerun rrd split`` on the ``step`` timeline; the copy keeps only what is on that
+timeline, the episodes and missions), so that they show boats under way.
+
 The photographs are taken by a screenshot tool: a program called as ``TOOL OUT_PREFIX FILE.rrd --wait S
 --shots 1 --size WxH [--click X,Y]`` that serves the files with ``rerun --serve-web`` and shoots headless
 Chromium (the development machines have one as ``../shared/tools/rerun-screenshot``; ``--tool`` names it).
@@ -48,6 +53,31 @@ def _shoot(tool: str, recording: Path, out: Path, click: str | None, wait: float
     print(f"wrote {out}", flush=True)
 
 
+def _cut_mid_episode(recording: Path, summary: str, scratch: Path) -> Path:
+    """A copy of ``recording`` that ends halfway through the last episode of ``summary`` (an episode logger's
+    ``.../summary`` entity, one row at each finished episode's last ``step``)."""
+    import warnings
+
+    from rerun.chunk import RrdReader
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # a file without a footer is read by a whole-file scan
+        ends = sorted(step for chunk in RrdReader(recording).stream()
+                      if chunk.entity_path.lstrip("/") == summary and not chunk.is_static
+                      for step in chunk.to_record_batch().column("step").to_pylist())
+    if not ends:
+        return recording  # no finished episode: the file as it is
+    start = ends[-2] + 1 if len(ends) > 1 else 0
+    cut = (start + ends[-1]) // 2 + 1
+    rerun = shutil.which("rerun", path=str(Path(sys.executable).parent)) or "rerun"
+    scratch.mkdir(parents=True, exist_ok=True)
+    subprocess.run([rerun, "rrd", "split", "--output-dir", str(scratch), "--timeline", "step", "--time", str(cut),
+                    str(recording)], check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    after = f"{recording.stem}_{cut}__"  # the part from `cut` on
+    (before,) = [f for f in scratch.glob(f"{recording.stem}_*.rrd") if not f.name.startswith(after)]
+    return before
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m deploy.screenshots", description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="docs", help="where the images go (docs)")
@@ -67,9 +97,13 @@ def main(argv: list[str] | None = None) -> int:
               "--rerun", "save", "--rerun-every", "2", "--out", str(train)], Path(work) / "train.log")
         _run([*lakefleet, "evaluate", "--policies", "greedy,rss,drl:pretrained", "--limit", str(args.missions),
               "--rerun", "save", "--out", str(evaluate)], Path(work) / "evaluate.log")
+        actor = _cut_mid_episode(train / "rerun" / "local-0.rrd", "actors/0/episode/summary", Path(work) / "cut-train")
         for name, click in TABS.items():
-            _shoot(args.tool, train / "rerun" / "local-0.rrd", out / name, click, args.wait)
-        _shoot(args.tool, evaluate / "rerun" / "evaluate-0.rrd", out / "viewer-evaluation.png", None, args.wait)
+            _shoot(args.tool, actor if name == "viewer-actor.png" else train / "rerun" / "local-0.rrd", out / name,
+                   click, args.wait)
+        missions = _cut_mid_episode(evaluate / "rerun" / "evaluate-0.rrd", "evaluation/greedy/0/summary",
+                                    Path(work) / "cut-evaluate")
+        _shoot(args.tool, missions, out / "viewer-evaluation.png", None, args.wait)
         for figure in ("paths.png", "curves.png"):
             shutil.copy(evaluate / figure, out / f"evaluation-{figure}")
             print(f"wrote {out / f'evaluation-{figure}'}", flush=True)

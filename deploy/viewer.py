@@ -120,6 +120,44 @@ def view(run_dir: str | Path, *, web: bool = False, dry_run: bool = False) -> in
               f"  lakefleet view {shlex.quote(str(run_dir))} --web")
         return 1
     print(shlex.join(command))
-    import subprocess
+    return run_viewer(command)
 
-    return subprocess.call(command)
+
+STOP_WAIT_S = 10.0  # how long a stopped viewer's processes get to exit before they are killed
+
+
+def run_viewer(command: list[str]) -> int:
+    """Run ``command`` (``view_command``) until it exits, in a process group of its own; SIGTERM, SIGINT or
+    SIGHUP to this process stop the whole group (``rerun`` is a Python wrapper that runs the binary as its
+    child: a signal to this process alone, or to the wrapper alone, would leave the binary serving on its
+    ports). Returns the viewer's exit status, or 0 when it was stopped so."""
+    import signal
+    import subprocess
+    import time
+
+    proc = subprocess.Popen(command, start_new_session=True)
+    stopped: list[int] = []
+
+    def stop(signum: int, _frame: object) -> None:
+        stopped.append(signum)
+        try:
+            os.killpg(proc.pid, signal.SIGINT if signum == signal.SIGINT else signal.SIGTERM)
+        except ProcessLookupError:
+            pass
+
+    previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)}
+    try:
+        code = proc.wait()
+        deadline = time.monotonic() + STOP_WAIT_S
+        while True:  # the wrapper has exited: the binary (same group) goes with it
+            try:
+                os.killpg(proc.pid, signal.SIGKILL if time.monotonic() > deadline else 0)
+            except (ProcessLookupError, PermissionError):
+                break
+            if time.monotonic() > deadline + 1.0:  # only zombies left: nothing that serves
+                break
+            time.sleep(0.1)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return 0 if stopped else code

@@ -298,7 +298,16 @@ def test_the_layout_leads_with_the_users_curves_and_shows_no_empty_panel():
     stack = viz.layout(actors=[0, 1], training=True)
     tabs = {tab.name: tab for tab in stack.root_container.contents}
     assert "replay fill per shard" in _names(tabs["diagnostics"]) and "actor 1" in tabs
-    assert "uncertainty colours: 0 (left) to 1 (right)" in _names(tabs["actor 0"])
+    # the colour bars and the boats' legend are drawn beside each map, in its own view, not in panels of their own
+    assert _names(tabs["actor 0"]) == ["actor 0: uncertainty and paths", "actor 0: water-quality field and paths",
+                                       "recorded episodes"]
+    views = {view.name: view for view in tabs["actor 0"].contents}
+    uncertainty = str(views["actor 0: uncertainty and paths"].contents)
+    field = str(views["actor 0: water-quality field and paths"].contents)
+    for contents, bar in ((uncertainty, "uncertainty"), (field, "ground_truth")):
+        for entity in ("boats", "boat_outlines", "paths", "starts", "legend/boats/**", f"legend/{bar}/**"):
+            assert f"$origin/{entity}" in contents, (bar, entity)
+    assert "legend/ground_truth" not in uncertainty and "legend/uncertainty" not in field
     assert all(name for tab in tabs.values() for name in _names(tab))  # every panel says what it shows
 
 
@@ -308,7 +317,7 @@ def test_the_evaluation_layout_puts_every_policy_of_a_scenario_side_by_side():
     assert list(tabs) == ["scenario 0", "scenario 4"]
     assert _names(tabs["scenario 0"])[:3] == ["greedy", "drl", "rh5"]
     assert "evaluation summary" in _names(tabs["scenario 0"])  # the table beside the first scenario
-    assert "evaluation summary" not in _names(tabs["scenario 4"])
+    assert _names(tabs["scenario 4"]) == ["greedy", "drl", "rh5"]  # no panel of colour bars beside the maps
 
 
 def test_recorded_frames_carry_the_update_of_the_weights_they_were_played_with(tmp_path):
@@ -326,3 +335,147 @@ def test_recorded_frames_carry_the_update_of_the_weights_they_were_played_with(t
     entities = read_recording(recorder.path)
     frames = entities["actors/0/episode/uncertainty"]
     assert frames["rows"] == 4 and frames["update"] == [120] * 4  # step 0 and three steps, sent at the flush
+
+
+def static_columns(path: Path) -> dict[str, dict]:
+    """Per entity, its static data: component column -> the first row's value."""
+    from rerun.chunk import RrdReader
+
+    out: dict[str, dict] = defaultdict(dict)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for chunk in RrdReader(path).stream():
+            if chunk.is_static:
+                batch = chunk.to_record_batch()
+                for name in batch.schema.names:
+                    if ":" in name:
+                        out[chunk.entity_path.lstrip("/")][name] = batch.column(name).to_pylist()[0]
+    return dict(out)
+
+
+def temporal_rows(path: Path, entity: str, column: str) -> list[tuple[int, object]]:
+    """``(step, value of column)`` of every temporal row of ``entity``, by step."""
+    from rerun.chunk import RrdReader
+
+    rows = []
+    for chunk in RrdReader(path).stream():
+        if chunk.entity_path.lstrip("/") == entity and not chunk.is_static:
+            batch = chunk.to_record_batch()
+            rows += zip(batch.column("step").to_pylist(), batch.column(column).to_pylist(), strict=True)
+    return sorted(rows, key=lambda row: row[0])
+
+
+def rgba(colours) -> list[int]:
+    """Rerun's packed ``0xRRGGBBAA`` of RGB(A) colours."""
+    colours = np.asarray(colours, dtype=np.int64)
+    alpha = colours[:, 3] if colours.shape[1] == 4 else 255
+    return list((colours[:, 0] << 24) | (colours[:, 1] << 16) | (colours[:, 2] << 8) | alpha)
+
+
+def legend_problems(path: Path, prefix: str, n_boats: int) -> list[str]:
+    """What a viewer of ``prefix``'s maps would miss: each boat's name and colour (the annotation context, the
+    boats' class ids, the legend beside the map), a start square per boat at every episode's step 0, and
+    the colour bars' tick labels."""
+    static, problems = static_columns(path), []
+    names, colours = [f"boat {k}" for k in range(n_boats)], rgba(viz.boat_colours(n_boats))
+    context = (static.get(prefix, {}).get("AnnotationContext:context") or [[]])[0]  # one context: a class map
+    classes = {c["class_id"]: c["class_description"]["info"] for c in context}
+    if [(classes.get(k) or {}).get("label") for k in range(n_boats)] != names:
+        problems.append("annotation context: no name per boat")
+    elif [classes[k]["color"] for k in range(n_boats)] != colours:
+        problems.append("annotation context: the names are not in the boats' colours")
+    boats = static.get(f"{prefix}/boats", {})
+    if boats.get("Points2D:class_ids") != list(range(n_boats)) or boats.get("Points2D:colors") != colours:
+        problems.append("boats: no class id and colour per boat")
+    legend = static.get(f"{prefix}/legend/boats", {})
+    if legend.get("Points2D:labels") != names or legend.get("Points2D:colors") != colours \
+            or legend.get("Points2D:show_labels") != [True]:
+        problems.append("legend: no colour with its name shown per boat")
+    if static.get(f"{prefix}/legend/boats/start", {}).get("Boxes2D:labels") != ["start cell"]:
+        problems.append("legend: the start square is not explained")
+    for bar in ("uncertainty", "ground_truth"):
+        ticks = static.get(f"{prefix}/legend/{bar}/ticks", {}).get("Points2D:labels") or []
+        if len(ticks) != 3 or f"{prefix}/legend/{bar}/bar" not in static:
+            problems.append(f"legend: no {bar} colour bar with ticks")
+    if static.get(f"{prefix}/starts", {}).get("Boxes2D:colors") != colours:
+        problems.append("starts: not one square in each boat's colour")
+    starts = dict(temporal_rows(path, f"{prefix}/starts", "Boxes2D:centers"))
+    first_steps = {}  # each episode's step 0 (the `step` timeline's value) -> the boats there
+    episodes = dict(zip(read_recording(path).get(f"{prefix}/boats", {}).get("step", []),
+                        read_recording(path).get(f"{prefix}/boats", {}).get("episode", []), strict=True))
+    boats_at = dict(temporal_rows(path, f"{prefix}/boats", "Points2D:positions"))
+    for step in sorted(boats_at):
+        if episodes[step] not in first_steps.values():
+            first_steps[step] = episodes[step]
+    for step in first_steps:
+        if step not in starts:
+            problems.append(f"starts: none at step {step}, an episode's first")
+        elif not np.allclose(starts[step], boats_at[step]) or len(starts[step]) != n_boats:
+            problems.append(f"starts: at step {step}, not every boat's start cell")
+    if set(starts) - set(first_steps):
+        problems.append("starts: logged at a step that starts no episode")
+    return problems
+
+
+def test_every_boat_is_named_in_its_colour_and_gets_a_start_square_every_episode(tmp_path):
+    recorder = viz.open_recording("save", tmp_path / "run", "actor", 0)
+    lakes = viz.record_episodes(LakeBatch(1, distance_budget=3.0), recorder, actor=0, every=1)
+    lakes.reset(seed=4)
+    rng = np.random.default_rng(3)
+    finished = 0
+    while finished < 2:  # two whole episodes and the start of a third
+        _, _, terminated, truncated, _ = lakes.step(rng.integers(0, 8, (1, lakes.n_agents)))
+        finished += bool(terminated[0] or truncated[0])
+    recorder.close()
+    assert legend_problems(recorder.path, "actors/0/episode", lakes.n_agents) == []
+    starts = temporal_rows(recorder.path, "actors/0/episode/starts", "Boxes2D:centers")
+    assert len(starts) == 3  # one row per episode, not per step
+
+    # positive control: boats logged as before (colours only) fail every check but the start squares' count
+    control = viz.open_recording("save", tmp_path / "control", "actor", 0)
+    import rerun as rr
+
+    control.log("actors/0/episode/boats", rr.Points2D([[1.5, 1.5], [2.5, 2.5]], colors=viz.boat_colours(2)),
+                step=0, episode=0)
+    control.close()
+    problems = legend_problems(control.path, "actors/0/episode", 2)
+    for expected in ("annotation context", "boats:", "legend: no colour", "legend: the start", "uncertainty colour",
+                     "ground_truth colour", "starts: not one", "starts: none at step 0"):
+        assert any(p.startswith(expected) or expected in p for p in problems), expected
+
+
+def test_an_evaluation_mission_has_the_legend_and_its_boats_start_squares(tmp_path):
+    env = LakeEnv()
+    env.reset(seed=2)
+    maps, positions = [env.uncertainty], [env.positions]
+    rng = np.random.default_rng(5)
+    for _ in range(4):
+        env.step(safe_actions(env, rng))
+        maps.append(env.uncertainty)
+        positions.append(env.positions)
+    recorder = viz.open_recording("save", tmp_path / "eval", "evaluate", 0)
+    viz.log_mission(recorder, "greedy", 1, env.geometry.nav, np.array(maps), np.array(positions))
+    recorder.close()
+    assert legend_problems(recorder.path, "evaluation/greedy/1", len(positions[0])) == []
+    (start,) = temporal_rows(recorder.path, "evaluation/greedy/1/starts", "Boxes2D:centers")
+    assert start[0] == 0 and np.allclose(start[1], viz.image_points(positions[0]))
+
+
+def contrast(colour, background) -> float:
+    """WCAG contrast ratio of two sRGB colours (1 to 21)."""
+    def luminance(c):
+        c = np.asarray(c, dtype=np.float64)[:3] / 255
+        return float(np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4) @ [0.2126, 0.7152, 0.0722])
+
+    high, low = sorted((luminance(colour), luminance(background)), reverse=True)
+    return (high + 0.05) / (low + 0.05)
+
+
+def test_no_boat_is_dark_on_the_sampled_map_and_a_boat_covers_its_trail():
+    sampled = viz._lut("viridis")[0]  # a boat's own cell: just sampled, the map's darkest colour
+    assert min(contrast(c, sampled) for c in viz.BOAT_COLOURS) >= 4.5
+    tab10_blue = (31, 119, 180)  # positive control: the old first boat, which vanished there
+    assert contrast(tab10_blue, sampled) < 4.5
+    trails = viz.trail_colours(viz.BOAT_COLOURS)
+    assert (trails[:, 3] < 255).all() and (trails[:, :3] >= viz.BOAT_COLOURS).all()  # translucent and paler
+    assert viz.BOAT_RADIUS >= 4 * viz.TRAIL_RADIUS and viz.OUTLINE_RADIUS > viz.BOAT_RADIUS

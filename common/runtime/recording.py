@@ -24,8 +24,14 @@ timeline every entity has)::
         nav                         static image: water blue, land brown
         ground_truth                image per episode (blue = low, red = high; z-scored field)
         uncertainty                 image per step (viridis: yellow = 1, the prior; dark = sampled; land grey)
-        boats                       points per step, one colour per boat, at the centre of its cell
-        paths                       line strips per step: each boat's path so far
+        (the prefix itself)         static annotation context: class id k = "boat k" in its colour
+        boats                       points per step, one colour per boat (class id = boat), at the centre of
+                                    its cell; boat_outlines: a black disc under each, so a boat stands out
+        paths                       line strips per step: each boat's path so far (lighter, thinner, translucent)
+        starts                      squares per episode (at its step 0): each boat's start cell
+        legend/                     static, drawn beside the map in the same view: ``boats`` (each colour
+                                    with its name, and the start square), ``uncertainty`` and ``ground_truth``
+                                    (a vertical colour bar with tick labels)
         reward/<boat>               per-boat reward per step
         mean_uncertainty            the map's mean over the whole grid per step (the paper's U)
         summary                     text line per episode: return, length, collisions, final_uncertainty
@@ -38,12 +44,12 @@ timeline every entity has)::
 (episode k starts where the previous sampled one ended), so following the newest data shows the running
 episode; an evaluation mission starts at 0. ``episode`` is the actor's episode index (or the scenario index).
 
-Cost: Rerun encodes and writes on its own threads, but building the arrays of one ``rr.log`` call costs the
-caller's thread 0.1-0.5 ms (an image, points and line strips per step would be ~1.5 ms). Episodes are
+Cost: Rerun encodes and writes on its own threads, but building the arrays of each ``rr.log`` call is the
+caller's work, and an image, points and line strips per step would be several calls a step. Episodes are
 therefore buffered in numpy and sent as columns (``send_columns``: ~8 calls per ``flush_every`` steps, a live
-viewer lags at most that many steps): 0.15-0.3 ms per logged step, ~1.9 kB on disk; with one episode in
-``every`` = 10 logged, an actor keeps ~97-99% of its env-steps/s (``lakefleet bench viz``). No decimation
-within an episode: not needed at these costs (a path longer than ``PATH_POINTS`` is drawn thinned).
+viewer lags at most that many steps), so that an actor logging one episode in ``every`` keeps nearly all of
+its env-steps/s (``lakefleet bench viz`` measures it; docs/benchmarks.md). No decimation within an episode:
+not needed at that cost (a path longer than ``PATH_POINTS`` is drawn thinned).
 """
 
 from __future__ import annotations
@@ -70,12 +76,24 @@ FLUSH_EVERY = 20  # steps buffered before they are sent
 BATCH_TICK_S = 1.0  # seconds between two chunks of one entity's rr.log rows
 PATH_POINTS = 256  # a path with more points is drawn thinned to this many (long episodes stay cheap)
 MODES = ("off", "save", "serve", "connect", "spawn")
-MODES_HELP = ("off | save | serve[=PORT] | connect=URL | spawn (default save: RUN/rerun/*.rrd; "
-              "serve: a live gRPC server viewers can join; see common/runtime/recording.py)")
+MODES_FORMS = "off, save, spawn[=PORT], serve[=PORT] or connect=URL"  # what a bad --rerun is told
+MODES_HELP = ("where the Rerun recording goes: off (none), save (files RUN/rerun/*.rrd), spawn[=PORT] (a viewer "
+              "started here, live), serve[=PORT] (a live server that viewers join) or connect=URL (a running "
+              "viewer)")
 
-BOAT_COLOURS = np.array([(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
-                         (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207)],
+# Boats: light, saturated colours only. A boat sits on the cell it has just sampled, the darkest of the uncertainty
+# map (viridis near 0), so a dark boat (the old tab10 blue, purple, brown, grey) vanished there and on its own trail.
+# Each boat is a disc (BOAT_RADIUS) on a black one (OUTLINE_RADIUS) that keeps it apart from the yellow prior, the
+# field's white and reds, and its trail: a line several times thinner in a paler, translucent version of its colour.
+BOAT_COLOURS = np.array([(255, 140, 0), (0, 215, 255), (255, 90, 200), (150, 235, 60), (255, 95, 95),
+                         (190, 150, 255), (255, 225, 90), (240, 240, 240), (255, 175, 130), (90, 255, 190)],
                         dtype=np.uint8)
+BOAT_RADIUS = 0.7  # map cells are 1 x 1
+OUTLINE_RADIUS = 0.9
+TRAIL_RADIUS = 0.15
+TRAIL_TINT, TRAIL_ALPHA = 0.35, 170  # the trail's colour: this much white mixed in, and its opacity (of 255)
+START_HALF_SIZE = 0.65  # a start square's half side: just around the start cell
+LEGEND_GREY = (115, 115, 115)  # the legend's text and marks that belong to no boat
 WATER_RGB = np.array((70, 130, 200), dtype=np.uint8)
 LAND_RGB = np.array((120, 100, 70), dtype=np.uint8)
 LAND_UNDER_MAP_RGB = np.array((60, 60, 60), dtype=np.uint8)
@@ -110,7 +128,7 @@ def parse_mode(text: str | RerunMode) -> RerunMode:
     kind, sep, value = raw.partition("=")
     kind = kind.lower()
     if kind not in MODES:
-        raise ValueError(f"--rerun: unknown mode {raw!r} (expected {MODES_HELP})")
+        raise ValueError(f"--rerun: unknown mode {raw!r} (expected {MODES_FORMS})")
     if kind == "connect":
         if not value.startswith(("rerun://", "rerun+http://", "rerun+https://")) or not value.endswith("/proxy"):
             raise ValueError(f"--rerun: connect needs a URL like rerun+http://127.0.0.1:{DEFAULT_PORT}/proxy, "
@@ -140,10 +158,11 @@ def mode_argument(text: str) -> str:
 def add_rerun_arguments(parser: Any, default: str = "save", every: bool = True) -> None:
     """``--rerun MODE`` and (``every``) ``--rerun-every E``: for ``up``, ``train --local``, ``evaluate`` and the
     role processes."""
-    parser.add_argument("--rerun", type=mode_argument, default=default, metavar="MODE", help=MODES_HELP)
+    parser.add_argument("--rerun", type=mode_argument, default=default, metavar="MODE",
+                        help=f"{MODES_HELP} (default: {default})")
     if every:
         parser.add_argument("--rerun-every", type=int, default=DEFAULT_EVERY, metavar="E",
-                            help=f"log one episode in every E of each actor (default {DEFAULT_EVERY})")
+                            help=f"log one episode in every E of each actor (default: {DEFAULT_EVERY})")
 
 
 def live_url(port: int, host: str = "127.0.0.1") -> str:
@@ -267,8 +286,8 @@ def open_recording(mode: str | RerunMode, run_dir: str | Path, role: str, index:
     recording_id = recording_id or recording_id_for(run_dir)
     path = recording_path(run_dir, role, index)
     path.parent.mkdir(parents=True, exist_ok=True)
-    # Rows of rr.log calls are batched into one chunk per entity per tick: at 1 s (Rerun's default is 0.2 s) the
-    # learner's ~1 kB of overhead per chunk costs 5x less disk, and a live viewer lags at most a second.
+    # Rows of rr.log calls are batched into one chunk per entity per tick: at 1 s (Rerun's default is 0.2 s) a
+    # chunk's fixed overhead on disk is paid 5x less often, and a live viewer lags at most a second.
     stream = rr.RecordingStream(app_id, recording_id=recording_id,
                                 batcher_config=rr.ChunkBatcherConfig(flush_tick=BATCH_TICK_S))
     sinks: list[Any] = [rr.FileSink(str(path))]
@@ -410,6 +429,7 @@ class EpisodeLogger:
         water = np.asarray(nav).astype(bool)
         if self._water is None or not np.array_equal(self._water, water):
             self._water = water
+            self._n_boats = 0  # the styles and the legend beside the map are sent again at the first step
             self._land_flat = np.flatnonzero(~water.ravel())
             height, width = water.shape
             fmt = rr.components.ImageFormat(width=width, height=height, color_model="RGB", channel_datatype="U8")
@@ -433,10 +453,17 @@ class EpisodeLogger:
         points = image_points(positions)
         if len(points) != self._n_boats:
             self._boat_styles(len(points))
+        first = not self._path
         self._path.append(points)
         self._last_step = int(step_index)
         now = time.time()
         step = self.origin + int(step_index)
+        if first:  # the episode's start cells, once: they stay shown until the next episode's
+            import rerun as rr
+
+            squares = rr.Boxes2D.columns(centers=points, half_sizes=np.full_like(points, START_HALF_SIZE))
+            self.recorder.send_columns(f"{self.prefix}/starts", self._times([step], [now]),
+                                       squares.partition([len(points)]))
         self._frames.append((step, now, _colour_index(uncertainty, self._land_flat, 0.0, 1.0), len(self._path),
                              float(np.mean(uncertainty))))
         if rewards is not None:
@@ -478,8 +505,9 @@ class EpisodeLogger:
             send(f"{p}/uncertainty", times, rr.Image.columns(buffer=images))
             path = np.stack(self._path)  # (steps so far, A, 2)
             lengths = [f[3] for f in frames]
-            boats = path[np.asarray(lengths) - 1].reshape(-1, 2)
-            send(f"{p}/boats", times, rr.Points2D.columns(positions=boats).partition([self._n_boats] * rows))
+            boats = rr.Points2D.columns(positions=path[np.asarray(lengths) - 1].reshape(-1, 2))
+            send(f"{p}/boat_outlines", times, boats.partition([self._n_boats] * rows))
+            send(f"{p}/boats", times, boats.partition([self._n_boats] * rows))
             send(f"{p}/paths", times,
                  rr.LineStrips2D.columns(strips=_path_rows(path, lengths)).partition([self._n_boats] * rows))
             send(f"{p}/mean_uncertainty", times, rr.Scalars.columns(scalars=[f[4] for f in frames]))
@@ -500,20 +528,73 @@ class EpisodeLogger:
         return columns
 
     def _boat_styles(self, n_boats: int) -> None:
+        """The static look of ``n_boats`` boats: names and colours (an annotation context: class id k is
+        "boat k"), the boats, their outlines, trails and start squares, the legend beside the map, and the
+        reward series' names."""
         import rerun as rr
 
         self.flush()  # rows already buffered keep the boat count they were built with
         self._n_boats = n_boats
-        colours = BOAT_COLOURS[np.arange(n_boats) % len(BOAT_COLOURS)]
-        labels = [str(b) for b in range(n_boats)]
-        self.recorder.log(f"{self.prefix}/boats", rr.Points2D.from_fields(colors=colours, radii=0.6, labels=labels,
-                                                                          show_labels=False), static=True)
-        self.recorder.log(f"{self.prefix}/paths", rr.LineStrips2D.from_fields(colors=colours, radii=0.12,
-                                                                              labels=labels, show_labels=False),
-                          static=True)
+        p, log, ids = self.prefix, self.recorder.log, np.arange(n_boats)
+        colours = boat_colours(n_boats)
+        names = [f"boat {b}" for b in range(n_boats)]
+        log(p, rr.AnnotationContext([rr.AnnotationInfo(id=int(b), label=names[b], color=colours[b]) for b in ids]),
+            static=True)
+        log(f"{p}/boats", rr.Points2D.from_fields(colors=colours, radii=BOAT_RADIUS, class_ids=ids, labels=names,
+                                                  show_labels=False, draw_order=31.0), static=True)
+        log(f"{p}/boat_outlines", rr.Points2D.from_fields(colors=(0, 0, 0), radii=OUTLINE_RADIUS, draw_order=30.0),
+            static=True)
+        log(f"{p}/paths", rr.LineStrips2D.from_fields(colors=trail_colours(colours), radii=TRAIL_RADIUS, class_ids=ids,
+                                                      labels=names, show_labels=False), static=True)
+        log(f"{p}/starts", rr.Boxes2D.from_fields(colors=colours, radii=0.12, class_ids=ids,
+                                                  labels=[f"start of {name}" for name in names], show_labels=False,
+                                                  draw_order=25.0), static=True)
+        self._legend(colours, names)
         for boat in range(n_boats):
             self.recorder.log(f"{self.prefix}/reward/{boat}",
                               rr.SeriesLines(colors=[colours[boat]], names=[f"boat {boat}"]), static=True)
+
+    def _legend(self, colours: np.ndarray, names: list[str]) -> None:
+        """``legend/`` beside the map (static; see ``COLOUR_BARS`` for why there and not in a panel of its own):
+        a column, one cell right of the map, of the colour bars (high at the top, tick labels at the top, middle
+        and bottom), then each boat's colour with its name, then the start square."""
+        import rerun as rr
+
+        height, width = self._water.shape
+        x = width + 1.0  # the column's left edge
+        bar = max(8.0, height / 2)  # the bars' height, in cells
+        for name, (lut, ticks) in COLOUR_BARS.items():
+            levels = np.linspace(255, 0, 128).round().astype(np.intp)  # top row = the top of the range
+            image = np.repeat(_lut(lut)[levels][:, None], 2, axis=1)  # (128, 2, 3)
+            entity = f"{self.prefix}/legend/{name}"
+            self.recorder.log(entity, rr.Transform3D(translation=[x, 0.0, 0.0]), static=True)
+            self.recorder.log(f"{entity}/bar", rr.Image(image, draw_order=-5.0), static=True)
+            self.recorder.log(f"{entity}/bar", rr.Transform3D(scale=[0.75, bar / 128, 1.0]), static=True)
+            # Rerun centres a label under its point, in the point's colour: the tick dots sit right of the bar, so
+            # that their labels fall beside it, in a grey that reads on the viewer's light and dark themes
+            self.recorder.log(f"{entity}/ticks", rr.Points2D([[3.0, 0.0], [3.0, bar / 2], [3.0, bar]], radii=0.15,
+                                                             colors=LEGEND_GREY, labels=list(ticks), show_labels=True),
+                              static=True)
+        y = bar + 2.5 + 2.5 * np.arange(len(names) + 1)  # a name is drawn under its dot: 2.5 cells a boat
+        self.recorder.log(f"{self.prefix}/legend/boats",
+                          rr.Points2D(np.stack([np.full(len(names), x + 0.75), y[:-1]], axis=1), colors=colours,
+                                      radii=BOAT_RADIUS, class_ids=np.arange(len(names)), labels=names,
+                                      show_labels=True), static=True)
+        self.recorder.log(f"{self.prefix}/legend/boats/start",
+                          rr.Boxes2D(centers=[[x + 0.75, y[-1]]], half_sizes=[[START_HALF_SIZE, START_HALF_SIZE]],
+                                     colors=LEGEND_GREY, radii=0.12, labels=["start cell"], show_labels=True),
+                          static=True)
+
+
+def boat_colours(n_boats: int) -> np.ndarray:
+    """``(n_boats, 3)`` uint8: boat k's colour (``BOAT_COLOURS``, repeated beyond ten boats)."""
+    return BOAT_COLOURS[np.arange(n_boats) % len(BOAT_COLOURS)]
+
+
+def trail_colours(colours: np.ndarray) -> np.ndarray:
+    """``(n, 4)`` uint8 RGBA: the trails' paler, translucent version of the boats' ``colours``."""
+    pale = np.asarray(colours, dtype=np.float64) * (1 - TRAIL_TINT) + 255.0 * TRAIL_TINT
+    return np.concatenate([pale.round(), np.full((len(pale), 1), TRAIL_ALPHA)], axis=1).astype(np.uint8)
 
 
 class RecordedLakes:
@@ -683,9 +764,13 @@ TRAINING_PLOTS = (("training/episodes/final_uncertainty", "final uncertainty per
 DIAGNOSTIC_PLOTS = (("learner/mean_q", "mean Q"), ("learner/mean_abs_td", "mean |TD|"))
 DISTRIBUTED_PLOTS = (("learner/updates_per_s", "updates/s"), ("learner/weights_version", "weights version"),
                      ("learner/replay_fill", "replay fill per shard"))
-COLOUR_BARS = {"uncertainty": ("viridis", "uncertainty colours: 0 (left) to 1 (right)"),
-               "ground_truth": ("RdBu_r", f"field colours: -{GROUND_TRUTH_RANGE:g} sd (left) to "
-                                          f"+{GROUND_TRUTH_RANGE:g} sd (right)")}
+# The maps' colour bars: (colour map, tick labels at the top, middle and bottom of the bar). Each is drawn in the
+# map's own 2D view, beside the map, with the boats' legend under it (``EpisodeLogger._legend``), not in a panel of
+# its own: a panel took a sixth of the tab for a strip of colour without ticks, sat apart from the map it explains and
+# was lost when one view is maximised or shown alone (the evaluation tab's maps); in the view it scales with the map
+# and every view that shows a map explains it.
+COLOUR_BARS = {"uncertainty": ("viridis", ("1 (prior)", "0.5", "0 (sampled)")),
+               "ground_truth": ("RdBu_r", (f"+{GROUND_TRUTH_RANGE:g} sd", "mean", f"-{GROUND_TRUTH_RANGE:g} sd"))}
 
 
 def _curve(origin: str, name: str) -> Any:
@@ -698,14 +783,9 @@ def _curve(origin: str, name: str) -> Any:
 
 
 def log_colour_bars(recorder: Recorder) -> None:
-    """The maps' colour legends, as static images under ``legend/`` (a gradient, low on the left)."""
-    if not recorder:
-        return
-    import rerun as rr
-
-    for name, (lut, _) in COLOUR_BARS.items():
-        bar = np.repeat(_lut(lut)[None, :256], 12, axis=0)  # (12, 256, 3)
-        recorder.log(f"legend/{name}", rr.Image(bar), static=True)
+    """Nothing: the colour bars are drawn beside each map by its ``EpisodeLogger`` (see ``COLOUR_BARS``). Kept so
+    that callers written against the panel of colour bars still run."""
+    del recorder
 
 
 def name_series(recorder: Recorder, entity: str, names: Mapping[int, str]) -> None:
@@ -726,7 +806,8 @@ def layout(actors: Iterable[int] = (), missions: Iterable[tuple[str, int]] = (),
       whole run; ``diagnostics``: mean Q, mean |TD| and, for a distributed run, updates/s, the weights
       version and each shard's fill (a local run logs no such curves, so it gets no empty panels).
     - a tab per actor: its latest recorded episode on the uncertainty map and on the field, the boats' paths
-      on both, the colour legends and the recorded episodes' summaries.
+      on both (each map with its colour bar and the boats' legend beside it) and the recorded episodes'
+      summaries.
     - a tab per evaluated scenario: every policy's final map side by side (the paper's Fig. 15), the summary
       table beside the first.
 
@@ -749,14 +830,15 @@ def layout(actors: Iterable[int] = (), missions: Iterable[tuple[str, int]] = (),
         by_scenario.setdefault(int(scenario), []).append(policy)
     for k, (scenario, policies) in enumerate(sorted(by_scenario.items())):
         maps = [rrb.Spatial2DView(origin=f"evaluation/{rr.escape_entity_path_part(policy)}/{scenario}", name=policy,
-                                  contents=[f"$origin/{e}" for e in ("uncertainty", "paths", "boats")])
+                                  contents=map_contents("uncertainty"))
                 for policy in policies]
-        grid = rrb.Grid(*maps, grid_columns=min(len(maps), 3))
-        side = [rrb.Spatial2DView(origin="legend/uncertainty", name=COLOUR_BARS["uncertainty"][1])]
-        if k == 0:
-            side.insert(0, rrb.TextDocumentView(origin="evaluation/summary", name="evaluation summary"))
-        tabs.append(rrb.Horizontal(grid, rrb.Vertical(*side, row_shares=[6, 1] if k == 0 else [1]),
-                                   name=f"scenario {scenario}", column_shares=[3, 2] if k == 0 else [5, 1]))
+        grid = rrb.Grid(*maps, grid_columns=min(len(maps), 3), name=f"scenario {scenario}")
+        if k == 0:  # the summary table beside the first scenario; the colour bars are in the maps' views
+            tabs.append(rrb.Horizontal(grid, rrb.TextDocumentView(origin="evaluation/summary",
+                                                                  name="evaluation summary"),
+                                       name=f"scenario {scenario}", column_shares=[3, 2]))
+        else:
+            tabs.append(grid)
     timeline = "update" if training else "step"
     # the side panels start collapsed (the views get the width); the time panel shows its controls only
     return rrb.Blueprint(rrb.Tabs(*tabs), rrb.TimePanel(timeline=timeline, state="collapsed"),
@@ -764,16 +846,20 @@ def layout(actors: Iterable[int] = (), missions: Iterable[tuple[str, int]] = (),
                          collapse_panels=False)
 
 
+def map_contents(background: str) -> list[str]:
+    """The entities of a map view (relative to its origin, an episode's prefix): ``background`` (``uncertainty``,
+    or ``ground_truth`` over ``nav``), the trails, start squares and boats, and the legend beside the map."""
+    layers = ("nav", "ground_truth") if background == "ground_truth" else (background,)
+    return [*(f"$origin/{e}" for e in (*layers, "paths", "starts", "boat_outlines", "boats")),
+            "$origin/legend/boats/**", f"$origin/legend/{background}/**"]
+
+
 def _episode_views(prefix: str, name: str) -> Any:
     import rerun.blueprint as rrb
 
     return rrb.Horizontal(
-        rrb.Spatial2DView(origin=prefix, name=f"{name}: uncertainty and paths",
-                          contents=[f"$origin/{e}" for e in ("uncertainty", "paths", "boats")]),
+        rrb.Spatial2DView(origin=prefix, name=f"{name}: uncertainty and paths", contents=map_contents("uncertainty")),
         rrb.Spatial2DView(origin=prefix, name=f"{name}: water-quality field and paths",
-                          contents=[f"$origin/{e}" for e in ("nav", "ground_truth", "paths", "boats")]),
-        rrb.Vertical(rrb.Spatial2DView(origin="legend/uncertainty", name=COLOUR_BARS["uncertainty"][1]),
-                     rrb.Spatial2DView(origin="legend/ground_truth", name=COLOUR_BARS["ground_truth"][1]),
-                     rrb.TextLogView(origin=f"{prefix}/summary", name="recorded episodes"),
-                     row_shares=[1, 1, 4]),
-        name=name, column_shares=[2, 2, 1.2])
+                          contents=map_contents("ground_truth")),
+        rrb.TextLogView(origin=f"{prefix}/summary", name="recorded episodes"),
+        name=name, column_shares=[2, 2, 1])
