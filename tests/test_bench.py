@@ -4,8 +4,9 @@
 (each is mostly start-up and fixed-length timing windows). The numbers are not checked: speed is the
 benchmarks' business, not the tests'. What is checked is that each one runs, exits 0, and writes a document
 with the machine, its duration and non-empty tables of finite numbers. ``learning`` and ``chaos`` run for a
-wall-clock budget (an hour, half an hour) and are left out; the distributed stack's learning is
-``test_learning.py``, its faults ``test_crash.py``, ``test_flood.py`` and ``test_fuzz.py``.
+wall-clock budget (an hour, half an hour) and are left out here; the distributed stack's learning is
+``test_learning.py``, its faults ``test_crash.py``, ``test_flood.py`` and ``test_fuzz.py``, and ``chaos`` on a
+short run ``test_chaos.py``.
 """
 
 from __future__ import annotations
