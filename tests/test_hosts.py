@@ -38,6 +38,7 @@ SEED_PORT = 7461
 SHARDS = 2
 CUT_S = 4.0
 MESSAGE = 64  # distributed.message_size (the default)
+HANG_S = 300.0  # every deadline: it only bounds a hang (a loaded machine is slow, not wrong)
 
 
 def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:
@@ -156,7 +157,7 @@ def test_learner_and_actor_hosts_over_an_authenticated_link_survive_a_cut(tmp_pa
                                       f"tcp/{ACTORS_ADDR}:0", *connects))
         timings["start_s"] = wait_until(
             lambda: all(_values(run_dir).get(f"replay-{k}", {}).get("inserts", 0) > 0 for k in range(SHARDS))
-            and _values(run_dir).get("learner-0", {}).get("updates", 0) > 0, 120, "transitions across the link")
+            and _values(run_dir).get("learner-0", {}).get("updates", 0) > 0, HANG_S, "transitions across the link")
         for proc in procs:
             cmdline = Path(f"/proc/{proc.pid}/cmdline").read_bytes().decode(errors="replace")
             assert not any(s in cmdline for s in secret.values())  # the passwords stay in the files
@@ -174,11 +175,11 @@ def test_learner_and_actor_hosts_over_an_authenticated_link_survive_a_cut(tmp_pa
         restored_at = time.monotonic()
         at_restore = _inserts(run_dir)
         timings["cut_s"] = restored_at - cut_at
-        timings["resume_s"] = wait_until(lambda: _inserts(run_dir) > at_restore + 4 * MESSAGE, 60,
+        timings["resume_s"] = wait_until(lambda: _inserts(run_dir) > at_restore + 4 * MESSAGE, HANG_S,
                                          "inserts to rise after the link came back", period=0.1)
         version_at_restore = _values(run_dir)["actor-0"].get("weights_version", 0)
         timings["weights_s"] = wait_until(
-            lambda: _values(run_dir)["actor-0"].get("weights_version", 0) > version_at_restore, 60,
+            lambda: _values(run_dir)["actor-0"].get("weights_version", 0) > version_at_restore, HANG_S,
             "the actor to load newer weights after the cut", period=0.1)
         time.sleep(2.0)
         assert all(proc.poll() is None for proc in procs), [p.args[-1] for p in procs if p.poll() is not None]
@@ -190,7 +191,7 @@ def test_learner_and_actor_hosts_over_an_authenticated_link_survive_a_cut(tmp_pa
             for proc in running:
                 proc.send_signal(signal.SIGTERM)
             for proc in running:
-                assert proc.wait(timeout=60) == 0, proc.args
+                assert proc.wait(timeout=HANG_S) == 0, proc.args
         timings["total_s"] = time.monotonic() - started
     finally:
         _tear_down(procs)
@@ -222,13 +223,6 @@ def _up(ns: str, logs: Path, name: str, *args: str) -> subprocess.Popen:
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     return subprocess.Popen(["ip", "netns", "exec", ns, sys.executable, "-m", "deploy.cli", "up", *args],
                             cwd=REPO, stdout=(logs / f"{name}.log").open("w"), stderr=subprocess.STDOUT, env=env)
-
-
-def _rate(run_dir: Path, name: str, key: str, seconds: float) -> float:
-    """``key``'s increase per second in ``name``'s reports over ``seconds``."""
-    first = _values(run_dir).get(name, {}).get(key, 0.0)
-    time.sleep(seconds)
-    return (_values(run_dir).get(name, {}).get(key, 0.0) - first) / seconds
 
 
 @pytest.mark.slow
@@ -263,7 +257,8 @@ def test_a_second_host_joins_a_running_stack_with_one_command(tmp_path):
                            "--auth-file", auth["learner"], "--actors", "1", "--shards", "1", *common, *settings)
         procs.append(learner_host)
         wait_until(lambda: _values(run_dir).get("learner-0", {}).get("updates", 0) > 0
-                   and _values(run_dir).get("replay-0", {}).get("inserts", 0) > 0, 120, "the learner's host to train")
+                   and _values(run_dir).get("replay-0", {}).get("inserts", 0) > 0, HANG_S,
+                   "the learner's host to train")
 
         # one clear line for a wrong password and for an unreachable endpoint (tried side by side)
         failing = {
@@ -274,7 +269,7 @@ def test_a_second_host_joins_a_running_stack_with_one_command(tmp_path):
                                          *args, "--actors", "1", "--out", str(tmp_path / name), *common],
                                         cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
                  for name, args in failing.items()}
-        outcomes = {name: (proc.wait(timeout=60), *proc.communicate()) for name, proc in tries.items()}
+        outcomes = {name: (proc.wait(timeout=HANG_S), *proc.communicate()) for name, proc in tries.items()}
         for name, want in (("wrong-password", "wrong password"), ("unreachable", "unreachable")):
             code, out, err = outcomes[name]
             lines = [line for line in err.splitlines() if line.strip()]
@@ -282,7 +277,6 @@ def test_a_second_host_joins_a_running_stack_with_one_command(tmp_path):
             assert not (tmp_path / name / "supervisord.conf").exists()  # nothing was started
         assert _values(run_dir).get("learner-0", {}).get("hosts_joined", 0) == 0
 
-        rate_alone = _rate(run_dir, "learner-0", "updates", 4.0)
         joiner = _up(NS_ACTORS, logs, "joiner", "--join", endpoint, "--auth-file", auth["joiner"], "--actors", "1",
                      "--shards", "1", "--out", str(joined_dir), *common)
         procs.append(joiner)
@@ -293,7 +287,7 @@ def test_a_second_host_joins_a_running_stack_with_one_command(tmp_path):
                        and _values(run_dir).get("replay-1", {}).get("inserts", 0) > 0
                        and _values(run_dir).get("actor-1", {}).get("sent", 0) > 0
                        and _values(run_dir).get("learner-0", {}).get("shards_in_rotation", 0) == 2
-                       and _values(run_dir).get("actor-0", {}).get("shards_in_rotation", 0) == 2, 120,
+                       and _values(run_dir).get("actor-0", {}).get("shards_in_rotation", 0) == 2, HANG_S,
                        "the joined actor and shard to take part")
         except AssertionError as err:  # say which part did not come, and what the joined host's processes said
             keys = ("sent", "inserts", "shards_in_rotation", "updates")
@@ -304,12 +298,15 @@ def test_a_second_host_joins_a_running_stack_with_one_command(tmp_path):
         config_here = (run_dir / "config.toml").read_text()
         assert (joined_dir / "config.toml").read_text() == config_here  # fetched, not copied by hand
         assert json.loads((run_dir / "hosts.json").read_text())["hosts"][0]["actors"] == [1]
-        rate_joined = _rate(run_dir, "learner-0", "updates", 4.0)
-        # both "hosts" share this machine's cores here, so the joined processes take CPU from the learner;
-        # on real hosts they would not. What must not happen is a learner stalled by the new shard.
-        assert rate_joined >= 0.3 * rate_alone, (rate_alone, rate_joined)
+        # what must not happen is a learner stalled by the new shard: it trains on, sampling both shards (a
+        # count, not a rate: both "hosts" share this machine's cores, so the joined processes slow it here)
+        updates, samples = (_values(run_dir)["learner-0"]["updates"],
+                            _values(run_dir).get("replay-1", {}).get("samples", 0))
+        wait_until(lambda: _values(run_dir)["learner-0"]["updates"] > updates + 50
+                   and _values(run_dir).get("replay-1", {}).get("samples", 0) > samples, HANG_S,
+                   "the learner to train on, sampling the joined shard")
         shown = subprocess.run([sys.executable, "-m", "deploy.cli", "status", str(run_dir)], cwd=REPO,
-                               capture_output=True, text=True, timeout=60, env={**os.environ, "COLUMNS": "250"})
+                               capture_output=True, text=True, timeout=HANG_S, env={**os.environ, "COLUMNS": "250"})
         assert shown.returncode == 0, shown.stderr
         rows = {line.split("│")[1].strip(): line for line in shown.stdout.splitlines() if line.count("│") > 3}
         assert {"learner-0", "replay-0", "actor-0", "replay-1", "actor-1"} <= set(rows), shown.stdout
@@ -317,10 +314,10 @@ def test_a_second_host_joins_a_running_stack_with_one_command(tmp_path):
 
         # the joined host leaves: the run goes on, without its shard
         joiner.send_signal(signal.SIGTERM)
-        assert joiner.wait(timeout=60) == 0
+        assert joiner.wait(timeout=HANG_S) == 0
         updates = _values(run_dir)["learner-0"]["updates"]
         wait_until(lambda: _values(run_dir)["learner-0"].get("shards_in_rotation") == 1
-                   and _values(run_dir)["learner-0"]["updates"] > updates + 50, 60,
+                   and _values(run_dir)["learner-0"]["updates"] > updates + 50, HANG_S,
                    "the learner to train on after the joined host left")
         assert learner_host.poll() is None
 
@@ -328,10 +325,10 @@ def test_a_second_host_joins_a_running_stack_with_one_command(tmp_path):
         again = _up(NS_ACTORS, logs, "joiner-again", "--join", endpoint, "--auth-file", auth["joiner"], "--actors",
                     "1", "--out", str(again_dir), *common)
         procs.append(again)
-        wait_until(lambda: _values(again_dir).get("actor-2", {}).get("sent", 0) > 0, 120, "the second join's actor")
+        wait_until(lambda: _values(again_dir).get("actor-2", {}).get("sent", 0) > 0, HANG_S, "the second join's actor")
         learner_host.send_signal(signal.SIGTERM)
-        assert learner_host.wait(timeout=90) == 0
-        assert again.wait(timeout=60) == 0
+        assert learner_host.wait(timeout=HANG_S) == 0
+        assert again.wait(timeout=HANG_S) == 0
     finally:
         _tear_down(procs)
     said = (logs / "joiner-again.log").read_text()
