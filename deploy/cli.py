@@ -452,6 +452,9 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--out", metavar="DIR", help="run directory (default: runs/up-TIME)")
     up.add_argument("--duration", type=float, metavar="S",
                     help="stop cleanly after this many seconds (default: run until Ctrl-C)")
+    up.add_argument("--updates", type=_integer(1), metavar="N",
+                    help="stop cleanly once the learner has made N updates, a budget in work that a slower "
+                         "machine reaches later; with --duration, whichever comes first (default: none)")
     up.add_argument("--resume", metavar="RUN", help="continue a stopped run from its directory (default: a new run)")
     up.add_argument("--listen", metavar="ENDPOINT",
                     help="learner's host: where other hosts join (tcp/ADDRESS:PORT; not 127.0.0.1 needs "

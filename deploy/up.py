@@ -685,13 +685,20 @@ def up(args: Any) -> int:
         print(f"  other hosts join with: lakefleet up --join {plan.seed} --auth-file F [--actors N] [--shards K]")
     print(f"  {rerun.describe()}")
     threading.Thread(target=write_baselines, args=(run_dir, config.env), daemon=True).start()
-    return _supervise(run_dir, conf, config, plan, getattr(args, "duration", None))
+    return _supervise(run_dir, conf, config, plan, getattr(args, "duration", None),
+                      updates=getattr(args, "updates", None))
+
+
+def _learner_updates(run_dir: Path) -> float:
+    """The updates the learner last reported (0 before its first report)."""
+    return float(read_status(run_dir).get("learner-0", {}).get("values", {}).get("updates", 0.0))
 
 
 def _supervise(run_dir: Path, conf: Path, config: TrainConfig, plan: HostPlan, duration: float | None,
-               session=None) -> int:
+               session=None, updates: int | None = None) -> int:
     """Run this host's supervisord in the foreground with the progress lines until a signal, ``duration``,
-    or (a joining host) the learner's host stopping the run; then stop every process and return."""
+    the learner's reported ``updates`` (a budget in work, not in time: the learner's host only), or (a joining
+    host) the learner's host stopping the run; then stop every process and return."""
     supervisord = shutil.which("supervisord", path=str(Path(sys.executable).parent)) or shutil.which("supervisord")
     command = [supervisord, "-n", "-c", str(conf)] if supervisord else [sys.executable, "-m",
                                                                        "supervisor.supervisord", "-n", "-c", str(conf)]
@@ -713,7 +720,7 @@ def _supervise(run_dir: Path, conf: Path, config: TrainConfig, plan: HostPlan, d
     previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     started = time.monotonic()
     period = max(2.0, config.distributed.status_period_s)
-    next_line, next_bottleneck = started + period, started + BOTTLENECK_EVERY_S
+    next_line, next_bottleneck, next_count = started + period, started + BOTTLENECK_EVERY_S, started
     waits = WaitHistory(BOTTLENECK_EVERY_S)
     curve = CurveUpdates(run_dir)
     try:
@@ -722,6 +729,10 @@ def _supervise(run_dir: Path, conf: Path, config: TrainConfig, plan: HostPlan, d
             now = time.monotonic()
             if duration is not None and now - started >= duration:
                 stop()
+            if updates is not None and not stopping["flag"] and now >= next_count:
+                next_count = now + 0.5
+                if _learner_updates(run_dir) >= updates:
+                    stop()
             if link is not None and not stopping["flag"]:
                 link.check_learner(now)
                 if link.stop_heard.is_set():

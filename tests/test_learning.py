@@ -1,4 +1,5 @@
-"""Learning: the compact network, trained in process for about a minute, beats random safe search.
+"""Learning: the compact network, trained in process for 400 episodes (under a minute on 2 cores), beats random
+safe search; and the distributed stack does, for a budget of updates.
 
 The lake is a small open rectangle with a land border and an island (``SMALL_LAKE``), two boats, a short
 distance budget. The trained greedy policy (noise off) and a random safe search (a uniformly random heading
@@ -31,8 +32,8 @@ EVAL_SEED = 10_000  # evaluation episode k resets with seed EVAL_SEED + k (start
 # demonstrations among them). The paper's lr 1e-4, gamma 0.99 and target copy every 1000 updates learn too
 # little in a minute to clear the bar; a higher lr, a shorter horizon (gamma 0.9: the reward of a heading
 # comes almost at once), a target copy every 250 updates and one update per 4 lake steps (data is cheap,
-# updates are not) clear it on every seed tried. On a slow CPU MAX_TRAIN_SECONDS ends the training before its
-# episodes do, and what it has learnt by then still clears the bar (0.75 x random safe search).
+# updates are not) clear it on every seed tried. The budget is the 400 episodes (about 3,000 updates), however
+# long a loaded machine takes for them.
 TRAIN_SETTINGS = [
     "network.kind='compact'",
     f"env.n_agents={N_AGENTS}",
@@ -48,7 +49,6 @@ TRAIN_SETTINGS = [
     "teacher_lakes=0",
     "seed=0",
 ]
-MAX_TRAIN_SECONDS = 65.0
 
 Policy = Callable[[LakeEnv, np.ndarray], np.ndarray]
 
@@ -104,7 +104,8 @@ def test_compact_network_learns_to_beat_random_safe_search(tmp_path: Path, one_t
     config = load_config(TrainConfig, None, parse_overrides([f"env.map='{lake}'", *TRAIN_SETTINGS]))
     start = time.perf_counter()
     trainer = LocalTrainer(config, tmp_path / "run")
-    result = trainer.run(max_seconds=MAX_TRAIN_SECONDS, show_progress=False)
+    result = trainer.run(show_progress=False)
+    assert result["episodes"] == 400  # the whole budget
     trained = f"{result['episodes']} episodes, {result['updates']} updates in {time.perf_counter() - start:.0f} s"
 
     env_settings = {"map": str(lake), "n_agents": N_AGENTS, "distance_budget": DISTANCE_BUDGET}
@@ -121,10 +122,12 @@ def test_compact_network_learns_to_beat_random_safe_search(tmp_path: Path, one_t
 
 
 # The distributed stack, as `lakefleet up` starts it with its defaults (ego network, masks, n-step, teacher):
-# the same small lake, real processes (learner, one shard, one actor) for DISTRIBUTED_SECONDS, then its final
-# checkpoint against random safe search from the same starts. DISTRIBUTED_SECONDS is a little more training
-# than the stack needed to clear the bar on a small CPU.
-DISTRIBUTED_SECONDS = 45
+# the same small lake, real processes (learner, one shard, one actor) until the learner made
+# DISTRIBUTED_UPDATES updates (a budget in work: a loaded machine takes longer, not fewer), then its final
+# checkpoint against random safe search from the same starts. 1,876 updates (a 45-s run on a 2-core machine)
+# left 0.183 against the bar of 0.49; the budget keeps most of that margin.
+DISTRIBUTED_UPDATES = 1200
+HANG_S = 900  # bounds a hang only
 
 
 @pytest.mark.slow
@@ -138,12 +141,12 @@ def test_distributed_stack_learns_to_beat_random_safe_search(tmp_path: Path) -> 
     run_dir = tmp_path / "run"
     settings = [f"env.map='{lake}'", f"env.n_agents={N_AGENTS}", f"env.distance_budget={DISTANCE_BUDGET}",
                 "replay.min_fill=500", "distributed.status_period_s=1.0", "seed=0"]
-    command = [sys.executable, "-m", "deploy.cli", "up", "--out", str(run_dir), "--duration",
-               str(DISTRIBUTED_SECONDS), "--actors", "1", "--shards", "1", "--rerun", "off"]
+    command = [sys.executable, "-m", "deploy.cli", "up", "--out", str(run_dir), "--updates",
+               str(DISTRIBUTED_UPDATES), "--actors", "1", "--shards", "1", "--rerun", "off"]
     for setting in settings:
         command += ["--set", setting]
     repo = Path(__file__).resolve().parents[1]
-    proc = subprocess.run(command, cwd=repo, capture_output=True, text=True, timeout=DISTRIBUTED_SECONDS + 120)
+    proc = subprocess.run(command, cwd=repo, capture_output=True, text=True, timeout=HANG_S)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     final = latest_checkpoint(run_dir / "checkpoints")
     assert final is not None, "the learner wrote no checkpoint"
@@ -155,6 +158,7 @@ def test_distributed_stack_learns_to_beat_random_safe_search(tmp_path: Path) -> 
     drl, drl_collisions = rollouts(env_settings, lambda env, obs: policy.act(env, obs))
     rss, _ = rollouts(env_settings, random_safe_search(seed=0))
     updates = torch.load(final, weights_only=True)["learner"]["updates"]
+    assert updates >= DISTRIBUTED_UPDATES  # the final checkpoint holds the whole budget
     summary = (f"distributed greedy DRL {drl.mean():.3f} vs random safe search {rss.mean():.3f} mean final "
                f"water uncertainty; DRL collisions {drl_collisions.tolist()} ({updates} updates)")
     print(summary)
