@@ -236,7 +236,7 @@ class ActorNode:
                 self.flow_subs[k] = transport.subscribe(session, transport.keys.flow(run, k), self.on_flow)
         for k in [k for k in self.publishers if k not in current]:
             for entity in (self.publishers.pop(k), self.flow_subs.pop(k)):
-                _undeclare(entity)
+                transport.undeclare(entity)
             self.flow.pop(k, None)
 
     def _pick_shard(self) -> int | None:
@@ -330,7 +330,7 @@ class ActorNode:
         self.flush(everything=True)
         self.shards.close()
         for entity in (*self.publishers.values(), self.episode_pub, self.fetcher.subscriber, *self.flow_subs.values()):
-            _undeclare(entity)
+            transport.undeclare(entity)
         self.recorder.close()
 
 
@@ -340,13 +340,6 @@ def message_parts(count: int, size: int, everything: bool) -> tuple[list[np.ndar
     whole = count if everything else count - count % size
     index = np.arange(count)
     return [index[start:min(start + size, whole)] for start in range(0, whole, size)], index[whole:]
-
-
-def _undeclare(entity: Any) -> None:
-    try:
-        entity.undeclare()
-    except Exception:  # noqa: BLE001 - the session may be closing already
-        pass
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -10,7 +10,7 @@ which the learner's large-margin loss pulls the policy towards (``learner.demo_w
   greedy's cost (each planner's seconds a mission: docs/results.md). It plays far better than greedy, but in
   lockstep it would slow an actor many-fold; an actor gives it a share of its time instead (``TeacherClock``).
 
-- ``saN`` (``sa`` = ``sa10``): the offline optimiser of the evaluation (``evaluation.annealing``), one
+- ``saN`` (``sa`` = ``sa10``): the offline optimiser of the evaluation (``planners.annealing``), one
   plan of the whole episode when the lake starts one (N seconds' worth of moves), then followed; give it a
   ``teacher_share`` as for ``rhH``, since one plan blocks the actor for its budget.
 
@@ -78,7 +78,7 @@ class RecedingHorizonTeacher(MirroredTeacher):
     when its lake starts a new episode."""
 
     def __init__(self, lakes: LakeBatch, horizon: int, seed: int) -> None:
-        from evaluation.policies import RecedingHorizon  # the planner and its GA (DEAP) only where asked for
+        from planners.baselines import RecedingHorizon  # the planner and its GA (DEAP) only where asked for
 
         self.name = f"rh{horizon}"
         settings = dataclasses.replace(lakes.settings, track_rmse=False)
@@ -87,13 +87,13 @@ class RecedingHorizonTeacher(MirroredTeacher):
 
 class PlanTeacher(MirroredTeacher):
     """``sa`` / ``saN`` on each lake of a batch: when its lake starts an episode, the offline optimiser
-    (``evaluation.policies.OfflineAnnealer``, N seconds' worth of moves) plans the whole episode from the
+    (``planners.baselines.OfflineAnnealer``, N seconds' worth of moves) plans the whole episode from the
     starts, and the lake follows that plan to the end."""
 
     replans_every_step = False
 
     def __init__(self, lakes: LakeBatch, seconds: int, seed: int) -> None:
-        from evaluation.policies import OfflineAnnealer  # the optimiser only where asked for
+        from planners.baselines import OfflineAnnealer  # the optimiser only where asked for
 
         settings = dataclasses.replace(lakes.settings, track_rmse=False)
         super().__init__(lakes, [OfflineAnnealer(settings, seconds) for _ in range(lakes.n_lakes)], seed)
@@ -107,7 +107,7 @@ def make_teacher(spec: str, lakes: LakeBatch, seed: int = 0) -> Teacher:
     if match is None:
         raise ValueError(f"teacher: {TEACHER_RULE} (got {spec!r})")
     if spec.startswith("sa"):
-        from evaluation.policies import annealer_seconds
+        from planners.baselines import annealer_seconds
 
         return PlanTeacher(lakes, annealer_seconds(spec), seed)
     if match.group(1) is None:

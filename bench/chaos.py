@@ -158,14 +158,14 @@ def _memory(run_dir: Path, status: dict[str, dict[str, Any]], up_pid: int) -> di
 
 
 def run(args) -> dict[str, list[dict[str, Any]]]:
-    from bench.learning import _scenarios, evaluate_spec, kept_policies
+    from bench.learning import evaluate_spec, kept_policies, run_scenarios
     from common.runtime import transport
-    from deploy.up import read_status
+    from common.runtime.service import read_status
 
     out = Path(args.out or f"runs/bench/chaos-{time.strftime('%Y%m%d-%H%M%S')}")
     run_dir = out / "run"
     run_dir.mkdir(parents=True, exist_ok=True)
-    scenarios = _scenarios(args)
+    scenarios = run_scenarios(args)
     port = transport.free_port()
     settings = [f"keep_every_minutes={args.every}", f"distributed.port={port}", "distributed.status_period_s=1.0",
                 *args.set]
@@ -255,7 +255,7 @@ def run(args) -> dict[str, list[dict[str, Any]]]:
 
 
 def _report(out, run_dir, events, memory, spray, scenarios, evaluate_spec, kept_policies, args):
-    from deploy.up import read_status
+    from common.runtime.service import read_status
 
     final = read_status(run_dir)
     values = {name: report.get("values", {}) for name, report in final.items()}

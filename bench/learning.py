@@ -74,7 +74,7 @@ def run(args) -> dict[str, list[dict[str, Any]]]:
     out = Path(args.out or f"runs/bench/learning-{time.strftime('%Y%m%d-%H%M%S')}")
     run_dir = out / "run"
     out.mkdir(parents=True, exist_ok=True)
-    scenarios = _scenarios(args)
+    scenarios = run_scenarios(args)
     floor = floor_level(scenarios)  # before training: a damaged floor file is refused at once
     if not args.skip_training:
         train(args, run_dir)
@@ -137,7 +137,9 @@ def one_thread():
         torch.set_num_threads(before)
 
 
-def _scenarios(args):
+def run_scenarios(args):
+    """The missions a run is evaluated on: ``--scenarios`` (default, validation or a file), in the model the
+    run trains (``--set env.model=...``) where that differs from the file's."""
     from evaluation.scenarios import load_scenarios
 
     scenarios = load_scenarios(args.scenarios)
@@ -216,7 +218,7 @@ def evaluate_spec(spec: str, scenarios, model: str, rmse: bool = True) -> dict[s
     """Mean and std of the final uncertainty, RMSE, AER and collisions of ``spec`` over the missions
     (``rmse=False``: without the GP regression of the field, several times faster; its RMSE is then nan)."""
     from evaluation.harness import run_mission
-    from evaluation.policies import DEFAULT_OFFLINE_GA, DEFAULT_RECEDING_GA
+    from planners.genetic import DEFAULT_OFFLINE_GA, DEFAULT_RECEDING_GA
 
     settings = dataclasses.asdict(scenarios.settings(model=model, track_rmse=rmse))
     results = [run_mission({"policy": spec, "index": k, "scenario": s.to_dict(), "settings": settings,
@@ -229,7 +231,7 @@ def evaluate_spec(spec: str, scenarios, model: str, rmse: bool = True) -> dict[s
         out[f"{metric}_mean"] = float(values.mean())
         out[f"{metric}_std"] = float(values.std(ddof=1)) if len(values) > 1 else 0.0
     if spec.startswith("drl:"):
-        from learner.checkpoint import load_policy
+        from common.policy_file import load_policy
 
         out["updates"] = int(load_policy(spec[4:])["extra"].get("updates", -1))
     return out

@@ -184,8 +184,8 @@ def learner_feed(updates: int, rounds: int | None = None) -> list[dict[str, Any]
     import torch
 
     from common.lake.env import lake_geometry
-    from learner.service import Prefetcher
     from learner.update import DQNLearner
+    from replay.client import Prefetcher
     from replay.store import PrioritizedStore
 
     torch.set_num_threads(1)

@@ -48,9 +48,9 @@ def budget(map_name: str) -> float:
 def run(quick: bool = False, out: str | Path = "runs/bench", workers: int = 2) -> dict[str, list[dict[str, Any]]]:
     from common.config import env_settings
     from common.lake.maps import load_map
-    from evaluation.genetic import DEFAULT_OFFLINE_GA, DEFAULT_RECEDING_GA
     from evaluation.harness import mission_tasks, run_missions
     from evaluation.scenarios import default_scenarios, parse_scenarios
+    from planners.genetic import DEFAULT_OFFLINE_GA, DEFAULT_RECEDING_GA
 
     models = ("legacy",) if quick else ("legacy", "gp")
     missions = 1 if quick else MISSIONS

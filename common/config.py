@@ -241,12 +241,12 @@ NOISY_PLACES = {"all": {"hidden", "stream", "output"}, "streams": {"stream", "ou
 NOISE_IN = tuple(NOISY_PLACES)
 # network settings added after policy files and checkpoints were first written, each with the value that
 # builds what the code did before it existed: a saved network config without the key means that value, not
-# today's default (``saved_network_values``: ``learner.checkpoint.load_policy``, ``DQNLearner.from_state``,
-# ``learner.pretrained.config_difference``)
+# today's default (``saved_network_values``: ``common.policy_file.load_policy``, ``DQNLearner.from_state``,
+# ``common.pretrained.config_difference``)
 NETWORK_ADDED_SINCE = {"mask_unsafe": False, "quantiles": 0, "noise_in": "all"}
 LOSSES = ("mse", "huber")
 # the planners a teacher lake can follow (``actors.teachers``): the greedy rule, receding horizon rhH, or the
-# offline optimiser saN (a plan of N seconds' moves per episode, evaluation.annealing)
+# offline optimiser saN (a plan of N seconds' moves per episode, planners.annealing)
 TEACHER_PATTERN = re.compile(r"greedy|rh([1-9][0-9]*)|sa([1-9][0-9]*)?")
 TEACHER_RULE = "must be 'greedy', 'rhH' with a horizon H >= 1 (e.g. 'rh10') or 'sa'/'saN' with N >= 1 (e.g. 'sa2')"
 

@@ -29,8 +29,8 @@ from common.protocol import wire
 from common.runtime import recording as viz
 from learner.checkpoint import PolicyKeeper, checkpoint_path, prune_checkpoints, save_checkpoint
 from learner.metrics import MetricsWriter, beta_at, plot_curves
-from learner.sampling import combine
 from learner.update import DQNLearner
+from replay.client import combine
 from replay.table import ReplayTable
 
 RERUN_EVERY = 10  # updates between two logged losses

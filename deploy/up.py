@@ -43,7 +43,7 @@ from common.config import CommandError, EnvSettings, TrainConfig, dump_toml, loa
 from common.protocol import wire
 from common.runtime import recording as viz
 from common.runtime import transport
-from common.runtime.service import chunk_name, run_name, write_json_atomic
+from common.runtime.service import chunk_name, read_status, run_name, write_json_atomic
 from deploy import viewer
 
 
@@ -281,16 +281,6 @@ def supervisord_conf(config: TrainConfig, run_dir: Path, python: str = sys.execu
                                               f"{plan.reach(f'actor-{i}')} {rerun_flag} "
                                               f"--rerun-every {rerun_every}", 30))
     return "\n".join(sections)
-
-
-def read_status(run_dir: Path) -> dict[str, dict[str, Any]]:
-    out = {}
-    for path in sorted((run_dir / "status").glob("*.json")):
-        try:
-            out[path.stem] = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError):
-            continue
-    return out
 
 
 def recent_episodes(run_dir: Path, n: int = 50) -> list[dict[str, str]]:

@@ -87,7 +87,7 @@ def plural(n: int, noun: str, plural_form: str | None = None) -> str:
 
 def mission_cost(spec: str) -> float:
     """A rough relative cost of one mission of ``spec`` (``saN``: about N, its budget in seconds)."""
-    from evaluation.policies import annealer_seconds
+    from planners.baselines import annealer_seconds
 
     seconds = annealer_seconds(spec)
     return float(seconds) if seconds is not None else COST.get(spec, 1.0)
@@ -95,8 +95,8 @@ def mission_cost(spec: str) -> float:
 
 def planner_budgets() -> dict[str, dict[str, Any]]:
     """The ``offline_ga`` / ``receding_ga`` entries of a mission task at the evaluation's default GA budgets
-    (``evaluation.genetic.DEFAULT_OFFLINE_GA``, ``DEFAULT_RECEDING_GA``)."""
-    from evaluation.genetic import DEFAULT_OFFLINE_GA, DEFAULT_RECEDING_GA
+    (``planners.genetic.DEFAULT_OFFLINE_GA``, ``DEFAULT_RECEDING_GA``)."""
+    from planners.genetic import DEFAULT_OFFLINE_GA, DEFAULT_RECEDING_GA
 
     return {"offline_ga": dataclasses.asdict(DEFAULT_OFFLINE_GA),
             "receding_ga": dataclasses.asdict(DEFAULT_RECEDING_GA)}
@@ -126,8 +126,8 @@ def run_mission(task: dict[str, Any]) -> dict[str, Any]:
 def _play_mission(task: dict[str, Any], pin_torch: Callable[[], None]) -> dict[str, Any]:
     from common.config import env_settings
     from common.lake.env import LakeEnv
-    from evaluation.genetic import GASettings
     from evaluation.policies import make_policy, policy_label
+    from planners.genetic import GASettings
 
     started = time.perf_counter()
     settings = env_settings(**task["settings"])
@@ -415,7 +415,7 @@ def paper_markdown(rows: list[dict[str, Any]]) -> str:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from evaluation.genetic import DEFAULT_OFFLINE_GA, DEFAULT_RECEDING_GA
+    from planners.genetic import DEFAULT_OFFLINE_GA, DEFAULT_RECEDING_GA
 
     parser.add_argument("--policies", default=DEFAULT_POLICIES, metavar="SPEC,...",
                         help=f"comma-separated policies: {POLICY_SPECS}")

@@ -6,7 +6,7 @@ A policy is reset at the start of a mission and then asked for one heading per b
     headings = policy.act(env, obs)     # (n_agents,) int64; the harness then calls env.step(headings)
 
 ``act`` may read the live env (``safe_headings()``, positions, ``clone()``, its state arrays) but never
-steps it; planners roll out on copies (``evaluation.rollouts``). ``policy.report()`` gives plain numbers
+steps it; planners roll out on copies (``planners.rollouts``). ``policy.report()`` gives plain numbers
 about the work done (GA evaluations, fitness history).
 
 Specs (``make_policy``):
@@ -22,16 +22,16 @@ Specs (``make_policy``):
             previous step's best plan shifted by one step, and random-wandering / random-safe plans.
 ``lawnmower`` coverage as field teams fly it: the water in one band per boat, each swept by parallel lines
             (every 2nd or 3rd row or column); the best of a few variants by exact U, planned at reset
-            (``evaluation.lawnmower``).
+            (``planners.lawnmower``).
 ``sa``, ``saN`` the offline optimiser: simulated annealing over the whole joint plan, seeded by the lawnmower
-            variants, at reset (``evaluation.annealing``); ``N`` is its budget in seconds of moves (``sa`` =
+            variants, at reset (``planners.annealing``); ``N`` is its budget in seconds of moves (``sa`` =
             ``sa10``), counted in moves so that a mission's plan is the same on any machine.
 ``greedy``  each boat in turn takes the safe heading whose sample would reduce the map's uncertainty most,
             given the samples the boats before it have chosen this step (exact GP / legacy arithmetic).
 ``drl:PATH`` the trained Q-network of a learner checkpoint or policy file, greedy with the noise off (mean
             weights), over the safe headings when it was trained so (``network.mask_unsafe``).
             ``drl:pretrained`` and ``drl:pretrained-legacy`` are the policies shipped with the package
-            (``learner/pretrained``: trained on the gp and the legacy model).
+            (``common/pretrained``: trained on the gp and the legacy model).
 ``drlH:PATH`` (e.g. ``drl5:pretrained-legacy``) the same network with an ``H``-step look-ahead at every step
             (decision-time search, ``NetworkRollout``): each boat tries each of its safe headings on a copy of
             the lake, the fleet then plays the network's headings for ``H - 1`` steps, and the boat takes the
@@ -49,27 +49,28 @@ import re
 import sys
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
 from common.config import EnvSettings
 from common.lake.env import LakeEnv
 from common.lake.fleet import N_HEADINGS
-from evaluation.genetic import DEFAULT_OFFLINE_GA, DEFAULT_RECEDING_GA, GASettings, optimise
-from evaluation.rollouts import (
-    DEATH_PENALTY,
-    ROLLOUT_KERNEL_CUTOFF,
-    PlanEvaluator,
-    follow,
-    pick_heading,
-    random_safe_plan,
-    random_safe_plans,
+from planners.baselines import (
+    ANNEALER_SPEC,
+    Greedy,
+    OfflineAnnealer,
+    OfflineGA,
+    Policy,
+    RandomSafeSearch,
+    RandomWandering,
+    RecedingHorizon,
+    annealer_seconds,
 )
+from planners.genetic import DEFAULT_OFFLINE_GA, DEFAULT_RECEDING_GA, GASettings
+from planners.rollouts import ROLLOUT_KERNEL_CUTOFF
 
 BASELINES = ("rss", "rw", "ga", "rh5", "rh10", "greedy", "lawnmower", "sa")
-ANNEALER_SPEC = re.compile(r"sa([1-9]\d*)?")  # sa, or saN with a budget of N seconds
-ANNEALER_SECONDS = 10  # the budget of ``sa``
 
 
 _ONE_THREAD = {"depth": 0}  # > 0: inside ``one_thread`` (or a process pinned to one thread, ``pin_one_thread``)
@@ -118,196 +119,6 @@ def pin_one_thread() -> None:
     _ONE_THREAD["depth"] += 1
 
 
-def annealer_seconds(spec: str) -> int | None:
-    """The budget in seconds of an ``sa`` / ``saN`` spec; ``None`` for other specs."""
-    match = ANNEALER_SPEC.fullmatch(spec)
-    return None if match is None else int(match.group(1) or ANNEALER_SECONDS)
-
-
-class Policy(Protocol):
-    name: str
-
-    def reset(self, env: LakeEnv, rng: np.random.Generator) -> None: ...
-
-    def act(self, env: LakeEnv, observation: np.ndarray) -> np.ndarray: ...
-
-    def report(self) -> dict[str, Any]: ...
-
-
-class RandomSafeSearch:
-    """``rss``: a uniformly random safe heading per boat and step."""
-
-    name = "rss"
-
-    def reset(self, env: LakeEnv, rng: np.random.Generator) -> None:
-        self.rng = rng
-
-    def act(self, env: LakeEnv, observation: np.ndarray) -> np.ndarray:
-        return np.array([pick_heading(safe, -1, self.rng) for safe in env.safe_headings()], dtype=np.int64)
-
-    def report(self) -> dict[str, Any]:
-        return {}
-
-
-class RandomWandering:
-    """``rw``: straight lines, a new random safe heading when the current one would hit land."""
-
-    name = "rw"
-
-    def reset(self, env: LakeEnv, rng: np.random.Generator) -> None:
-        self.rng = rng
-        self.heading = np.full(env.settings.n_agents, -1, dtype=np.int64)
-
-    def act(self, env: LakeEnv, observation: np.ndarray) -> np.ndarray:
-        for i, safe in enumerate(env.safe_headings()):
-            self.heading[i] = pick_heading(safe, int(self.heading[i]), self.rng)
-        return self.heading.copy()
-
-    def report(self) -> dict[str, Any]:
-        return {}
-
-
-def seed_plans(env: LakeEnv, n_plans: int, horizon: int, rng: np.random.Generator) -> np.ndarray:
-    """Collision-free starting plans ``(n_plans, n_agents, horizon)`` from the env's positions: three in four
-    random wandering, the rest random safe search."""
-    wander = np.arange(n_plans) % 4 != 3
-    return random_safe_plans(env.state.nav, env.positions, n_plans, horizon, env.settings.step_length, rng,
-                             wander)
-
-
-class OfflineGA:
-    """``ga``: one GA over the whole mission's joint plan, run at reset; ``act`` plays the plan."""
-
-    name = "ga"
-
-    def __init__(self, settings: EnvSettings, ga: GASettings = DEFAULT_OFFLINE_GA) -> None:
-        self.ga = ga
-        self.evaluator = PlanEvaluator(settings, ga.population)
-
-    def reset(self, env: LakeEnv, rng: np.random.Generator) -> None:
-        horizon = env.settings.max_steps - env.steps
-        initial = seed_plans(env, self.ga.population, horizon, rng)
-        self.result = optimise(lambda plans: self.evaluator.fitness(env, plans), initial, self.ga, rng)
-        self.plan = self.result.plan
-        self.t = 0
-
-    def act(self, env: LakeEnv, observation: np.ndarray) -> np.ndarray:
-        headings = self.plan[:, min(self.t, self.plan.shape[1] - 1)].copy()
-        self.t += 1
-        return headings
-
-    def report(self) -> dict[str, Any]:
-        return {"fitness": self.result.fitness, "evaluations": self.result.evaluations,
-                "fleet_steps": self.evaluator.fleet_steps,
-                "history": [round(h, 6) for h in self.result.history]}
-
-
-class RecedingHorizon:
-    """``rhH``: a GA over the next ``horizon`` steps from a copy of the current state, every step."""
-
-    def __init__(self, settings: EnvSettings, horizon: int, ga: GASettings = DEFAULT_RECEDING_GA) -> None:
-        if horizon < 1:
-            raise ValueError(f"rh{horizon}: the horizon must be at least 1 step")
-        self.name = f"rh{horizon}"
-        self.horizon = horizon
-        self.ga = ga
-        self.evaluator = PlanEvaluator(settings, ga.population)
-
-    def reset(self, env: LakeEnv, rng: np.random.Generator) -> None:
-        self.rng = rng
-        self.previous: np.ndarray | None = None
-        self.evaluations = 0
-        self.deaths = 0  # steps where every plan of the final population collided
-
-    def act(self, env: LakeEnv, observation: np.ndarray) -> np.ndarray:
-        horizon = max(1, min(self.horizon, env.settings.max_steps - env.steps))
-        initial = seed_plans(env, self.ga.population, horizon, self.rng)
-        if self.previous is not None and self.previous.shape[1] > 1:
-            # the last step's best plan, shifted one step, with a wandering continuation at the end
-            keep = min(self.previous.shape[1] - 1, horizon)
-            prefix = self.previous[:, 1 : keep + 1]
-            nav, step = env.state.nav, env.settings.step_length
-            end = follow(nav, env.positions, prefix, step)
-            rest = random_safe_plan(nav, end, horizon - keep, step, self.rng, wander=True,
-                                    heading=prefix[:, -1])
-            initial[0] = np.concatenate([prefix, rest], axis=1)
-        result = optimise(lambda plans: self.evaluator.fitness(env, plans), initial, self.ga, self.rng)
-        self.evaluations += result.evaluations
-        self.previous = result.plan
-        headings = result.plan[:, 0].copy()
-        if result.fitness <= DEATH_PENALTY:
-            self.deaths += 1
-            for i, safe in enumerate(env.safe_headings()):
-                if not safe[headings[i]]:
-                    headings[i] = pick_heading(safe, -1, self.rng)
-        return headings
-
-    def report(self) -> dict[str, Any]:
-        return {"evaluations": self.evaluations, "fleet_steps": self.evaluator.fleet_steps,
-                "all_plans_collided_steps": self.deaths}
-
-
-class OfflineAnnealer:
-    """``sa`` / ``saN``: at reset, the lawnmower's variants (best first) seed ``evaluation.annealing.anneal``
-    over the whole mission's plan; the policy plays the better, by exact U, of the annealed plan and the best
-    seed. ``seconds`` sets the budget (``MOVES_PER_SECOND[model]`` moves a second); from 30 seconds on the
-    moves split over three chains (the three best seeds) and a reheated chain from the best of them."""
-
-    def __init__(self, settings: EnvSettings, seconds: int = ANNEALER_SECONDS) -> None:
-        from evaluation.annealing import MOVES_PER_SECOND, AnnealSettings
-        from evaluation.lawnmower import Lawnmower
-
-        if seconds < 1:
-            raise ValueError(f"sa{seconds}: the budget must be at least 1 second")
-        self.name = "sa" if seconds == ANNEALER_SECONDS else f"sa{seconds}"
-        self.lawnmower = Lawnmower(settings)
-        several = seconds >= 30
-        self.anneal = AnnealSettings(moves=int(seconds * MOVES_PER_SECOND[settings.model]),
-                                     starts=3 if several else 1, reheat=0.25 if several else 0.0)
-        self.evaluator = PlanEvaluator(settings, 1, kernel_cutoff=None)
-        self.objective = None
-
-    def reset(self, env: LakeEnv, rng: np.random.Generator) -> None:
-        from evaluation.annealing import PlanObjective, anneal
-
-        s = env.settings
-        if self.objective is None:
-            self.objective = PlanObjective(env.state.nav, s.model, s.nu, s.lengthscale, s.noise, s.step_length)
-        self.lawnmower.reset(env, rng)
-        order = np.argsort(self.lawnmower.scores, kind="stable")
-        seeds = [self.lawnmower.plans[k] for k in order]
-        plan, self.result = anneal(self.objective, env.positions, seeds, self.anneal, int(rng.integers(2**31)))
-        found = float(self.evaluator.uncertainty(env, plan[None])[0])
-        seeded = float(self.lawnmower.scores[order[0]])  # the lawnmower replayed its variants exactly
-        self.plan = plan if found <= seeded else seeds[0]
-        self.result.update(uncertainty=min(found, seeded), seed_uncertainty=seeded)
-        self.first_step = env.steps
-
-    def act(self, env: LakeEnv, observation: np.ndarray) -> np.ndarray:
-        return self.plan[:, env.steps - self.first_step].copy()
-
-    def report(self) -> dict[str, Any]:
-        return dict(getattr(self, "result", {}))
-
-
-class Greedy:
-    """``greedy``: boats choose in order; each takes the safe heading with the largest reduction of the map's
-    uncertainty sum, conditioned on the samples the boats before it chose this step. Ties go to the lowest
-    heading index; a boat with no safe heading takes heading 0 (and collides). The rule itself lives with the
-    lake (``LakeEnv.greedy_headings``, compiled): the actors' teacher lakes use the same one."""
-
-    name = "greedy"
-
-    def reset(self, env: LakeEnv, rng: np.random.Generator) -> None:
-        pass
-
-    def act(self, env: LakeEnv, observation: np.ndarray) -> np.ndarray:
-        return env.greedy_headings()
-
-    def report(self) -> dict[str, Any]:
-        return {}
-
-
 class NetworkPolicy:
     """``drl:PATH``: argmax of the checkpoint's online Q-network for each boat's observation, noise off."""
 
@@ -319,7 +130,7 @@ class NetworkPolicy:
 
             from common.config import NetworkConfig
             from common.network import build_network
-            from learner.checkpoint import load_policy
+            from common.policy_file import load_policy
         except ImportError as err:
             raise ValueError(f"drl:{path}: the network code is not available ({err})") from None
         if not Path(path).is_file():
@@ -330,7 +141,7 @@ class NetworkPolicy:
         except ValueError as err:
             raise ValueError(f"drl:{err}") from None
         # the lake settings of the run that trained it, where the file carries them (a policy file or checkpoint
-        # of a run does; the shipped ones too, also in learner/pretrained/<model>.toml)
+        # of a run does; the shipped ones too, also in common/pretrained/<model>.toml)
         trained = policy["extra"].get("config", {}).get("env", {}).get("model")
         if trained is not None and trained != settings.model:
             raise ValueError(other_model(f"drl:{path}", trained, settings.model))
@@ -406,7 +217,7 @@ class NetworkRollout(NetworkPolicy):
             raise ValueError(f"drl{horizon}: the look-ahead horizon must be at least 1 step")
         super().__init__(path, settings)
         from common.lake.env import LakeBatch, lake_geometry
-        from evaluation.rollouts import rollout_settings
+        from planners.rollouts import rollout_settings
 
         self.horizon = int(horizon)
         self.name = f"drl{self.horizon}"
@@ -428,7 +239,7 @@ class NetworkRollout(NetworkPolicy):
     def scores(self, env: LakeEnv) -> np.ndarray:
         """``(n_agents, 8)``: the look-ahead score of each boat's each heading now, ``-inf`` where unsafe
         (where the network was trained with masks)."""
-        from evaluation.rollouts import copy_lake_state
+        from planners.rollouts import copy_lake_state
 
         n = env.settings.n_agents
         state = self.batch.state
@@ -517,7 +328,7 @@ def check_spec(spec: str) -> None:
 
 def other_model(spec: str, trained: str, model: str) -> str:
     """The refusal of a network trained on the uncertainty model ``trained`` for missions of ``model``."""
-    from learner.pretrained import PRETRAINED
+    from common.pretrained import PRETRAINED
 
     shipped = next(f"drl:{name}" for name, of in PRETRAINED.items() if of == model)
     return (f"{spec}: the network was trained on the {trained} model, the missions are of the {model} model "
@@ -527,7 +338,7 @@ def other_model(spec: str, trained: str, model: str) -> str:
 def check_policy_model(name: str, model: str) -> None:
     """Refuse ``drl:NAME`` when NAME is a shipped policy of another uncertainty model than ``model`` (the
     missions'), before its file is loaded. (A policy file's own lake settings are checked as it is loaded.)"""
-    from learner.pretrained import PRETRAINED
+    from common.pretrained import PRETRAINED
 
     trained = PRETRAINED.get(name)
     if trained is not None and trained != model:
@@ -536,8 +347,8 @@ def check_policy_model(name: str, model: str) -> None:
 
 def resolve_policy_path(name: str) -> Path:
     """The file behind ``drl:NAME``: a shipped policy (``pretrained``: the gp model's, ``pretrained-legacy``:
-    the legacy model's; ``learner/pretrained``) or a path."""
-    from learner.pretrained import PRETRAINED, pretrained_path
+    the legacy model's; ``common/pretrained``) or a path."""
+    from common.pretrained import PRETRAINED, pretrained_path
 
     return pretrained_path(name) if name in PRETRAINED else Path(name)
 
@@ -555,7 +366,7 @@ def make_policy(spec: str, settings: EnvSettings, offline_ga: GASettings = DEFAU
     if spec == "greedy":
         return Greedy()
     if spec == "lawnmower":
-        from evaluation.lawnmower import Lawnmower
+        from planners.lawnmower import Lawnmower
 
         return Lawnmower(settings)
     seconds = annealer_seconds(spec)

@@ -10,7 +10,8 @@ name, so a reader never sees half a checkpoint and a crash leaves the previous o
 Naming: ``checkpoint_path(dir, index)`` -> ``dir/checkpoint_000000123.pt``; ``latest_checkpoint`` and
 ``prune_checkpoints`` go by that index (an episode or update count, the caller's choice).
 
-A *policy file* (``save_policy`` / ``load_policy``) is what acting needs and nothing else: the acting
+A *policy file* (``save_policy``; its format, ``write_policy`` and ``load_policy``: ``common.policy_file``) is what
+acting needs and nothing else: the acting
 network's weights (the moving average of the online ones, ``learner.average_horizon``, or with 0 the online
 ones) in float16, its config and
 observation shape, and plain ``extra`` values (the run's config, the update count, the minute of training).
@@ -22,21 +23,17 @@ float32). Runs keep one every ``keep_every_minutes`` in ``RUN/policies/minute-MM
 from __future__ import annotations
 
 import dataclasses
-import os
 import re
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from common.config import saved_network_values
+from common.policy_file import CHECKPOINT_FORMAT_VERSION, check_plain, write_atomically, write_policy
 from learner.update import DQNLearner
 
-FORMAT_VERSION = 1
-POLICY_FORMAT = "lakefleet-policy"
-POLICY_FORMAT_VERSION = 1
+FORMAT_VERSION = CHECKPOINT_FORMAT_VERSION
 _NAME = re.compile(r"^checkpoint_(\d+)\.pt$")
 
 
@@ -44,26 +41,11 @@ def checkpoint_path(directory: str | Path, index: int) -> Path:
     return Path(directory) / f"checkpoint_{index:09d}.pt"
 
 
-def _check_plain(value: Any, where: str) -> None:
-    """Refuse what ``weights_only`` loading could not read back."""
-    if isinstance(value, dict):
-        for key, item in value.items():
-            if not isinstance(key, str | int):
-                raise ValueError(f"{where}: keys must be strings or integers, got {type(key).__name__}")
-            _check_plain(item, f"{where}.{key}")
-    elif isinstance(value, list | tuple):
-        for i, item in enumerate(value):
-            _check_plain(item, f"{where}[{i}]")
-    elif not (value is None or isinstance(value, bool | int | float | str | torch.Tensor)):
-        raise ValueError(f"{where}: cannot store a {type(value).__name__} in a checkpoint "
-                         "(use numbers, strings, lists, dicts or tensors)")
-
-
 def save_checkpoint(path: str | Path, learner: DQNLearner, extra: dict[str, Any] | None = None) -> Path:
     """Write the learner's state (and ``extra``, plain values only) to ``path`` atomically."""
     extra = dict(extra or {})
-    _check_plain(extra, "extra")
-    return _write_atomically(Path(path), {"format_version": FORMAT_VERSION, "learner": learner.state_dict(),
+    check_plain(extra, "extra")
+    return write_atomically(Path(path), {"format_version": FORMAT_VERSION, "learner": learner.state_dict(),
                                           "extra": extra})
 
 
@@ -74,65 +56,6 @@ def save_policy(path: str | Path, learner: DQNLearner, extra: dict[str, Any] | N
     network = learner.policy_network() if network is None else network
     return write_policy(path, dataclasses.asdict(learner.network_config), learner.obs_shape, learner.n_actions,
                         network.state_dict(), extra)
-
-
-def write_policy(path: str | Path, network_config: dict[str, Any], obs_shape, n_actions: int,
-                 weights: dict[str, torch.Tensor], extra: dict[str, Any] | None = None) -> Path:
-    """Write a policy file from its parts (what ``load_policy`` returns), float16 weights, atomically."""
-    extra = dict(extra or {})
-    _check_plain(extra, "extra")
-    contents = {"format": POLICY_FORMAT, "format_version": POLICY_FORMAT_VERSION,
-                "network_config": dict(network_config), "obs_shape": [int(n) for n in obs_shape],
-                "n_actions": int(n_actions),
-                "weights": {name: t.detach().to("cpu", torch.float16).clone() for name, t in weights.items()},
-                "extra": extra}
-    return _write_atomically(Path(path), contents)
-
-
-def load_policy(path: str | Path) -> dict[str, Any]:
-    """What acting needs from a policy file or a checkpoint: ``{"network_config": dict, "obs_shape": list,
-    "n_actions": int, "weights": {name: float32 tensor}, "extra": dict}``; a checkpoint's weights are its
-    moving average when it holds one (``average_horizon``), else its online network's. Raises ``ValueError`` for a file
-    of neither kind or one that cannot be read (truncated, corrupt)."""
-    try:
-        contents = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # noqa: BLE001 - torch raises many kinds for a damaged file
-        raise ValueError(f"{path}: cannot read it as a policy or checkpoint ({type(err).__name__}: {err})") from None
-    if isinstance(contents, dict) and contents.get("format") == POLICY_FORMAT:
-        if contents.get("format_version") != POLICY_FORMAT_VERSION:
-            raise ValueError(f"{path}: policy file format {contents.get('format_version')!r}, this version "
-                             f"reads {POLICY_FORMAT_VERSION}")
-        weights = {name: t.float() for name, t in contents["weights"].items()}
-        return {"network_config": saved_network_values(contents["network_config"]),
-                "obs_shape": list(contents["obs_shape"]),
-                "n_actions": int(contents["n_actions"]), "weights": weights, "extra": dict(contents["extra"])}
-    if isinstance(contents, dict) and contents.get("format_version") == FORMAT_VERSION and "learner" in contents:
-        state = contents["learner"]
-        return {"network_config": saved_network_values(state["network_config"]), "obs_shape": list(state["obs_shape"]),
-                "n_actions": int(state["n_actions"]), "weights": state.get("averaged", state["online"]),
-                "extra": {"updates": int(state["updates"]), **contents.get("extra", {})}}
-    raise ValueError(f"{path}: neither a lakefleet policy file nor a checkpoint")
-
-
-def _write_atomically(path: Path, contents: dict[str, Any]) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(contents, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp_name, path)
-    except BaseException:
-        Path(tmp_name).unlink(missing_ok=True)
-        raise
-    # Make the rename itself durable.
-    dir_fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)
-    finally:
-        os.close(dir_fd)
-    return path
 
 
 def load_checkpoint(path: str | Path, learner: DQNLearner | None = None) -> dict[str, Any]:

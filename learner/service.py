@@ -1,6 +1,6 @@
 """The learner process: samples from the replay shards, trains, sends priorities back, publishes weights.
 
-- A background prefetcher keeps ``distributed.prefetch`` batches ready (``learner.sampling``: shards are
+- A background prefetcher keeps ``distributed.prefetch`` batches ready (``replay.client``: shards are
   picked by their priority mass, weights normalised globally), so an update never waits on the network
   unless replay is not ready (below ``min_fill``) or rate limited (actors lag: the learner waits).
 - After each update the new priorities ``|TD|`` go back to the shard owning each item (which adds eps).
@@ -47,125 +47,11 @@ from learner.checkpoint import (
 )
 from learner.joins import JoinDesk
 from learner.metrics import MetricsWriter, beta_at
-from learner.sampling import ShardedBatch, combine, plan_counts
 from learner.update import DQNLearner
+from replay.client import Prefetcher, PriorityRouter
 
 log = logging.getLogger("lakefleet.learner")
 RERUN_EVERY = 10  # updates between two logged losses (a log call is small beside an update, not free)
-PROBE_PERIOD_S = 0.5  # how often the prefetcher asks a not-ready shard again
-
-
-class Prefetcher(threading.Thread):
-    """Fills a bounded queue with ``ShardedBatch``es sampled across the shards."""
-
-    def __init__(self, session, run: str, shards: ShardSet | int, batch_size: int, beta, depth: int,
-                 stop: threading.Event, rates, *, shape: wire.BatchShape, seed: int = 0, timeout: float = 5.0
-) -> None:
-        """``shards``: the run's ``ShardSet``, or a count for a fixed set ``0 .. shards-1``."""
-        super().__init__(daemon=True, name="prefetcher")
-        shards = ShardSet(None, run, shards) if isinstance(shards, int) else shards
-        self.session, self.run_name, self.shards, self.batch_size = session, run, shards, batch_size
-        self.beta = beta  # callable: the current importance exponent
-        self.ready: queue.Queue[ShardedBatch] = queue.Queue(maxsize=depth)
-        self.stop = stop
-        self.rates = rates
-        self.rng = np.random.default_rng(seed)
-        self.timeout = timeout
-        self.masses = {k: 1.0 for k in shards.current()}  # unknown until the first replies: equal
-        self.sizes = {k: 0 for k in shards.current()}
-        self.min_priorities: dict[int, float] = {}
-        # a shard that answered not-ready (below its min_fill share) has mass 0, so no batch draws from it;
-        # it is asked again with a one-item probe at this time (monotonic), until it answers with its mass
-        self.probe_at: dict[int, float] = {}
-        self.request_id = 0
-        self.waiting_s = 0.0
-        self.shape = shape  # the transitions' shape, every reply is checked against it
-
-    def follow(self, shard: int, added: bool) -> None:
-        """A joined shard came (unknown mass: the mean of the others') or went (its data with it)."""
-        if added:
-            known = [m for m in self.masses.values() if m > 0]
-            self.masses.setdefault(shard, float(np.mean(known)) if known else 1.0)
-            self.sizes.setdefault(shard, 0)
-        else:
-            self.masses.pop(shard, None)
-            self.sizes.pop(shard, None)
-            self.min_priorities.pop(shard, None)
-
-    def _query(self, shard: int, count: int, beta: float) -> wire.SampleReply:
-        self.request_id += 1
-        request = wire.encode(wire.SampleRequest(self.request_id, int(count), beta))
-        raw = transport.query_one(self.session, transport.keys.sample(self.run_name, shard), request, self.timeout)
-        return wire.decode(raw, wire.SampleReply, shape=self.shape)
-
-    def _learn(self, shard: int, reply: wire.SampleReply) -> None:
-        self.masses[shard] = reply.total_priority
-        self.sizes[shard] = reply.size
-        self.min_priorities[shard] = reply.min_priority
-
-    def _probe(self, shards: list[int], beta: float) -> None:
-        """Ask each shard held at mass 0 whose probe time has come for one item: its reply gives the shard's
-        mass and size (the item itself is dropped, so the batches' draws stay in proportion to the masses)."""
-        now = time.monotonic()
-        for shard in shards:
-            if self.masses.get(shard, 1.0) > 0 or now < self.probe_at.get(shard, 0.0):
-                continue
-            try:
-                reply = self._query(shard, 1, beta)
-            except (TimeoutError, transport.QueryError, wire.WireError) as err:
-                self.probe_at[shard] = now + PROBE_PERIOD_S
-                log.debug("shard %d probed: %s", shard, err)
-                continue
-            self.rates.add("shard_probes")
-            self._learn(shard, reply)
-
-    def sample_once(self) -> ShardedBatch | None:
-        shards = self.shards.current()
-        beta = float(self.beta())
-        self._probe(shards, beta)
-        masses = np.array([self.masses.get(k, 1.0) for k in shards])
-        if masses.sum() <= 0:
-            masses = np.ones(len(shards))
-        counts = plan_counts(masses, self.batch_size, self.rng)
-        replies = []
-        for shard, count in zip(shards, counts, strict=True):
-            if count == 0:
-                continue
-            try:
-                reply = self._query(shard, count, beta)
-            except (TimeoutError, transport.QueryError, wire.WireError) as err:
-                if isinstance(err, transport.QueryError) and err.code == wire.REFUSAL_NOT_READY \
-                        and sum(self.sizes.values()):  # others hold data: draw from them until a probe says so
-                    self.masses[shard] = 0.0
-                    self.probe_at[shard] = time.monotonic() + PROBE_PERIOD_S
-                self.rates.add("sample_retries")
-                log.debug("shard %d: %s", shard, err)
-                return None
-            replies.append(reply)
-            self._learn(shard, reply)
-        if not replies:
-            return None
-        self.rates.add("samples", self.batch_size)
-        live = set(shards)  # a shard that left while this batch was drawn no longer counts in the weights
-        return combine(replies, beta, {k: m for k, m in self.masses.items() if k in live},
-                       {k: n for k, n in self.sizes.items() if k in live},
-                       {k: p for k, p in self.min_priorities.items() if k in live})
-
-    def run(self) -> None:
-        while not self.stop.is_set():
-            started = time.monotonic()
-            batch = self.sample_once()
-            if batch is None:
-                time.sleep(0.05)  # replay not ready or rate limited: wait, do not overfit
-                self.waiting_s += time.monotonic() - started
-                continue
-            while not self.stop.is_set():
-                try:
-                    self.ready.put(batch, timeout=0.1)
-                    break
-                except queue.Full:
-                    continue
-
 
 
 def resume_report(learner: DQNLearner, path: Path) -> dict[str, float]:
@@ -234,31 +120,7 @@ class WeightsServer:
         return self.encoded
 
     def close(self) -> None:
-        _undeclare(self.queryable, self.announcer)
-
-
-class PriorityRouter:
-    """Sends each sampled item's new priority ``|TD|`` back to the shard that holds it (the shard adds eps);
-    a publisher per shard, declared on first use on the training thread."""
-
-    def __init__(self, service: Service) -> None:
-        self.service = service
-        self.publishers: dict[int, Any] = {}
-
-    def send(self, batch: ShardedBatch, abs_td: np.ndarray) -> None:
-        for shard in np.unique(batch.shards):
-            mine = batch.shards == shard
-            self._publisher(int(shard)).put(wire.encode(wire.PriorityUpdate(batch.ids[mine], abs_td[mine])))
-
-    def _publisher(self, shard: int):
-        pub = self.publishers.get(shard)
-        if pub is None:
-            pub = self.publishers[shard] = transport.declare_data_publisher(
-                self.service.session, transport.keys.priorities(self.service.run, shard))
-        return pub
-
-    def close(self) -> None:
-        _undeclare(*self.publishers.values())
+        transport.undeclare(self.queryable, self.announcer)
 
 
 class Checkpointer:
@@ -325,16 +187,6 @@ class RatesLog:
 
     def close(self) -> None:
         self.file.close()
-
-
-def _undeclare(*entities: Any) -> None:
-    for entity in entities:
-        if entity is None:
-            continue
-        try:
-            entity.undeclare()
-        except Exception:  # noqa: BLE001 - the session may be closing already
-            pass
 
 
 class LearnerNode:
@@ -500,7 +352,7 @@ class LearnerNode:
         self.shards.close()
         self.weights.close()
         self.priorities.close()
-        _undeclare(self.join_queryable, self.episode_sub, self.shard_status_sub)
+        transport.undeclare(self.join_queryable, self.episode_sub, self.shard_status_sub)
         self.metrics.close()
         self.rates_log.close()
         self.recorder.close()

@@ -10,10 +10,10 @@ and built here, for a shard process (``replay.service``) and the in-process trai
     rate limiter  ``replay.samples_per_insert`` sampled per inserted transition (0: off), after this table's
                   share of ``replay.min_fill``, with a tolerance of a few batches or messages
     weights       importance weights ``(N P(i))**-beta``, normalised over all tables together
-                  (``learner.sampling.combine``; beta annealed by the learner, ``replay.beta_*``)
+                  (``replay.client.combine``; beta annealed by the learner, ``replay.beta_*``)
 
 Sampling has one path: ``sample(count, rng)`` answers what a shard answers a ``SampleRequest`` with (a
-``wire.SampleReply``), and every learner, in process or not, joins replies with ``learner.sampling.combine``.
+``wire.SampleReply``), and every learner, in process or not, joins replies with ``replay.client.combine``.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The offline optimiser (``evaluation.annealing``, specs ``sa`` / ``saN``): its objective against slow twins
+"""The offline optimiser (``planners.annealing``, specs ``sa`` / ``saN``): its objective against slow twins
 written from the definition, its incremental bookkeeping against a recomputation, and its plans in LakeEnv."""
 
 from __future__ import annotations
@@ -10,11 +10,11 @@ from common.config import env_settings
 from common.lake.env import LakeEnv
 from common.lake.gp import LEGACY_FACTOR, matern_matrix, posterior_variance_dense
 from common.lake.maps import load_map
-from evaluation import annealing
-from evaluation.annealing import AnnealSettings, PlanObjective, anneal
 from evaluation.policies import check_spec, make_policy
-from evaluation.rollouts import random_safe_plans
 from evaluation.scenarios import load_scenarios
+from planners import annealing
+from planners.annealing import AnnealSettings, PlanObjective, anneal
+from planners.rollouts import random_safe_plans
 
 SCENARIOS = load_scenarios(None)
 

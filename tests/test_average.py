@@ -10,7 +10,8 @@ import pytest
 import torch
 
 from common.config import LearnerConfig, NetworkConfig
-from learner.checkpoint import PolicyKeeper, list_policies, load_checkpoint, load_policy, save_checkpoint
+from common.policy_file import load_policy
+from learner.checkpoint import PolicyKeeper, list_policies, load_checkpoint, save_checkpoint
 from learner.update import DQNLearner
 
 SHAPE = (4, 12, 10)

@@ -33,7 +33,7 @@ def test_a_short_chaos_run_balances_its_transitions_and_counts_its_faults(tmp_pa
     assert report["balance"]["kills"] == len(kills)
 
     # the balance, recomputed from the roles' own final status files
-    from deploy.up import read_status
+    from common.runtime.service import read_status
 
     values = {name: r.get("values", {}) for name, r in read_status(out / "run").items()}
 

@@ -21,8 +21,7 @@ from common.config import TrainConfig, load_config
 from common.protocol import wire
 from common.protocol.transition import TransitionBatch
 from common.runtime import transport
-from learner.sampling import combine, plan_counts
-from learner.service import Prefetcher
+from replay.client import Prefetcher, combine, plan_counts
 from replay.service import ShardServer
 from replay.store import PrioritizedStore, importance_weights
 from replay.table import RateLimiter

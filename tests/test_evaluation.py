@@ -11,17 +11,13 @@ import numpy as np
 import pytest
 
 from common.lake.env import LakeEnv
+from common.policy_file import load_policy
 from evaluation import harness
-from evaluation.genetic import GASettings, optimise
-from evaluation.policies import (
-    Greedy,
-    OfflineGA,
-    RandomSafeSearch,
-    RandomWandering,
-    RecedingHorizon,
-    make_policy,
-)
-from evaluation.rollouts import (
+from evaluation.policies import make_policy
+from evaluation.scenarios import DEFAULT_SCENARIOS, default_scenarios, load_scenarios, parse_scenarios
+from planners.baselines import Greedy, OfflineGA, RandomSafeSearch, RandomWandering, RecedingHorizon
+from planners.genetic import GASettings, optimise
+from planners.rollouts import (
     DEATH_PENALTY,
     PlanEvaluator,
     copy_lake_state,
@@ -30,7 +26,6 @@ from evaluation.rollouts import (
     random_safe_plans,
     safe_mask,
 )
-from evaluation.scenarios import DEFAULT_SCENARIOS, default_scenarios, load_scenarios, parse_scenarios
 
 TINY_GA = GASettings(population=12, generations=6, elite=1)
 
@@ -388,7 +383,7 @@ def test_a_file_older_than_a_network_setting_loads_as_the_code_then_built_it(sma
     # the filled-in value matters: these weights do not fit a network with noise in the output layers only
     other = build_network(NetworkConfig(kind="ego", hidden=16, noise_in="output"), obs_shape)
     with pytest.raises(RuntimeError):
-        other.load_state_dict(checkpoint.load_policy(path)["weights"])
+        other.load_state_dict(load_policy(path)["weights"])
 
 
 def test_drl_policy_refuses_a_damaged_file_with_one_line(small_file, tmp_path):

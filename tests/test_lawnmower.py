@@ -1,4 +1,4 @@
-"""The lawnmower baseline (``evaluation.lawnmower``) and the exact plan scorer ``PlanEvaluator.uncertainty``."""
+"""The lawnmower baseline (``planners.lawnmower``) and the exact plan scorer ``PlanEvaluator.uncertainty``."""
 
 from __future__ import annotations
 
@@ -9,10 +9,10 @@ from common.config import EnvSettings
 from common.lake.env import LakeEnv
 from common.lake.fleet import safe_headings
 from common.lake.maps import BUILTIN_MAPS, load_map
-from evaluation.lawnmower import LAWNMOWER_VARIANTS, Lawnmower, lawnmower_plan
-from evaluation.policies import RandomSafeSearch
-from evaluation.rollouts import PlanEvaluator, follow, move, random_safe_plans
 from evaluation.scenarios import load_scenarios
+from planners.baselines import RandomSafeSearch
+from planners.lawnmower import LAWNMOWER_VARIANTS, Lawnmower, lawnmower_plan
+from planners.rollouts import PlanEvaluator, follow, move, random_safe_plans
 
 AXIS_HEADINGS = {0, 2, 4, 6}
 

@@ -3,9 +3,14 @@
     common.config            settings, no project imports
     common.lake              the lake: maps, GP, fleet rules, observations, the Gymnasium envs (numpy/scipy)
     common.network           the Q-network (torch) | common.protocol: transitions and the msgpack wire format
-    common.runtime           Zenoh transport, the service loop, Rerun recording
-    actors replay learner evaluation   the roles (the allowed sideways edges are named below)
-    deploy bench             launchers and benchmarks, which may use anything
+                             | common.policy_file: the policy-file format
+    common.runtime           Zenoh transport, the service loop, Rerun recording | common.pretrained: the shipped
+                             policies
+    planners                 the searches over the lake itself (greedy, GA, receding horizon, the optimiser)
+    actors replay learner evaluation   the roles, side by side; the one sideways edge: learner -> replay
+                             (the learner consumes the table through the replay's client)
+    bench                    benchmarks and the experiment runner, which import no launcher
+    deploy                   the launchers and the command line, which may use anything
 
 The oracle is the source text itself (``ast``), not the modules' own idea of their layer; the positive control
 shows that the checker does find an upward import when one is planted.
@@ -21,13 +26,11 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-LAYER = {"common.config": 0, "common.lake": 1, "common.network": 2, "common.protocol": 2, "common.runtime": 3,
-         "actors": 4, "replay": 4, "learner": 4, "evaluation": 4, "deploy": 5, "bench": 5}
-# Sideways edges that the design allows: the in-process trainer keeps a replay store, the evaluation plays the
-# shipped policies, an actor's teacher lakes may follow the evaluation's receding-horizon planner, and the
-# command line (deploy.cli) dispatches to the benchmarks, which start stacks.
-SIDEWAYS = {("learner", "replay"), ("evaluation", "learner"), ("actors", "evaluation"), ("deploy", "bench"),
-            ("bench", "deploy")}
+LAYER = {"common.config": 0, "common.lake": 1, "common.network": 2, "common.protocol": 2, "common.policy_file": 2,
+         "common.runtime": 3, "common.pretrained": 3, "planners": 4,
+         "actors": 5, "replay": 5, "learner": 5, "evaluation": 5, "bench": 6, "deploy": 7}
+# The one sideways edge the design allows: the learner samples the replay through its client (replay.client).
+SIDEWAYS = {("learner", "replay")}
 # Third-party packages that only the runtime layer and above may import.
 RUNTIME_ONLY = {"zenoh": 3, "rerun": 3, "torch": 2}
 
@@ -104,7 +107,12 @@ def test_every_import_points_down_the_layers() -> None:
     ("replay.service", "from learner.update import td_errors"),
     ("learner.service", "def f():\n    from deploy.up import main"),
     ("common.protocol.wire", "from ..runtime import transport"),
-    ("evaluation.policies", "from actors.teachers import make_teacher"),  # the allowed edge is one way
+    ("evaluation.policies", "from actors.teachers import make_teacher"),  # roles side by side: no edge
+    ("evaluation.policies", "from learner.checkpoint import load_policy"),  # the policy file is in the base
+    ("actors.teachers", "from evaluation.policies import RecedingHorizon"),  # planners are below the roles
+    ("replay.table", "from learner.update import DQNLearner"),  # the allowed edge is one way
+    ("bench.chaos", "from deploy.up import main"),  # benchmarks import no launcher
+    ("planners.baselines", "from evaluation.harness import run_missions"),
 ])
 def test_the_checker_finds_a_planted_upward_import(module: str, line: str) -> None:
     assert violations(module, line), f"{module}: {line!r} should break the layers"
@@ -114,7 +122,9 @@ def test_the_checker_accepts_downward_and_allowed_imports() -> None:
     assert not violations("learner.service", "from replay.store import PrioritizedStore\nimport torch")
     assert not violations("common.runtime.transport", "import zenoh\nfrom common.protocol import wire")
     assert not violations("deploy.up", "from learner import service\nimport rerun")
-    assert not violations("actors.teachers", "def f():\n    from evaluation.policies import RecedingHorizon")
+    assert not violations("actors.teachers", "def f():\n    from planners.baselines import RecedingHorizon")
+    assert not violations("learner.service", "from replay.client import Prefetcher")
+    assert not violations("deploy.cli", "from bench import chaos")
 
 
 def test_the_lake_imports_without_the_transport_the_viewer_or_torch() -> None:

@@ -9,11 +9,11 @@ import dataclasses
 import numpy as np
 import pytest
 
+from common.policy_file import load_policy
+from common.pretrained import PRETRAINED, config_difference, stale_reason
 from evaluation.harness import run_mission
 from evaluation.policies import DEFAULT_OFFLINE_GA, DEFAULT_RECEDING_GA, resolve_policy_path
 from evaluation.scenarios import load_scenarios
-from learner.checkpoint import load_policy
-from learner.pretrained import PRETRAINED, config_difference, stale_reason
 
 
 def final_uncertainty(spec: str, model: str, count: int = 3) -> np.ndarray:
@@ -74,9 +74,10 @@ def test_a_policy_trained_on_other_settings_is_refused_by_its_config(name: str) 
 def test_export_writes_the_runs_weights_and_config(tmp_path, monkeypatch, kind: str) -> None:
     import torch
 
-    import learner.pretrained as pretrained
+    import common.pretrained as pretrained
     from common.config import LearnerConfig, NetworkConfig, TrainConfig, dump_toml, load_config
     from learner.checkpoint import save_checkpoint, save_policy
+    from learner.export import export
     from learner.update import DQNLearner
 
     monkeypatch.setattr(pretrained, "HERE", tmp_path / "shipped")
@@ -91,7 +92,7 @@ def test_export_writes_the_runs_weights_and_config(tmp_path, monkeypatch, kind: 
         save_checkpoint(run / "checkpoints" / "checkpoint_000000001.pt", learner)
     else:
         source = save_policy(run / "minute-5.0.pt", learner, {"minute": 5.0, "updates": 7})
-    out = pretrained.export(run, "gp", source)
+    out = export(run, "gp", source)
     shipped = load_policy(out)
     assert shipped["extra"]["config"] == dataclasses.asdict(config)
     assert (tmp_path / "shipped" / "gp.toml").read_text() == dump_toml(config)
@@ -100,7 +101,7 @@ def test_export_writes_the_runs_weights_and_config(tmp_path, monkeypatch, kind: 
     for name, tensor in expected.items():  # the oracle: the learner's own weights, to float16 precision
         torch.testing.assert_close(shipped["weights"][name], tensor.half().float())
     with pytest.raises(ValueError, match="not legacy"):
-        pretrained.export(run, "legacy", source)
+        export(run, "legacy", source)
 
 
 @pytest.mark.parametrize(("name", "model"), [("pretrained", "gp"), ("pretrained-legacy", "legacy")])

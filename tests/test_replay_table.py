@@ -8,7 +8,7 @@ import pytest
 
 from common.config import ReplayConfig
 from common.protocol import wire
-from learner.sampling import combine
+from replay.client import combine
 from replay.table import ReplayTable, table_capacity
 from tests.test_distributed import SHAPE, transitions
 

@@ -15,7 +15,7 @@ from actors.teachers import GreedyTeacher, RecedingHorizonTeacher, TeacherClock,
 from common.config import NetworkConfig, TrainConfig, load_config
 from common.lake.env import LakeBatch, LakeEnv
 from common.network import build_network
-from evaluation.policies import RecedingHorizon
+from planners.baselines import RecedingHorizon
 from tests.test_actor import GAMMA, LoggedLakes, lake_map, run_actor
 
 
@@ -62,7 +62,7 @@ def test_receding_horizon_teacher_plays_what_the_evaluation_planner_plays(tmp_pa
 def test_plan_teacher_plays_the_offline_optimisers_plan_episode_after_episode(tmp_path):
     """``sa1`` teacher lakes: each episode plays the plan the evaluation's optimiser makes for its starts."""
     from actors.teachers import PlanTeacher
-    from evaluation.policies import OfflineAnnealer
+    from planners.baselines import OfflineAnnealer
 
     teacher, batch, envs, episodes = _replay_against_reference(tmp_path, "sa1", lambda s: OfflineAnnealer(s, 1),
                                                                24, model="legacy")

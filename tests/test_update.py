@@ -719,7 +719,7 @@ def _sampled_from_replay(geometry: LakeGeometry, batch: TransitionBatch, count: 
     ``SampleRequest``, sent over the wire and joined by ``combine``; with the inserted index of every item."""
     from common.config import ReplayConfig
     from common.protocol import wire
-    from learner.sampling import combine
+    from replay.client import combine
     from replay.table import ReplayTable
 
     shape = wire.BatchShape.of(geometry, 4)

@@ -159,11 +159,11 @@ class Service:
         self.extra_status: Callable[[], dict[str, float]] = dict
         # called with each report's values once it went out (e.g. the learner's rates log, learner.csv)
         self.after_report: list[Callable[[dict[str, float]], None]] = []
-        self._status_path = self.run_dir / "status" / f"{role}-{index}.json"
+        self._status_path = status_path(self.run_dir, role, index)
         self._started = time.time()
 
     def _previous_report(self) -> dict[str, float]:
-        path = self.run_dir / "status" / f"{self.role}-{self.index}.json"
+        path = status_path(self.run_dir, self.role, self.index)
         try:
             return dict(json.loads(path.read_text())["values"])
         except (OSError, ValueError, KeyError, TypeError):
@@ -217,6 +217,23 @@ class Service:
         except Exception:  # noqa: BLE001
             pass
         transport.close_session(self.session)  # the last puts (an actor's final flush) reach the shards
+
+
+def status_path(run_dir: Path, role: str, index: int) -> Path:
+    """Where a process writes its latest report: ``RUN/status/<role>-<index>.json``."""
+    return Path(run_dir) / "status" / f"{role}-{index}.json"
+
+
+def read_status(run_dir: str | Path) -> dict[str, dict[str, Any]]:
+    """Every process's latest report in ``RUN/status`` (``Service.report``'s files), by ``<role>-<index>``;
+    a file half written or unreadable at that moment is skipped."""
+    out = {}
+    for path in sorted((Path(run_dir) / "status").glob("*.json")):
+        try:
+            out[path.stem] = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError):
+            continue
+    return out
 
 
 _SHOWN = ("size", "weights_version", "updates", "episodes", "rejected")

@@ -62,6 +62,7 @@ import socket
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import zenoh
 
@@ -221,6 +222,18 @@ def open_session(
                                         insecure=insecure))
     _opened_in_pid = os.getpid()
     return session
+
+
+def undeclare(*entities: Any) -> None:
+    """Undeclare each of ``entities`` (publishers, subscribers, queryables; ``None`` skipped), ignoring the
+    errors of a session that is closing already."""
+    for entity in entities:
+        if entity is None:
+            continue
+        try:
+            entity.undeclare()
+        except Exception:  # noqa: BLE001 - the session may be closing already
+            pass
 
 
 CLOSE_LINGER_S = 0.3  # how long ``close_session`` lets zenoh's queues empty before it closes

@@ -46,7 +46,7 @@ from scipy.sparse.csgraph import shortest_path
 
 from common.config import EnvSettings
 from common.lake.env import LakeEnv
-from evaluation.rollouts import PlanEvaluator
+from planners.rollouts import PlanEvaluator
 
 NORTH, EAST, SOUTH, WEST = 0, 2, 4, 6  # the axis headings (indices into HEADINGS)
 HOVER = (3, 7)  # SE then NW: stays in the cell of an integer position, and comes back to it exactly

@@ -1,11 +1,11 @@
 """The policies shipped with the package: ``drl:pretrained`` (gp model) and ``drl:pretrained-legacy``.
 
-Each is a policy file (``learner.checkpoint.save_policy``: the online network in float16) with, beside it,
+Each is a policy file (``common.policy_file``: the acting network in float16) with, beside it,
 the resolved config of the run that trained it (``<name>.toml``); how they were made and re-made:
 docs/experiments/2026-12-24-shipped-policies.md. ``stale_reason`` says why a shipped policy no longer fits the code:
 its lake or network settings differ from today's defaults of the same model, or its weights do not fit the
 network those settings build. A test refuses a stale one, so they are re-made when the lake or the network
-changes.
+changes. ``python -m learner.export`` makes them from a run.
 """
 
 from __future__ import annotations
@@ -57,7 +57,7 @@ def stale_reason(name: str) -> str | None:
     from common.lake.env import lake_geometry
     from common.lake.obs import N_CHANNELS
     from common.network import build_network
-    from learner.checkpoint import load_policy
+    from common.policy_file import load_policy
 
     model = PRETRAINED[name]
     policy = load_policy(pretrained_path(name))
@@ -73,48 +73,3 @@ def stale_reason(name: str) -> str | None:
         if key not in policy["weights"] or tuple(policy["weights"][key].shape) != tuple(tensor.shape):
             return f"its weights do not fit today's {today.network.kind} network ({key})"
     return None
-
-
-def export(run_dir: str | Path, model: str, source: str | Path | None = None) -> Path:
-    """Make ``learner/pretrained/<model>.pt`` (and ``<model>.toml``) from a training run: its final checkpoint
-    (or ``source``: a checkpoint or a kept policy file of it) as a float16 policy file carrying the run's
-    config."""
-    from common.config import TrainConfig, dump_toml, load_config
-    from learner.checkpoint import latest_checkpoint, load_policy, write_policy
-
-    run_dir = Path(run_dir)
-    config = load_config(TrainConfig, run_dir / "config.toml")
-    if config.env.model != model:
-        raise ValueError(f"{run_dir}: trained on the {config.env.model} model, not {model}")
-    source = Path(source) if source is not None else latest_checkpoint(run_dir / "checkpoints")
-    if source is None:
-        raise ValueError(f"{run_dir}: no checkpoint")
-    policy = load_policy(source)
-    if policy["network_config"] != dataclasses.asdict(config.network):
-        raise ValueError(f"{source}: its network settings differ from {run_dir}/config.toml")
-    origin = str(source.resolve().relative_to(run_dir.resolve())) if source.resolve().is_relative_to(
-        run_dir.resolve()) else source.name
-    extra = {"config": dataclasses.asdict(config), "source": f"{run_dir.name}/{origin}"}
-    if "updates" in policy["extra"]:
-        extra["updates"] = int(policy["extra"]["updates"])
-    out = write_policy(HERE / f"{model}.pt", policy["network_config"], policy["obs_shape"], policy["n_actions"],
-                       policy["weights"], extra)
-    (HERE / f"{model}.toml").write_text(dump_toml(config))
-    return out
-
-
-def main(argv: list[str] | None = None) -> int:
-    import argparse
-
-    parser = argparse.ArgumentParser(prog="python -m learner.pretrained",
-                                     description="make a shipped policy from a training run")
-    parser.add_argument("run", help="the run directory (lakefleet up --out RUN)")
-    parser.add_argument("model", choices=sorted(set(PRETRAINED.values())))
-    parser.add_argument("--checkpoint", help="a checkpoint or kept policy of the run (default: its final checkpoint)")
-    args = parser.parse_args(argv)
-    print(f"wrote {export(args.run, args.model, args.checkpoint)}")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -1,0 +1,1 @@
+"""Planners: policies that search the lake itself (no network); ``planners.baselines`` holds them."""
