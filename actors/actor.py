@@ -25,7 +25,7 @@ import torch
 from actors.adder import FleetState, NStepAdder
 from actors.teachers import Teacher, TeacherClock, make_teacher
 from common.lake.env import LakeBatch
-from common.lake.fleet import pack_headings
+from common.lake.fleet import allowed_headings, pack_headings
 from common.network import QNetwork, load_arrays, noise_off
 from common.protocol.transition import TransitionBatch
 
@@ -91,8 +91,7 @@ class FleetActor:
         """``q`` with the unsafe headings at -inf (when masking; a boat with no safe heading keeps all)."""
         if not self.mask_unsafe:
             return q
-        keep = safe | ~safe.any(axis=-1, keepdims=True)
-        return np.where(keep, q, -np.inf)
+        return np.where(allowed_headings(safe), q, -np.inf)
 
     @torch.no_grad()
     def greedy_actions(self, obs: np.ndarray, safe: np.ndarray | None = None) -> np.ndarray:
@@ -173,7 +172,7 @@ class FleetActor:
 
     def _explore(self, actions: np.ndarray, safe: np.ndarray) -> None:
         """Epsilon-greedy (plain network): replace headings by uniformly random (safe, when masking) ones."""
-        allowed = (safe | ~safe.any(axis=-1, keepdims=True)) if self.mask_unsafe else np.ones_like(safe)
+        allowed = allowed_headings(safe) if self.mask_unsafe else np.ones_like(safe)
         flat_allowed = allowed.reshape(-1, allowed.shape[-1])
         flat_actions = actions.reshape(-1)
         for k in np.flatnonzero(self.rng.random(actions.size) < self.epsilon):
@@ -193,7 +192,8 @@ class TeacherLakes:
 
     @classmethod
     def from_config(cls, config, network: QNetwork, *, seed: int, planner_seed: int) -> TeacherLakes | None:
-        """The teacher lakes ``config`` (``TrainConfig``) asks for, or ``None`` when it asks for none."""
+        """The teacher lakes ``config`` (``TrainConfig``) asks for, or ``None`` when it asks for none (``build``
+        gives the seeds)."""
         if not config.teacher_lakes:
             return None
         return cls(config, network, seed=seed, planner_seed=planner_seed)
@@ -211,3 +211,17 @@ class TeacherLakes:
         out = self.actor.step()
         self.clock.add(time.perf_counter() - started)
         return out
+
+
+TEACHER_SEED_OFFSET = 7_777_777  # the teacher lakes' generator: apart from the policy lakes' of the same seed
+
+
+def build(config, lakes: LakeBatch, network: QNetwork, *, seed: int,
+          epsilon: float = 0.0) -> tuple[FleetActor, TeacherLakes | None]:
+    """What ``config`` (``TrainConfig``) makes of an actor, for the actor process and the in-process trainer
+    alike: the policy lakes' ``FleetActor`` (generator ``seed``, exploring with ``epsilon`` when the network has
+    no noise) and the teacher lakes ``config`` asks for (or ``None``), whose generator is ``seed +
+    TEACHER_SEED_OFFSET`` and whose planner's is ``seed``."""
+    actor = FleetActor.from_config(lakes, network, config, epsilon=epsilon, seed=seed)
+    teacher = TeacherLakes.from_config(config, network, seed=seed + TEACHER_SEED_OFFSET, planner_seed=seed)
+    return actor, teacher

@@ -38,7 +38,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from actors.actor import EpisodeRecord, FleetActor, TeacherLakes
+from actors.actor import EpisodeRecord
+from actors.actor import build as build_actor
 from common.lake.env import LakeBatch
 from common.network import build_network, state_to_arrays
 from common.protocol import wire
@@ -139,9 +140,8 @@ class ActorNode:
         self.network = build_network(config.network, obs_shape)
         epsilon = 0.0 if config.network.noisy else ape_x_epsilon(index, n_actors, config.distributed.ape_x_epsilon)
         seed = config.seed * 1000 + 17 * index + 1
-        self.actor = FleetActor.from_config(self.lakes, self.network, config, epsilon=epsilon, seed=seed)
-        # a planner on lakes of its own: demonstrations (``teacher_lakes``, ``teacher``, ``teacher_share``)
-        self.teacher = TeacherLakes.from_config(config, self.network, seed=seed + 7_777_777, planner_seed=seed)
+        # and a planner on lakes of its own: demonstrations (``teacher_lakes``, ``teacher``, ``teacher_share``)
+        self.actor, self.teacher = build_actor(config, self.lakes, self.network, seed=seed, epsilon=epsilon)
         run, session = service.run, service.session
         # the run's shards: the declared ones, and those a joining host added while they are up
         self.shards = ShardSet(session, run, config.replay.shards)

@@ -26,7 +26,7 @@ def _demo(args: argparse.Namespace) -> int:
     from common.runtime import recording as viz
     from evaluation import harness
     from evaluation.policies import check_spec, make_policy, one_thread, policy_label
-    from evaluation.scenarios import DEFAULT_SEED, default_scenarios, load_scenarios
+    from evaluation.scenarios import missions_for
 
     count_flag = "--missions" if hasattr(args, "missions") else "--episodes"
     count = args.missions if hasattr(args, "missions") else args.episodes
@@ -50,15 +50,11 @@ def _demo(args: argparse.Namespace) -> int:
     if viz.parse_mode(mode).kind == "spawn" and not viz.has_display():
         raise ValueError("--rerun: spawn needs a display (neither DISPLAY nor WAYLAND_DISPLAY is set); use "
                          "--rerun save and `lakefleet view OUT --web`")
-    shipped_file = load_scenarios(None)
-    if (args.map, args.agents) == (shipped_file.map, shipped_file.n_agents):
-        missions = [m.to_dict() for m in shipped_file.scenarios]  # what `lakefleet evaluate` plays, its seeds
-        if count > len(missions):  # a mission played twice would give the same numbers twice
-            raise ValueError(f"{count_flag}: the default lake and fleet have {len(missions)} missions, got {count}")
-        indices = [(first + j) % len(missions) for j in range(count)]  # past the last: from 0 again
-    else:  # missions made for this lake and fleet by the same generator
-        missions = default_scenarios(first + count, DEFAULT_SEED, args.map, args.agents)["scenarios"]
-        indices = list(range(first, first + count))
+    try:
+        chosen = missions_for(args.map, args.agents, count, first)
+    except ValueError as err:
+        raise ValueError(f"{count_flag}: {err}") from None
+    indices, missions = [k for k, _ in chosen], dict(chosen)
     # then what takes seconds: the policies (a network file is loaded and checked against the lake)
     for spec in specs:
         make_policy(spec, settings)
@@ -533,6 +529,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from common.kernel_cache import drop_stale_kernel_caches
+
+    drop_stale_kernel_caches()  # before any kernel runs (see common/kernel_cache.py)
     argv = sys.argv[1:] if argv is None else argv
     if argv and argv[0] in ROLE_MAINS:  # a role process parses its own arguments
         import importlib

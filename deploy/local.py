@@ -21,7 +21,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from actors.actor import EpisodeRecord, FleetActor, TeacherLakes
+from actors.actor import EpisodeRecord
+from actors.actor import build as build_actor
 from common.config import TrainConfig, dump_toml
 from common.lake.env import LakeBatch
 from common.network import epsilon_at
@@ -55,11 +56,9 @@ class LocalTrainer:
         self.geometry = geometry
         obs_shape = geometry.obs_shape
         self.learner = DQNLearner(config.network, config.learner, obs_shape, seed=config.seed)
-        self.actor = FleetActor.from_config(self.lakes, self.learner.online, config, seed=config.seed,
-                                            epsilon=0.0 if config.network.noisy else config.learner.epsilon_start)
-        # a planner on lakes of its own: demonstrations (``teacher_lakes``, ``teacher``, ``teacher_share``)
-        self.teacher = TeacherLakes.from_config(config, self.learner.online, seed=config.seed + 7_777_777,
-                                                planner_seed=config.seed)
+        # and a planner on lakes of its own: demonstrations (``teacher_lakes``, ``teacher``, ``teacher_share``)
+        self.actor, self.teacher = build_actor(config, self.lakes, self.learner.online, seed=config.seed,
+                                               epsilon=0.0 if config.network.noisy else config.learner.epsilon_start)
         # the shards' replay table, holding all of the capacity (one table), sampled the way the learner samples
         self.table = ReplayTable(config.replay, wire.BatchShape.of(geometry, config.env.n_agents), tables=1,
                                  batch_size=config.learner.batch_size, seed=config.seed)

@@ -572,19 +572,17 @@ if __name__ == "__main__":
     sys.exit(main())
 
 
-def baseline_levels(settings: EnvSettings, missions: int = 3, policies: tuple[str, ...] = ("greedy", "rss"),
-                    seed: int = 0) -> dict[str, Any]:
+def baseline_levels(settings: EnvSettings, missions: int = 3,
+                    policies: tuple[str, ...] = ("greedy", "rss")) -> dict[str, Any]:
     """What the cheap planners reach on the run's own lake: ``policy -> mean final uncertainty`` over
     ``missions`` random open-water starts of ``settings``, without the RMSE
-    regression. The default lake and fleet use the first missions of the shipped default scenarios, so the
-    numbers match ``lakefleet evaluate``'s. ``lakefleet up`` computes them once at start, for its progress line."""
-    from evaluation.scenarios import default_scenarios, load_scenarios
+    regression (``scenarios.missions_for``: on the default lake and fleet the first shipped default missions,
+    so the numbers match ``lakefleet evaluate``'s). ``lakefleet up`` computes them once at start, for its
+    progress line."""
+    from evaluation.scenarios import missions_for
 
     values = {**dataclasses.asdict(settings), "track_rmse": False}  # a mission task: a plain dict
-    if values.get("map") == EnvSettings.map and values.get("n_agents") == EnvSettings.n_agents:
-        starts = [s.to_dict() for s in load_scenarios(None).scenarios[:missions]]
-    else:
-        starts = default_scenarios(missions, seed, values["map"], values["n_agents"])["scenarios"]
+    starts = [mission for _, mission in missions_for(values["map"], values["n_agents"], missions)]
     ga = planner_budgets()
     out: dict[str, Any] = {"missions": len(starts)}
     from evaluation.policies import one_thread

@@ -55,7 +55,7 @@ import numpy as np
 
 from common.config import EnvSettings
 from common.lake.env import LakeEnv
-from common.lake.fleet import N_HEADINGS
+from common.lake.fleet import N_HEADINGS, allowed_headings
 from planners.baselines import (
     ANNEALER_SPEC,
     Greedy,
@@ -184,7 +184,7 @@ class NetworkPolicy:
         only headings that keep the boat on water (a boat with no safe heading keeps all)."""
         if not self.mask_unsafe:
             return q
-        return np.where(safe | ~safe.any(axis=-1, keepdims=True), q, -np.inf)
+        return np.where(allowed_headings(safe), q, -np.inf)
 
     def report(self) -> dict[str, Any]:
         return {"checkpoint": self.path}

@@ -222,6 +222,23 @@ def default_scenarios(n: int = 10, seed: int = DEFAULT_SEED, map_name: str = Env
     return {"map": map_name, "model": "gp", "n_agents": n_agents, "env": {}, "scenarios": missions}
 
 
+def missions_for(map_name: str, n_agents: int, count: int, first: int = 0) -> list[tuple[int, dict[str, Any]]]:
+    """``(index, mission)`` of ``count`` missions from index ``first`` on, for a lake and fleet: on the default
+    lake and fleet the shipped default missions (what ``lakefleet evaluate`` plays, with its seeds), an index
+    past the last one counting from 0 again; on any other, missions made for them by ``default_scenarios``
+    (the same generator and seed). ``ValueError`` when more default missions are asked for than are shipped (a
+    mission played twice would give the same numbers twice). The one rule of ``demo`` and of ``up``'s
+    baselines."""
+    shipped = load_scenarios(None)
+    if (map_name, n_agents) == (shipped.map, shipped.n_agents):
+        missions = [m.to_dict() for m in shipped.scenarios]
+        if count > len(missions):
+            raise ValueError(f"the default lake and fleet have {len(missions)} missions, got {count}")
+        return [(k % len(missions), missions[k % len(missions)]) for k in range(first, first + count)]
+    made = default_scenarios(first + count, DEFAULT_SEED, map_name, n_agents)["scenarios"]
+    return list(enumerate(made))[first:]
+
+
 VALIDATION_SEED = 2027  # the generator seed of common/scenarios/validation.json (20 missions)
 
 

@@ -58,7 +58,7 @@ import torch
 import torch.nn.functional as F
 
 from common.config import LearnerConfig, NetworkConfig, saved_network_values
-from common.lake.fleet import unpack_headings
+from common.lake.fleet import allowed_headings, unpack_headings
 from common.lake.obs import LakeGeometry
 from common.network import (
     N_ACTIONS,
@@ -294,8 +294,7 @@ class DQNLearner:
         """``(n, n_actions)`` bool: the headings a max may run over (all, without masks or a safe one)."""
         if safe is None or not self.network_config.mask_unsafe:
             return torch.ones(n, self.n_actions, dtype=torch.bool, device=self.device)
-        allowed = torch.as_tensor(safe, device=self.device).bool()
-        return allowed | ~allowed.any(dim=1, keepdim=True)  # a boat with no safe heading: every heading
+        return allowed_headings(torch.as_tensor(safe, device=self.device).bool())
 
     def update_from_batch(self, geometry: LakeGeometry, batch: TransitionBatch,
                           weights: ArrayLike) -> UpdateResult:

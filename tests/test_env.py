@@ -719,3 +719,19 @@ def test_the_lake_takes_a_settings_object_and_keywords_alike():
     for bad in ({"n_agents": 2}, "legacy"):
         with pytest.raises(ValueError, match="settings: expected EnvSettings"):
             LakeBatch(1, bad)
+
+
+def test_allowed_headings_is_the_safe_set_or_everything_on_numpy_and_torch() -> None:
+    """The one masking rule every role applies, against a loop over boats written here, on arrays and tensors."""
+    import torch
+
+    from common.lake.fleet import allowed_headings
+
+    rng = np.random.default_rng(4)
+    safe = rng.random((5, 3, 8)) < 0.3
+    safe[0, 0] = False  # a boat with no safe heading
+    safe[1, 2] = True
+    expected = np.array([[s if s.any() else np.ones(8, bool) for s in lake] for lake in safe])
+    assert np.array_equal(allowed_headings(safe), expected)
+    assert torch.equal(allowed_headings(torch.from_numpy(safe)), torch.from_numpy(expected))
+    assert not np.array_equal(allowed_headings(safe), safe)  # positive control: the boat with none differs

@@ -142,7 +142,7 @@ def test_the_lake_imports_without_the_transport_the_viewer_or_torch() -> None:
 def test_numba_caches_are_dropped_when_any_kernel_source_changes(tmp_path):
     """numba keys a cached kernel on its own file only; ``common`` drops every kernel cache when any kernel
     folder's source changed (a caller in fleet.py would otherwise keep an old gp.py callee)."""
-    from common import drop_stale_kernel_caches
+    from common.kernel_cache import drop_stale_kernel_caches
 
     for folder in ("a", "b"):
         (tmp_path / folder / "__pycache__").mkdir(parents=True)
@@ -165,3 +165,28 @@ def test_numba_caches_are_dropped_when_any_kernel_source_changes(tmp_path):
     (tmp_path / "a" / "k.py").write_text("x = 3\n")
     drop_stale_kernel_caches(tmp_path, ("a", "b"))
     assert other.exists()  # Python's own bytecode is not numba's to drop
+
+
+def top_level_calls(source: str) -> list[str]:
+    """The statements of a module that run something when it is imported: calls, loops, ``with``, ``if``
+    blocks with calls (``if __name__ == "__main__"`` excepted), as ``line: text``."""
+    tree = ast.parse(source)
+    found = []
+    for node in tree.body:
+        if isinstance(node, ast.If) and "__name__" in ast.unparse(node.test):
+            continue
+        if isinstance(node, ast.Expr) and isinstance(node.value, ast.Constant):
+            continue  # a docstring
+        if isinstance(node, ast.Expr | ast.For | ast.While | ast.With | ast.If):
+            found.append(f"{node.lineno}: {ast.unparse(node).splitlines()[0]}")
+    return found
+
+
+def test_no_package_runs_anything_when_it_is_imported() -> None:
+    """A package's ``__init__`` only defines: importing ``common`` once dropped numba caches and wrote files."""
+    inits = [path for name, path in project_modules() if path.name == "__init__.py"]
+    assert len(inits) >= 8
+    bad = {str(path.relative_to(ROOT)): calls for path in inits if (calls := top_level_calls(path.read_text()))}
+    assert not bad, bad
+    # positive control: the old common/__init__.py's last line is found
+    assert top_level_calls('"""doc."""\nimport x\n\ndef f():\n    pass\n\nf()\n') == ["7: f()"]

@@ -81,6 +81,14 @@ def safe_headings(nav: np.ndarray, positions: np.ndarray, step_length: float) ->
 HEADING_BITS = (1 << np.arange(len(HEADINGS))).astype(np.uint8)  # heading h <-> bit h of a uint8
 
 
+def allowed_headings(safe):
+    """The headings a masked policy may take, the one rule every role applies: the safe ones, and every heading
+    for a boat that has none (it collides whatever it does). ``safe`` ``(..., N_HEADINGS)`` bool, a numpy array
+    or a torch tensor (the same rule on either; the result is of the same kind)."""
+    anything = safe.any(-1, keepdims=True) if isinstance(safe, np.ndarray) else safe.any(-1, keepdim=True)
+    return safe | ~anything
+
+
 def pack_headings(mask: np.ndarray) -> np.ndarray:
     """``(..., 8)`` bool -> ``(...)`` uint8 with bit ``h`` set when heading ``h`` is in the mask."""
     return (np.asarray(mask, dtype=bool) * HEADING_BITS).sum(axis=-1, dtype=np.uint8)
