@@ -81,8 +81,9 @@ def run(n_water: int = 827, n_agents: int = 4, capacity: int = 100_000, seconds:
     def insert(size: int) -> Callable[[], int]:
         return lambda: len(store.insert(message[size], priorities[size]))
 
-    def sample() -> int:
-        return len(store.sample(64, beta=0.6).ids)
+    def sample() -> int:  # what a shard does for a SampleRequest: the draw and the transitions it sends
+        ids, _ = store.sample_indices(64)
+        return len(store.get(ids))
 
     def sample_indices() -> int:
         return len(store.sample_indices(64)[0])
@@ -94,7 +95,7 @@ def run(n_water: int = 827, n_agents: int = 4, capacity: int = 100_000, seconds:
         {"name": "replay.sample_indices_rate_batch64", "value": _rate(sample_indices, share) / 64,
          "unit": "batches/s"},
     ]
-    ids = store.sample(64, beta=0.6).ids  # sampled after the last insert, so none is stale
+    ids = store.sample_indices(64)[0]  # sampled after the last insert, so none is stale
     new_priorities = rng.exponential(size=64) + 1e-6
     update_rate = _rate(lambda: store.update_priorities(ids, new_priorities), share) / 64
     rows += [

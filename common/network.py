@@ -66,7 +66,7 @@ plain ``nn.Linear``; ``"streams"`` adds the streams' hidden layers, ``"all"`` ma
 until ``reset_noise()`` draws a new one; callers resample it before each action selection and each update.
 ``net.set_noise(False)`` (or the ``noise_off(net)`` context, or ``net.eval()``) acts with the mean weights,
 for greedy evaluation. With ``noisy=False`` the dense layers are plain ``nn.Linear`` and exploration is
-epsilon-greedy (``epsilon_at``, ``select_actions``).
+epsilon-greedy (``epsilon_at``; the actor explores: ``actors.actor.FleetActor``).
 
 Broadcasting weights: ``state_to_arrays`` / ``load_arrays`` turn the network's state into named numpy arrays
 (float16 by default) and back; the noise samples are not part of the state.
@@ -374,20 +374,6 @@ def epsilon_at(progress: float, config: LearnerConfig) -> float:
         return config.epsilon_end
     t = min(max(progress / config.epsilon_fraction, 0.0), 1.0)
     return config.epsilon_start + t * (config.epsilon_end - config.epsilon_start)
-
-
-@torch.no_grad()
-def select_actions(network: nn.Module, obs: torch.Tensor | np.ndarray, epsilon: float,
-                   rng: np.random.Generator) -> np.ndarray:
-    """Greedy actions of ``network`` on obs ``(B, 4, H, W)``, each replaced by a uniformly random action
-    with probability ``epsilon``. Returns ``(B,)`` int64. Does not resample noise (the caller does)."""
-    device = next(network.parameters()).device
-    q = network(torch.as_tensor(obs, dtype=torch.float32, device=device))
-    actions = q.argmax(dim=1).cpu().numpy().astype(np.int64)
-    if epsilon > 0:
-        explore = rng.random(actions.shape[0]) < epsilon
-        actions[explore] = rng.integers(0, q.shape[1], size=int(explore.sum()))
-    return actions
 
 
 # ----------------------------------------------------------------------------------------------------------

@@ -64,9 +64,7 @@ from common.network import (
     N_ACTIONS,
     build_network,
     check_state_shapes,
-    noise_off,
     quantile_levels,
-    select_actions,
     state_to_arrays,
 )
 from common.protocol.transition import TransitionBatch
@@ -308,20 +306,7 @@ class DQNLearner:
                                   demo=batch.demo.astype(bool))
 
     # ------------------------------------------------------------------------------------------------------
-    # Acting (the in-process trainer) and publishing weights.
-
-    def act(self, obs: ArrayLike, epsilon: float = 0.0, greedy: bool = False) -> np.ndarray:
-        """Actions ``(B,)`` int64 for obs ``(B, 4, H, W)``: fresh noise, forward, argmax.
-
-        ``epsilon``: probability of a uniformly random action (pass ``epsilon_at(progress, config)`` when the
-        network is not noisy). ``greedy``: mean weights and no random actions (evaluation).
-        """
-        obs = self._floats(obs)
-        if greedy:
-            with noise_off(self.online):
-                return select_actions(self.online, obs, 0.0, self.rng)
-        self.online.reset_noise(self.generator)
-        return select_actions(self.online, obs, epsilon, self.rng)
+    # Publishing weights.
 
     def weights(self, dtype: type = np.float16) -> dict[str, np.ndarray]:
         """The online network's weights as named arrays, for broadcasting to the actors."""

@@ -30,7 +30,6 @@ a refused call leaves the store as it was.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -48,16 +47,6 @@ ITEM_FIELDS = tuple(f for f in TransitionBatch.field_names() if f not in MAP_FIE
 _REFS = {"row_key": np.int64, "uncertainty_row": np.int32, "next_uncertainty_row": np.int32}
 ROWS = "uncertainty_rows"  # the live rows in a state_dict, oldest first
 _ROW_ITEM = np.dtype(TransitionBatch.DTYPES["uncertainty"]).itemsize  # bytes of one map cell
-
-
-@dataclass
-class SampledBatch:
-    """A prioritized sample of ``B`` transitions."""
-
-    ids: np.ndarray  # (B,) int64 item ids, for update_priorities
-    probabilities: np.ndarray  # (B,) float64, P(i) = p_i**alpha / total within this store
-    weights: np.ndarray  # (B,) float32 importance weights in (0, 1]
-    transitions: TransitionBatch
 
 
 def importance_weights(
@@ -372,18 +361,6 @@ class PrioritizedStore:
         probabilities = self._tree.values(slots) / total
         ids = (self._writes[slots] - 1) * self.capacity + slots
         return ids, probabilities
-
-    def sample(self, batch_size: int, beta: float, rng: np.random.Generator | None = None) -> SampledBatch:
-        """Sample ``batch_size`` transitions with their ids, probabilities and importance weights.
-
-        beta: importance-weight exponent (the learner anneals it); rng: defaults to the store's own.
-        """
-        if not (isinstance(beta, int | float) and math.isfinite(beta) and beta >= 0):
-            raise ValueError(f"beta: must be a finite number >= 0 (got {beta!r})")
-        ids, probabilities = self.sample_indices(batch_size, rng)
-        weights = importance_weights(probabilities, self._size, self.min_probability, beta)
-        return SampledBatch(ids=ids, probabilities=probabilities, weights=weights,
-                            transitions=self._gather(ids % self.capacity))
 
     def get(self, ids: np.ndarray) -> TransitionBatch:
         """Copies of the transitions of ``(K,)`` item ids; ``ValueError`` if an id is stale or unissued."""

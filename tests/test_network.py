@@ -22,7 +22,6 @@ from common.network import (
     noise_off,
     parameter_count,
     scaled_noise,
-    select_actions,
     state_to_arrays,
 )
 
@@ -224,16 +223,6 @@ class _FixedQ(nn.Module):
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return self.q.expand(obs.shape[0], -1)
-
-
-def test_select_actions_is_greedy_at_epsilon_zero_and_uniform_at_one() -> None:
-    rng = np.random.default_rng(0)
-    obs = torch.zeros(4000, 1)
-    greedy = select_actions(_FixedQ(), obs, 0.0, rng)
-    assert greedy.dtype == np.int64 and np.all(greedy == 5)
-    random = select_actions(_FixedQ(), obs, 1.0, rng)
-    counts = np.bincount(random, minlength=8) / len(random)
-    assert np.all(np.abs(counts - 1 / 8) < 0.03)
 
 
 def test_parameter_count_matches_layer_sizes() -> None:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 from scipy import stats
@@ -97,6 +99,14 @@ def test_sample_indices_is_the_stratified_inverse_cdf():
         np.testing.assert_allclose(got_p, mass[want] / mass.sum(), rtol=1e-12)
 
 
+def sample(store: PrioritizedStore, count: int, beta: float, rng: np.random.Generator | None = None):
+    """What a learner gets of ``count`` draws from one store, as a shard answers and ``combine`` weighs them:
+    the ids and probabilities the store draws, its transitions for them, and their importance weights."""
+    ids, probabilities = store.sample_indices(count, rng)
+    weights = importance_weights(probabilities, store.size, store.min_probability, beta)
+    return SimpleNamespace(ids=ids, probabilities=probabilities, weights=weights, transitions=store.get(ids))
+
+
 def test_equal_priorities_and_full_batch_samples_every_item_once():
     store = make_store(32)
     ids = store.insert(random_batch(32, np.random.default_rng(0)), np.full(32, 0.5))
@@ -106,7 +116,7 @@ def test_equal_priorities_and_full_batch_samples_every_item_once():
 
 def test_probabilities_match_priorities():
     store, _, priorities, ids = filled_store(50, capacity=50)
-    sampled = store.sample(64, beta=0.6)
+    sampled = sample(store, 64, 0.6)
     position = np.searchsorted(ids, sampled.ids)
     np.testing.assert_allclose(sampled.probabilities, scaled(priorities[position]) / np.sum(scaled(priorities)),
                                rtol=1e-12)
@@ -114,7 +124,7 @@ def test_probabilities_match_priorities():
 
 def test_sample_fetches_the_stored_transitions():
     store, batch, _, ids = filled_store(30, capacity=32)
-    sampled = store.sample(64, beta=1.0)
+    sampled = sample(store, 64, 1.0)
     want = batch.take(np.searchsorted(ids, sampled.ids))
     for name in TransitionBatch.field_names():
         assert np.array_equal(getattr(sampled.transitions, name), getattr(want, name)), name
@@ -124,7 +134,7 @@ def test_sample_fetches_the_stored_transitions():
 @pytest.mark.parametrize("beta", [0.0, 0.6, 1.0])
 def test_weights_match_the_formula(beta):
     store, _, priorities, ids = filled_store(70, capacity=100)
-    sampled = store.sample(64, beta=beta)
+    sampled = sample(store, 64, beta)
     mass = scaled(priorities)
     p_all = mass / mass.sum()
     p = p_all[np.searchsorted(ids, sampled.ids)]
@@ -159,7 +169,7 @@ def test_a_store_of_one_slot():
     rng = np.random.default_rng(0)
     store.insert(random_batch(1, rng), np.array([2.0]))
     newest = store.insert(random_batch(1, rng))
-    sampled = store.sample(4, beta=1.0)
+    sampled = sample(store, 4, 1.0)
     assert np.array_equal(sampled.ids, np.repeat(newest, 4))
     np.testing.assert_array_equal(sampled.probabilities, 1.0)
     np.testing.assert_array_equal(sampled.weights, 1.0)
@@ -167,7 +177,7 @@ def test_a_store_of_one_slot():
 
 def test_sampling_an_empty_store_is_refused():
     with pytest.raises(ValueError, match="empty"):
-        make_store().sample(8, beta=0.5)
+        sample(make_store(), 8, 0.5)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -381,7 +391,7 @@ def test_state_dict_round_trip(n):
     assert copy.total_priority == pytest.approx(store.total_priority, rel=1e-12)
     if n:
         live = ids[-min(n, 32):]
-        a, b = store.sample(16, 0.5, np.random.default_rng(1)), copy.sample(16, 0.5, np.random.default_rng(1))
+        a, b = sample(store, 16, 0.5, np.random.default_rng(1)), sample(copy, 16, 0.5, np.random.default_rng(1))
         assert np.array_equal(a.ids, b.ids) and np.array_equal(a.weights, b.weights)
         # Ids issued before the snapshot keep working, and later inserts keep the generations going.
         assert copy.update_priorities(live, np.ones(len(live))) == len(live)

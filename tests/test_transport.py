@@ -61,14 +61,13 @@ def test_key_layout():
     assert keys.insert("r1", 0) == "lakefleet/r1/replay/0/insert"
     assert keys.sample("r1", 2) == "lakefleet/r1/replay/2/sample"
     assert keys.priorities("r1", 2) == "lakefleet/r1/replay/2/priorities"
-    assert keys.weights("r1") == "lakefleet/r1/weights"
     assert keys.weights_latest("r1") == "lakefleet/r1/weights/latest"
     assert keys.weights_version("r1") == "lakefleet/r1/weights/version"
     assert keys.status("r1", "actor", 7) == "lakefleet/r1/status/actor/7"
     assert keys.alive("r1", "learner", 0) == "lakefleet/r1/alive/learner/0"
     assert keys.role_and_id(keys.alive("r1", "replay", 3)) == ("replay", 3)
     assert zenoh.KeyExpr(keys.alive_all("r1")).intersects(keys.alive("r1", "actor", 1))
-    assert not zenoh.KeyExpr(keys.weights("r1")).intersects(keys.weights_version("r1"))
+    assert not zenoh.KeyExpr(keys.weights_latest("r1")).intersects(keys.weights_version("r1"))
 
 
 @pytest.mark.parametrize("run", ["", "a/b", "*", "**", "$x", "a?b", "-lead"])

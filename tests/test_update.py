@@ -486,20 +486,6 @@ def test_update_from_batch_equals_update_on_built_observations(kind: str, quanti
         torch.testing.assert_close(value, b.online.state_dict()[name], rtol=1e-4, atol=1e-5, msg=name)
 
 
-def test_act_returns_headings_greedy_is_deterministic_and_epsilon_explores() -> None:
-    learner = _learner(network=dataclasses.replace(NET, noisy=False))
-    obs = _batch(n=200)["obs"]
-    greedy = learner.act(obs, greedy=True)
-    assert greedy.shape == (200,) and greedy.dtype == np.int64 and greedy.min() >= 0 and greedy.max() < 8
-    np.testing.assert_array_equal(greedy, learner.act(obs))
-    assert np.mean(learner.act(obs, epsilon=1.0) != greedy) > 0.6
-    noisy = _learner()
-    noisy.act(obs)
-    first = noisy.online.trunk[0].eps_in.clone()
-    noisy.act(obs)
-    assert not torch.equal(first, noisy.online.trunk[0].eps_in)  # fresh noise at every call
-
-
 # ----------------------------------------------------------------------------------------------------------
 # Saving and checkpoints.
 
@@ -523,7 +509,8 @@ def test_state_dict_round_trip_continues_identically() -> None:
     _assert_same_learners(a, b)
     batch = _batch(seed=10)
     np.testing.assert_array_equal(a.update(**batch).abs_td, b.update(**batch).abs_td)
-    np.testing.assert_array_equal(a.act(batch["obs"], epsilon=0.5), b.act(batch["obs"], epsilon=0.5))
+    assert torch.equal(a.generator.get_state(), b.generator.get_state())  # the noise draws go on alike
+    assert a.rng.random() == b.rng.random()
 
 
 def test_checkpoint_round_trip_restores_outputs_optimizer_and_counters(tmp_path) -> None:

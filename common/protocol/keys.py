@@ -63,10 +63,6 @@ class keys:  # noqa: N801 (a namespace, read as keys.insert(run, shard))
         return f"{keys.run(run)}/replay/{_index('shard', shard)}/flow"
 
     @staticmethod
-    def weights(run: str) -> str:
-        return f"{keys.run(run)}/weights"
-
-    @staticmethod
     def weights_latest(run: str) -> str:
         return f"{keys.run(run)}/weights/latest"
 
