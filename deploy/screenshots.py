@@ -9,9 +9,9 @@ It records what a new user sees, with the commands a user runs, then photographs
    table (``viewer-evaluation.png``), and the evaluation's own figures (``paths.png``, ``curves.png``).
 
 The viewer opens a file at its end, where a mission's map is finished and an actor's newest episode may have
-just begun (step 0: an empty map): the actor and scenario tabs are shot from a copy cut halfway through the last
-episode the file finishes (``rerun rrd split`` on the ``step`` timeline; the copy keeps only what is on that
-timeline, the episodes and missions), so that they show boats under way.
+just begun (step 0: an empty map): the actor tab is shot from a copy cut halfway through the last episode the
+file finishes (``rerun rrd split`` on the ``step`` timeline, then ``rerun rrd merge`` with the run's layout:
+a split keeps the data, not the layout), so that it shows boats under way.
 
 The photographs are taken by a screenshot tool: a program called as ``TOOL OUT_PREFIX FILE.rrd --wait S
 --shots 1 --size WxH [--click X,Y]`` that serves the files with ``rerun --serve-web`` and shoots headless
@@ -41,10 +41,11 @@ def _run(command: list[str], log: Path) -> None:
         raise SystemExit(f"failed (exit {code}); see {log}")
 
 
-def _shoot(tool: str, recording: Path, out: Path, click: str | None, wait: float) -> None:
+def _shoot(tool: str, recording: Path | list[Path], out: Path, click: str | None, wait: float) -> None:
+    files = recording if isinstance(recording, list) else [recording]
     with tempfile.TemporaryDirectory() as scratch:
         prefix = Path(scratch) / "shot"
-        command = [tool, str(prefix), str(recording), "--wait", str(wait), "--shots", "1", "--size", SIZE]
+        command = [tool, str(prefix), *map(str, files), "--wait", str(wait), "--shots", "1", "--size", SIZE]
         if click:
             command += ["--click", click]
         env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}"}
@@ -53,9 +54,10 @@ def _shoot(tool: str, recording: Path, out: Path, click: str | None, wait: float
     print(f"wrote {out}", flush=True)
 
 
-def _cut_mid_episode(recording: Path, summary: str, scratch: Path) -> Path:
+def _cut_mid_episode(recording: Path, summary: str, scratch: Path, blueprint) -> list[Path]:
     """A copy of ``recording`` that ends halfway through the last episode of ``summary`` (an episode logger's
-    ``.../summary`` entity, one row at each finished episode's last ``step``)."""
+    ``.../summary`` entity, one row at each finished episode's last ``step``), with ``blueprint`` (the layout the
+    recording sent: a split keeps the recording's data, not its layout) merged back in."""
     import warnings
 
     from rerun.chunk import RrdReader
@@ -66,7 +68,7 @@ def _cut_mid_episode(recording: Path, summary: str, scratch: Path) -> Path:
                       if chunk.entity_path.lstrip("/") == summary and not chunk.is_static
                       for step in chunk.to_record_batch().column("step").to_pylist())
     if not ends:
-        return recording  # no finished episode: the file as it is
+        return [recording]  # no finished episode: the file as it is
     start = ends[-2] + 1 if len(ends) > 1 else 0
     cut = (start + ends[-1]) // 2 + 1
     rerun = shutil.which("rerun", path=str(Path(sys.executable).parent)) or "rerun"
@@ -75,7 +77,13 @@ def _cut_mid_episode(recording: Path, summary: str, scratch: Path) -> Path:
                     str(recording)], check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     after = f"{recording.stem}_{cut}__"  # the part from `cut` on
     (before,) = [f for f in scratch.glob(f"{recording.stem}_*.rrd") if not f.name.startswith(after)]
-    return before
+    layout = scratch / "layout.rbl"
+    blueprint.save("lakefleet", str(layout))
+    merged = scratch / f"{recording.stem}-cut.rrd"  # one file: the viewer takes the layout only from the same file
+    with merged.open("wb") as out:
+        subprocess.run([rerun, "rrd", "merge", str(before), str(layout)], check=True, stdout=out,
+                       stderr=subprocess.DEVNULL)
+    return [merged]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -97,13 +105,15 @@ def main(argv: list[str] | None = None) -> int:
               "--rerun", "save", "--rerun-every", "2", "--out", str(train)], Path(work) / "train.log")
         _run([*lakefleet, "evaluate", "--policies", "greedy,rss,drl:pretrained", "--limit", str(args.missions),
               "--rerun", "save", "--out", str(evaluate)], Path(work) / "evaluate.log")
-        actor = _cut_mid_episode(train / "rerun" / "local-0.rrd", "actors/0/episode/summary", Path(work) / "cut-train")
+        from common.runtime import recording as viz
+
+        actor = _cut_mid_episode(train / "rerun" / "local-0.rrd", "actors/0/episode/summary", Path(work) / "cut-train",
+                                 viz.layout(actors=[0], distributed=False))
         for name, click in TABS.items():
             _shoot(args.tool, actor if name == "viewer-actor.png" else train / "rerun" / "local-0.rrd", out / name,
                    click, args.wait)
-        missions = _cut_mid_episode(evaluate / "rerun" / "evaluate-0.rrd", "evaluation/greedy/0/summary",
-                                    Path(work) / "cut-evaluate")
-        _shoot(args.tool, missions, out / "viewer-evaluation.png", None, args.wait)
+        # the missions whole: their final maps side by side, as the paper's Fig. 15
+        _shoot(args.tool, evaluate / "rerun" / "evaluate-0.rrd", out / "viewer-evaluation.png", None, args.wait)
         for figure in ("paths.png", "curves.png"):
             shutil.copy(evaluate / figure, out / f"evaluation-{figure}")
             print(f"wrote {out / f'evaluation-{figure}'}", flush=True)
