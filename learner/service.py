@@ -227,6 +227,10 @@ class LearnerNode:
         self.episodes = max(int(extra.get("episodes", 0)), int(previous.get("episodes", 0)))
         self._last_rates = (self.started, self.updates)  # (time, updates) at the last report, for Rerun
         run, session = service.run, service.session
+        # what the zenoh callbacks below touch exists before the first of them can come
+        self.prefetcher: Prefetcher | None = None
+        self.episode_lock = threading.Lock()
+        self.last = None
         self.metrics = MetricsWriter(service.run_dir / "metrics.csv")
         self.rates_log = RatesLog(service.run_dir / "learner.csv")
         self.priorities = PriorityRouter(service)
@@ -239,8 +243,6 @@ class LearnerNode:
         # the shards' own reports keep every shard's mass known, also one the sampler marked empty earlier
         self.shard_status_sub = transport.subscribe(session, f"{transport.keys.run(run)}/status/replay/*",
                                                     self.on_shard_status)
-        self.episode_lock = threading.Lock()
-        self.last = None
         self.prefetcher = Prefetcher(session, run, self.shards, config.learner.batch_size,
                                      lambda: beta_at(self.progress, config), config.distributed.prefetch,
                                      service.stop, service.rates, seed=config.seed, shape=self.shape)
@@ -263,13 +265,9 @@ class LearnerNode:
         except wire.WireError as err:
             self.service.bad_input.reject(err)
             return
-        k, values = message.id, message.values
-        prefetcher = getattr(self, "prefetcher", None)  # reports may come in before it exists
-        if prefetcher is None or k not in self.shards:
-            return
-        if values.get("size", 0) > 0 and values.get("total_priority", 0) > 0:
-            prefetcher.masses[k] = float(values["total_priority"])
-            prefetcher.sizes[k] = int(values["size"])
+        if self.prefetcher is not None:  # reports may come in before it exists
+            values = message.values
+            self.prefetcher.heard(message.id, float(values.get("total_priority", 0.0)), int(values.get("size", 0)))
 
     def on_episode(self, key: str, payload: bytes) -> None:
         try:
@@ -317,9 +315,8 @@ class LearnerNode:
                                                                  "episodes": self.episodes})
 
     def _shard_changed(self, shard: int, added: bool) -> None:
-        prefetcher = getattr(self, "prefetcher", None)  # tokens already up are reported before it exists
-        if prefetcher is not None:
-            prefetcher.follow(shard, added)
+        if self.prefetcher is not None:  # tokens already up are reported before it exists
+            self.prefetcher.follow(shard, added)
 
     def checkpoint(self) -> Path | None:
         return self.checkpoints.save(self.learner, {"episodes": self.episodes,

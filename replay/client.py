@@ -99,6 +99,9 @@ class Prefetcher(threading.Thread):
         self.rates = rates
         self.rng = np.random.default_rng(seed)
         self.timeout = timeout
+        # what is known of each shard: its mass, size and smallest priority, from its replies (this thread) and
+        # its status reports and joins (``heard``, ``follow``: zenoh's threads), all under ``_lock``
+        self._lock = threading.Lock()
         self.masses = {k: 1.0 for k in shards.current()}  # unknown until the first replies: equal
         self.sizes = {k: 0 for k in shards.current()}
         self.min_priorities: dict[int, float] = {}
@@ -111,14 +114,23 @@ class Prefetcher(threading.Thread):
 
     def follow(self, shard: int, added: bool) -> None:
         """A joined shard came (unknown mass: the mean of the others') or went (its data with it)."""
-        if added:
-            known = [m for m in self.masses.values() if m > 0]
-            self.masses.setdefault(shard, float(np.mean(known)) if known else 1.0)
-            self.sizes.setdefault(shard, 0)
-        else:
-            self.masses.pop(shard, None)
-            self.sizes.pop(shard, None)
-            self.min_priorities.pop(shard, None)
+        with self._lock:
+            if added:
+                known = [m for m in self.masses.values() if m > 0]
+                self.masses.setdefault(shard, float(np.mean(known)) if known else 1.0)
+                self.sizes.setdefault(shard, 0)
+            else:
+                self.masses.pop(shard, None)
+                self.sizes.pop(shard, None)
+                self.min_priorities.pop(shard, None)
+
+    def heard(self, shard: int, total_priority: float, size: int) -> None:
+        """A shard's own status report: its mass and size (a shard the sampler held at mass 0 after a
+        not-ready answer is drawn from again once it reports data). Ignored for a shard not followed."""
+        with self._lock:
+            if shard in self.masses and size > 0 and total_priority > 0:
+                self.masses[shard] = float(total_priority)
+                self.sizes[shard] = int(size)
 
     def _query(self, shard: int, count: int, beta: float) -> wire.SampleReply:
         self.request_id += 1
@@ -127,16 +139,19 @@ class Prefetcher(threading.Thread):
         return wire.decode(raw, wire.SampleReply, shape=self.shape)
 
     def _learn(self, shard: int, reply: wire.SampleReply) -> None:
-        self.masses[shard] = reply.total_priority
-        self.sizes[shard] = reply.size
-        self.min_priorities[shard] = reply.min_priority
+        with self._lock:
+            self.masses[shard] = reply.total_priority
+            self.sizes[shard] = reply.size
+            self.min_priorities[shard] = reply.min_priority
 
     def _probe(self, shards: list[int], beta: float) -> None:
         """Ask each shard held at mass 0 whose probe time has come for one item: its reply gives the shard's
         mass and size (the item itself is dropped, so the batches' draws stay in proportion to the masses)."""
         now = time.monotonic()
         for shard in shards:
-            if self.masses.get(shard, 1.0) > 0 or now < self.probe_at.get(shard, 0.0):
+            with self._lock:
+                held = self.masses.get(shard, 1.0) <= 0
+            if not held or now < self.probe_at.get(shard, 0.0):
                 continue
             try:
                 reply = self._query(shard, 1, beta)
@@ -151,7 +166,8 @@ class Prefetcher(threading.Thread):
         shards = self.shards.current()
         beta = float(self.beta())
         self._probe(shards, beta)
-        masses = np.array([self.masses.get(k, 1.0) for k in shards])
+        with self._lock:
+            masses = np.array([self.masses.get(k, 1.0) for k in shards])
         if masses.sum() <= 0:
             masses = np.ones(len(shards))
         counts = plan_counts(masses, self.batch_size, self.rng)
@@ -162,9 +178,12 @@ class Prefetcher(threading.Thread):
             try:
                 reply = self._query(shard, count, beta)
             except (TimeoutError, transport.QueryError, wire.WireError) as err:
+                with self._lock:
+                    others_hold_data = sum(self.sizes.values()) > 0
                 if isinstance(err, transport.QueryError) and err.code == wire.REFUSAL_NOT_READY \
-                        and sum(self.sizes.values()):  # others hold data: draw from them until a probe says so
-                    self.masses[shard] = 0.0
+                        and others_hold_data:  # draw from the others until a probe says so
+                    with self._lock:
+                        self.masses[shard] = 0.0
                     self.probe_at[shard] = time.monotonic() + PROBE_PERIOD_S
                 self.rates.add("sample_retries")
                 log.debug("shard %d: %s", shard, err)
@@ -175,9 +194,11 @@ class Prefetcher(threading.Thread):
             return None
         self.rates.add("samples", self.batch_size)
         live = set(shards)  # a shard that left while this batch was drawn no longer counts in the weights
-        return combine(replies, beta, {k: m for k, m in self.masses.items() if k in live},
-                       {k: n for k, n in self.sizes.items() if k in live},
-                       {k: p for k, p in self.min_priorities.items() if k in live})
+        with self._lock:
+            masses = {k: m for k, m in self.masses.items() if k in live}
+            sizes = {k: n for k, n in self.sizes.items() if k in live}
+            min_priorities = {k: p for k, p in self.min_priorities.items() if k in live}
+        return combine(replies, beta, masses, sizes, min_priorities)
 
     def run(self) -> None:
         while not self.stop.is_set():
