@@ -22,7 +22,7 @@
   produced = sent + unsent. On close the transitions the last step completed go out too, and those of each
   lake's last ``n_step - 1`` steps at most, whose n-step return is not complete, are dropped and counted as
   ``unfinished``: boats x (``env_steps`` + ``demo_steps``) = produced + unfinished.
-- Rerun (``--rerun``, ``common.runtime.recording``): one episode in every ``--rerun-every`` of lake 0 is logged under
+- Rerun (``--rerun``, ``common.view``): one episode in every ``--rerun-every`` of lake 0 is logged under
   ``actors/<id>/episode`` (``RUN/rerun/actor-<id>.rrd``, and live when the run serves).
 """
 
@@ -40,12 +40,13 @@ import torch
 
 from actors.actor import EpisodeRecord
 from actors.actor import build as build_actor
+from common import view as viz
 from common.lake.env import LakeBatch
 from common.network import build_network, state_to_arrays
 from common.protocol import wire
 from common.protocol.transition import TransitionBatch
-from common.runtime import recording as viz
 from common.runtime import transport
+from common.runtime.bad_input import BadInputCounter
 from common.runtime.service import Service, add_service_arguments
 from common.runtime.shards import ShardSet
 
@@ -66,11 +67,11 @@ class WeightsFetcher(threading.Thread):
     """Downloads announced weights in the background; ``take()`` hands over the newest, if any."""
 
     def __init__(self, session, run: str, stop: threading.Event, rates, *, signature: str | None = None,
-                 bad_input: wire.BadInputCounter | None = None) -> None:
+                 bad_input: BadInputCounter | None = None) -> None:
         super().__init__(daemon=True, name="weights")
         self.session, self.run_name, self.stop, self.rates = session, run, stop, rates
         self.signature = signature  # this actor's network: announcements of another are not for it
-        self.bad_input = bad_input or wire.BadInputCounter("weights", logger=log)
+        self.bad_input = bad_input or BadInputCounter("weights", logger=log)
         self.announced = -1
         self.have = -1
         self._ready: wire.Weights | None = None

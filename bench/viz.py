@@ -1,4 +1,4 @@
-"""What Rerun logging costs an actor: env-steps/s with logging off and on (``common.runtime.recording``).
+"""What Rerun logging costs an actor: env-steps/s with logging off and on (``common.view``).
 
 An actor is a ``FleetActor`` with the compact network on 4 lakes of the default 58x38 lake, one torch and one
 BLAS thread, noisy layers (untrained: episodes end early on collisions, so more episodes begin than in a
@@ -24,10 +24,10 @@ import torch
 from threadpoolctl import threadpool_limits
 
 from actors.actor import FleetActor
+from common import view as viz
 from common.config import NetworkConfig, TrainConfig
 from common.lake.env import LakeBatch, LakeEnv
 from common.network import build_network
-from common.runtime import recording as viz
 
 N_LAKES = 4
 

@@ -21,9 +21,9 @@ def _demo(args: argparse.Namespace) -> int:
     import dataclasses
     import time
 
+    from common import view as viz
     from common.config import env_settings
     from common.lake.maps import load_map
-    from common.runtime import recording as viz
     from evaluation import harness
     from evaluation.policies import check_spec, make_policy, one_thread, policy_label
     from evaluation.scenarios import missions_for
@@ -66,7 +66,6 @@ def _demo(args: argparse.Namespace) -> int:
         label = spec if spec in ("drl:pretrained", "drl:pretrained-legacy") else policy_label(spec)
         labels.append(label if label not in labels else f"{label}-{len(labels) + 1}")
     recorder.send_layout(viz.layout(missions=[(label, k) for k in indices for label in labels], training=False))
-    viz.log_colour_bars(recorder)
     rows = ["| policy | mission | U(t=T) | AER | RMSE | collisions |", "|---|---|---|---|---|---|"]
     results = []
     with one_thread():  # as `lakefleet evaluate` plays a mission: one thread, seconds that say so
@@ -261,7 +260,7 @@ def _evaluate(args: argparse.Namespace) -> int:
 
 
 def _floor(args: argparse.Namespace) -> int:
-    from evaluation import floor
+    from evaluation import floor_commands as floor
 
     return {"show": floor.show, "merge": floor.merge_files, "improve": floor.improve}[args.floor_command](args)
 
@@ -366,7 +365,7 @@ MAPS = "ypacarai_58x38, ypacarai_75x60, ypacarai_150x121"  # common.lake.maps.BU
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from common.runtime.recording import MODES_HELP, add_rerun_arguments, mode_argument
+    from common.view import MODES_HELP, add_rerun_arguments, mode_argument
     from evaluation.harness import POLICY_SPECS
 
     parser = argparse.ArgumentParser(prog="lakefleet", description=DESCRIPTION, epilog=EXIT_CODES,
@@ -502,7 +501,7 @@ def build_parser() -> argparse.ArgumentParser:
     harness.add_arguments(evaluate)
     evaluate.set_defaults(func=_evaluate)
 
-    from evaluation import floor as floors
+    from evaluation import floor_commands as floors
 
     floor = _command(sub, "floor", "the best-known plan of every mission (evaluation/floors): show, merge, improve")
     floor_sub = floor.add_subparsers(dest="floor_command", required=True, metavar="{show,merge,improve}")

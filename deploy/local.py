@@ -6,7 +6,7 @@ The actor acts with the learner's online network itself (no weight copies in one
 
 Run directory: ``config.toml`` (resolved; ``--config`` reads it back), ``metrics.csv`` (one row per episode),
 ``checkpoints/ckpt-*.pt``, ``curves.png`` (reward and final uncertainty against episodes), ``rerun/local-0.rrd``
-(``rerun`` other than ``off``, see ``common.runtime.recording``: one episode in every ``rerun_every`` of lake 0,
+(``rerun`` other than ``off``, see ``common.view``: one episode in every ``rerun_every`` of lake 0,
 the loss, mean Q and mean |TD| every ``RERUN_EVERY`` updates, every finished episode).
 """
 
@@ -23,11 +23,11 @@ import torch
 
 from actors.actor import EpisodeRecord
 from actors.actor import build as build_actor
+from common import view as viz
 from common.config import TrainConfig, dump_toml
 from common.lake.env import LakeBatch
 from common.network import epsilon_at
 from common.protocol import wire
-from common.runtime import recording as viz
 from learner.checkpoint import PolicyKeeper, checkpoint_path, prune_checkpoints, save_checkpoint
 from learner.metrics import MetricsWriter, beta_at, plot_curves
 from learner.update import DQNLearner
@@ -48,7 +48,6 @@ class LocalTrainer:
         (self.out / "config.toml").write_text(dump_toml(config))
         self.recorder = viz.open_recording(rerun, self.out, "local", 0)
         self.recorder.send_layout(viz.layout(actors=[0], distributed=False))
-        viz.log_colour_bars(self.recorder)
         self.training = viz.TrainingLogger(self.recorder)
         self.lakes = viz.record_episodes(LakeBatch(config.lakes, config.env), self.recorder, actor=0,
                                          every=rerun_every)

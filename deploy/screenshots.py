@@ -105,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
               "--rerun", "save", "--rerun-every", "2", "--out", str(train)], Path(work) / "train.log")
         _run([*lakefleet, "evaluate", "--policies", "greedy,rss,drl:pretrained", "--limit", str(args.missions),
               "--rerun", "save", "--out", str(evaluate)], Path(work) / "evaluate.log")
-        from common.runtime import recording as viz
+        from common import view as viz
 
         actor = _cut_mid_episode(train / "rerun" / "local-0.rrd", "actors/0/episode/summary", Path(work) / "cut-train",
                                  viz.layout(actors=[0], distributed=False))

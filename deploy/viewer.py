@@ -1,6 +1,6 @@
 """Rerun for ``lakefleet up`` and ``lakefleet view``: the one server or viewer a stack streams to
 (``plan_stack``, ``spawn_viewer``) and opening a run's recording (``view``). What the processes log, and how,
-is ``common.runtime.recording``.
+is ``common.view``.
 """
 
 from __future__ import annotations
@@ -11,9 +11,9 @@ import shutil
 import sys
 from pathlib import Path
 
-from common.runtime.recording import (
+from common.view import (
     RerunMode,
-    _check_display,
+    check_display,
     has_display,
     live_url,
     parse_mode,
@@ -54,7 +54,7 @@ def plan_stack(mode: str | RerunMode, python: str = sys.executable) -> StackPlan
         command = f"{server_executable(python)} --serve-grpc --bind 127.0.0.1 --port {port} --server-memory-limit 1GiB"
         return StackPlan(f"connect={live_url(port)}", server_command=command, url=live_url(port))
     if parsed.kind == "spawn":
-        _check_display()
+        check_display()
         port = parsed.port or pick_port()
         return StackPlan(f"connect={live_url(port)}", spawn_port=port, url=live_url(port))
     return StackPlan(str(parsed), url=parsed.url)
@@ -77,7 +77,7 @@ def spawn_viewer(port: int) -> None:
     """Start a Rerun viewer listening on ``port`` (returns once it listens; it outlives the caller)."""
     import rerun as rr
 
-    _check_display()
+    check_display()
     rr.spawn(port=port, connect=False, hide_welcome_screen=True)
 
 

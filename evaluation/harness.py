@@ -37,7 +37,7 @@ Written to ``--out``:
                   best such plan of each mission, for ``lakefleet floor merge OUT/better-plans.json``.
 ``config.json``   the resolved settings of the run.
 ``paths.png``, ``curves.png``  the paper's Figs. 15 and 16.
-``rerun/evaluate-0.rrd``  (``--rerun``, default save; see ``common.runtime.recording``) every mission as it
+``rerun/evaluate-0.rrd``  (``--rerun``, default save; see ``common.view``) every mission as it
                   finishes under ``evaluation/<policy>/<scenario>`` (maps, boats, paths, rewards) and the summary table:
                   ``lakefleet view OUT``.
 """
@@ -60,8 +60,8 @@ from typing import Any
 
 import numpy as np
 
+from common import view as viz
 from common.config import EnvSettings
-from common.runtime import recording as viz
 
 STEP_COLUMNS = ("policy", "mission", "step", "cumulative_reward", "uncertainty", "distance", "collisions", "rmse")
 PATH_COLUMNS = ("policy", "mission", "step", "boat", "row", "col")
@@ -491,7 +491,6 @@ def run(args: argparse.Namespace) -> int:
     recorder = viz.open_recording(getattr(args, "rerun", "off"), out, "evaluate", 0)
     recorder.send_layout(viz.layout(missions=[(label, k) for label in labels for k in range(len(scenarios))],
                                     training=False))
-    viz.log_colour_bars(recorder)
     tasks = mission_tasks(specs, labels, scenarios, settings, offline, receding, rerun=bool(recorder))
     nav = load_map(settings.map)
     config = {"policies": specs, "scenarios": str(args.scenarios or "default"), "n_scenarios": len(scenarios),

@@ -23,6 +23,7 @@ import numpy as np
 from common.config import TrainConfig, dump_toml
 from common.protocol import wire
 from common.runtime import transport
+from common.runtime.bad_input import BadInputCounter
 from common.runtime.service import write_json_atomic
 
 HOSTS_FILE = "hosts.json"
@@ -49,7 +50,7 @@ def host_of(hosts: dict[str, Any], role: str, index: int) -> str | None:
 class JoinDesk:
     """Answers join queries for one run (``answer`` is the queryable's responder)."""
 
-    def __init__(self, run_dir: Path, run: str, config: TrainConfig, bad_input: wire.BadInputCounter) -> None:
+    def __init__(self, run_dir: Path, run: str, config: TrainConfig, bad_input: BadInputCounter) -> None:
         self.path = Path(run_dir) / HOSTS_FILE
         self.run = run
         self.bad_input = bad_input

@@ -11,7 +11,7 @@
 - Episodes reported by actors land in ``RUN/metrics.csv`` (the columns of ``train --local``); the
   learner's own rates go to ``RUN/learner.csv``. Checkpoints every ``distributed.checkpoint_every`` updates
   and on shutdown (``RUN/checkpoints``); on start the latest checkpoint is restored.
-- Rerun (``--rerun``, ``common.runtime.recording``): loss, mean Q, mean |TD| every ``RERUN_EVERY`` updates, updates/s,
+- Rerun (``--rerun``, ``common.view``): loss, mean Q, mean |TD| every ``RERUN_EVERY`` updates, updates/s,
   weights version and each shard's replay fill every status period under ``learner/``, the reported episodes
   under ``training/episodes/`` (``RUN/rerun/learner-0.rrd``); it also sends the viewer's default layout.
 """
@@ -31,9 +31,9 @@ from typing import Any
 import numpy as np
 import torch
 
+from common import view as viz
 from common.lake.env import lake_geometry
 from common.protocol import wire
-from common.runtime import recording as viz
 from common.runtime import transport
 from common.runtime.service import Service, add_service_arguments, digest
 from common.runtime.shards import ShardSet
@@ -200,7 +200,6 @@ class LearnerNode:
         config = self.config = service.config
         self.recorder = viz.open_recording(rerun, service.run_dir, "learner", 0)
         self.recorder.send_layout(viz.layout(actors=range(config.distributed.actors)))
-        viz.log_colour_bars(self.recorder)
         viz.name_series(self.recorder, "learner/replay_fill", {k: f"shard {k}" for k in range(config.replay.shards)})
         self.training = viz.TrainingLogger(self.recorder)
         geometry = lake_geometry(config.env)

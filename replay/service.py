@@ -42,6 +42,7 @@ from common.lake.env import lake_geometry
 from common.protocol import wire
 from common.protocol.transition import TransitionBatch
 from common.runtime import transport
+from common.runtime.bad_input import BadInputCounter
 from common.runtime.service import Service, add_service_arguments, digest, read_config, refuse_usage
 from replay.table import ReplayTable, table_capacity
 
@@ -64,7 +65,7 @@ class ShardServer:
     is under ``lock``, shared with the sample queries."""
 
     def __init__(self, config: TrainConfig, shard: int, shape: wire.BatchShape, *, seed: int = 0,
-                 rates=None, bad_input: wire.BadInputCounter | None = None, queue_messages: int = 16) -> None:
+                 rates=None, bad_input: BadInputCounter | None = None, queue_messages: int = 16) -> None:
         self.config = config
         self.shard = shard
         self.shape = shape
@@ -86,7 +87,7 @@ class ShardServer:
         self._nap = NAP_FIRST_S  # how long ``_next`` sleeps before it looks at zenoh's queue again
         self._flow_sent = (None, 0.0)
         self.rates = rates
-        self.bad_input = bad_input or wire.BadInputCounter(f"replay-{shard}", logger=log)
+        self.bad_input = bad_input or BadInputCounter(f"replay-{shard}", logger=log)
         self.rng = np.random.default_rng(seed + 7919 * shard)
         self.last_seq: dict[int, int] = {}
         self.restored: dict[str, float] = {}  # what a restore loaded: its size and a digest of every array

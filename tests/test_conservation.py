@@ -1,6 +1,6 @@
 """Conservation at both ends, and a shard process's settle, on real processes over real Zenoh (127.0.0.1).
 
-The roles are started with the command lines ``lakefleet up`` gives supervisord (``deploy.up.supervisord_conf``),
+The roles are started with the command lines ``lakefleet up`` gives supervisord (``deploy.hosts.supervisord_conf``),
 without supervisord; the test's own session stands in for the learner: it listens on the run's seed endpoint
 and answers ``weights/latest`` with the learner's ``WeightsServer``.
 
@@ -37,9 +37,10 @@ from common.config import TrainConfig, dump_toml, load_config
 from common.lake.env import lake_geometry
 from common.protocol import wire
 from common.runtime import transport
+from common.runtime.bad_input import BadInputCounter
 from common.runtime.service import Rates
 from deploy import viewer
-from deploy.up import supervisord_conf
+from deploy.hosts import supervisord_conf
 from tests.test_fuzz import REPO, SHAPE, tiny_lake, transitions, wait_until
 
 HANG_S = 600.0  # deadlines that only bound a hang (a loaded 2-core machine has taken minutes to start a role)
@@ -119,7 +120,7 @@ class LearnerSide:
 
         self.session = transport.open_session(listen=[transport.endpoint(config.distributed.port)])
         self.service = types.SimpleNamespace(session=self.session, run=run, rates=Rates(),
-                                             bad_input=wire.BadInputCounter("learner-0"))
+                                             bad_input=BadInputCounter("learner-0"))
         self.weights = WeightsServer(self.service, config.network.kind, config.distributed.weights_dtype)
         learner = DQNLearner(config.network, config.learner, lake_geometry(config.env).obs_shape, seed=0)
         self.weights.publish(1, learner)

@@ -24,6 +24,7 @@ from common.lake.env import lake_geometry
 from common.network import build_network, load_arrays, state_to_arrays
 from common.protocol import wire
 from common.runtime import transport
+from common.runtime.bad_input import BadInputCounter
 from common.runtime.service import Rates, digest
 from learner.service import WeightsServer
 from learner.update import DQNLearner
@@ -55,13 +56,13 @@ def wiring(tmp_path):
     actor_session = transport.open_session(listen=[transport.endpoint(0)], connect=[transport.endpoint(port)])
     assert transport.wait_for_peers(actor_session, 1, timeout=HANG_S)
     service = types.SimpleNamespace(session=learner_session, run=RUN, rates=Rates(),
-                                    bad_input=wire.BadInputCounter("learner-0"))
+                                    bad_input=BadInputCounter("learner-0"))
     server = WeightsServer(service, NETWORK.kind, "float16")
     learners = [DQNLearner(NETWORK, LearnerConfig(), obs_shape, seed=seed) for seed in (1, 2)]
     signature = wire.weights_signature(NETWORK.kind, learners[0].weights())
     stop = threading.Event()
     rates = Rates()
-    bad = wire.BadInputCounter("actor-0")
+    bad = BadInputCounter("actor-0")
     fetcher = WeightsFetcher(actor_session, RUN, stop, rates, signature=signature, bad_input=bad)
     fetcher.start()
     assert transport.wait_matched(server.announcer, HANG_S)  # an announcement before that would go nowhere

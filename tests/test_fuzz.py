@@ -31,6 +31,7 @@ import numpy as np
 import psutil
 import pytest
 
+from common.protocol import codec as codecs
 from common.protocol import wire
 from common.protocol.transition import TransitionBatch
 from common.runtime import transport
@@ -178,7 +179,7 @@ def byte_cases(valid: bytes, rng: np.random.Generator) -> list[bytes]:
     cases += [b"\x91" * 5000 + b"\xc0", b"\x81\xa1k" * 3000 + b"\xc0"]  # deep nesting
     cases += [b"\xd4\x01\x00", b"\xc7\x05\x01hello", pack({"v": wire.FORMAT_VERSION, "kind": "x" * 300})]
     cases += [pack(v) for v in ([1, 2], 5, "x", b"x", None, 1.5, True, list(range(100)),
-                                {str(i): i for i in range(wire.MAX_MAP_LEN + 1)})]
+                                {str(i): i for i in range(codecs.MAX_MAP_LEN + 1)})]
     return cases
 
 
@@ -216,8 +217,8 @@ def _array_cases(valid: dict, path: tuple) -> list[bytes]:
     itemsize = np.dtype(dtype).itemsize
     n = shape[0] if shape else 1
     variants: list[dict] = [{**array, "dtype": d} for d in OTHER_DTYPES if d != dtype]
-    for bad_shape in ([], [1] * (wire.MAX_NDIM + 1), [*shape, 1], [2**40, *shape[1:]], [2**31, 2**31],
-                      [-1, *shape[1:]], [n + 1, *shape[1:]], [1] * (wire.MAX_LIST_LEN + 1), [1.5], ["1"]):
+    for bad_shape in ([], [1] * (codecs.MAX_NDIM + 1), [*shape, 1], [2**40, *shape[1:]], [2**31, 2**31],
+                      [-1, *shape[1:]], [n + 1, *shape[1:]], [1] * (codecs.MAX_LIST_LEN + 1), [1.5], ["1"]):
         variants.append({**array, "shape": bad_shape})
     variants += [{**array, "data": data[:-1]}, {**array, "data": data + b"\x00"}, {**array, "data": b""},
                  {**array, "data": data.decode("latin-1")}]
@@ -396,7 +397,7 @@ def test_the_fuzz_corpus_is_large():
 
 def test_oversized_payload_is_refused_before_unpacking():
     with pytest.raises(wire.WireError, match="MAX_MESSAGE_BYTES"):
-        wire.decode(b"\x00" * (wire.MAX_MESSAGE_BYTES + 1), wire.Transitions, shape=SHAPE)
+        wire.decode(b"\x00" * (codecs.MAX_MESSAGE_BYTES + 1), wire.Transitions, shape=SHAPE)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -406,7 +407,7 @@ def test_oversized_payload_is_refused_before_unpacking():
 @pytest.mark.slow
 def test_stack_counts_every_bad_message_and_keeps_training(tmp_path):
     corpus = fuzz_corpus()
-    oversized = b"\x00" * (wire.MAX_MESSAGE_BYTES + 1)  # past wire's limit, within zenoh's (which is 4 KiB more)
+    oversized = b"\x00" * (codecs.MAX_MESSAGE_BYTES + 1)  # past wire's limit, within zenoh's (which is 4 KiB more)
     lake = tiny_lake(tmp_path)
     with Stack(tmp_path / "run", tiny_settings(lake), actors=1, shards=2) as stack:
         wait_until(lambda: stack.value("learner-0", "updates") > 0 and stack.value("actor-0", "weights_version") > 0

@@ -20,8 +20,9 @@ import pytest
 from common.config import TrainConfig, load_config, parse_overrides
 from common.protocol import wire
 from common.runtime import transport
+from common.runtime.bad_input import BadInputCounter
 from common.runtime.shards import ShardSet
-from deploy.up import (
+from deploy.hosts import (
     HostPlan,
     check_ports,
     check_remote,
@@ -43,7 +44,7 @@ def _ask(desk: JoinDesk, host: str, actors: int, shards: int) -> wire.JoinReply:
 
 def test_the_join_desk_hands_out_each_id_once_and_remembers_across_a_restart(tmp_path):
     config = _config(actors=3, shards=2)
-    desk = JoinDesk(tmp_path, "r1", config, wire.BadInputCounter("learner-0"))
+    desk = JoinDesk(tmp_path, "r1", config, BadInputCounter("learner-0"))
     first = _ask(desk, "host-a", 4, 1)
     second = _ask(desk, "host-b", 2, 0)
     # the learner's own host runs actors 0..2 and shards 0..1: the joiners get what follows, in order
@@ -60,14 +61,14 @@ def test_the_join_desk_hands_out_each_id_once_and_remembers_across_a_restart(tmp
     assert host_of(hosts, "actor", 5) == "host-a" and host_of(hosts, "replay", 2) == "host-a"
     assert host_of(hosts, "actor", 8) == "host-b" and host_of(hosts, "actor", 1) is None  # 1: the learner's host
 
-    restarted = JoinDesk(tmp_path, "r1", config, wire.BadInputCounter("learner-0"))  # a learner restart
+    restarted = JoinDesk(tmp_path, "r1", config, BadInputCounter("learner-0"))  # a learner restart
     third = _ask(restarted, "host-c", 1, 1)
     assert (third.first_actor, third.first_shard) == (9, 3)  # not 3 and 2 again
     assert json.loads((tmp_path / "hosts.json").read_text())["next_actor"] == 10
 
 
 def test_a_bad_join_request_is_refused_and_counted_and_the_desk_serves_on(tmp_path):
-    counter = wire.BadInputCounter("learner-0")
+    counter = BadInputCounter("learner-0")
     desk = JoinDesk(tmp_path, "r1", _config(), counter)
     for bad in (b"", b"\x93\x01", wire.encode(wire.Status("actor", 1, {}))):
         with pytest.raises(transport.Refusal) as refused:

@@ -4,8 +4,8 @@
     common.lake              the lake: maps, GP, fleet rules, observations, the Gymnasium envs (numpy/scipy)
     common.network           the Q-network (torch) | common.protocol: transitions and the msgpack wire format
                              | common.policy_file: the policy-file format
-    common.runtime           Zenoh transport, the service loop, Rerun recording | common.pretrained: the shipped
-                             policies
+    common.runtime           Zenoh transport, the service loop, bad-input counting | common.view: the Rerun
+                             recording, its episodes and layout | common.pretrained: the shipped policies
     planners                 the searches over the lake itself (greedy, GA, receding horizon, the optimiser)
     actors replay learner evaluation   the roles, side by side; the one sideways edge: learner -> replay
                              (the learner consumes the table through the replay's client)
@@ -27,7 +27,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 LAYER = {"common.config": 0, "common.lake": 1, "common.network": 2, "common.protocol": 2, "common.policy_file": 2,
-         "common.runtime": 3, "common.pretrained": 3, "planners": 4,
+         "common.runtime": 3, "common.view": 3, "common.pretrained": 3, "planners": 4,
          "actors": 5, "replay": 5, "learner": 5, "evaluation": 5, "bench": 6, "deploy": 7}
 # The one sideways edge the design allows: the learner samples the replay through its client (replay.client).
 SIDEWAYS = {("learner", "replay")}

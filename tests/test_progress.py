@@ -6,7 +6,7 @@ import time
 
 import numpy as np
 
-from deploy.up import WaitHistory, bottleneck_line, progress_line, wait_shares
+from deploy.progress import WaitHistory, bottleneck_line, progress_line, wait_shares
 from evaluation.harness import baseline_levels
 from tests.test_fuzz import tiny_lake
 
@@ -76,7 +76,7 @@ def test_the_run_curve_is_drawn_from_a_real_runs_metrics_and_follows_it(tmp_path
     writes): ``RUN/curve.png`` is a valid picture after each update, which reads only the rows appended since."""
     from common.config import TrainConfig, load_config, parse_overrides
     from deploy.local import LocalTrainer, configure_threads
-    from deploy.up import CURVE_FILE, CurveUpdates, RunCurve
+    from deploy.progress import CURVE_FILE, CurveUpdates, RunCurve
     from learner.metrics import read_series
     from tests.test_fuzz import tiny_settings
 

@@ -1,4 +1,4 @@
-"""Rerun logging (``common.runtime.recording``), headless: what a file holds when read back with Rerun's own reader, the
+"""Rerun logging (``common.view``), headless: what a file holds when read back with Rerun's own reader, the
 episode sampling of an actor's lakes, the file layout of a run, the ``--rerun`` modes and ``off``."""
 
 from __future__ import annotations
@@ -12,8 +12,8 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
+from common import view as viz
 from common.lake.env import LakeBatch, LakeEnv
-from common.runtime import recording as viz
 from deploy import viewer
 
 
@@ -272,11 +272,11 @@ def test_view_opens_every_file_of_the_run_and_refuses_a_run_without_one(tmp_path
 
 def test_path_rows_pad_each_row_with_its_last_point_and_thin_long_paths():
     path = np.arange(2 * 5 * 2, dtype=float).reshape(5, 2, 2)  # 5 steps, 2 boats
-    rows = viz._path_rows(path, [2, 4])  # (rows * boats, 4, 2)
+    rows = viz.path_rows(path, [2, 4])  # (rows * boats, 4, 2)
     assert rows.shape == (4, 4, 2)
     assert np.array_equal(rows[0], [path[0, 0], path[1, 0], path[1, 0], path[1, 0]])  # row 0, boat 0: padded
     assert np.array_equal(rows[3], path[:4, 1])  # row 1, boat 1
-    long = viz._path_rows(np.zeros((1000, 1, 2)), [1000], limit=100)
+    long = viz.path_rows(np.zeros((1000, 1, 2)), [1000], limit=100)
     assert long.shape == (1, 100, 2)
 
 
@@ -472,7 +472,7 @@ def contrast(colour, background) -> float:
 
 
 def test_no_boat_is_dark_on_the_sampled_map_and_a_boat_covers_its_trail():
-    sampled = viz._lut("viridis")[0]  # a boat's own cell: just sampled, the map's darkest colour
+    sampled = viz.colour_lut("viridis")[0]  # a boat's own cell: just sampled, the map's darkest colour
     assert min(contrast(c, sampled) for c in viz.BOAT_COLOURS) >= 4.5
     tab10_blue = (31, 119, 180)  # positive control: the old first boat, which vanished there
     assert contrast(tab10_blue, sampled) < 4.5

@@ -11,8 +11,10 @@ import msgpack
 import numpy as np
 import pytest
 
+from common.protocol import codec as codecs
 from common.protocol import wire
 from common.protocol.transition import TransitionBatch
+from common.runtime.bad_input import BadInputCounter
 
 N_WATER, N_AGENTS, GRID = 827, 4, (58, 38)
 SHAPE = wire.BatchShape(N_WATER, N_AGENTS, GRID)
@@ -335,7 +337,7 @@ def test_msgpack_level_garbage_is_rejected_before_allocating(payload: bytes, pro
 
 def test_oversized_message_is_rejected(monkeypatch):
     payload = wire.encode(make_transitions(8))
-    monkeypatch.setattr(wire, "MAX_MESSAGE_BYTES", len(payload) - 1)
+    monkeypatch.setattr(codecs, "MAX_MESSAGE_BYTES", len(payload) - 1)
     with pytest.raises(wire.WireError, match=r"^message: \d+ bytes exceed MAX_MESSAGE_BYTES"):
         wire.decode(payload, wire.Transitions, shape=SHAPE)
     with pytest.raises(wire.WireError, match=r"^transitions: \d+ bytes exceed"):
@@ -346,7 +348,7 @@ def test_oversized_message_is_rejected(monkeypatch):
 
 def test_too_many_elements_is_rejected(monkeypatch):
     payload = wire.encode(make_transitions(8))
-    monkeypatch.setattr(wire, "MAX_ARRAY_ELEMENTS", 16 * N_WATER - 1)  # 8 random maps and 8 next ones
+    monkeypatch.setattr(codecs, "MAX_ARRAY_ELEMENTS", 16 * N_WATER - 1)  # 8 random maps and 8 next ones
     with pytest.raises(wire.WireError, match=r"^transitions\.batch\.uncertainty_rows: 13232 elements exceed"):
         wire.decode(payload, wire.Transitions, shape=SHAPE)
 
@@ -388,10 +390,10 @@ def test_a_few_rows_do_not_unfold_past_the_element_limit(monkeypatch):
     message.batch.uncertainty[:] = message.batch.uncertainty[0]
     message.batch.next_uncertainty[:] = message.batch.uncertainty[0]
     payload = wire.encode(message)
-    monkeypatch.setattr(wire, "MAX_ARRAY_ELEMENTS", 8 * N_WATER - 1)
+    monkeypatch.setattr(codecs, "MAX_ARRAY_ELEMENTS", 8 * N_WATER - 1)
     with pytest.raises(wire.WireError, match=r"^transitions\.batch: 8 transitions of 827 cells exceed"):
         wire.decode(payload, wire.Transitions, shape=SHAPE)
-    monkeypatch.setattr(wire, "MAX_ARRAY_ELEMENTS", 8 * N_WATER)
+    monkeypatch.setattr(codecs, "MAX_ARRAY_ELEMENTS", 8 * N_WATER)
     assert np.array_equal(wire.decode(payload, wire.Transitions, shape=SHAPE).batch.uncertainty,
                           message.batch.uncertainty)
 
@@ -443,7 +445,7 @@ def test_weights_reject_bad_arrays_and_signature():
 
 def test_weights_total_elements_are_limited(monkeypatch):
     payload = wire.encode(make_weights())
-    monkeypatch.setattr(wire, "MAX_ARRAY_ELEMENTS", 600)  # each tensor fits, all of them do not
+    monkeypatch.setattr(codecs, "MAX_ARRAY_ELEMENTS", 600)  # each tensor fits, all of them do not
     with pytest.raises(wire.WireError, match=r"^weights\.arrays: more than 600 elements in all"):
         wire.decode(payload, wire.Weights)
 
@@ -465,7 +467,7 @@ def test_status_rejects_bad_values():
 
 def test_bad_input_counter_counts_every_reject_and_logs_once_per_period(caplog):
     now = [100.0]
-    counter = wire.BadInputCounter("shard 0 insert", period_s=10.0, max_reasons=2, clock=lambda: now[0])
+    counter = BadInputCounter("shard 0 insert", period_s=10.0, max_reasons=2, clock=lambda: now[0])
     errors = [wire.WireError("transitions.batch.cells", "cells must lie on the 58x38 grid"),
               wire.WireError("transitions.seq", "missing")]
     with caplog.at_level(logging.WARNING, logger="common.protocol.wire"):

@@ -20,6 +20,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
+from common.protocol import codec as codecs
 from common.protocol import wire
 
 # Names as the documentation states them.
@@ -61,13 +62,13 @@ def _walk(value: Any) -> None:
     if isinstance(value, msgpack.ExtType):
         raise BrokenRuleError("no extension types")
     if isinstance(value, str):
-        _need(len(value) <= wire.MAX_STR_LEN, "strings at most MAX_STR_LEN")
+        _need(len(value) <= codecs.MAX_STR_LEN, "strings at most MAX_STR_LEN")
     elif isinstance(value, list):
-        _need(len(value) <= wire.MAX_LIST_LEN, "lists at most MAX_LIST_LEN")
+        _need(len(value) <= codecs.MAX_LIST_LEN, "lists at most MAX_LIST_LEN")
         for item in value:
             _walk(item)
     elif isinstance(value, dict):
-        _need(len(value) <= wire.MAX_MAP_LEN, "maps at most MAX_MAP_LEN")
+        _need(len(value) <= codecs.MAX_MAP_LEN, "maps at most MAX_MAP_LEN")
         for key, item in value.items():
             _need(type(key) is str, "map keys are strings")
             _walk(key)
@@ -101,7 +102,7 @@ def array(value: Any, field: str, dtype: str, ndim: int, crc: list[bytes]) -> np
     count = 1
     for d in shape:
         count *= d
-    _need(count <= wire.MAX_ARRAY_ELEMENTS, f"{field}: at most MAX_ARRAY_ELEMENTS")
+    _need(count <= codecs.MAX_ARRAY_ELEMENTS, f"{field}: at most MAX_ARRAY_ELEMENTS")
     _need(type(value["data"]) is bytes and len(value["data"]) == count * ITEMSIZE[dtype],
           f"{field}: data of the declared size")
     crc.append(value["data"])
@@ -125,7 +126,7 @@ def batch(value: Any, field: str, shape: wire.BatchShape, crc: list[bytes]) -> d
     rows = out["uncertainty_rows"]
     _need(rows.shape[1] == shape.n_water, f"{field}.uncertainty_rows: n_water columns")
     n = len(out["action"])
-    _need(n * shape.n_water <= wire.MAX_ARRAY_ELEMENTS, f"{field}: the unfolded maps at most MAX_ARRAY_ELEMENTS")
+    _need(n * shape.n_water <= codecs.MAX_ARRAY_ELEMENTS, f"{field}: the unfolded maps at most MAX_ARRAY_ELEMENTS")
     if codec == "u8":
         scale = number(value["uncertainty_scale"], f"{field}.uncertainty_scale", 0.0, 1.0 / 255)
         _need(scale > 0, f"{field}.uncertainty_scale: > 0")
@@ -164,7 +165,7 @@ def _fields(kind: str, value: dict, shape: wire.BatchShape | None, crc: list[byt
         assert shape is not None
         out["batch"] = batch(value["batch"], "batch", shape, crc)
         _need(len(out["priorities"]) == len(out["batch"]["action"]), "one priority per transition")
-        _need(len(out["priorities"]) <= wire.MAX_BATCH, "at most MAX_BATCH transitions")
+        _need(len(out["priorities"]) <= codecs.MAX_BATCH, "at most MAX_BATCH transitions")
         return out
     if kind == "priority_update":
         ids = array(value["ids"], "ids", "<i8", 1, crc)
@@ -172,11 +173,11 @@ def _fields(kind: str, value: dict, shape: wire.BatchShape | None, crc: list[byt
         _need(bool(np.all(ids >= 0)), "ids: >= 0")
         _need(_finite(priorities) and bool(np.all(priorities >= 0)), "priorities: finite, >= 0")
         _need(len(ids) == len(priorities), "one priority per id")
-        _need(len(ids) <= wire.MAX_BATCH, "at most MAX_BATCH ids")
+        _need(len(ids) <= codecs.MAX_BATCH, "at most MAX_BATCH ids")
         return {"ids": ids, "priorities": priorities}
     if kind == "sample_request":
         return {"request_id": integer(value["request_id"], "request_id"),
-                "batch_size": integer(value["batch_size"], "batch_size", 1, wire.MAX_BATCH),
+                "batch_size": integer(value["batch_size"], "batch_size", 1, codecs.MAX_BATCH),
                 "beta": number(value["beta"], "beta", 0.0, 1.0)}
     if kind == "status":
         values = value["values"]
@@ -209,7 +210,7 @@ KEYS = {"transitions": ("actor_id", "seq", "weights_version", "priorities", "bat
 
 
 def _check(kind: str, payload: bytes, shape: wire.BatchShape | None) -> dict[str, Any]:
-    _need(len(payload) <= wire.MAX_MESSAGE_BYTES, "at most MAX_MESSAGE_BYTES")
+    _need(len(payload) <= codecs.MAX_MESSAGE_BYTES, "at most MAX_MESSAGE_BYTES")
     try:
         value = msgpack.unpackb(payload, raw=False, strict_map_key=False)
     except Exception:  # noqa: BLE001 - whatever msgpack cannot read is not a message

@@ -27,6 +27,7 @@ from typing import Any
 from common.config import TrainConfig, load_config, parse_overrides
 from common.protocol import wire
 from common.runtime import transport
+from common.runtime.bad_input import BadInputCounter
 
 log = logging.getLogger("lakefleet")
 
@@ -155,7 +156,7 @@ class Service:
         # counters continue across restarts (supervisord restarts a process that died): start from the last report
         self.rates.totals.update({k: v for k, v in self.previous.items() if k in _PERSISTENT_COUNTERS})
         self.rates._last = dict(self.rates.totals)
-        self.bad_input = wire.BadInputCounter(f"{role}-{index}", logger=log)
+        self.bad_input = BadInputCounter(f"{role}-{index}", logger=log)
         self.extra_status: Callable[[], dict[str, float]] = dict
         # called with each report's values once it went out (e.g. the learner's rates log, learner.csv)
         self.after_report: list[Callable[[dict[str, float]], None]] = []

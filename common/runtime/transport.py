@@ -66,7 +66,7 @@ from typing import Any
 
 import zenoh
 
-from common.protocol import wire
+from common.protocol import codec, wire
 from common.protocol.keys import keys
 
 DEFAULT_PORT = 7461  # not zenohd's 7447, so a router on the same machine does not collide
@@ -185,7 +185,7 @@ def session_config(
         "scouting/gossip/enabled": True,
         "scouting/gossip/multihop": False,
         # zenoh refuses bigger messages itself, before they reach wire.decode
-        "transport/link/rx/max_message_size": wire.MAX_MESSAGE_BYTES + 4096,
+        "transport/link/rx/max_message_size": codec.MAX_MESSAGE_BYTES + 4096,
         "transport/shared_memory/enabled": SHARED_MEMORY,
         # a BLOCK put waiting longer than this closes the link (zenoh's default: 5 s), see the docstring
         "transport/link/tx/queue/congestion_control/block/wait_before_close": int(BLOCK_WAIT_BEFORE_CLOSE_S * 1e6),
