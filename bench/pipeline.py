@@ -186,7 +186,7 @@ def learner_feed(updates: int, rounds: int | None = None) -> list[dict[str, Any]
     from common.lake.env import lake_geometry
     from learner.update import DQNLearner
     from replay.client import Prefetcher
-    from replay.store import PrioritizedStore
+    from replay.store import PrioritizedStore, importance_weights
 
     torch.set_num_threads(1)
     config = _config(**{"replay.shards": 1})
@@ -197,14 +197,15 @@ def learner_feed(updates: int, rounds: int | None = None) -> list[dict[str, Any]
     store = PrioritizedStore(10_000, 827, 4, seed=0)
     for b in fill:
         store.insert(b, np.ones(len(b)))
-    learner.update_from_batch(geometry, store.sample(64, 0.6).transitions, np.ones(64))
+    learner.update_from_batch(geometry, store.get(store.sample_indices(64, rng)[0]), np.ones(64))
 
-    def local_round(n: int) -> float:
+    def local_round(n: int) -> float:  # as the in-process trainer: the shard's draw, combine's weights
         start = time.perf_counter()
         for _ in range(n):
-            sample = store.sample(64, 0.6, rng)
-            result = learner.update_from_batch(geometry, sample.transitions, sample.weights)
-            store.update_priorities(sample.ids, result.abs_td + 1e-6)
+            ids, probabilities = store.sample_indices(64, rng)
+            weights = importance_weights(probabilities, store.size, store.min_probability, 0.6)
+            result = learner.update_from_batch(geometry, store.get(ids), weights)
+            store.update_priorities(ids, result.abs_td + 1e-6)
         return time.perf_counter() - start
 
     # the same over Zenoh: a shard process answering sample queries
