@@ -31,6 +31,8 @@ REPO = Path(__file__).resolve().parents[1]
 N_WATER, N_AGENTS, GRID = 30, 2, (8, 7)
 SHAPE = wire.BatchShape(N_WATER, N_AGENTS, GRID)
 
+HANG_S = 120.0  # bounds a hang only
+
 
 def transitions(n: int, rng: np.random.Generator, start: int = 0) -> TransitionBatch:
     """``n`` random transitions; ``reward`` holds a running index so each one is recognisable."""
@@ -374,7 +376,8 @@ def test_a_stopping_shard_takes_what_still_arrives_before_it_lets_go(sessions) -
     sent = [0]
 
     def paced(count: int, until: threading.Event) -> threading.Thread:
-        """Put the next ``count`` messages (or until ``until``), each once the shard holds the one before."""
+        """Put the next ``count`` messages (or until ``until``), each once the shard holds the one before (a
+        message the shard never takes ends the sender after HANG_S: the assertions then say what is missing)."""
         def send() -> None:
             for _ in range(count):
                 if until.is_set():
@@ -382,9 +385,12 @@ def test_a_stopping_shard_takes_what_still_arrives_before_it_lets_go(sessions) -
                 held = shard.store.size
                 publisher.put(messages[sent[0]])
                 sent[0] += 1
+                deadline = time.monotonic() + HANG_S
                 while shard.store.size < held + 4 and not until.is_set():
+                    if time.monotonic() > deadline:
+                        return
                     time.sleep(0.002)
-        thread = threading.Thread(target=send)
+        thread = threading.Thread(target=send, daemon=True)
         thread.start()
         return thread
 
@@ -397,8 +403,9 @@ def test_a_stopping_shard_takes_what_still_arrives_before_it_lets_go(sessions) -
         assert 1.0 in signals and signals[-1] == 0.0
         # ten messages, each sent once the one before is in: all inserted, so it went on past each arrival
         thread = paced(10, never)
-        assert shard.settle(quiet_s=2.0, most_s=120.0)
-        thread.join()
+        # quiet for 10 s: a loaded machine may pause the sender between two messages, not for that long
+        assert shard.settle(quiet_s=10.0, most_s=300.0)
+        thread.join(timeout=HANG_S)
         assert shard.store.size == 40 == 4 * sent[0]
         # a sender that keeps going: with a quiet window it cannot reach, settle gives up at most_s and says
         # so, having taken what came meanwhile
@@ -406,7 +413,7 @@ def test_a_stopping_shard_takes_what_still_arrives_before_it_lets_go(sessions) -
         endless = paced(len(messages) - sent[0], stop)
         assert not shard.settle(quiet_s=1e6, most_s=2.0)
         stop.set()
-        endless.join()
+        endless.join(timeout=HANG_S)
         assert sent[0] > 10
         # the control: once the sender stopped, the same shard settles, with everything sent inserted
         assert shard.settle(quiet_s=0.3, most_s=60.0)

@@ -280,6 +280,28 @@ def test_sumtree_kernels_match_their_numpy_twins(capacity):
             assert np.all(fast.values(found) > 0)
 
 
+
+@pytest.mark.parametrize("capacity", [1, 5, 8, 13])
+def test_a_mass_on_a_boundary_goes_to_the_slot_that_starts_there(capacity: int) -> None:
+    """Slot ``i`` covers ``[prefix_i, prefix_i + p_i)``: a mass equal to a prefix sum belongs to the slot that
+    starts there, never the one that ends there (integer priorities: every prefix sum exact in float64). The
+    oracle is numpy's ``searchsorted(..., side="right")`` on the cumulative sums, skipping empty slots."""
+    rng = np.random.default_rng(capacity)
+    tree = PriorityTree(capacity)
+    values = rng.integers(0, 5, capacity).astype(np.float64)
+    values[rng.integers(capacity)] = 3.0  # at least one slot with mass
+    tree.set(np.arange(capacity), values)
+    ends = np.cumsum(values)
+    starts = ends - values
+    mass = np.unique(starts[values > 0])  # each non-empty slot's first point, exactly
+    expected = np.searchsorted(ends, mass, side="right")
+    assert np.all(values[expected] > 0) and np.array_equal(expected, np.flatnonzero(values > 0))
+    np.testing.assert_array_equal(tree.find(mass), expected)
+    np.testing.assert_array_equal(tree.find_reference(mass), expected)
+    # positive control: the slot that ends at a boundary is another one wherever a boundary follows a slot
+    before = np.searchsorted(ends, mass, side="left")
+    assert capacity == 1 or np.any(before != expected) or not np.any(mass > 0)
+
 def test_store_totals_match_numpy_after_many_updates():
     store, _, priorities, ids = filled_store(300, capacity=300)
     rng = np.random.default_rng(6)
