@@ -216,7 +216,10 @@ def run(args) -> dict[str, list[dict[str, Any]]]:
                 pid = int(status.get(role, {}).get("pid", 0))
                 if pid and (frozen is None or frozen[1] != pid):
                     os.kill(pid, signal.SIGKILL)
-                    events.append({"t": round(now - began, 1), "event": "kill -9", "role": role, "pid": pid})
+                    # how old its last report was: what it did since then is lost with it, uncounted
+                    age = max(0.0, time.time() - float(status.get(role, {}).get("time", time.time())))
+                    events.append({"t": round(now - began, 1), "event": "kill -9", "role": role, "pid": pid,
+                                   "report_age_s": round(age, 2)})
                     print(f"{now - began:7.0f} s: kill -9 {role} ({pid})", flush=True)
                 next_kill = now + gap(args.kill_every)
             if now >= next_freeze and frozen is None:
@@ -265,12 +268,13 @@ def _report(out, run_dir, events, memory, spray, scenarios, evaluate_spec, kept_
     kills = [e for e in events if e["event"] == "kill -9"]
     # What a kill -9 can take uncounted: a shard, the messages in its inbox (an actor sends while the inbox is
     # below the flow threshold) and the inserts since its last report; an actor, its sends since its last
-    # report (then inserted > sent). Two report periods at the run's mean rate, to be safe.
+    # report (then inserted > sent). At the run's mean rate over the age its last report had when it was
+    # killed (recorded at the kill: a loaded machine reports late) plus two report periods, to be safe.
     seconds = max(1.0, max((t for series in memory.values() for t, _ in series), default=1.0))
     rate, period = sent / seconds, 2 * 1.0  # transitions/s over the run; distributed.status_period_s=1.0, twice
     shard_kills = sum(1 for e in kills if e["role"].startswith("replay"))
-    actor_kills = sum(1 for e in kills if e["role"].startswith("actor"))
-    bound = shard_kills * (16 * 64 + rate * period) + actor_kills * rate * period
+    bound = shard_kills * 16 * 64 + sum(rate * (e.get("report_age_s", 0.0) + period) for e in kills
+                                        if e["role"].startswith(("replay", "actor")))
     unaccounted = sent - inserted - refused - missing
     balance = {"sent": sent, "inserted": inserted, "refused_at_bound": refused, "missing_counted": missing,
                "unaccounted": unaccounted, "bound": round(bound), "within_bound": abs(unaccounted) <= bound,

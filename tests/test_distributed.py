@@ -558,8 +558,10 @@ def test_stack_end_to_end_through_the_launcher(tmp_path):
 
 @pytest.mark.slow
 def test_rate_limited_stack_with_two_actors_keeps_learning(tmp_path):
-    """samples_per_insert > 0 with two actors: the shards hold inserts, the actors wait on the flow signal,
-    and the learner keeps sampling (the insert callback never blocks the threads its queries need)."""
+    """samples_per_insert > 0 with two actors: the limiter holds whichever side runs ahead (the shards hold
+    inserts and the actors wait on the flow signal, or the shards refuse samples and the learner waits), the
+    ratio holds, and the learner keeps sampling to its budget of updates (the insert callback never blocks the
+    threads its queries need). A budget of updates, not seconds: a loaded machine is slower, not failing."""
     tiny_lake(tmp_path, (10, 9))
     run_dir = tmp_path / "run"
     settings = [f'env.map="{tmp_path / "lake.npy"}"', "env.n_agents=2", "env.distance_budget=20", "lakes=2",
@@ -567,23 +569,24 @@ def test_rate_limited_stack_with_two_actors_keeps_learning(tmp_path):
                 # small messages: a shard's inbox (16 messages) holds ~500 transitions, not the ~2,000 of 64-transition
                 # ones that 30 s of two actors send, so the actors do meet the flow signal
                 "distributed.message_size=16"]
-    command = [sys.executable, "-m", "deploy.cli", "up", "--out", str(run_dir), "--duration", "30",
+    command = [sys.executable, "-m", "deploy.cli", "up", "--out", str(run_dir), "--updates", "600",
                "--network", "compact", "--actors", "2", "--shards", "2", "--rerun", "off"]
     for s in settings:
         command += ["--set", s]
-    proc = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=150)
+    proc = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     rows = list(csv.DictReader((run_dir / "learner.csv").open()))
-    times = np.array([float(r["wall_seconds"]) for r in rows])
     updates = np.array([float(r["updates"]) for r in rows])
-    late = updates[times > times.max() - 12]
-    assert len(late) >= 3 and late[-1] > late[0], "the learner stalled"
+    assert updates.max() >= 600, "the learner stalled before its budget"
     status = {p.stem: json.loads(p.read_text())["values"] for p in (run_dir / "status").glob("*.json")}
     inserts = sum(status[f"replay-{k}"].get("inserts", 0) for k in range(2))
     samples = sum(status[f"replay-{k}"].get("samples", 0) for k in range(2))
     assert all(status[f"replay-{k}"].get("samples", 0) > 0 for k in range(2)), status  # both shards are sampled
     assert samples / max(inserts - 200, 1) == pytest.approx(4.0, rel=0.5)  # the ratio held
-    assert sum(status[f"actor-{i}"].get("flow_wait_s", 0) for i in range(2)) > 0  # the actors were held back
+    held = {"actors waited on the flow signal (s)": sum(status[f"actor-{i}"].get("flow_wait_s", 0) for i in range(2)),
+            "shards held inserts (s)": sum(status[f"replay-{k}"].get("blocked_s", 0) for k in range(2)),
+            "shards refused samples": sum(status[f"replay-{k}"].get("refused_samples", 0) for k in range(2))}
+    assert sum(held.values()) > 0, held  # the limiter acted on one side or the other
 
 
 def test_a_bad_message_is_counted_as_bad_whether_the_inbox_has_room_or_not() -> None:
