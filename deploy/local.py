@@ -53,14 +53,13 @@ class LocalTrainer:
                                          every=rerun_every)
         geometry = self.lakes.geometry
         self.geometry = geometry
-        obs_shape = geometry.obs_shape
-        self.learner = DQNLearner(config.network, config.learner, obs_shape, seed=config.seed)
+        self.learner = DQNLearner.from_config(config, geometry)
         # and a planner on lakes of its own: demonstrations (``teacher_lakes``, ``teacher``, ``teacher_share``)
         self.actor, self.teacher = build_actor(config, self.lakes, self.learner.online, seed=config.seed,
                                                epsilon=0.0 if config.network.noisy else config.learner.epsilon_start)
         # the shards' replay table, holding all of the capacity (one table), sampled the way the learner samples
-        self.table = ReplayTable(config.replay, wire.BatchShape.of(geometry, config.env.n_agents), tables=1,
-                                 batch_size=config.learner.batch_size, seed=config.seed)
+        self.table = ReplayTable.from_config(config, wire.BatchShape.of(geometry, config.env.n_agents), tables=1,
+                                             seed=config.seed)
         self.store = self.table.store
         self.rng = np.random.default_rng(config.seed + 1)
         self.episodes = 0

@@ -207,7 +207,7 @@ class LearnerNode:
         self.shape = wire.BatchShape.of(geometry, config.env.n_agents)
 
         def fresh() -> DQNLearner:
-            return DQNLearner(config.network, config.learner, geometry.obs_shape, seed=config.seed)
+            return DQNLearner.from_config(config, geometry)
 
         # The run's training clock (metrics.csv's wall_seconds, the kept policies' minutes) goes on from the
         # last report after a restart, so a killed learner neither restarts its minutes nor overwrites the

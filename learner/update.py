@@ -357,6 +357,12 @@ class DQNLearner:
         self.rng.bit_generator.state = json.loads(state["numpy_rng"])
 
     @classmethod
+    def from_config(cls, config, geometry: LakeGeometry) -> DQNLearner:
+        """The fresh learner a run's ``config`` (``TrainConfig``) describes on the lake ``geometry``: for the
+        learner process and the in-process trainer alike."""
+        return cls(config.network, config.learner, geometry.obs_shape, seed=config.seed)
+
+    @classmethod
     def from_state(cls, state: dict[str, Any], device: str | None = None) -> DQNLearner:
         """A learner built from the configs stored in ``state`` and restored from it."""
         learner_values = dict(state["learner_config"])

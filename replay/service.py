@@ -72,9 +72,7 @@ class ShardServer:
         # a joined shard (index >= replay.shards, from `lakefleet up --join`) holds a declared shard's share:
         # the last one's (its capacity and min_fill slices)
         declared = config.replay.shards
-        self.table = ReplayTable(config.replay, shape, index=min(shard, declared - 1), tables=declared,
-                                 batch_size=config.learner.batch_size,
-                                 message_size=config.distributed.message_size, seed=seed)
+        self.table = ReplayTable.from_config(config, shape, index=min(shard, declared - 1), tables=declared, seed=seed)
         self.store, self.limiter = self.table.store, self.table.limiter
         self.lock = threading.Lock()
         self.high_water = queue_messages

@@ -85,6 +85,15 @@ class ReplayTable:
         buffer = max(4.0 * batch_size, 8.0 * spi * message_size)
         self.limiter = RateLimiter(spi, -(-replay.min_fill // tables), buffer)
 
+    @classmethod
+    def from_config(cls, config, shape: wire.BatchShape, *, index: int = 0, tables: int | None = None,
+                    seed: int = 0) -> ReplayTable:
+        """The table a run's ``config`` (``TrainConfig``) describes: its replay settings, with the learner's batch
+        size and the actors' message size (which the rate limiter's buffer and the rows per transition
+        follow), for the shard processes and the in-process trainer alike."""
+        return cls(config.replay, shape, index=index, tables=tables, batch_size=config.learner.batch_size,
+                   message_size=config.distributed.message_size, seed=seed)
+
     @property
     def size(self) -> int:
         return self.store.size
