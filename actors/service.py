@@ -79,11 +79,15 @@ class WeightsFetcher(threading.Thread):
         self._wake = threading.Event()
         self.subscriber = transport.subscribe(session, transport.keys.weights_version(run), self.on_version)
 
+    def _ours(self, message, kind: str):
+        """``message`` (``Weights`` or ``WeightsVersion``), or ``WireError`` when it is another network's."""
+        if self.signature is not None and message.signature != self.signature:
+            raise wire.WireError(f"{kind}.signature", "does not match this actor's network")
+        return message
+
     def on_version(self, _key: str, payload: bytes) -> None:
         try:
-            message = wire.decode(payload, wire.WeightsVersion)
-            if self.signature is not None and message.signature != self.signature:
-                raise wire.WireError("weights_version.signature", "does not match this actor's network")
+            message = self._ours(wire.decode(payload, wire.WeightsVersion), "weights_version")
         except wire.WireError as err:
             self.bad_input.reject(err)
             return
@@ -100,9 +104,7 @@ class WeightsFetcher(threading.Thread):
             log.debug("weights fetch failed: %s", err)
             return None
         try:
-            message = wire.decode(raw, wire.Weights)
-            if self.signature is not None and message.signature != self.signature:
-                raise wire.WireError("weights.signature", "does not match this actor's network")
+            message = self._ours(wire.decode(raw, wire.Weights), "weights")
         except wire.WireError as err:
             self.bad_input.reject(err)
             return None

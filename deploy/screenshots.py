@@ -41,11 +41,10 @@ def _run(command: list[str], log: Path) -> None:
         raise SystemExit(f"failed (exit {code}); see {log}")
 
 
-def _shoot(tool: str, recording: Path | list[Path], out: Path, click: str | None, wait: float) -> None:
-    files = recording if isinstance(recording, list) else [recording]
+def _shoot(tool: str, recording: Path, out: Path, click: str | None, wait: float) -> None:
     with tempfile.TemporaryDirectory() as scratch:
         prefix = Path(scratch) / "shot"
-        command = [tool, str(prefix), *map(str, files), "--wait", str(wait), "--shots", "1", "--size", SIZE]
+        command = [tool, str(prefix), str(recording), "--wait", str(wait), "--shots", "1", "--size", SIZE]
         if click:
             command += ["--click", click]
         env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}"}
@@ -54,7 +53,7 @@ def _shoot(tool: str, recording: Path | list[Path], out: Path, click: str | None
     print(f"wrote {out}", flush=True)
 
 
-def _cut_mid_episode(recording: Path, summary: str, scratch: Path, blueprint) -> list[Path]:
+def _cut_mid_episode(recording: Path, summary: str, scratch: Path, blueprint) -> Path:
     """A copy of ``recording`` that ends halfway through the last episode of ``summary`` (an episode logger's
     ``.../summary`` entity, one row at each finished episode's last ``step``), with ``blueprint`` (the layout the
     recording sent: a split keeps the recording's data, not its layout) merged back in."""
@@ -68,7 +67,7 @@ def _cut_mid_episode(recording: Path, summary: str, scratch: Path, blueprint) ->
                       if chunk.entity_path.lstrip("/") == summary and not chunk.is_static
                       for step in chunk.to_record_batch().column("step").to_pylist())
     if not ends:
-        return [recording]  # no finished episode: the file as it is
+        return recording  # no finished episode: the file as it is
     start = ends[-2] + 1 if len(ends) > 1 else 0
     cut = (start + ends[-1]) // 2 + 1
     rerun = shutil.which("rerun", path=str(Path(sys.executable).parent)) or "rerun"
@@ -83,7 +82,7 @@ def _cut_mid_episode(recording: Path, summary: str, scratch: Path, blueprint) ->
     with merged.open("wb") as out:
         subprocess.run([rerun, "rrd", "merge", str(before), str(layout)], check=True, stdout=out,
                        stderr=subprocess.DEVNULL)
-    return [merged]
+    return merged
 
 
 def main(argv: list[str] | None = None) -> int:

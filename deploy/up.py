@@ -17,6 +17,7 @@ Where each host's processes listen, the supervisord file and the joining of othe
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import shutil
 import signal
@@ -32,7 +33,7 @@ from common import view as viz
 from common.config import CommandError, TrainConfig, dump_toml, load_config, parse_overrides
 from common.protocol import wire
 from common.runtime import transport
-from common.runtime.service import read_status
+from common.runtime.service import read_status, status_path
 from deploy import viewer
 from deploy.hosts import (
     JOIN_TIMEOUT_S,
@@ -136,8 +137,11 @@ def up(args: Any) -> int:
 
 
 def _learner_updates(run_dir: Path) -> float:
-    """The updates the learner last reported (0 before its first report)."""
-    return float(read_status(run_dir).get("learner-0", {}).get("values", {}).get("updates", 0.0))
+    """The updates the learner last reported (0 before its first report): its status file alone."""
+    try:
+        return float(json.loads(status_path(run_dir, "learner", 0).read_text())["values"]["updates"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return 0.0
 
 
 def _supervise(run_dir: Path, conf: Path, config: TrainConfig, plan: HostPlan, duration: float | None,

@@ -19,18 +19,9 @@ import torch
 
 from tests.test_distributed import fingerprint
 from tests.test_fuzz import tiny_lake
+from tests.test_resume import read_status
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-def read_status(run_dir: Path) -> dict[str, dict]:
-    out = {}
-    for path in (run_dir / "status").glob("*.json"):
-        try:
-            out[path.stem] = json.loads(path.read_text())
-        except (OSError, ValueError):
-            continue
-    return out
 
 
 class Watcher:
