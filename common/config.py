@@ -144,6 +144,27 @@ def parse_overrides(pairs: list[str] | None) -> dict[str, Any]:
     return out
 
 
+# The command-line flags that are settings: ``--seed N`` is ``--set seed=N``, and so on. The one table of them
+# (``lakefleet train`` and ``up``), so a flag means the same setting in every command.
+FLAG_SETTINGS = {"seed": "seed", "network": "network.kind", "episodes": "episodes", "device": "learner.device",
+                 "shards": "replay.shards", "actors": "distributed.actors"}
+
+
+def flag_overrides(args: Any, only: tuple[str, ...] | None = None) -> dict[str, Any]:
+    """The overrides of a command's ``--set KEY=VALUE`` and of its setting flags (``FLAG_SETTINGS``, or the
+    ``only`` ones of them; a flag wins over a ``--set`` of the same key). A flag the command lacks or left out
+    (None, or an empty string) overrides nothing; 0 does (``--shards 0`` is refused by the config, not
+    ignored)."""
+    overrides = parse_overrides(getattr(args, "set", None))
+    for flag, key in FLAG_SETTINGS.items():
+        if only is not None and flag not in only:
+            continue
+        value = getattr(args, flag, None)
+        if value is not None and value != "":
+            overrides[key] = value
+    return overrides
+
+
 def _nest(flat: dict[str, Any]) -> dict[str, Any]:
     nested: dict[str, Any] = {}
     for key, value in flat.items():
@@ -183,15 +204,36 @@ def build_dataclass(cls: type, values: dict[str, Any], prefix: str = "") -> Any:
         raise ValueError(f"{prefix.rstrip('.') or cls.__name__}: {err}") from None
 
 
+# Settings renamed since a run could have written them (old name -> new, dotted): a run directory's config.toml
+# and a shipped policy's read as today's. ``checkpoint_every`` meant episodes at the top and updates in
+# ``[distributed]``; each name now says its unit.
+RENAMED = {"checkpoint_every": "checkpoint_every_episodes",
+           "distributed.checkpoint_every": "distributed.checkpoint_every_updates"}
+
+
+def _renamed(values: dict[str, Any]) -> dict[str, Any]:
+    """``values`` (nested) with the ``RENAMED`` keys under their new names (a new name given too wins)."""
+    out = {key: (dict(value) if isinstance(value, dict) else value) for key, value in values.items()}
+    for old, new in RENAMED.items():
+        *table, old_key = old.split(".")
+        new_key = new.split(".")[-1]
+        node = out.get(table[0]) if table else out
+        if isinstance(node, dict) and old_key in node:
+            value = node.pop(old_key)
+            node.setdefault(new_key, value)
+    return out
+
+
 def load_config(cls: type, path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> Any:
-    """Read ``cls`` from an optional TOML file, then apply dotted ``overrides``."""
+    """Read ``cls`` from an optional TOML file, then apply dotted ``overrides`` (``RENAMED`` settings read
+    under their new names in either)."""
     values: dict[str, Any] = {}
     if path is not None:
         try:
             values = tomllib.loads(Path(path).read_text())
         except (OSError, tomllib.TOMLDecodeError) as err:
             raise ValueError(f"config file {path}: {err}") from None
-    merged = _merge(values, _nest(overrides or {}))
+    merged = _merge(_renamed(values), _renamed(_nest(overrides or {})))
     return build_dataclass(cls, merged)
 
 
@@ -243,7 +285,7 @@ NOISE_IN = tuple(NOISY_PLACES)
 # builds what the code did before it existed: a saved network config without the key means that value, not
 # today's default (``saved_network_values``: ``common.policy_file.load_policy``, ``DQNLearner.from_state``,
 # ``common.pretrained.config_difference``)
-NETWORK_ADDED_SINCE = {"mask_unsafe": False, "quantiles": 0, "noise_in": "all"}
+NETWORK_ADDED_SINCE = {"mask_unsafe": False, "quantiles": 0, "noise_in": "all", "ego_reach": 0}
 LOSSES = ("mse", "huber")
 # the planners a teacher lake can follow (``actors.teachers``): the greedy rule, receding horizon rhH, or the
 # offline optimiser saN (a plan of N seconds' moves per episode, planners.annealing)
@@ -270,6 +312,11 @@ class NetworkConfig:
     # cells) of its coarse whole-lake view (``common.network``)
     ego_window: int = 9
     ego_block: int = 5  # the coarse view's block side (odd, cells)
+    # ego: blocks of the coarse view on each side of the boat. 0 (the default): as far as the map reaches from
+    # anywhere (58x38: 12 x 8, a 25 x 17 view), so the layers fit that map's size only. R > 0: R blocks every
+    # way, a (2R + 1)^2 view whatever the map, so one network acts on any lake (a lake wider than the view's
+    # reach, 5 R + 2 cells from the boat, is seen up to there; what lies beyond reads as land)
+    ego_reach: int = 0
     negative_slope: float = 0.01  # Leaky-ReLU
     # The policy picks only headings that keep the boat on water (acting, evaluation and the target's max);
     # False: every heading, collisions are learned from their penalty as in the paper.
@@ -287,6 +334,8 @@ class NetworkConfig:
         _check(self.noise_in in NOISE_IN, "noise_in", self.noise_in, f"must be one of {NOISE_IN}")
         _check(_is_pos(self.sigma0), "sigma0", self.sigma0, "must be a number > 0")
         _check(_is_int(self.hidden) and self.hidden >= 1, "hidden", self.hidden, "must be an integer >= 1")
+        _check(_is_int(self.ego_reach) and self.ego_reach >= 0, "ego_reach", self.ego_reach,
+               "must be an integer >= 0 (0: the map's own reach)")
         for name in ("ego_window", "ego_block"):
             value = getattr(self, name)
             _check(_is_int(value) and value >= 1 and value % 2 == 1, name, value, "must be an odd integer >= 1")
@@ -423,7 +472,7 @@ class DistributedConfig:
     weights_dtype: str = "float16"  # on the wire
     prefetch: int = 4  # sampled batches the learner keeps ready
     status_period_s: float = 2.0  # every process reports its rates this often
-    checkpoint_every: int = 2000  # learner updates between checkpoints
+    checkpoint_every_updates: int = 2000  # learner updates between checkpoints
     # seconds between replay-shard snapshots (0 = only on shutdown); a full 5e5-transition shard writes ~1.7 GB,
     # tens of seconds of a busy CPU, so the default trades a 5-minute loss bound for writing it less often
     shard_snapshot_s: float = 300.0
@@ -433,7 +482,7 @@ class DistributedConfig:
 
     def __post_init__(self) -> None:
         _check(_is_int(self.actors) and self.actors >= 0, "actors", self.actors, "must be an integer >= 0")
-        for name in ("message_size", "weights_every", "weights_check_every", "prefetch", "checkpoint_every",
+        for name in ("message_size", "weights_every", "weights_check_every", "prefetch", "checkpoint_every_updates",
                      "learner_threads"):
             value = getattr(self, name)
             _check(_is_int(value) and value >= 1, name, value, "must be an integer >= 1")
@@ -472,7 +521,7 @@ class TrainConfig:
     teacher_share: float = 0.0
     updates_per_step: float = 1.0  # learner updates per fleet step (in-process trainer)
     seed: int = 0  # seeds the networks, the lakes and the sampling (each process derives its own)
-    checkpoint_every: int = 500  # episodes between checkpoints (in-process trainer)
+    checkpoint_every_episodes: int = 500  # episodes between checkpoints (in-process trainer)
     keep_checkpoints: int = 3  # the newest checkpoints kept; older ones are deleted
     # also keep the policy (online network, float16, ~3 MB) at every multiple of this many minutes of
     # training, never pruned: RUN/policies/minute-MMM.pt, a run's learning curve (0 = off)
@@ -490,8 +539,8 @@ class TrainConfig:
         _check(_is_num(self.updates_per_step) and self.updates_per_step >= 0, "updates_per_step",
                self.updates_per_step, "must be a number >= 0")
         _check(_is_int(self.seed) and self.seed >= 0, "seed", self.seed, "must be an integer >= 0")
-        _check(_is_int(self.checkpoint_every) and self.checkpoint_every >= 1, "checkpoint_every",
-               self.checkpoint_every, "must be an integer >= 1")
+        _check(_is_int(self.checkpoint_every_episodes) and self.checkpoint_every_episodes >= 1,
+               "checkpoint_every_episodes", self.checkpoint_every_episodes, "must be an integer >= 1")
         _check(_is_int(self.keep_checkpoints) and self.keep_checkpoints >= 1, "keep_checkpoints",
                self.keep_checkpoints, "must be an integer >= 1")
         _check(_is_num(self.keep_every_minutes) and self.keep_every_minutes >= 0, "keep_every_minutes",

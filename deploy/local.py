@@ -139,7 +139,7 @@ class LocalTrainer:
                                    "wall_seconds": round(time.perf_counter() - self.start, 3),
                                    "weights_version": self.learner.updates, "loss": self.last_loss,
                                    "mean_q": self.last_q})
-                    if self.episodes % config.checkpoint_every == 0:
+                    if self.episodes % config.checkpoint_every_episodes == 0:
                         self.checkpoint()
                     progress.update(self.episodes, self.recent)
                     if self.episodes >= config.episodes:

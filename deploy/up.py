@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from common import view as viz
-from common.config import CommandError, TrainConfig, dump_toml, load_config, parse_overrides
+from common.config import CommandError, TrainConfig, dump_toml, flag_overrides, load_config
 from common.protocol import wire
 from common.runtime import transport
 from common.runtime.service import read_status, status_path
@@ -70,16 +70,7 @@ def default_actors(shards: int) -> int:
 
 def resolve_config(args: Any) -> TrainConfig:
     """The run's config from --config/--set and the launcher flags (flags win)."""
-    overrides = parse_overrides(getattr(args, "set", None))
-    if getattr(args, "shards", None) is not None:  # --shards 0 is refused by the config, not ignored
-        overrides["replay.shards"] = args.shards
-    if getattr(args, "actors", None) is not None:  # 0: one per spare core, as distributed.actors
-        overrides["distributed.actors"] = args.actors
-    if getattr(args, "device", None):
-        overrides["learner.device"] = args.device
-    network = getattr(args, "network", None)
-    if network:
-        overrides["network.kind"] = network
+    overrides = flag_overrides(args)  # (--actors 0: one per spare core, as distributed.actors)
     config = load_config(TrainConfig, getattr(args, "config", None), overrides)  # a bad setting stops here
     if "learner.device" not in overrides and not getattr(args, "config", None):
         import torch  # (after the settings are checked: importing torch takes seconds)
@@ -104,7 +95,8 @@ def up(args: Any) -> int:
         run_dir = Path(args.resume)
         if not (run_dir / "config.toml").exists():
             raise ValueError(f"--resume: {run_dir} has no config.toml")
-        config = load_config(TrainConfig, run_dir / "config.toml", parse_overrides(getattr(args, "set", None)))
+        # a resumed run keeps its processes and network: only --set and --seed change it
+        config = load_config(TrainConfig, run_dir / "config.toml", flag_overrides(args, only=("seed",)))
         config = dataclasses.replace(config, distributed=dataclasses.replace(config.distributed,
                                                                              port=transport.free_port()))
     else:

@@ -9,7 +9,7 @@
   ``weights/latest`` and a small ``WeightsVersion`` announcement goes out; actors download only when they
   see a newer version (the big message never goes to anybody who did not ask).
 - Episodes reported by actors land in ``RUN/metrics.csv`` (the columns of ``train --local``); the
-  learner's own rates go to ``RUN/learner.csv``. Checkpoints every ``distributed.checkpoint_every`` updates
+  learner's own rates go to ``RUN/learner.csv``. Checkpoints every ``distributed.checkpoint_every_updates`` updates
   and on shutdown (``RUN/checkpoints``); on start the latest checkpoint is restored.
 - Rerun (``--rerun``, ``common.view``): loss, mean Q, mean |TD| every ``RERUN_EVERY`` updates, updates/s,
   weights version and each shard's replay fill every status period under ``learner/``, the reported episodes
@@ -125,7 +125,7 @@ class WeightsServer:
 
 class Checkpointer:
     """``RUN/checkpoints``: restores the newest valid checkpoint at start (skipping damaged ones, said loudly)
-    and writes one every ``distributed.checkpoint_every`` updates and at the end. A failed write (a full disk)
+    and writes one every ``distributed.checkpoint_every_updates`` updates and at the end. A failed write (a full disk)
     is logged and counted; the previous checkpoints stay and training goes on."""
 
     def __init__(self, service: Service, keep: int) -> None:
@@ -308,7 +308,7 @@ class LearnerNode:
                               {"loss": result.loss, "mean_q": result.mean_q, "mean_abs_td": result.mean_abs_td})
         if updates % self.config.distributed.weights_every == 0:
             self.weights.publish(updates, self.learner)
-        if updates % self.config.distributed.checkpoint_every == 0:
+        if updates % self.config.distributed.checkpoint_every_updates == 0:
             self.checkpoint()
         self.keeper.maybe_keep(self.learner, time.monotonic(), {"config": dataclasses.asdict(self.config),
                                                                  "episodes": self.episodes})

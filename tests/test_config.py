@@ -48,3 +48,20 @@ def test_version_is_the_packages() -> None:
     shown = subprocess.run([sys.executable, "-m", "deploy.cli", "--version"], cwd=root, capture_output=True,
                            text=True, timeout=60)
     assert shown.returncode == 0 and shown.stdout.strip() == f"lakefleet {declared}"
+
+
+def test_a_config_written_under_old_setting_names_reads_as_today(tmp_path) -> None:
+    """``checkpoint_every`` meant episodes at the top and updates under ``[distributed]``; a run directory of
+    then still loads, each value under the name that says its unit (and a new name given beside wins)."""
+    from common.config import TrainConfig, load_config
+
+    old = tmp_path / "old.toml"
+    old.write_text("checkpoint_every = 7\n[distributed]\ncheckpoint_every = 9\n")
+    config = load_config(TrainConfig, old)
+    assert (config.checkpoint_every_episodes, config.distributed.checkpoint_every_updates) == (7, 9)
+    both = load_config(TrainConfig, old, {"checkpoint_every_episodes": 3})
+    assert both.checkpoint_every_episodes == 3
+    fresh = load_config(TrainConfig)  # positive control: the defaults differ from the old file's values
+    assert (fresh.checkpoint_every_episodes, fresh.distributed.checkpoint_every_updates) == (500, 2000)
+    with pytest.raises(ValueError, match="checkpoint_everyy: unknown setting"):
+        load_config(TrainConfig, overrides={"checkpoint_everyy": 1})

@@ -72,7 +72,7 @@ def test_kill_each_role_and_training_goes_on(tmp_path):
     run_dir = tmp_path / "run"
     settings = [f'env.map="{tmp_path / "lake.npy"}"', "env.n_agents=2", "env.distance_budget=20", "lakes=2",
                 "replay.min_fill=200", "replay.capacity=200000", "distributed.weights_every=10",
-                "distributed.status_period_s=0.5", "distributed.checkpoint_every=20",
+                "distributed.status_period_s=0.5", "distributed.checkpoint_every_updates=20",
                 "distributed.shard_snapshot_s=2.0"]
     command = [sys.executable, "-m", "deploy.cli", "up", "--out", str(run_dir), "--duration", "150",
                "--network", "compact", "--actors", "1", "--shards", "2"]
@@ -139,7 +139,7 @@ def test_up_resume_continues_a_stopped_run(tmp_path):
     run_dir = tmp_path / "run"
     settings = [f'env.map="{tmp_path / "lake.npy"}"', "env.n_agents=2", "env.distance_budget=15", "lakes=2",
                 "replay.min_fill=100", "replay.capacity=200000", "distributed.weights_every=10",
-                "distributed.checkpoint_every=10", "distributed.status_period_s=0.5"]
+                "distributed.checkpoint_every_updates=10", "distributed.status_period_s=0.5"]
     sets = [arg for s in settings for arg in ("--set", s)]
     checkpoints = run_dir / "checkpoints"
 

@@ -45,7 +45,7 @@ TRAIN_SETTINGS = [
     "learner.gamma=0.9",
     "learner.target_update=250",
     "replay.min_fill=500",
-    "checkpoint_every=100000",
+    "checkpoint_every_episodes=100000",
     "teacher_lakes=0",
     "seed=0",
 ]

@@ -37,7 +37,7 @@ def _lake(directory: Path) -> Path:
 
 def _command(tmp_path: Path, episodes: int) -> list[str]:
     settings = [f'env.map="{_lake(tmp_path)}"', "env.n_agents=2", "env.distance_budget=20", "lakes=2",
-                "teacher_lakes=0", "replay.min_fill=32", "keep_every_minutes=0", "checkpoint_every=100000"]
+                "teacher_lakes=0", "replay.min_fill=32", "keep_every_minutes=0", "checkpoint_every_episodes=100000"]
     command = [sys.executable, "-m", "deploy.cli", "train", "--local", "--network", "compact", "--episodes",
                str(episodes), "--out", str(tmp_path / "run"), "--rerun", "off"]
     for setting in settings:
@@ -54,7 +54,7 @@ def _metrics(run: Path) -> list[dict[str, str]]:
 
 
 def _only_checkpoint(run: Path) -> tuple[Path, dict]:
-    """The run's one checkpoint (checkpoint_every is far away: it is the final one), read as a resume would."""
+    """The run's one checkpoint (checkpoint_every_episodes is far away: it is the final one), read as a resume would."""
     paths = sorted((run / "checkpoints").glob("checkpoint_*.pt"))
     assert len(paths) == 1, paths
     return paths[0], torch.load(paths[0], map_location="cpu", weights_only=True)

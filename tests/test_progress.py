@@ -82,7 +82,7 @@ def test_the_run_curve_is_drawn_from_a_real_runs_metrics_and_follows_it(tmp_path
 
     lake = tiny_lake(tmp_path, (9, 8))
     config = load_config(TrainConfig, None, parse_overrides([*tiny_settings(lake), "episodes=6", "teacher_lakes=0",
-                                                             "checkpoint_every=100000"]))
+                                                             "checkpoint_every_episodes=100000"]))
     configure_threads(1)
     run = tmp_path / "run"
     LocalTrainer(config, run, rerun="off").run(max_seconds=120, show_progress=False)

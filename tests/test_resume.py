@@ -272,7 +272,7 @@ def test_a_failed_checkpoint_write_is_counted_and_training_goes_on(tmp_path):
     from learner.checkpoint import checkpoint_index, list_checkpoints
 
     every = 5
-    run_dir, _ = fed_run(tmp_path, "run", **{"distributed.checkpoint_every": every, "keep_checkpoints": 1000,
+    run_dir, _ = fed_run(tmp_path, "run", **{"distributed.checkpoint_every_updates": every, "keep_checkpoints": 1000,
                                              "keep_every_minutes": 0})
     folder = run_dir / "checkpoints"
     # a checkpoint (two networks, their average and Adam's moments: MBs) cannot be written under 1 MB; the

@@ -137,7 +137,7 @@ def test_in_process_trainer_steps_a_receding_horizon_teacher_within_its_share(tm
     share, sleep_s = 0.3, 0.2
     overrides = {"env.map": lake_map(tmp_path), "env.n_agents": 2, "env.distance_budget": 6.0, "lakes": 2,
                  "teacher": "rh2", "teacher_share": share, "network.kind": "ego", "replay.min_fill": 50,
-                 "checkpoint_every": 100_000, "keep_every_minutes": 0.0, "episodes": 10**6}
+                 "checkpoint_every_episodes": 100_000, "keep_every_minutes": 0.0, "episodes": 10**6}
     config = load_config(TrainConfig, overrides=overrides)
     trainer = LocalTrainer(config, tmp_path / "run")
     inserted = {"demo": 0, "policy": 0}

@@ -322,7 +322,8 @@ def trail_colours(colours: np.ndarray) -> np.ndarray:
 
 class RecordedLakes:
     """A ``LakeBatch`` that logs one in every ``every`` episodes of its lake 0 while it steps: a drop-in for
-    the batch a ``FleetActor`` steps (every attribute but ``reset``/``step`` is the batch's own).
+    the batch a ``FleetActor`` steps (what the actor reads of it, below, is the batch's own; ``lakes`` is the
+    batch).
 
     A finished episode's last frame is its real end, from the step's ``info["final_info"]`` (the batch resets
     in the same step). It reads the state of lake 0 from ``batch.state`` (the map after the step, the new
@@ -337,8 +338,35 @@ class RecordedLakes:
         self.episode = 0  # lake 0's episode index
         self._on = False
 
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self.lakes, name)
+    # -- what a FleetActor reads of its lakes, the batch's own ------------------------------------------------
+    @property
+    def settings(self) -> Any:
+        return self.lakes.settings
+
+    @property
+    def state(self) -> Any:
+        return self.lakes.state
+
+    @property
+    def geometry(self) -> Any:
+        return self.lakes.geometry
+
+    @property
+    def n_lakes(self) -> int:
+        return self.lakes.n_lakes
+
+    @property
+    def n_agents(self) -> int:
+        return self.lakes.n_agents
+
+    def safe_headings(self) -> np.ndarray:
+        return self.lakes.safe_headings()
+
+    def greedy_headings(self) -> np.ndarray:
+        return self.lakes.greedy_headings()
+
+    def compact(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.lakes.compact()
 
     def set_update(self, update: int) -> None:
         """The learner update of the weights the fleet acts with now: the recorded frames' ``update`` time."""
