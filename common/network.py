@@ -85,7 +85,7 @@ from torch import nn
 
 from common.config import NOISY_PLACES, LearnerConfig, NetworkConfig
 from common.lake.fleet import N_HEADINGS as N_ACTIONS
-from common.lake.obs import CH_OWN, LakeGeometry, build_ego_views, build_observations
+from common.lake.obs import CH_OWN, LakeGeometry, build_ego_views, build_observations, ego_reach_of
 
 SURROUNDINGS = 7  # compact: side of the window around the observing boat, cells (odd: the boat is its centre)
 SMALL_BATCH = 32  # below this many rows a noisy layer applies its noise without forming the noisy weight
@@ -180,18 +180,19 @@ def boat_window(obs: torch.Tensor, size: int) -> torch.Tensor:
     return window.reshape(batch, -1)
 
 
-def ego_coarse_view(obs: torch.Tensor, block: int) -> torch.Tensor:
+def ego_coarse_view(obs: torch.Tensor, block: int, reach: int = 0) -> torch.Tensor:
     """The whole lake as seen from the observing boat, coarsely: ``block x block`` means of every channel,
-    centred on the cells ``own + block * (i, j)``, for every ``(i, j)`` that can reach the map from anywhere.
+    centred on the cells ``own + block * (i, j)``, for every ``(i, j)`` that can reach the map from anywhere
+    (``reach`` 0), or for ``|i|, |j| <= reach``.
 
     obs ``(B, C, H, W)`` -> ``(B, C, 2 R + 1, 2 Q + 1)`` with ``R = ceil((H - 1) / block)``,
-    ``Q = ceil((W - 1) / block)``; the parts of a block off the map count as 0. The boat is always the centre
-    block, so a pattern (unvisited water to the north-east, a boat two blocks south) reads the same wherever
-    the boat is. Computed from an integral image: four gathers per block, whatever its size.
+    ``Q = ceil((W - 1) / block)`` (or ``R = Q = reach``); the parts of a block off the map count as 0. The boat
+    is always the centre block, so a pattern (unvisited water to the north-east, a boat two blocks south) reads
+    the same wherever the boat is. Computed from an integral image: four gathers per block, whatever its size.
     """
     batch, channels, height, width = obs.shape
     half = block // 2
-    rows_half, cols_half = -(-(height - 1) // block), -(-(width - 1) // block)
+    rows_half, cols_half = ego_reach_of((height, width), block, reach)
     # integral[r, c] = sum of obs[:r, :c]; a block's sum is four corners of it (indices clamped to the map)
     integral = F.pad(obs.cumsum(2).cumsum(3), (1, 0, 1, 0)).reshape(batch, channels, -1)
     own = obs[:, CH_OWN].reshape(batch, -1).argmax(dim=1)
@@ -247,7 +248,7 @@ class QNetwork(nn.Module):
         else:
             probe = torch.zeros(1, *self.obs_shape)
             probe[0, CH_OWN, 0, 0] = 1.0
-            self.flat_features = int(ego_coarse_view(probe, config.ego_block).numel())
+            self.flat_features = int(ego_coarse_view(probe, config.ego_block, config.ego_reach).numel())
 
         def dense(n_in: int, n_out: int, *, place: str = "hidden") -> nn.Module:
             """A noisy layer where ``config.noise_in`` puts noise (``place``: "hidden", "stream", "output")."""
@@ -268,6 +269,7 @@ class QNetwork(nn.Module):
                                        dense(hidden, n_actions * per_output, place="output"))
         self.window = {"compact": SURROUNDINGS, "ego": config.ego_window}.get(config.kind, 0)
         self.block = config.ego_block
+        self.reach = config.ego_reach
         if self.window:
             self.surroundings = nn.Sequential(dense(channels * self.window**2, hidden), act)
         if config.kind == "ego":
@@ -280,7 +282,8 @@ class QNetwork(nn.Module):
         (B, 4 * 7 * 7))``, for ``paper`` ``(obs,)``. They hold
         no parameter, so an update computes them once for the online and the target network."""
         if self.features is None:  # ego
-            return boat_window(obs, self.window), ego_coarse_view(obs, self.block).reshape(obs.shape[0], -1)
+            far = ego_coarse_view(obs, self.block, self.reach)
+            return boat_window(obs, self.window), far.reshape(obs.shape[0], -1)
         if self.window:  # compact: the map and the boat window
             return obs, boat_window(obs, self.window)
         return (obs,)
@@ -290,7 +293,7 @@ class QNetwork(nn.Module):
         """``inputs`` of compact observations (a sampled batch: ``common.lake.obs``): for ``ego`` the views
         straight from them (``build_ego_views``, no full maps), for the others ``inputs`` of the full maps."""
         if self.features is None:
-            near, far = build_ego_views(geometry, uncertainty, cells, agent, self.window, self.block)
+            near, far = build_ego_views(geometry, uncertainty, cells, agent, self.window, self.block, self.reach)
             return torch.from_numpy(near).to(device), torch.from_numpy(far).to(device)
         return self.inputs(torch.from_numpy(build_observations(geometry, uncertainty, cells, agent)).to(device))
 
@@ -447,3 +450,30 @@ def load_arrays(network: nn.Module, arrays: dict[str, np.ndarray]) -> None:
     with torch.no_grad():
         for name, tensor in state.items():
             tensor.copy_(torch.from_numpy(np.asarray(arrays[name], dtype=np.float32)))
+
+
+def widen_coarse_view(weights: dict[str, torch.Tensor], config: NetworkConfig, obs_shape: tuple[int, int, int],
+                      reach: int) -> dict[str, torch.Tensor]:
+    """The weights of an ``ego`` network trained on one map (``obs_shape``, ``ego_reach`` 0) for the same network
+    with a fixed ``reach`` (``NetworkConfig.ego_reach``): the coarse layer's input weights placed at their
+    blocks of the wider view, zeros at the new blocks. On the map it was trained on the new blocks are always
+    off the map (they read 0), so the widened network computes exactly what the original did there, and acts
+    on any other map too: where a map-independent policy starts from the specialist."""
+    if config.kind != "ego" or config.ego_reach != 0:
+        raise ValueError(f"network: only an ego network fitted to its map widens (kind {config.kind!r}, "
+                         f"ego_reach {config.ego_reach})")
+    rows_half, cols_half = ego_reach_of(tuple(obs_shape[1:]), config.ego_block)
+    if reach < max(rows_half, cols_half):
+        raise ValueError(f"reach: {reach} blocks would cut the trained view ({rows_half} x {cols_half} each way)")
+    channels = obs_shape[0]
+    old = (channels, 2 * rows_half + 1, 2 * cols_half + 1)
+    out = {}
+    for key, value in weights.items():
+        if key.startswith("coarse.0.") and value.ndim == 2 and value.shape[1] == int(np.prod(old)):
+            grid = value.reshape(value.shape[0], *old)
+            wide = value.new_zeros(value.shape[0], channels, 2 * reach + 1, 2 * reach + 1)
+            wide[:, :, reach - rows_half:reach + rows_half + 1, reach - cols_half:reach + cols_half + 1] = grid
+            out[key] = wide.reshape(value.shape[0], -1)
+        else:
+            out[key] = value
+    return out

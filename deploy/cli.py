@@ -159,26 +159,27 @@ def _bench(args: argparse.Namespace) -> int:
 
 
 def _train(args: argparse.Namespace) -> int:
-    from common.config import TrainConfig, load_config, parse_overrides
+    from common.config import TrainConfig, flag_overrides, load_config
 
     if not args.local:
         print("lakefleet train runs in one process with --local; the distributed stack is `lakefleet up`")
         return 2
-    overrides = parse_overrides(args.set)
-    if args.seed is not None:  # --seed N is --set seed=N
-        overrides["seed"] = args.seed
-    if args.network:
-        overrides["network.kind"] = args.network
-    if args.episodes is not None:
-        overrides["episodes"] = args.episodes
-    if args.device:
-        overrides["learner.device"] = args.device
-    config = load_config(TrainConfig, args.config, overrides)
+    config = load_config(TrainConfig, args.config, flag_overrides(args))
     from deploy.local import LocalTrainer, configure_threads
     from evaluation.harness import plural
 
     configure_threads(args.threads)
     out = args.out or _default_run_dir("local")
+    if args.general:
+        from deploy.general import GeneralTrainer
+
+        print(f"training a general policy in one process (lakes, fleets and budgets drawn), run directory {out}")
+        result = GeneralTrainer(config, out, init=args.init).run(max_seconds=args.max_seconds)
+        print(f"done: {plural(result['episodes'], 'episode')}, {result['updates']} updates, "
+              f"{result['lakes_seen']} missions in {result['seconds']:.0f} s; checkpoint {result['checkpoint']}")
+        return 0
+    if args.init:
+        raise ValueError("--init: only with --general (a general policy starts from a specialist's weights)")
     print(f"training in one process: network {config.network.kind}, {plural(config.episodes, 'episode')}, "
           f"run directory {out}")
     trainer = LocalTrainer(config, out, rerun=args.rerun, rerun_every=args.rerun_every)
@@ -207,10 +208,8 @@ def _view(args: argparse.Namespace) -> int:
 def _up(args: argparse.Namespace) -> int:
     from deploy.up import up
 
-    if args.seed is not None:  # --seed N is --set seed=N (a new run's, or a resumed one's)
-        if args.join:
-            raise ValueError("--seed: a joining host takes the run's settings from its learner; leave it out")
-        args.set = [*args.set, f"seed={args.seed}"]
+    if args.seed is not None and args.join:  # --seed N is --set seed=N (a new run's, or a resumed one's)
+        raise ValueError("--seed: a joining host takes the run's settings from its learner; leave it out")
     return up(args)
 
 
@@ -263,6 +262,18 @@ def _floor(args: argparse.Namespace) -> int:
     from evaluation import floor_commands as floor
 
     return {"show": floor.show, "merge": floor.merge_files, "improve": floor.improve}[args.floor_command](args)
+
+
+def _map(args: argparse.Namespace) -> int:
+    from deploy import map_command
+
+    return {"import": map_command.run_import}[args.map_command](args)
+
+
+def _plan(args: argparse.Namespace) -> int:
+    from evaluation import plan_command
+
+    return plan_command.run(args)
 
 
 def _config(args: argparse.Namespace) -> int:
@@ -329,6 +340,11 @@ EXAMPLES = {
               "lakefleet floor improve --policy sa600 --model legacy --workers 2",
               "lakefleet floor merge runs/eval/better-plans.json"],
     "config": ["lakefleet config show --set env.model=legacy", "lakefleet config docs"],
+    "map": ["lakefleet map import lake.geojson --cell-size 50 --out maps/my-lake"],
+    "plan": ["lakefleet plan --map maps/my-lake --start=-25.30,-57.61 --start=-25.31,-57.60 --policy "
+             "drl:pretrained-general --out plans/today",
+             "lakefleet plan --map maps/my-lake --from plans/today/log.json --policy drl:pretrained-general "
+             "--out plans/replan"],
 }
 EXIT_CODES = "exit status: 0 done, 2 bad usage or input (one line naming it), 1 the command failed."
 
@@ -428,6 +444,11 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--max-seconds", type=float, metavar="S",
                        help="stop cleanly, with a checkpoint, after this long (default: when --episodes are done)")
     train.add_argument("--out", metavar="DIR", help="run directory (default: runs/local-TIME)")
+    train.add_argument("--general", action="store_true",
+                       help="one policy for any lake: train on a pool of drawn lakes, fleets and budgets "
+                            "(deploy/general.py; default: one lake, the config's)")
+    train.add_argument("--init", metavar="SPEC", help="with --general: start from this policy's weights, "
+                       "widened to a fixed view, e.g. drl:pretrained (default: fresh weights)")
     add_rerun_arguments(train)
     train.set_defaults(func=_train)
 
@@ -514,6 +535,22 @@ def build_parser() -> argparse.ArgumentParser:
                                        + f"\n\n{EXIT_CODES}")
         floors.add_arguments(command, name)
     floor.set_defaults(func=_floor)
+
+    from deploy import map_command
+
+    lake_map = _command(sub, "map", "lakes from the world: import a GeoJSON lake polygon as a georeferenced map")
+    map_sub = lake_map.add_subparsers(dest="map_command", required=True, metavar="{import}")
+    text = "a lon/lat GeoJSON polygon (holes are islands) -> a map folder every --map takes"
+    map_command.add_import_arguments(map_sub.add_parser("import", help=text, description=text,
+                                                        formatter_class=_FORMAT, epilog=_epilog("map")))
+    lake_map.set_defaults(func=_map)
+
+    from evaluation import plan_command
+
+    plan = _command(sub, "plan", "plans a boat can fly: waypoint files, QGroundControl plans, GeoJSON and a PNG "
+                                 "from a policy on a georeferenced map")
+    plan_command.add_arguments(plan)
+    plan.set_defaults(func=_plan)
 
     from deploy import config_docs
 

@@ -421,6 +421,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"comma-separated policies: {POLICY_SPECS}")
     parser.add_argument("--scenarios", default=None, metavar="default|validation|FILE",
                         help=f"{SCENARIOS_HELP} (default: default)")
+    parser.add_argument("--map", default=None, metavar="MAP",
+                        help="draw the missions on this lake instead of reading a scenario file: a built-in map, "
+                             "generated:SEED, a heldout-K lake, a map file or an imported map folder "
+                             "(default: the scenario file's)")
+    parser.add_argument("--agents", type=int, default=None, metavar="N",
+                        help="with drawn missions: boats in the fleet (default: 4)")
+    parser.add_argument("--missions", type=int, default=None, metavar="K",
+                        help="with drawn missions: how many (default: 10)")
+    parser.add_argument("--seed", type=int, default=None, metavar="S",
+                        help=f"with drawn missions: the generator's seed (default: {DRAW_SEED})")
+    parser.add_argument("--budget", default=None, metavar="CELLS|METRESm",
+                        help="with drawn missions: each boat's distance budget, in cells, or in metres with an m "
+                             "suffix on a georeferenced map (default: the paper's 100 cells scaled with the "
+                             "lake, common.lake.maps.default_budget)")
     parser.add_argument("--out", required=True, metavar="DIR", help="output directory")
     parser.add_argument("--workers", type=int, default=1, help="missions in parallel (processes)")
     parser.add_argument("--model", choices=("gp", "legacy"), default=None,
@@ -467,7 +481,9 @@ def run(args: argparse.Namespace) -> int:
     labels = policy_labels(specs)
     if args.workers < 1:
         raise ValueError(f"workers: must be >= 1 (got {args.workers})")
-    scenario_file = load_scenarios(args.scenarios)
+    scenario_file = drawn_missions(args)
+    if scenario_file is None:
+        scenario_file = load_scenarios(args.scenarios)
     settings = scenario_file.settings(model=args.model, track_rmse=True)
     scenarios = list(scenario_file.scenarios)
     if args.limit is not None:
@@ -477,7 +493,7 @@ def run(args: argparse.Namespace) -> int:
     if not 0 <= args.figure_scenario < len(scenarios):  # else no paths.png, and no word of why
         raise ValueError(f"--figure-scenario: must be a scenario index in [0, {len(scenarios)}) of the "
                          f"{plural(len(scenarios), 'scenario')} played, got {args.figure_scenario}")
-    missions = mission_set(scenario_file, args.model, name=set_name(args.scenarios))
+    missions = mission_set(scenario_file, args.model, name=getattr(args, "set_name", None) or set_name(args.scenarios))
     floor = load_floor(missions, floors=getattr(args, "floors", None))  # a damaged floor file: refused here
     offline = dataclasses.replace(DEFAULT_OFFLINE_GA, population=args.ga_population,
                                   generations=args.ga_generations)
@@ -512,6 +528,28 @@ def run(args: argparse.Namespace) -> int:
     write_better_plans(out, results, missions, floor, getattr(args, "command_line", None))
     print(f"{plural(len(results), 'mission')} in {time.perf_counter() - start:.1f} s; wrote {out}")
     return 0
+
+
+DRAW_SEED = 2022
+
+
+def drawn_missions(args: argparse.Namespace) -> Any:
+    """The missions ``--map/--agents/--missions/--seed/--budget`` ask for (``evaluation.scenarios.draw_missions``),
+    or None when none of them is given (the scenario file is played)."""
+    from evaluation.scenarios import draw_missions
+
+    asked = [name for name in ("map", "agents", "missions", "seed", "budget") if getattr(args, name, None) is not None]
+    if not asked:
+        return None
+    if args.scenarios is not None:
+        raise ValueError(f"--{asked[0]}: draws missions; leave out --scenarios (a file of fixed missions)")
+    map_name = args.map or EnvSettings.map
+    agents = EnvSettings.n_agents if args.agents is None else args.agents
+    count = 10 if args.missions is None else args.missions
+    seed = DRAW_SEED if args.seed is None else args.seed
+    drawn = draw_missions(map_name, agents, count, seed, budget=args.budget, model=args.model or "gp")
+    args.set_name = f"drawn-{Path(map_name).stem}-{agents}-{count}-{seed}"
+    return drawn
 
 
 def mission_tasks(specs: list[str], labels: list[str], scenarios: list[Any], settings: EnvSettings,

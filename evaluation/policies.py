@@ -148,13 +148,16 @@ class NetworkPolicy:
         obs_shape = tuple(int(x) for x in policy["obs_shape"])
         from common.lake.env import lake_geometry
 
-        lake = tuple(lake_geometry(settings).shape)
-        if tuple(obs_shape[1:]) != lake:
-            raise ValueError(f"drl:{path}: the network takes a {obs_shape[1]}x{obs_shape[2]} lake (rows x "
-                             f"columns), the missions' map {settings.map} is {lake[0]}x{lake[1]}")
         # load_policy fills in the settings a file predates as the code then behaved (a network saved before
         # masks existed was trained to avoid land by itself, one saved before noise_in was noisy everywhere)
         config = NetworkConfig(**policy["network_config"])
+        lake = tuple(lake_geometry(settings).shape)
+        if config.kind == "ego" and config.ego_reach > 0:  # a fixed view: the layers fit any map
+            obs_shape = (obs_shape[0], *lake)
+        elif tuple(obs_shape[1:]) != lake:
+            raise ValueError(f"drl:{path}: the network takes a {obs_shape[1]}x{obs_shape[2]} lake (rows x "
+                             f"columns), the missions' map {settings.map} is {lake[0]}x{lake[1]}; a network "
+                             "with network.ego_reach > 0 acts on any map")
         self.mask_unsafe = config.mask_unsafe
         self.network = build_network(config, obs_shape)
         self.network.load_state_dict(policy["weights"])

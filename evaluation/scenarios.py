@@ -210,16 +210,66 @@ def default_scenarios(n: int = 10, seed: int = DEFAULT_SEED, map_name: str = Env
     height, width = nav.shape
     interior = [(r, c) for r in range(1, height - 1) for c in range(1, width - 1)
                 if nav[r - 1 : r + 2, c - 1 : c + 2].all()]
+    if len(interior) < n_agents:  # a lake of narrow arms only: any water cell
+        interior = [(int(r), int(c)) for r, c in np.argwhere(nav == 1)]
+    if len(interior) < n_agents:
+        raise ValueError(f"n_agents: {n_agents} boats do not fit the {len(interior)} water cells of {map_name}")
     missions = []
     for k in range(n):
         cells: list[tuple[int, int]] = []
+        tries = 0
         while len(cells) < n_agents:
             r, c = interior[int(rng.integers(len(interior)))]
-            if all(np.hypot(r - r2, c - c2) >= 3.0 for r2, c2 in cells):
+            tries += 1
+            apart = 3.0 if tries < 10_000 else 1.0  # a crowded small lake: distinct cells are enough
+            if all(np.hypot(r - r2, c - c2) >= apart for r2, c2 in cells):
                 cells.append((r, c))
         missions.append({"start": [list(cell) for cell in cells],
                          "ground_truth_seed": int(rng.integers(10_000)), "name": f"scenario-{k}"})
     return {"map": map_name, "model": "gp", "n_agents": n_agents, "env": {}, "scenarios": missions}
+
+
+def draw_missions(map_name: str, n_agents: int, count: int, seed: int, budget: str | float | None = None,
+                  model: str = "gp") -> ScenarioFile:
+    """``count`` missions drawn on any map (``default_scenarios``: safe starts on open water, ground-truth
+    seeds), checked as a scenario file is. ``budget``: each boat's distance budget in cells (a number), in
+    metres (a string ending in ``m``, on a georeferenced map: ``common.lake.geo``), or None for
+    ``common.lake.maps.default_budget`` of the map."""
+    from common.lake.maps import default_budget
+
+    if not _is_int(n_agents) or n_agents < 1:
+        raise ValueError(f"agents: must be an integer >= 1 (got {n_agents!r})")
+    if not _is_int(count) or count < 1:
+        raise ValueError(f"missions: must be an integer >= 1 (got {count!r})")
+    if not _is_int(seed) or seed < 0:
+        raise ValueError(f"seed: must be an integer >= 0 (got {seed!r})")
+    nav = load_map(map_name)
+    cells = budget_cells(budget, map_name) if budget is not None else round(default_budget(nav), 1)
+    raw = default_scenarios(count, seed, map_name, n_agents)
+    raw.update(model=model, env={"distance_budget": cells})
+    return parse_scenarios(raw, source=f"missions drawn on {map_name}")
+
+
+def budget_cells(budget: str | float, map_name: str) -> float:
+    """A budget given in cells (``120``) or metres (``"850m"``, the map's georeference converts) as cells."""
+    text = str(budget).strip()
+    try:
+        if text.endswith("m"):
+            from common.lake.geo import load_georeference
+
+            ref = load_georeference(map_name)
+            if ref is None:
+                raise ValueError(f"budget: {text} is in metres, but {map_name} has no georeference (give cells)")
+            value = float(text[:-1]) / ref.cell_size
+        else:
+            value = float(text)
+    except ValueError as err:
+        if str(err).startswith("budget:"):
+            raise
+        raise ValueError(f"budget: expected cells (120) or metres (850m), got {budget!r}") from None
+    if not np.isfinite(value) or value <= 0:
+        raise ValueError(f"budget: must be > 0 (got {budget!r})")
+    return value
 
 
 def missions_for(map_name: str, n_agents: int, count: int, first: int = 0) -> list[tuple[int, dict[str, Any]]]:

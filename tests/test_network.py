@@ -300,10 +300,13 @@ def test_boat_window_is_centred_on_the_own_cell_and_reads_land_off_the_map() -> 
     assert w[1, 1, :2].abs().sum() == 0 and w[1, 1, :, :2].abs().sum() == 0 and w[1, 2, 2, 2] == 1
 
 
-def ego_view_reference(obs: torch.Tensor, block: int) -> torch.Tensor:
-    """The coarse egocentric view by loops: the mean of each block x block square (off-map cells 0)."""
+def ego_view_reference(obs: torch.Tensor, block: int, reach: int = 0) -> torch.Tensor:
+    """The coarse egocentric view by loops: the mean of each block x block square (off-map cells 0), as far as
+    the map reaches (``reach`` 0) or ``reach`` blocks every way."""
     batch, channels, height, width = obs.shape
     rows_half, cols_half = -(-(height - 1) // block), -(-(width - 1) // block)
+    if reach:
+        rows_half = cols_half = reach
     out = torch.zeros(batch, channels, 2 * rows_half + 1, 2 * cols_half + 1)
     for b in range(batch):
         own = int(obs[b, 2].reshape(-1).argmax())
@@ -320,15 +323,20 @@ def ego_view_reference(obs: torch.Tensor, block: int) -> torch.Tensor:
     return out
 
 
-@pytest.mark.parametrize("block", [3, 5])
-def test_ego_coarse_view_matches_block_means_around_the_boat(block: int) -> None:
+@pytest.mark.parametrize(("block", "reach"), [(3, 0), (5, 0), (3, 2), (5, 4)])
+def test_ego_coarse_view_matches_block_means_around_the_boat(block: int, reach: int) -> None:
+    """As far as the map reaches, and with a fixed reach shorter (3 blocks of 3 on a 13-row map) or longer
+    (4 of 5) than the map's."""
     from common.network import ego_coarse_view
 
     obs = _obs(4, (4, 13, 9), seed=block)
     obs[:, 2] = 0
     for b, (r, c) in enumerate([(0, 0), (6, 4), (12, 8), (3, 7)]):
         obs[b, 2, r, c] = 1
-    torch.testing.assert_close(ego_coarse_view(obs, block), ego_view_reference(obs, block))
+    view = ego_coarse_view(obs, block, reach)
+    torch.testing.assert_close(view, ego_view_reference(obs, block, reach))
+    if reach:
+        assert view.shape[2:] == (2 * reach + 1, 2 * reach + 1)
 
 
 def boat_window_reference(obs: torch.Tensor, size: int) -> torch.Tensor:
@@ -346,10 +354,11 @@ def boat_window_reference(obs: torch.Tensor, size: int) -> torch.Tensor:
     return out.reshape(batch, -1)
 
 
-@pytest.mark.parametrize(("shape", "window", "block", "seed"),
-                         [((13, 9), 5, 3, 0), ((58, 38), 9, 5, 1), ((20, 31), 9, 5, 2), ((7, 7), 3, 5, 3)])
+@pytest.mark.parametrize(("shape", "window", "block", "seed", "reach"),
+                         [((13, 9), 5, 3, 0, 0), ((58, 38), 9, 5, 1, 0), ((20, 31), 9, 5, 2, 0), ((7, 7), 3, 5, 3, 0),
+                          ((58, 38), 9, 5, 4, 12), ((20, 31), 9, 5, 5, 2)])
 def test_ego_views_from_compact_observations_equal_the_views_of_the_full_maps(
-        shape: tuple[int, int], window: int, block: int, seed: int) -> None:
+        shape: tuple[int, int], window: int, block: int, seed: int, reach: int) -> None:
     """``build_ego_views`` (the learner's path) against loops over the full maps, on a random lake with boats
     on its edges, boats sharing a cell (the observer's too) and random uncertainty."""
     from common.lake.obs import LakeGeometry, build_ego_views, build_observations
@@ -364,10 +373,10 @@ def test_ego_views_from_compact_observations_equal_the_views_of_the_full_maps(
     cells[2, 1:] = cells[2, 0]
     uncertainty = rng.random((n, geometry.n_water)).astype(np.float16)
     agent = rng.integers(0, boats, n)
-    near, far = build_ego_views(geometry, uncertainty, cells.astype(np.int16), agent, window, block)
+    near, far = build_ego_views(geometry, uncertainty, cells.astype(np.int16), agent, window, block, reach)
     obs = torch.from_numpy(build_observations(geometry, uncertainty, cells, agent))
     torch.testing.assert_close(torch.from_numpy(near), boat_window_reference(obs, window), rtol=0, atol=1e-6)
-    torch.testing.assert_close(torch.from_numpy(far), ego_view_reference(obs, block).reshape(n, -1),
+    torch.testing.assert_close(torch.from_numpy(far), ego_view_reference(obs, block, reach).reshape(n, -1),
                                rtol=0, atol=1e-6)
     assert far[:, 3 * far.shape[1] // 4:].max() > 0  # the other boats' channel is not empty
 

@@ -9,7 +9,10 @@ Rules (units: cells; a cell ``(r, c)`` is the point with integer coordinates ``(
   ``N, NE, E, SE, S, SW, W, NW``; north is row 0's side (decreasing row).
 - A move whose target cell is land or off the grid leaves the boat in place and counts one collision.
   Every move, collided or not, adds ``step_length`` to the boat's travelled distance.
-- After ``reset`` and after every step every boat samples at its position (in boat order).
+- After ``reset`` and after every step every boat samples at its position (in boat order). ``reset`` may first
+  apply samples taken before the episode (``options["samples"]``, water cells ``[row, col]``, in order): the
+  mission so far, when a fleet re-plans from mid-mission. They shape the map the episode starts from, so the
+  first step's rewards are reductions from it; the RMSE regression sees only the episode's own samples.
 - Truncated when the fleet's mean travelled distance exceeds ``distance_budget`` (101 steps by default);
   terminated when the fleet's total collisions exceed ``max_collisions``.
 - ``model="gp"``: the uncertainty map is the GP posterior variance on water cells (see ``common.lake.gp``);
@@ -49,7 +52,18 @@ from gymnasium.vector.utils import batch_space
 from common.config import EnvSettings, env_settings
 from common.lake import fleet
 from common.lake.fleet import HEADING_NAMES, HEADINGS, MODEL_GP, MODEL_LEGACY
-from common.lake.gp import kernel_radius, legacy_normaliser, matern_matrix, single_sample_reduction
+from common.lake.gp import (
+    Samples,
+    Window,
+    gp_commit,
+    gp_conditional,
+    kernel_radius,
+    legacy_commit,
+    legacy_normaliser,
+    matern_matrix,
+    single_sample_reduction,
+    window,
+)
 from common.lake.maps import load_map
 from common.lake.obs import N_CHANNELS, LakeGeometry, fill_observations
 
@@ -123,7 +137,7 @@ class _Regression:
 class LakeState:
     """The state of ``n_lakes`` lakes of one map and settings, stepped together; what ``LakeEnv`` (one lake)
     and ``LakeBatch`` wrap, and what planners, the recorder and tests read. Arrays carry a leading lake axis
-    ``B``; ``A`` boats, ``n`` water cells, ``M`` = ``max_samples`` GP rows:
+    ``B``; ``A`` boats, ``n`` water cells, ``M`` = ``max_samples`` GP rows (more after prior samples):
 
     ``pos (B, A, 2)``          positions, continuous (row, col); ``cells()`` their floors
     ``moves, collisions (B, A)``  moves made and collisions so far; ``collided (B, A)`` this step's
@@ -236,12 +250,36 @@ class LakeState:
             raise ValueError(f"actions: heading index must be in [0, {len(HEADINGS)}), got {int(bad)}")
         return a.astype(np.int64)
 
+    def check_samples(self, samples: Any) -> np.ndarray:
+        """Validate ``options["samples"]``: water cells ``[row, col]`` sampled before the episode (any number,
+        repeats allowed) -> ``(P, 2)`` int64."""
+        field = "options['samples']"
+        try:
+            cells = np.asarray(samples)
+        except Exception as err:  # noqa: BLE001 - anything unparsable is a bad value
+            raise ValueError(f"{field}: not an array of [row, col] cells ({err})") from None
+        if cells.size == 0:
+            return np.zeros((0, 2), dtype=np.int64)
+        if cells.ndim != 2 or cells.shape[1] != 2:
+            raise ValueError(f"{field}: expected a list of cells [row, col], got shape {cells.shape}")
+        if cells.dtype.kind not in "iuf" or (cells.dtype.kind == "f" and not np.all(cells == np.round(cells))):
+            raise ValueError(f"{field}: cells must be integers, got {cells.tolist()[:5]}")
+        cells = cells.astype(np.int64)
+        off = (cells[:, 0] < 0) | (cells[:, 0] >= self.height) | (cells[:, 1] < 0) | (cells[:, 1] >= self.width)
+        if off.any():
+            raise ValueError(f"{field}: cell {cells[off][0].tolist()} is off the {self.height}x{self.width} map")
+        land = self.nav[cells[:, 0], cells[:, 1]] == 0
+        if land.any():
+            raise ValueError(f"{field}: cell {cells[land][0].tolist()} is on land")
+        return cells
+
     @staticmethod
     def check_options(options: dict[str, Any] | None) -> dict[str, Any]:
         options = dict(options or {})
-        unknown = sorted(set(options) - {"start", "ground_truth_seed"})
+        unknown = sorted(set(options) - {"start", "ground_truth_seed", "samples"})
         if unknown:
-            raise ValueError(f"options['{unknown[0]}']: unknown reset option (known: start, ground_truth_seed)")
+            raise ValueError(f"options['{unknown[0]}']: unknown reset option (known: start, ground_truth_seed, "
+                             "samples)")
         seed = options.get("ground_truth_seed")
         if seed is not None and (not isinstance(seed, int | np.integer) or isinstance(seed, bool) or seed < 0):
             raise ValueError(f"options['ground_truth_seed']: must be an integer >= 0, got {seed!r}")
@@ -255,6 +293,7 @@ class LakeState:
         else:
             pick = rng.choice(self.geometry.n_water, size=self.n_agents, replace=False)
             cells = self.geometry.water_cells[pick]
+        prior = self.check_samples(options["samples"]) if options.get("samples") is not None else None
         gt_seed = options.get("ground_truth_seed")
         self.truth[b] = ground_truth(self.nav, rng if gt_seed is None else np.random.default_rng(int(gt_seed)))
         self.pos[b] = cells
@@ -265,12 +304,49 @@ class LakeState:
         self.gp_m[b] = 0
         self.steps[b] = 0
         self.done[b] = False
+        if prior is not None and len(prior):
+            self._take_prior_samples(b, prior)
         fleet.sample_fleet(b, self._lakes, self._rules, self._kernel, self._alone, self._scratch)
         if self.settings.track_rmse:
             reg = _Regression(self.geometry.water_cells, self.truth[b].ravel()[self.geometry.water_flat],
                               self.max_samples, self.settings)
             self.regressions[b] = reg
             self._add_regression_samples(b)
+
+    def _take_prior_samples(self, b: int, cells: np.ndarray) -> None:
+        """Apply samples at ``cells (P, 2)`` to lake ``b``'s fresh map, one by one, with the model's own update
+        (the GP: condition on each, as a boat's sample is; legacy: subtract its kernel, clipped at 0)."""
+        if self.model == MODEL_GP:
+            self._ensure_gp_rows(len(cells) + self.max_samples)
+        win = Window(self._win_idx[0], self._win_k[0], self._cov[0], self._near[0], self._v[0])
+        gp = Samples(self.gp_L[b], self.gp_W[b], self.gp_pos[b])
+        var = self.var[b]
+        for m, (r, c) in enumerate(cells.astype(np.float64)):
+            n_win = window(r, c, self.cell_index, self._kernel, win)
+            if self.model == MODEL_GP:
+                n_near, s = gp_conditional(gp, m, r, c, self._kernel, win, n_win)
+                gp_commit(var, gp, m, r, c, win, n_win, n_near, s)
+            else:
+                legacy_commit(var, win, n_win)
+        if self.model == MODEL_GP:
+            self.gp_m[b] = len(cells)
+
+    def _ensure_gp_rows(self, rows: int) -> None:
+        """Grow the GP's factor rows to ``rows`` (every lake's rows kept): an episode that starts from prior
+        samples needs them on top of its own ``max_samples``. The kernels' bundles are rebuilt over the new
+        arrays."""
+        if self.model != MODEL_GP or rows <= self.gp_L.shape[1]:
+            return
+        B, M = self.gp_L.shape[:2]
+        gp_L, gp_pos = np.zeros((B, rows, rows)), np.zeros((B, rows, 2))
+        gp_W = np.zeros((B, rows, self.geometry.n_water))
+        gp_L[:, :M, :M], gp_W[:, :M], gp_pos[:, :M] = self.gp_L, self.gp_W, self.gp_pos
+        self.gp_L, self.gp_W, self.gp_pos = gp_L, gp_W, gp_pos
+        self._near = np.zeros((self.n_agents, rows), dtype=np.int64)
+        self._v = np.zeros((self.n_agents, rows))
+        self._lakes = fleet.Lakes(self.pos, self.moves, self.collisions, self.var, self.gp_L, self.gp_W, self.gp_pos,
+                                  self.gp_m)
+        self._scratch = fleet.Scratch(self._win_idx, self._win_k, self._n_win, self._cov, self._near, self._v)
 
     def _add_regression_samples(self, b: int) -> None:
         cells = np.floor(self.pos[b]).astype(np.int64)
@@ -300,9 +376,11 @@ class LakeState:
         """Make lake ``b`` (an index or an array of them) what ``snap`` (from ``snapshot``) was. The regression
         of the RMSE metric is not part of it (rollouts run without ``track_rmse``)."""
         lakes = np.atleast_1d(np.asarray(b, dtype=np.int64))
+        m = int(snap["gp_m"])
+        if self.model == MODEL_GP:  # a lake that started from prior samples holds more rows than an episode
+            self._ensure_gp_rows(m + self.n_agents * max(self.max_steps - int(snap["steps"]), 0))
         for name in self.PER_LAKE:
             getattr(self, name)[lakes] = snap[name]
-        m = int(snap["gp_m"])
         if self.model == MODEL_GP and m:
             for lake in lakes:  # per lake: a fancy-indexed block copy would build a temporary of all of them
                 self.gp_L[lake, :m, :m] = snap["gp_L"]
@@ -408,7 +486,8 @@ class LakeEnv(gym.Env):
     ## Starting State
 
     Boats start on random open-water cells (or ``options["start"]``, one ``(row, col)`` per boat) with the
-    prior uncertainty; the episode's water-quality field is drawn from the env's generator (or
+    prior uncertainty, or with the uncertainty left by samples taken before (``options["samples"]``, water
+    cells ``[row, col]``); the episode's water-quality field is drawn from the env's generator (or
     ``options["ground_truth_seed"]``).
 
     ## Episode End
@@ -444,6 +523,8 @@ class LakeEnv(gym.Env):
         options = self.state.check_options(options)
         if options.get("start") is not None:
             self.state.check_start(options["start"])  # refuse before touching any state
+        if options.get("samples") is not None:
+            self.state.check_samples(options["samples"])
         super().reset(seed=seed)
         self.state.reset_lake(0, self.np_random, options)
         self._started = True
@@ -583,6 +664,8 @@ class LakeBatch(VectorEnv):
         for o in checked:
             if o.get("start") is not None:
                 self.state.check_start(o["start"])
+            if o.get("samples") is not None:
+                self.state.check_samples(o["samples"])
         if seed is not None:
             seeds = list(seed) if isinstance(seed, list | tuple | np.ndarray) else [int(seed) + b for b in self._all]
             if len(seeds) != self.n_lakes:

@@ -137,16 +137,25 @@ def fill_observations(nav: np.ndarray, water_flat: np.ndarray, uncertainty: np.n
                 others[f] += 1.0  # boats that share a cell add up
 
 
-def ego_view_shape(shape: tuple[int, int], block: int) -> tuple[int, int]:
-    """Blocks of the coarse egocentric view of an ``(H, W)`` lake: ``(2 R + 1, 2 Q + 1)`` with
-    ``R = ceil((H - 1) / block)``, ``Q = ceil((W - 1) / block)``: every block centre ``own + block * (i, j)``
-    whose block can reach the map from some cell."""
+def ego_reach_of(shape: tuple[int, int], block: int, reach: int = 0) -> tuple[int, int]:
+    """Blocks of the coarse egocentric view on each side of the boat, ``(R, Q)`` (rows, columns): with
+    ``reach`` 0 the map's own, ``R = ceil((H - 1) / block)``, ``Q = ceil((W - 1) / block)`` (every block centre
+    ``own + block * (i, j)`` whose block can reach the map from some cell); else ``(reach, reach)``, any map."""
+    if reach > 0:
+        return reach, reach
     height, width = shape
-    return 2 * (-(-(height - 1) // block)) + 1, 2 * (-(-(width - 1) // block)) + 1
+    return -(-(height - 1) // block), -(-(width - 1) // block)
+
+
+def ego_view_shape(shape: tuple[int, int], block: int, reach: int = 0) -> tuple[int, int]:
+    """Blocks of the coarse egocentric view of an ``(H, W)`` lake: ``(2 R + 1, 2 Q + 1)``, ``(R, Q)`` from
+    ``ego_reach_of``."""
+    rows_half, cols_half = ego_reach_of(shape, block, reach)
+    return 2 * rows_half + 1, 2 * cols_half + 1
 
 
 def build_ego_views(geometry: LakeGeometry, uncertainty: np.ndarray, cells: np.ndarray, agent: np.ndarray,
-                    window: int, block: int) -> tuple[np.ndarray, np.ndarray]:
+                    window: int, block: int, reach: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """The two egocentric views of the ``ego`` network straight from compact observations, without the full
     ``(B, 4, H, W)`` maps (what the learner does with a sampled batch: cheaper than building the full maps and
     taking the views from them in torch, which an update would do three times:
@@ -155,20 +164,24 @@ def build_ego_views(geometry: LakeGeometry, uncertainty: np.ndarray, cells: np.n
     Equals ``common.network.boat_window`` and ``ego_coarse_view`` of ``build_observations(...)``, flattened:
     ``near (B, 4 * window**2)``, the ``window x window`` (odd) cells of every channel centred on the observing
     boat's cell, off-map cells 0; ``far (B, 4 * Rb * Qb)`` (``ego_view_shape``), the means of the
-    ``block x block`` (odd) squares centred on ``own + block * (i, j)``, off-map cells counting 0. Channel
+    ``block x block`` (odd) squares centred on ``own + block * (i, j)`` (``|i|, |j|`` up to ``ego_reach_of``
+    with ``reach``), off-map cells counting 0. Channel
     major, then rows, then columns; float32 (sums in float64).
     """
     uncertainty, cells, agent = check_compact(geometry, uncertainty, cells, agent)
     if window < 1 or window % 2 == 0 or block < 1 or block % 2 == 0:
         raise ValueError(f"window, block: must be odd and >= 1 (got {window}, {block})")
     batch = uncertainty.shape[0]
-    rows, cols = ego_view_shape(geometry.shape, block)
+    if reach < 0:
+        raise ValueError(f"reach: must be >= 0 (got {reach})")
+    rows_half, cols_half = ego_reach_of(geometry.shape, block, reach)
+    rows, cols = 2 * rows_half + 1, 2 * cols_half + 1
     near = np.empty((batch, N_CHANNELS * window * window), dtype=np.float32)
     far = np.empty((batch, N_CHANNELS * rows * cols), dtype=np.float32)
     if uncertainty.dtype not in (np.float32, np.float64):
         uncertainty = uncertainty.astype(np.float32)
     fill_ego_views(geometry.nav, geometry.water_flat, uncertainty, cells.astype(np.int64, copy=False),
-                   agent.astype(np.int64, copy=False), window, block, near, far)
+                   agent.astype(np.int64, copy=False), window, block, rows_half, cols_half, near, far)
     return near, far
 
 
@@ -187,12 +200,12 @@ def _integral(plane: np.ndarray, out: np.ndarray) -> None:
 
 @njit(cache=True)
 def fill_ego_views(nav: np.ndarray, water_flat: np.ndarray, uncertainty: np.ndarray, cells: np.ndarray,
-                   agent: np.ndarray, window: int, block: int, near: np.ndarray, far: np.ndarray) -> None:
+                   agent: np.ndarray, window: int, block: int, rows_half: int, cols_half: int,
+                   near: np.ndarray, far: np.ndarray) -> None:
     """The compiled core of ``build_ego_views`` (no checks: callers pass what it made)."""
     height, width = nav.shape
     n_agents = cells.shape[1]
     half, block_half = window // 2, block // 2
-    rows_half, cols_half = -(-(height - 1) // block), -(-(width - 1) // block)
     n_rows, n_cols = 2 * rows_half + 1, 2 * cols_half + 1
     plane_near, plane_far = window * window, n_rows * n_cols
     nav_plane = nav.astype(np.float64)

@@ -14,7 +14,13 @@ import dataclasses
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-PRETRAINED = {"pretrained": "gp", "pretrained-legacy": "legacy"}  # drl:<name> -> the model it was trained on
+# drl:<name> -> the model it was trained on
+PRETRAINED = {"pretrained": "gp", "pretrained-legacy": "legacy", "pretrained-general": "gp"}
+# drl:<name> -> its file's stem here (<stem>.pt, <stem>.toml)
+FILES = {"pretrained": "gp", "pretrained-legacy": "legacy", "pretrained-general": "general"}
+# settings a shipped policy was trained with on purpose, apart from its model's defaults: the general policy's
+# fixed coarse view, which lets it act on any map (deploy/general.py)
+DELIBERATE = {"pretrained-general": {"network.ego_reach": 12}}
 # env settings that do not change what the network sees or is paid for (evaluation switches RMSE tracking on)
 IRRELEVANT_ENV = ("track_rmse",)
 
@@ -23,18 +29,18 @@ def pretrained_path(name: str) -> Path:
     """The policy file of ``drl:<name>``; ``ValueError`` when the package does not ship it."""
     if name not in PRETRAINED:
         raise ValueError(f"drl:{name}: no such shipped policy (known: {', '.join(PRETRAINED)})")
-    path = HERE / f"{PRETRAINED[name]}.pt"
+    path = HERE / f"{FILES[name]}.pt"
     if not path.is_file():
         raise ValueError(f"drl:{name}: {path} is missing from this installation")
     return path
 
 
-def config_difference(trained: dict, model: str) -> str | None:
-    """Why a run's resolved ``config`` (a dict) no longer matches today's defaults of ``model`` in the lake
-    and network tables, or None when it does."""
+def config_difference(trained: dict, model: str, deliberate: dict | None = None) -> str | None:
+    """Why a run's resolved ``config`` (a dict) no longer matches today's defaults of ``model`` (with the
+    ``deliberate`` overrides) in the lake and network tables, or None when it does."""
     from common.config import TrainConfig, load_config, saved_network_values
 
-    today = load_config(TrainConfig, overrides={"env.model": model})
+    today = load_config(TrainConfig, overrides={"env.model": model, **(deliberate or {})})
     for table in ("env", "network"):
         now = dataclasses.asdict(getattr(today, table))
         then = dict(trained.get(table, {}))
@@ -64,10 +70,10 @@ def stale_reason(name: str) -> str | None:
     trained = policy["extra"].get("config")
     if trained is None:
         return "it carries no config"
-    reason = config_difference(trained, model)
+    reason = config_difference(trained, model, DELIBERATE.get(name))
     if reason is not None:
         return reason
-    today = load_config(TrainConfig, overrides={"env.model": model})
+    today = load_config(TrainConfig, overrides={"env.model": model, **DELIBERATE.get(name, {})})
     shape = (N_CHANNELS, *lake_geometry(today.env).shape)
     for key, tensor in build_network(today.network, shape).state_dict().items():
         if key not in policy["weights"] or tuple(policy["weights"][key].shape) != tuple(tensor.shape):
