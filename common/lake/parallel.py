@@ -27,7 +27,7 @@ from common.lake.env import HEADINGS, LakeEnv
 
 __all__ = ["LakeParallelEnv", "agent_name"]
 
-LAKE_OPTIONS = ("start", "ground_truth_seed")
+LAKE_OPTIONS = ("start", "ground_truth_seed", "samples")
 
 
 def agent_name(boat: int) -> str:
@@ -45,7 +45,8 @@ class LakeParallelEnv(ParallelEnv[str, np.ndarray, int]):
     ``action_space(agent)``: ``Discrete(8)``, a heading clockwise from north (``common.lake.env.HEADINGS``).
 
     ``reset(seed=None, options=None)`` -> ``(obs, infos)``, dicts keyed by agent. ``options`` takes the lake's
-    ``start`` (one ``[row, col]`` per boat, in boat order) and ``ground_truth_seed``; other keys are ignored
+    ``start`` (one ``[row, col]`` per boat, in boat order), ``ground_truth_seed`` and ``samples`` (cells
+    sampled before the episode, ``LakeEnv.reset``); other keys are ignored
     with a ``UserWarning`` (PettingZoo's API test resets with an option no env knows).
 
     ``step(actions)`` with one action per live agent -> ``(obs, rewards, terminations, truncations, infos)``,
