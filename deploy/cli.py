@@ -118,6 +118,7 @@ BENCHMARKS = {
     "learning": "bench.learning",
     "chaos": "bench.chaos",
     "scale": "bench.scale",
+    "replan": "bench.replan",
 }
 
 
