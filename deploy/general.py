@@ -61,6 +61,7 @@ class GeneralSettings:
     budget_range: tuple[float, float] = (0.6, 1.4)  # the budget: default_budget(map) times a factor in this range
     shipped_share: float = 0.2  # chance that a drawn task is on a shipped map rather than a generated lake
     rotate_every: int = 40  # finished episodes between two replacements of the oldest drawn task
+    anchor: tuple[str, int, float] = ANCHOR  # the task that never leaves: map, boats, budget (cells)
     reach: int = 12  # the network's coarse view, blocks each way (12 blocks of 5: any lake up to 61 cells)
 
     def __post_init__(self) -> None:
@@ -104,7 +105,7 @@ class GeneralTrainer:
         self.learner = DQNLearner(config.network, config.learner, anchor_shape, seed=config.seed)
         if init is not None:
             self._start_from(init, anchor_shape)
-        self.tasks: list[Task] = [self._task(*ANCHOR)]
+        self.tasks: list[Task] = [self._task(*settings.anchor)]
         while len(self.tasks) < settings.pool:
             self.tasks.append(self._task(*self._draw()))
         self.episodes = 0
@@ -112,6 +113,7 @@ class GeneralTrainer:
         self.start = time.perf_counter()
         self.keeper = PolicyKeeper(self.out / "policies", config.keep_every_minutes, self.start)
         self.lakes_seen = len(self.tasks)
+        self.updates_by_task: dict[str, int] = {}  # which tables the updates sampled, by task name
         if init is not None:  # the start itself, to measure what the training on many lakes adds
             save_policy(self.out / "policies" / "minute-0000.0.pt", self.learner,
                         {"config": dataclasses.asdict(config), "episodes": 0, "minute": 0.0, "updates": 0,
@@ -178,6 +180,7 @@ class GeneralTrainer:
         sample = combine([reply], beta)
         result = self.learner.update_from_batch(task.lakes.geometry, sample.transitions, sample.weights)
         task.table.update(sample.ids, result.abs_td)
+        self.updates_by_task[task.name] = self.updates_by_task.get(task.name, 0) + 1
 
     def checkpoint(self) -> Path:
         path = checkpoint_path(self.out / "checkpoints", self.learner.updates)

@@ -127,9 +127,11 @@ def test_the_general_trainer_keeps_its_anchor_rotates_the_rest_and_learns_from_e
     from deploy.general import ANCHOR, GeneralSettings, GeneralTrainer
     from evaluation.policies import NetworkPolicy, resolve_policy_path
 
-    config = load_config(TrainConfig, None, {"replay.capacity": 20_000, "replay.min_fill": 64, "episodes": 6,
+    config = load_config(TrainConfig, None, {"replay.capacity": 20_000, "replay.min_fill": 64, "episodes": 12,
                                              "keep_every_minutes": 0.0, "checkpoint_every_episodes": 1000})
-    settings = GeneralSettings(pool=3, lakes_per_task=1, agents=(1, 3), rotate_every=2)
+    # short missions (10 cells on the anchor, a tenth of the default elsewhere) keep it to seconds
+    settings = GeneralSettings(pool=3, lakes_per_task=1, agents=(1, 3), rotate_every=2, budget_range=(0.1, 0.15),
+                               anchor=(ANCHOR[0], ANCHOR[1], 10.0))
     trainer = GeneralTrainer(config, tmp_path / "run", settings, init="drl:pretrained")
     first = [t.name for t in trainer.tasks]
     # the specialist's Q on the anchor, through its own file: the widened start must match it
@@ -139,8 +141,10 @@ def test_the_general_trainer_keeps_its_anchor_rotates_the_rest_and_learns_from_e
     with torch.no_grad(), noise_off(trainer.learner.online) as online:
         torch.testing.assert_close(online(x), specialist.network(x), rtol=1e-5, atol=1e-5)
     result = trainer.run(max_seconds=120)
-    assert result["episodes"] >= 6 and result["updates"] > 0
-    assert trainer.tasks[0].name.startswith(f"{ANCHOR[0]} x{ANCHOR[1]}")
+    assert result["episodes"] >= 12 and result["updates"] > 0
+    assert trainer.tasks[0].name == f"{ANCHOR[0]} x{ANCHOR[1]} budget 10"
     assert len(trainer.tasks) == 3 and result["lakes_seen"] > 3
     assert [t.name for t in trainer.tasks][1:] != first[1:]
+    sampled = trainer.updates_by_task
+    assert sum(sampled.values()) == result["updates"] and len(sampled) >= 2 and first[0] in sampled
     assert load_policy(result["checkpoint"])["network_config"]["ego_reach"] == settings.reach
