@@ -1,6 +1,6 @@
 """Every quick benchmark runs through the real entry point and writes JSON that reads back as its tables.
 
-``lakefleet bench NAME --quick`` for the timing benchmarks (env, agent, replay, pipeline, viz), two at a time
+``lakefleet bench NAME --quick`` for the timing benchmarks (env, agent, replay, pipeline, viz, scale, replan), two at a time
 (each is mostly start-up and fixed-length timing windows). The numbers are not checked: speed is the
 benchmarks' business, not the tests'. What is checked is that each one runs, exits 0, and writes a document
 with the machine, its duration and non-empty tables of finite numbers. ``learning`` and ``chaos`` run for a
@@ -21,7 +21,7 @@ from pathlib import Path
 from deploy.cli import BENCHMARKS
 
 REPO = Path(__file__).resolve().parents[1]
-QUICK = ("pipeline", "agent", "env", "viz", "replay", "scale")  # the longest first: two lanes finish close together
+QUICK = ("pipeline", "agent", "env", "viz", "replay", "scale", "replan")  # longest first: lanes end together
 BUDGETED = ("learning", "chaos")
 
 
