@@ -1,7 +1,7 @@
 """Every quick benchmark runs through the real entry point and writes JSON that reads back as its tables.
 
-``lakefleet bench NAME --quick`` for the timing benchmarks (env, agent, replay, pipeline, viz, scale, replan), two at a time
-(each is mostly start-up and fixed-length timing windows). The numbers are not checked: speed is the
+``lakefleet bench NAME --quick`` for the timing benchmarks (env, agent, replay, pipeline, viz, scale, replan), two
+at a time (each is mostly start-up and fixed-length timing windows). The numbers are not checked: speed is the
 benchmarks' business, not the tests'. What is checked is that each one runs, exits 0, and writes a document
 with the machine, its duration and non-empty tables of finite numbers. ``learning`` and ``chaos`` run for a
 wall-clock budget (an hour, half an hour) and are left out here; the distributed stack's learning is
