@@ -9,9 +9,11 @@ From path to waypoints:
 
 1. Consecutive repeats (a blocked move) are dropped; each remaining move goes to one of the 8 neighbours.
 2. Every step is checked against the water polygon (in the grid's metres, shapely ``covers`` with a
-   tolerance of ``1e-6`` cell): a diagonal step that cuts a corner of land is flown as a dog-leg through the
-   side-neighbour cell that keeps both halves in the water; a step that no dog-leg saves is refused
-   (``ValueError`` naming the boat, the cells and where they are).
+   tolerance of ``1e-6`` cell): a step that leaves it (a diagonal that cuts a corner of land, or a straight
+   step across a spit of land finer than the grid, between two cells whose centres are both on the water) is
+   flown as the shortest detour through water cells whose every step stays in the water (``detour``: a
+   dog-leg through a side neighbour for a corner); a step that no detour within ``DETOUR_CELLS`` cells saves
+   is refused (``ValueError`` naming the boat, the cells and where they are).
 3. With a budget, the path is cut at its last cell within it (metres along the cells' centres, which can
    exceed the environment's distance by a step where it went diagonally), so no boat flies farther.
 4. Straight runs are merged: consecutive steps with the same heading are one leg, with one waypoint at its end.
@@ -54,13 +56,14 @@ MAV_TYPE_SURFACE_BOAT = 11
 QGC_ALTITUDE_MODE_RELATIVE = 1  # QGroundControl's AltitudeMode for frame 3
 CRUISE_SPEED = 1.5  # m/s, what QGroundControl shows the mission's time with; a small survey boat's speed
 TOLERANCE_CELLS = 1e-6  # how far (in cells) a leg may stray over the shore line: rounding only
+DETOUR_CELLS = 6  # how far from a step that leaves the water its detour may go
 
 
 @dataclasses.dataclass(frozen=True)
 class BoatPlan:
     """One boat's flyable plan: ``cells (K, 2)`` int64 the waypoints' cells, home (the start) first; ``lonlat
     (K, 2)`` their centres in degrees; ``steps`` cell steps flown; ``length_m`` metres along the legs;
-    ``repaired`` diagonal steps flown as a dog-leg round a land corner; ``cut`` steps dropped by the budget."""
+    ``repaired`` steps that left the water, flown as a detour (``detour``); ``cut`` steps dropped by the budget."""
 
     boat: int
     cells: np.ndarray
@@ -143,10 +146,56 @@ class _Water:
         return shapely.covers(self.shape, shapely.points(xy))
 
 
+def detour(water: _Water, nav: np.ndarray, a: np.ndarray, b: np.ndarray, reach: int = DETOUR_CELLS
+           ) -> np.ndarray | None:
+    """The shortest chain of water cells from ``a`` to ``b`` (both ends included) whose every step, between
+    8-neighbours, stays in the water: Dijkstra over the water cells within ``reach`` cells of ``a``; None when
+    there is none. A dog-leg round a land corner is the shortest such chain for a diagonal step; a spit of
+    land between two cells the grid sees as neighbours takes a longer one."""
+    import heapq
+
+    height, width = nav.shape
+    r0, r1 = max(0, int(a[0]) - reach), min(height, int(a[0]) + reach + 1)
+    c0, c1 = max(0, int(a[1]) - reach), min(width, int(a[1]) + reach + 1)
+    nodes = [(r, c) for r in range(r0, r1) for c in range(c0, c1) if nav[r, c]]
+    index = {cell: k for k, cell in enumerate(nodes)}
+    if tuple(b) not in index:
+        return None
+    centres = water.points_inside(np.asarray(nodes, dtype=np.int64))
+    pairs = [(index[(r, c)], index[(r + dr, c + dc)]) for r, c in nodes
+             for dr in (-1, 0, 1) for dc in (-1, 0, 1)
+             if (dr or dc) and (r + dr, c + dc) in index]
+    cells = np.asarray(nodes, dtype=np.int64)
+    ends = np.asarray(pairs, dtype=np.int64)
+    xy = water.ref.cells_to_metres(cells)
+    inside = shapely.covers(water.shape, shapely.linestrings(np.stack([xy[ends[:, 0]], xy[ends[:, 1]]], axis=1)))
+    edges: dict[int, list[tuple[int, float]]] = {}
+    for (i, j), ok in zip(pairs, inside, strict=True):
+        if ok and centres[i] and centres[j]:
+            edges.setdefault(i, []).append((j, float(np.hypot(*(cells[i] - cells[j])))))
+    source, target = index[tuple(a)], index[tuple(b)]
+    best, previous, queue = {source: 0.0}, {}, [(0.0, source)]
+    while queue:
+        cost, node = heapq.heappop(queue)
+        if node == target:
+            chain = [node]
+            while chain[-1] != source:
+                chain.append(previous[chain[-1]])
+            return cells[chain[::-1]]
+        if cost > best.get(node, np.inf):
+            continue
+        for other, step in edges.get(node, ()):
+            if cost + step < best.get(other, np.inf):
+                best[other], previous[other] = cost + step, node
+                heapq.heappush(queue, (cost + step, other))
+    return None
+
+
 def flyable_steps(water: _Water, nav: np.ndarray, cells: np.ndarray, boat: int) -> tuple[np.ndarray, int]:
-    """``cells (K, 2)`` with every step in the water: a diagonal step cutting a land corner becomes a dog-leg
-    through a side neighbour (water, both halves in the water); returns the cells and how many were repaired.
-    ``ValueError`` for a cell centre outside the lake or a step that no dog-leg saves."""
+    """``cells (K, 2)`` with every step in the water: a step that leaves it (a diagonal cutting a land corner,
+    a straight one across a spit of land finer than the grid) is flown as the shortest detour through water
+    cells whose every step is in the water (``detour``); returns the cells and how many steps were repaired.
+    ``ValueError`` for a cell centre outside the lake or a step that no detour within ``DETOUR_CELLS`` saves."""
     outside = ~water.points_inside(cells)
     if outside.any():
         raise ValueError(f"boat {boat}: {_where(water.ref, cells[outside][0])} is a water cell of the grid whose "
@@ -158,18 +207,13 @@ def flyable_steps(water: _Water, nav: np.ndarray, cells: np.ndarray, boat: int) 
     for k in range(len(cells) - 1):
         a, b = cells[k], cells[k + 1]
         if not ok[k]:
-            via = None
-            if a[0] != b[0] and a[1] != b[1]:
-                for corner in (np.array([a[0], b[1]]), np.array([b[0], a[1]])):
-                    if nav[corner[0], corner[1]] and water.legs_inside(np.stack([a, corner, b])).all():
-                        via = corner
-                        break
-            if via is None:
+            chain = detour(water, nav, a, b)
+            if chain is None:
                 ref = water.ref
                 raise ValueError(f"boat {boat}: the step from {_where(ref, a)} to {_where(ref, b)} leaves the "
-                                 "water and no dog-leg through a neighbouring water cell avoids it; the shore is "
-                                 "finer than the grid (import the lake with a smaller --cell-size)")
-            out.append(via)
+                                 f"water and no detour through water cells within {DETOUR_CELLS} cells avoids it; "
+                                 "the shore is finer than the grid (import the lake with a smaller --cell-size)")
+            out.extend(chain[1:-1])
             repaired += 1
         out.append(b)
     return np.asarray(out, dtype=np.int64), repaired

@@ -278,7 +278,7 @@ def run(args: argparse.Namespace) -> int:
               f"in {len(prior)} cells, {used:.0f} m of {budget:.0f} m used")
     for p in plans:
         lon, lat = p.lonlat[0]
-        extra = f", {p.repaired} corner(s) rounded" if p.repaired else ""
+        extra = f", {p.repaired} step(s) round the shore" if p.repaired else ""
         print(f"  boat {p.boat}: {p.legs} legs, {p.length_m:.0f} m from ({lat:.6f}, {lon:.6f}){extra}")
     print(f"  uncertainty U {played.uncertainty_start:.4f} -> {played.uncertainty_end:.4f} (water cells' mean "
           f"{played.water_uncertainty_end:.4f}); the policy took {played.seconds:.2f} s ({played.cpu_seconds:.2f} s "

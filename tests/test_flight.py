@@ -195,6 +195,30 @@ def test_a_leg_cutting_a_land_corner_becomes_a_dog_leg() -> None:
     assert plan_boat(ref, nav, [[1, 1], [2, 1], [2, 2]], boat=1).repaired == 0  # orthogonal steps: nothing to do
 
 
+def test_a_straight_step_across_a_spit_of_land_takes_the_shortest_detour_through_the_water() -> None:
+    """Two cells the grid sees as neighbours, both centres on the water, with a thin spit of land between them
+    that reaches a little past their row: the step is flown round it through the row below (three steps, the
+    diagonal shortcuts crossing the spit too); without the spit (the positive control) it is flown as it is."""
+    water = [(2, 1), (2, 2), (3, 1), (3, 2)]
+    ref, nav = disc_lake(water)
+    assert plan_boat(ref, nav, [[2, 1], [2, 2]], boat=1).repaired == 0
+    cell, (x0, y0) = ref.cell_size, ref.origin
+    spit = shapely.box(x0 + 1.95 * cell, y0 - 3.1 * cell, x0 + 2.05 * cell, y0 - 1.0 * cell)  # col 1.5, rows to 2.6
+    to_lonlat = pyproj.Transformer.from_crs(ref.crs, "EPSG:4326", always_xy=True)
+    spit_lonlat = shapely.transform(spit, lambda p: np.column_stack(to_lonlat.transform(*p.T)))
+    lake = shapely.geometry.shape(ref.polygon).difference(spit_lonlat)
+    cut = GeoReference(ref.crs, ref.origin, ref.cell_size, shapely.geometry.mapping(lake))
+    plan = plan_boat(cut, nav, [[2, 1], [2, 2]], boat=1)
+    assert plan.repaired == 1
+    np.testing.assert_array_equal(plan.cells, [[2, 1], [3, 1], [3, 2], [2, 2]])
+    xy = np.column_stack(pyproj.Transformer.from_crs("EPSG:4326", ref.crs, always_xy=True).transform(
+        *plan.lonlat.T))
+    assert shapely.geometry.shape(cut.polygon).is_valid
+    assert shapely.transform(lake, lambda p: np.column_stack(
+        pyproj.Transformer.from_crs("EPSG:4326", ref.crs, always_xy=True).transform(*p.T))).buffer(1e-3).covers(
+        shapely.LineString(xy))
+
+
 def test_start_snapping(lake) -> None:
     from common.lake.geo import load_georeference
 
