@@ -16,7 +16,7 @@
   ``distributed.weights_check_every`` steps and swaps the new weights in if they arrived — it never waits for
   them. At start it fetches the current weights before acting (so a restarted actor acts with the current
   policy). The version it acts with goes into every message and status report.
-- Each finished episode is reported on ``lakefleet/<run>/episodes/<id>``.
+- Each finished episode is reported on ``lakefleet/<run>/episodes/<id>`` (a ``wire.EpisodeReport``).
 - Counted, so a lost transition shows (docs/architecture.md#flow-control): ``produced`` (the transitions its
   adders completed, policy and teacher lakes), ``sent`` and ``unsent`` (stopping while no shard takes them):
   produced = sent + unsent. On close the transitions the last step completed go out too, and those of each
@@ -214,12 +214,11 @@ class ActorNode:
 
     def on_flow(self, _key: str, payload: bytes) -> None:
         try:
-            message = wire.decode(payload, wire.Status)
-            accepting = bool(message.values.get("accepting", 1.0))
+            message = wire.decode(payload, wire.FlowSignal)
         except wire.WireError as err:
             self.service.bad_input.reject(err)
             return
-        self.flow[message.id] = (accepting, time.monotonic())
+        self.flow[message.shard] = (bool(message.accepting), time.monotonic())
 
     def _accepting(self, shard: int) -> bool:
         accepting, when = self.flow.get(shard, (True, 0.0))
@@ -313,10 +312,8 @@ class ActorNode:
         return True
 
     def report_episode(self, record: EpisodeRecord) -> None:
-        values = {k: float(v) for k, v in dataclasses.asdict(record).items()}
-        values["actor"] = float(self.index)
-        values["env_steps"] = float(self.actor.env_steps)
-        self.episode_pub.put(wire.encode(wire.Status("actor", self.index, values)))
+        report = wire.EpisodeReport(actor=self.index, env_steps=self.actor.env_steps, **dataclasses.asdict(record))
+        self.episode_pub.put(wire.encode(report))
         self.service.rates.add("episodes")
 
     def status(self) -> dict[str, float]:

@@ -54,7 +54,7 @@ assert transport.wait_matched(pub, 10)
 payloads = [open(path, "rb").read() for path in {paths!r}]
 accepting = [True]
 def on_flow(_key, payload):  # the shard's flow signal, as an actor follows it (--flow only)
-    accepting[0] = bool(wire.decode(payload, wire.Status).values.get("accepting", 1.0))
+    accepting[0] = bool(wire.decode(payload, wire.FlowSignal).accepting)
 flow = transport.subscribe(session, {flow_key!r}, on_flow) if {flow_key!r} else None
 deadline = time.monotonic() + {seconds}
 n = 0

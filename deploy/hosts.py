@@ -259,9 +259,9 @@ class HostLink:
                                transport.subscribe(session, transport.keys.episodes_all(plan.run), self.on_episode),
                                transport.watch_alive(session, plan.run, self.on_alive)]
 
-    def _decode(self, payload: bytes) -> wire.Status | None:
+    def _decode(self, payload: bytes, expect: type[wire.M]) -> wire.M | None:
         try:
-            return wire.decode(payload, wire.Status)
+            return wire.decode(payload, expect)
         except wire.WireError as err:
             print(f"lakefleet up: a message refused ({err})", flush=True)
             return None
@@ -278,7 +278,7 @@ class HostLink:
         return "another host"
 
     def on_status(self, _key: str, payload: bytes) -> None:
-        message = self._decode(payload)
+        message = self._decode(payload, wire.Status)
         if message is None:
             return
         name = f"{message.role}-{message.id}"
@@ -291,16 +291,15 @@ class HostLink:
                            "host": self.labels[name], "values": dict(message.values)})
 
     def on_control(self, _key: str, payload: bytes) -> None:
-        message = self._decode(payload)
-        if message is not None and message.values.get("stopping", 0) > 0:
+        if self._decode(payload, wire.Stop) is not None:
             self.why = "the learner's host stops the run"
             self.stop_heard.set()
 
     def on_episode(self, _key: str, payload: bytes) -> None:
-        message = self._decode(payload)
+        message = self._decode(payload, wire.EpisodeReport)
         if message is not None and self.metrics is not None:
             self.episodes += 1
-            self.metrics.write({**message.values, "episode": self.episodes})
+            self.metrics.write({**message.as_floats(), "episode": self.episodes})
 
     def on_alive(self, role: str, index: int, alive: bool) -> None:
         if role == "learner":
@@ -316,7 +315,7 @@ class HostLink:
     def announce_stop(self) -> None:
         try:
             transport.put(self.session, transport.keys.control(self.plan.run),
-                          wire.encode(wire.Status("launcher", 0, {"stopping": 1.0})))
+                          wire.encode(wire.Stop(by="launcher")))
             time.sleep(0.3)  # let it leave before the session closes
         except Exception as err:  # noqa: BLE001 - stopping goes on regardless
             print(f"lakefleet up: the stop was not announced to joined hosts ({err})", flush=True)

@@ -270,18 +270,19 @@ class LearnerNode:
 
     def on_episode(self, key: str, payload: bytes) -> None:
         try:
-            message = wire.decode(payload, wire.Status)
+            message = wire.decode(payload, wire.EpisodeReport)
         except wire.WireError as err:
             self.service.bad_input.reject(err)
             return
+        values = message.as_floats()
         with self.episode_lock:
             self.episodes += 1
-            row = dict(message.values)
+            row = dict(values)
             row.update(episode=self.episodes, updates=self.updates,
                        wall_seconds=round(time.monotonic() - self.started, 3),
                        loss=getattr(self.last, "loss", float("nan")), mean_q=getattr(self.last, "mean_q", float("nan")))
             self.metrics.write(row)
-            self.training.episode(row["updates"], message.values, wall_s=row["wall_seconds"])
+            self.training.episode(row["updates"], values, wall_s=row["wall_seconds"])
         self.service.rates.add("episodes")
 
     def step(self) -> None:

@@ -13,8 +13,9 @@ the actors lag (the learner waits rather than overfit). Below ``min_fill`` (this
 freely and refuses samples.
 
 Flow control: the shard's own thread takes insert messages from zenoh's queue (``transport.Inbound``), never a
-zenoh callback; it publishes ``replay/<k>/flow`` (``accepting``: its inbox is below ``queue_messages``), refuses
-and counts only past the inbox's bounds, and ``settle``s before it stops (docs/architecture.md#flow-control).
+zenoh callback; it publishes ``replay/<k>/flow`` (a ``wire.FlowSignal``: ``accepting`` while its inbox is below
+``queue_messages``), refuses and counts only past the inbox's bounds, and ``settle``s before it stops
+(docs/architecture.md#flow-control).
 
 Every message is decoded and validated as it is taken, before it is queued or refused
 (``common.protocol.wire``); a bad one is dropped, counted (as bad input, never as refused) and logged at a
@@ -339,9 +340,9 @@ class ShardServer:
         now = time.monotonic()
         last, when = self._flow_sent
         if force or accepting != last or now - when >= 0.02:
-            values = {"accepting": float(accepting), "queue": float(len(self.inbox))}
+            signal = wire.FlowSignal(self.shard, int(accepting), len(self.inbox))
             try:
-                self.flow_publisher.put(wire.encode(wire.Status("replay", self.shard, values)))
+                self.flow_publisher.put(wire.encode(signal))
             except Exception as err:  # noqa: BLE001 - a lost signal must not stop the shard (actors time out)
                 log.warning("flow signal not sent: %s", err)
             self._flow_sent = (accepting, now)

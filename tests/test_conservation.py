@@ -168,7 +168,7 @@ def test_every_transition_the_actors_produced_is_held_or_refused_by_the_shards(t
 
     def on_episode(_key: str, payload: bytes) -> None:
         with lock:
-            episodes.append(wire.decode(payload, wire.Status).values)
+            episodes.append(wire.decode(payload, wire.EpisodeReport).as_floats())
 
     episode_sub = transport.subscribe(learner.session, transport.keys.episodes_all(run), on_episode)
     shards = [Role(f"replay-{k}", commands[f"replay-{k}"], run_dir) for k in range(2)]
@@ -240,13 +240,13 @@ def test_a_stopping_shard_process_says_so_and_takes_what_was_still_coming(tmp_pa
     run_dir = (tmp_path / "run").resolve()
     run = run_dir.name
     session = transport.open_session(listen=[transport.endpoint(config.distributed.port)])
-    flow: list[float] = []
+    flow: list[int] = []
     closing = threading.Event()
 
     def on_flow(_key: str, payload: bytes) -> None:
-        accepting = wire.decode(payload, wire.Status).values["accepting"]
+        accepting = wire.decode(payload, wire.FlowSignal).accepting
         flow.append(accepting)
-        if not accepting and 1.0 in flow:
+        if not accepting and 1 in flow:
             closing.set()
 
     flow_sub = transport.subscribe(session, transport.keys.flow(run, 0), on_flow)
@@ -261,7 +261,7 @@ def test_a_stopping_shard_process_says_so_and_takes_what_was_still_coming(tmp_pa
         for payload in payloads[:early]:
             publisher.put(payload)
         # the control: a running shard takes them and says it accepts
-        wait_until(lambda: reported(run_dir, "replay-0", "inserts") == 4 * early and 1.0 in flow, HANG_S,
+        wait_until(lambda: reported(run_dir, "replay-0", "inserts") == 4 * early and 1 in flow, HANG_S,
                    "the early messages inserted")
         assert not closing.is_set()
         shard.proc.send_signal(signal.SIGSTOP)

@@ -361,11 +361,11 @@ def test_a_stopping_shard_takes_what_still_arrives_before_it_lets_go(sessions) -
     entities = serve(server_session, shard, "t6")
     publisher = transport.declare_data_publisher(client, transport.keys.insert("t6", 0))
     assert transport.wait_matched(publisher)
-    signals: list[float] = []
+    signals: list[int] = []
     closing = threading.Event()
 
     def on_flow(_key: str, payload: bytes) -> None:
-        signals.append(wire.decode(payload, wire.Status).values["accepting"])
+        signals.append(wire.decode(payload, wire.FlowSignal).accepting)
         if not signals[-1]:
             closing.set()
 
@@ -400,7 +400,7 @@ def test_a_stopping_shard_takes_what_still_arrives_before_it_lets_go(sessions) -
         assert shard.accepting
         assert shard.settle(quiet_s=0.3, most_s=60.0)  # nothing arrives: it lets go once quiet
         assert closing.wait(60.0) and not shard.accepting
-        assert 1.0 in signals and signals[-1] == 0.0
+        assert 1 in signals and signals[-1] == 0
         # ten messages, each sent once the one before is in: all inserted, so it went on past each arrival
         thread = paced(10, never)
         # quiet for 10 s: a loaded machine may pause the sender between two messages, not for that long

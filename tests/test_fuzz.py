@@ -243,7 +243,8 @@ def structure_cases(valid_payload: bytes) -> list[bytes]:
     """Payloads that are msgpack maps but wrong in their fields."""
     valid = msgpack.unpackb(valid_payload, raw=False)
     own = valid["kind"]
-    cases = [_with(valid, ("v",), v) for v in (0, 2, -1, "1", 1.0, None, True, 2**40)]
+    cases = [_with(valid, ("v",), v) for v in (0, 1, 2, wire.FORMAT_VERSION - 1, wire.FORMAT_VERSION + 1, -1, "1",
+                                               1.0, None, True, 2**40)]
     cases += [_with(valid, ("kind",), k) for k in (*(k for k in wire.MESSAGE_TYPES if k != own), "", "X", 7, None)]
     cases += [_with(valid, ("crc32",), c) for c in (0, 12345, "x", -1)]
     cases += [pack({**valid, "extra": 1}), pack({**valid, b"extra": 1}), pack({**valid, 7: 1})]
@@ -306,8 +307,9 @@ def role_rule(target: str, message: dict[str, Any]) -> str | None:
 
 def base_payloads() -> dict[str, tuple[type, bytes]]:
     """``target -> (kind, a valid payload)``: what each mutation starts from. Targets: ``insert``,
-    ``priorities``, ``sample`` (a shard), ``episodes`` and ``join`` (the learner), ``weights_version`` (an
-    actor), ``join_reply`` (what a joining host reads; judged against the decoder, not sent to the stack)."""
+    ``priorities``, ``sample`` (a shard), ``episodes`` and ``join`` (the learner), ``weights_version`` and
+    ``flow`` (an actor), ``join_reply`` and ``stop`` (what a joining host reads; judged against the decoder, not
+    sent to the stack)."""
     batch = transitions(4, np.random.default_rng(0))
     return {
         "insert": (wire.Transitions, wire.encode(wire.Transitions(99, 0, 0, np.ones(4, np.float32), batch))),
@@ -316,7 +318,9 @@ def base_payloads() -> dict[str, tuple[type, bytes]]:
         "priorities": (wire.PriorityUpdate, wire.encode(wire.PriorityUpdate(np.array([2**60, 2**61]),
                                                                             np.array([0.5, 1.0])))),
         "sample": (wire.SampleRequest, wire.encode(wire.SampleRequest(1, 16, 0.5))),
-        "episodes": (wire.Status, wire.encode(wire.Status("actor", 99, {"reward": 1.0, "length": 10}))),
+        "episodes": (wire.EpisodeReport, wire.encode(wire.EpisodeReport(99, 1, 1.0, 10, 0.5, 0.25, 0, 3.0, 2, 40))),
+        "flow": (wire.FlowSignal, wire.encode(wire.FlowSignal(0, 1, 3))),
+        "stop": (wire.Stop, wire.encode(wire.Stop("launcher"))),
         "weights_version": (wire.WeightsVersion, wire.encode(wire.WeightsVersion(5, "compact", ALIEN_SIGNATURE))),
         "join": (wire.JoinRequest, wire.encode(wire.JoinRequest("fuzz-host", 1, 1))),
         "join_reply": (wire.JoinReply, wire.encode(wire.JoinReply("run-1", np.frombuffer(b"seed = 3\n", np.uint8),
@@ -350,7 +354,8 @@ def fuzz_corpus(seed: int = 0) -> dict[str, list[bytes]]:
     corpus = {target: [payload for payload, rule, role in rows if rule or role]
               for target, rows in judged(seed).items()}
     corpus["insert"] += corpus.pop("insert_u8")
-    corpus.pop("join_reply")  # a joining host's input: the decoder agreement covers it, no role of the stack reads it
+    for target in ("join_reply", "stop"):  # a joining host's input: the decoder agreement covers it, no role of
+        corpus.pop(target)  # the stack reads it
     sample = base_payloads()["sample"][1]
     corpus["weights_query"] = [c for c in byte_cases(sample, np.random.default_rng(seed)) + structure_cases(sample)
                                if c]
@@ -424,7 +429,8 @@ def test_stack_counts_every_bad_message_and_keeps_training(tmp_path):
                     for k in (0, 1)]
             puts += [(transport.keys.priorities(run, k), corpus["priorities"]) for k in (0, 1)]
             puts += [(transport.keys.episodes(run, 99), corpus["episodes"]),
-                     (transport.keys.weights_version(run), corpus["weights_version"])]
+                     (transport.keys.weights_version(run), corpus["weights_version"]),
+                     (transport.keys.flow(run, 0), corpus["flow"])]
             for key, payloads in puts:
                 publisher = transport.declare_data_publisher(session, key)
                 assert transport.wait_matched(publisher, 20), key
@@ -449,7 +455,7 @@ def test_stack_counts_every_bad_message_and_keeps_training(tmp_path):
         shard_cases = len(corpus["insert"]) + len(corpus["priorities"]) + len(corpus["sample"])
         expected = {"replay-0": shard_cases + 1, "replay-1": shard_cases,
                     "learner-0": len(corpus["episodes"]) + len(corpus["weights_query"]) + len(corpus["join"]),
-                    "actor-0": len(corpus["weights_version"])}
+                    "actor-0": len(corpus["weights_version"]) + len(corpus["flow"])}
 
         def counted() -> dict[str, float]:
             return {name: stack.value(name, "rejected") for name in expected}

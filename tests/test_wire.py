@@ -161,6 +161,88 @@ def test_weights_version_and_status_round_trip():
     assert back == status and type(back.values["steps"]) is int
 
 
+def make_episode() -> wire.EpisodeReport:
+    return wire.EpisodeReport(actor=3, lake=1, reward=-12.25, length=140, final_uncertainty=0.31,
+                              final_water_uncertainty=0.42, collisions=2, distance=7.5, weights_version=60,
+                              env_steps=5600)
+
+
+def test_flow_signal_episode_report_and_stop_round_trip():
+    for accepting in (0, 1):
+        signal = wire.FlowSignal(shard=2, accepting=accepting, queue=17)
+        assert wire.decode(wire.encode(signal), wire.FlowSignal) == signal
+    episode = make_episode()
+    back = wire.decode(wire.encode(episode), wire.EpisodeReport)
+    assert back == episode and type(back.length) is int and type(back.reward) is float
+    assert wire.decode(wire.encode(wire.Stop(by="launcher")), wire.Stop) == wire.Stop(by="launcher")
+
+
+def test_an_episode_report_carries_an_episode_record_and_the_metrics_columns():
+    """The actor sends ``EpisodeRecord``'s fields plus its id and env steps; the learner writes them as the
+    floats the metrics row held when they travelled in a ``Status``."""
+    import dataclasses
+
+    from actors.actor import EpisodeRecord
+    from learner.metrics import METRIC_COLUMNS
+
+    record = EpisodeRecord(lake=1, reward=-12.25, length=140, final_uncertainty=0.31, final_water_uncertainty=0.42,
+                           collisions=2, distance=7.5, weights_version=60)
+    report = wire.EpisodeReport(actor=3, env_steps=5600, **dataclasses.asdict(record))
+    assert report == make_episode()
+    values = wire.decode(wire.encode(report), wire.EpisodeReport).as_floats()
+    assert values == {**{k: float(v) for k, v in dataclasses.asdict(record).items()}, "actor": 3.0,
+                      "env_steps": 5600.0}
+    assert all(type(v) is float for v in values.values())
+    learner_own = {"episode", "updates", "wall_seconds", "loss", "mean_q"}  # the learner adds these
+    assert set(METRIC_COLUMNS) - learner_own <= set(values)
+
+
+def test_each_meaning_has_its_own_kind():
+    """A flow signal, an episode or a stop is not a status any more, nor one of the others: each decoder
+    refuses the other kinds by name (the positive control: each takes its own)."""
+    payloads = {wire.FlowSignal: wire.encode(wire.FlowSignal(0, 1, 0)), wire.EpisodeReport: wire.encode(make_episode()),
+                wire.Stop: wire.encode(wire.Stop("launcher")),
+                wire.Status: wire.encode(wire.Status("replay", 0, {"accepting": 1.0, "queue": 0.0}))}
+    for expect in payloads:
+        for kind, payload in payloads.items():
+            if kind is expect:
+                wire.decode(payload, expect)
+                continue
+            with pytest.raises(wire.WireError, match=rf"^kind: expected {expect.KIND}, got {kind.KIND}$"):
+                wire.decode(payload, expect)
+
+
+def test_a_message_of_an_older_format_version_is_refused_by_name():
+    """A host of an older lakefleet in the run: every message it sends is refused naming its version and what
+    to do, on the general decoder and on the layout reader's kinds alike; "v" stays the field, so the bad-input
+    counter names it. The positive control: the same payload at this version is taken."""
+    counter = BadInputCounter("learner-0")
+    assert wire.FORMAT_VERSION == 4
+    current = {wire.Status: wire.encode(wire.Status("actor", 1, {"steps": 5})),
+               wire.FlowSignal: wire.encode(wire.FlowSignal(0, 1, 3)),
+               wire.EpisodeReport: wire.encode(make_episode()),
+               wire.Transitions: wire.encode(make_transitions(4))}
+    for expect, payload in current.items():
+        wire.decode(payload, expect, shape=SHAPE)
+        for old in range(1, wire.FORMAT_VERSION):
+            stale = tamper(payload, _set(("v",), old))
+            with pytest.raises(wire.WireError) as refused:
+                wire.decode(stale, expect, shape=SHAPE)
+            assert refused.value.field == "v"
+            assert str(refused.value) == (f"v: format version {old} is an older lakefleet's (this one speaks 4): "
+                                          "upgrade every host of the run")
+            counter.reject(refused.value)
+    # the status a version-3 replay shard sent as its flow signal is refused for its version, not its kind
+    v3_flow = msgpack.packb({"v": 3, "kind": "status", "role": "replay", "id": 0,
+                             "values": {"accepting": 1.0, "queue": 0.0}}, use_bin_type=True)
+    with pytest.raises(wire.WireError, match=r"^v: format version 3 is an older lakefleet's \(this one speaks 4\)"):
+        wire.decode(v3_flow, wire.FlowSignal)
+    for other in (0, -1, wire.FORMAT_VERSION + 1, "4", True):  # not an older lakefleet's: no such advice
+        with pytest.raises(wire.WireError, match=r"^v: expected format version 4, got "):
+            wire.decode(tamper(current[wire.Status], _set(("v",), other)), wire.Status)
+    assert counter.total == 4 * (wire.FORMAT_VERSION - 1)
+
+
 def test_decoded_arrays_are_read_only_views():
     back = wire.decode(wire.encode(make_transitions(4)), wire.Transitions, shape=SHAPE)
     assert not back.batch.uncertainty.flags.writeable
@@ -230,7 +312,8 @@ def _u8(message: dict) -> None:
 
 TRANSITION_CASES = {
     "wrong version": (_set(("v",), wire.FORMAT_VERSION + 1), r"^v: "),
-    "previous version": (_set(("v",), wire.FORMAT_VERSION - 1), r"^v: expected format version"),
+    "previous version": (_set(("v",), wire.FORMAT_VERSION - 1), r"^v: format version \d+ is an older lakefleet's"),
+    "version zero": (_set(("v",), 0), r"^v: expected format version"),
     "version as string": (_set(("v",), "1"), r"^v: "),
     "wrong kind": (_set(("kind",), "sample_request"), r"^kind: expected transitions"),
     "unknown kind": (_set(("kind",), "gossip"), r"^kind: unknown"),
@@ -460,6 +543,49 @@ def test_status_rejects_bad_values():
                           (_set(("role",), "Actor/1"), r"^status\.role: must match")]:
         with pytest.raises(wire.WireError, match=field):
             wire.decode(tamper(payload, change), wire.Status)
+
+
+def test_flow_signal_rejects_bad_values():
+    payload = wire.encode(wire.FlowSignal(shard=1, accepting=1, queue=4))
+    for change in (_set(("accepting",), 0), _set(("queue",), 0), _set(("shard",), 7)):  # the positive controls
+        wire.decode(tamper(payload, change), wire.FlowSignal)
+    for change, field in [(_set(("accepting",), 2), r"^flow_signal\.accepting: must lie in \[0, 1\]"),
+                          (_set(("accepting",), True), r"^flow_signal\.accepting: expected an integer"),
+                          (_set(("accepting",), 1.0), r"^flow_signal\.accepting: expected an integer"),
+                          (_set(("queue",), -1), r"^flow_signal\.queue: must lie in"),
+                          (_set(("shard",), "0"), r"^flow_signal\.shard: expected an integer"),
+                          (_delete("queue"), r"^flow_signal\.queue: missing"),
+                          (_set(("values",), {}), r"^flow_signal: unknown keys \['values'\]")]:
+        with pytest.raises(wire.WireError, match=field):
+            wire.decode(tamper(payload, change), wire.FlowSignal)
+
+
+def test_episode_report_rejects_bad_values():
+    payload = wire.encode(make_episode())
+    for change in (_set(("reward",), 3), _set(("distance",), 0.0), _set(("final_uncertainty",), 1.0)):
+        wire.decode(tamper(payload, change), wire.EpisodeReport)  # the positive controls: an int is a number
+    for change, field in [(_set(("reward",), float("nan")), r"^episode_report\.reward: must be finite"),
+                          (_set(("final_uncertainty",), float("inf")), r"^episode_report\.final_uncertainty: must"),
+                          (_set(("length",), 140.0), r"^episode_report\.length: expected an integer"),
+                          (_set(("collisions",), -1), r"^episode_report\.collisions: must lie in"),
+                          (_set(("distance",), -0.5), r"^episode_report\.distance: must lie in"),
+                          (_set(("actor",), True), r"^episode_report\.actor: expected an integer"),
+                          (_delete("env_steps"), r"^episode_report\.env_steps: missing"),
+                          (_set(("values",), {"reward": 1.0}), r"^episode_report: unknown keys \['values'\]")]:
+        with pytest.raises(wire.WireError, match=field):
+            wire.decode(tamper(payload, change), wire.EpisodeReport)
+
+
+def test_stop_rejects_a_bad_role():
+    payload = wire.encode(wire.Stop(by="launcher"))
+    wire.decode(tamper(payload, _set(("by",), "learner_host")), wire.Stop)  # the positive control
+    for change, field in [(_set(("by",), "Launcher/0"), r"^stop\.by: must match"),
+                          (_set(("by",), ""), r"^stop\.by: must match"),
+                          (_set(("by",), 1), r"^stop\.by: expected a string"),
+                          (_delete("by"), r"^stop\.by: missing"),
+                          (_set(("stopping",), 1.0), r"^stop: unknown keys \['stopping'\]")]:
+        with pytest.raises(wire.WireError, match=field):
+            wire.decode(tamper(payload, change), wire.Stop)
 
 
 # ------------------------------------------------------------------------------------------- bad input log
@@ -759,6 +885,12 @@ def test_the_layout_reader_decodes_what_the_general_decoder_decodes(n: int) -> N
     assert wire.read_by_layout(update, wire.PriorityUpdate)
     assert _outcome(update, wire.PriorityUpdate, True) == _outcome(update, wire.PriorityUpdate, False)
     assert not wire.read_by_layout(wire.encode(make_sample_reply(4)), wire.SampleReply)  # floats: not laid out
+    for signal in (wire.FlowSignal(0, 0, 0), wire.FlowSignal(3, 1, 2**40)):  # every actor hears these each 20 ms
+        payload = wire.encode(signal)
+        assert wire.read_by_layout(payload, wire.FlowSignal)
+        assert _outcome(payload, wire.FlowSignal, True) == _outcome(payload, wire.FlowSignal, False)
+        assert wire.decode(payload, wire.FlowSignal) == signal
+    assert not wire.read_by_layout(wire.encode(make_episode()), wire.EpisodeReport)  # floats: not laid out
 
 
 @pytest.mark.parametrize("seed", range(6))
@@ -787,3 +919,28 @@ def test_the_layout_reader_agrees_with_the_general_decoder_on_broken_messages(se
             taken += 1
             refused_taken += fast[0] == "error"
     assert refused_taken > 0 and taken < len(broken)
+
+
+def test_the_layout_reader_agrees_with_the_general_decoder_on_broken_flow_signals() -> None:
+    """The flow signal is laid out too (integers only): flipped bits, overwritten bytes and an older version
+    give the same message or the same refused field either way, and both kinds of broken signal occur."""
+    rng = np.random.default_rng(11)
+    payload = wire.encode(wire.FlowSignal(shard=1, accepting=1, queue=5))
+    broken = [tamper(payload, _set(("v",), 3)), tamper(payload, _set(("accepting",), 2))]
+    for _ in range(300):
+        bad = bytearray(payload)
+        where = int(rng.integers(0, len(bad)))
+        if rng.random() < 0.5:
+            bad[where] ^= 1 << int(rng.integers(0, 8))
+        else:
+            bad[where] = int(rng.integers(0, 256))
+        broken.append(bytes(bad))
+    taken = refused_taken = 0
+    for bad in broken:
+        fast, slow = _outcome(bad, wire.FlowSignal, True), _outcome(bad, wire.FlowSignal, False)
+        assert fast == slow, (bad, fast, slow)
+        if wire.read_by_layout(bad, wire.FlowSignal):
+            taken += 1
+            refused_taken += fast[0] == "error"
+    assert refused_taken > 0 and taken < len(broken)
+    assert not wire.read_by_layout(broken[0], wire.FlowSignal)  # an older version: the general decoder names it

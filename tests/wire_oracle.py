@@ -186,6 +186,19 @@ def _fields(kind: str, value: dict, shape: wire.BatchShape | None, crc: list[byt
             _need(NAME.fullmatch(key) is not None, "values: names match the name pattern")
             _need(_is_int(item) or (type(item) is float and math.isfinite(item)), "values: finite numbers")
         return {"role": text(value["role"], "role", ROLE), "id": integer(value["id"], "id"), "values": values}
+    if kind == "flow_signal":
+        return {"shard": integer(value["shard"], "shard"), "accepting": integer(value["accepting"], "accepting", 0, 1),
+                "queue": integer(value["queue"], "queue")}
+    if kind == "episode_report":
+        out = {}
+        for name in ("actor", "lake", "length", "collisions", "weights_version", "env_steps"):
+            out[name] = integer(value[name], name)
+        for name in ("reward", "final_uncertainty", "final_water_uncertainty"):
+            out[name] = number(value[name], name)
+        out["distance"] = number(value["distance"], "distance", 0.0)
+        return out
+    if kind == "stop":
+        return {"by": text(value["by"], "by", ROLE)}
     if kind == "weights_version":
         return {"version": integer(value["version"], "version"), "network": text(value["network"], "network", NETWORK),
                 "signature": text(value["signature"], "signature", SIGNATURE)}
@@ -204,7 +217,10 @@ def _fields(kind: str, value: dict, shape: wire.BatchShape | None, crc: list[byt
 
 KEYS = {"transitions": ("actor_id", "seq", "weights_version", "priorities", "batch"),
         "priority_update": ("ids", "priorities"), "sample_request": ("request_id", "batch_size", "beta"),
-        "status": ("role", "id", "values"), "weights_version": ("version", "network", "signature"),
+        "status": ("role", "id", "values"), "flow_signal": ("shard", "accepting", "queue"),
+        "episode_report": ("actor", "lake", "reward", "length", "final_uncertainty", "final_water_uncertainty",
+                           "collisions", "distance", "weights_version", "env_steps"),
+        "stop": ("by",), "weights_version": ("version", "network", "signature"),
         "join_request": ("host", "actors", "shards"),
         "join_reply": ("run", "config", "first_actor", "actors", "actors_total", "first_shard", "shards")}
 
@@ -217,7 +233,10 @@ def _check(kind: str, payload: bytes, shape: wire.BatchShape | None) -> dict[str
         raise BrokenRuleError("one complete msgpack value") from None
     _walk(value)
     _need(type(value) is dict, "a map")
-    _need(_is_int(value.get("v")) and value["v"] == wire.FORMAT_VERSION, "v: the format version")
+    version = value.get("v")
+    # versions count from 1; an older one is a host of an older lakefleet, refused as such
+    _need(not (_is_int(version) and 1 <= version < wire.FORMAT_VERSION), "v: an older lakefleet's format version")
+    _need(_is_int(version) and version == wire.FORMAT_VERSION, "v: the format version")
     _need(value.get("kind") == kind, f"kind: {kind}")
     _need(set(value) - {"crc32"} == {"v", "kind", *KEYS[kind]}, "exactly the kind's keys")
     crc: list[bytes] = []

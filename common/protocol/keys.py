@@ -5,15 +5,15 @@
     lakefleet/<run>/replay/<shard>/insert      put        actor -> shard       wire.Transitions
     lakefleet/<run>/replay/<shard>/sample      queryable  learner <-> shard    SampleRequest -> SampleReply
     lakefleet/<run>/replay/<shard>/priorities  put        learner -> shard     wire.PriorityUpdate
-    lakefleet/<run>/replay/<shard>/flow        put        shard -> actors      wire.Status {accepting, queue}
+    lakefleet/<run>/replay/<shard>/flow        put        shard -> actors      wire.FlowSignal
     lakefleet/<run>/weights                    put        learner -> actors    wire.Weights
     lakefleet/<run>/weights/latest             queryable  learner's last       wire.Weights (for late joiners)
     lakefleet/<run>/weights/version            put        learner -> actors    wire.WeightsVersion
     lakefleet/<run>/status/<role>/<id>         put        any, each period     wire.Status
-    lakefleet/<run>/episodes/<actor>           put        actor -> learner     wire.Status (one finished episode)
+    lakefleet/<run>/episodes/<actor>           put        actor -> learner     wire.EpisodeReport (one finished episode)
     lakefleet/<run>/alive/<role>/<id>          liveliness token while the process is up
     lakefleet/<run>/join                       queryable  host <-> learner     JoinRequest -> JoinReply
-    lakefleet/<run>/control                    put        launcher -> hosts    wire.Status {stopping}
+    lakefleet/<run>/control                    put        launcher -> hosts    wire.Stop
 
 ``lakefleet/*/join`` (``keys.join_any()``) is how a joining host that knows only an endpoint finds the run.
 """

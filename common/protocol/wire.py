@@ -14,6 +14,18 @@ Values on the wire:
     name -> array            a map (the network weights)
     name -> number           a map (the status counters and rates)
 
+One kind per meaning, each on its own key (``common.protocol.keys``):
+
+    Transitions              actor -> shard           N transitions with their initial priorities
+    SampleRequest/-Reply     learner <-> shard        a sample query and its answer
+    PriorityUpdate           learner -> shard         new priorities for sampled slot ids
+    Weights, WeightsVersion  learner -> actors        the network weights; the announcement of a version
+    Status                   any process, per period  its counters and rates, name -> number
+    FlowSignal               shard -> actors          whether the shard takes inserts now, its inbox length
+    EpisodeReport            actor -> learner         one finished episode's figures
+    Stop                     launcher -> joined hosts the run is stopping
+    JoinRequest/-Reply       host <-> learner         ids and the config for a joining host
+
 A batch's uncertainty maps travel once each: ``uncertainty_rows`` holds the distinct maps, and transition
 ``i``'s ``uncertainty`` is ``uncertainty_rows[uncertainty_row[i]]`` (its ``next_uncertainty`` likewise). An
 actor's message shares rows (a step's boats see one map, a step's next map is the next step's map: ~4x fewer
@@ -28,15 +40,17 @@ channels are not sent: the map is fixed per run and the position one-hots are re
 array of the message, in field order (a batch in ``TransitionBatch`` field order, weights by sorted name).
 
 ``decode`` trusts nothing: it checks the size, the msgpack structure (with msgpack's own length limits), the
-version and kind, that exactly the declared keys are present, every type, every dtype against the field's
-allow-list, every declared shape against the data length and ``MAX_ARRAY_ELEMENTS`` before an array is built,
-finiteness and ranges, the cross-field lengths, and ``TransitionBatch.validate``. Any problem raises
-``WireError`` naming the field. Decoded arrays are read-only views into the payload; copy one to write it.
+version (an older one, ``1 <= v < FORMAT_VERSION``, is refused as an older lakefleet's: every host of a run
+must speak one version) and kind, that exactly the declared keys are present, every type, every dtype against
+the field's allow-list, every declared shape against the data length and ``MAX_ARRAY_ELEMENTS`` before an
+array is built, finiteness and ranges, the cross-field lengths, and ``TransitionBatch.validate``. Any problem
+raises ``WireError`` naming the field. Decoded arrays are read-only views into the payload; copy one to write
+it.
 
 A payload laid out exactly as ``encode`` writes it (no checksum; f16 maps; the kinds whose fields are all
-integers, arrays and a batch: ``Transitions``, ``PriorityUpdate``) is read by a compiled layout reader
-(``common.protocol.layout``) instead of msgpack's unpacker and the per-array checks of the structure; the
-value checks after that are the same functions. Any other payload goes to the general decoder.
+integers, arrays and a batch: ``Transitions``, ``PriorityUpdate``, ``FlowSignal``) is read by a compiled
+layout reader (``common.protocol.layout``) instead of msgpack's unpacker and the per-array checks of the
+structure; the value checks after that are the same functions. Any other payload goes to the general decoder.
 
 The field specifications, the array and batch codecs and the size limits are ``common.protocol.codec``;
 the limits are its module constants, read at each call, so a process (or a test) may change them there.
@@ -86,7 +100,9 @@ from common.protocol.codec import (  # the parts the messages are made of
 from common.protocol.keys import CHUNK_RE as _CHUNK_RE  # a run or host name: one key chunk
 from common.protocol.transition import TransitionBatch
 
-FORMAT_VERSION = 3  # 2: safe-heading masks and a demonstration flag; 3: a batch sends each distinct map once
+# 2: safe-heading masks and a demonstration flag; 3: a batch sends each distinct map once;
+# 4: one typed message per meaning: FlowSignal, EpisodeReport, Stop beside Status
+FORMAT_VERSION = 4
 
 # Why a responder refuses a query (``transport.Refusal(code)``; the querier's ``QueryError.code``).
 REFUSAL_NOT_READY = "not-ready"  # a replay table below its share of min_fill
@@ -224,6 +240,58 @@ class Status:
 
 
 @dataclass
+class FlowSignal:
+    """Replay shard -> actors: whether ``shard`` takes inserts now (``accepting`` 1; 0 while its inbox is past
+    its high-water mark or it is stopping: send elsewhere) and ``queue``, the insert messages in its inbox."""
+
+    KIND: ClassVar[str] = "flow_signal"
+    SAME_LENGTH: ClassVar[tuple[str, ...]] = ()
+
+    shard: int = _spec(Int())
+    accepting: int = _spec(Int(lo=0, hi=1))
+    queue: int = _spec(Int())
+
+
+@dataclass
+class EpisodeReport:
+    """Actor -> learner: one finished episode of lake ``lake`` of actor ``actor`` (``actors.actor.EpisodeRecord``'s
+    fields) and ``env_steps``, the fleet steps that actor has made so far, summed over its lakes.
+
+    ``reward`` is the episode's return, ``length`` its steps, ``final_uncertainty`` the mean uncertainty over the
+    whole grid at its end and ``final_water_uncertainty`` over the water, ``distance`` the mean distance
+    between the boats at its end (cells), ``weights_version`` the weights the actor acted with."""
+
+    KIND: ClassVar[str] = "episode_report"
+    SAME_LENGTH: ClassVar[tuple[str, ...]] = ()
+
+    actor: int = _spec(Int())
+    lake: int = _spec(Int())
+    reward: float = _spec(Float())
+    length: int = _spec(Int())
+    final_uncertainty: float = _spec(Float())
+    final_water_uncertainty: float = _spec(Float())
+    collisions: int = _spec(Int())
+    distance: float = _spec(Float(lo=0.0))
+    weights_version: int = _spec(Int())
+    env_steps: int = _spec(Int())
+
+    def as_floats(self) -> dict[str, float]:
+        """Every field as a float, by name: the episode's columns of a ``metrics.csv`` row."""
+        return {f.name: float(getattr(self, f.name)) for f in dataclasses.fields(self)}
+
+
+@dataclass
+class Stop:
+    """The launcher of the learner's host -> every joined host: the run is stopping; ``by`` is the role that
+    stops it (``"launcher"``)."""
+
+    KIND: ClassVar[str] = "stop"
+    SAME_LENGTH: ClassVar[tuple[str, ...]] = ()
+
+    by: str = _spec(Str(_ROLE_RE))
+
+
+@dataclass
 class JoinRequest:
     """A joining host -> the learner (a query on ``join``): ``host`` asks for ``actors`` actor ids and
     ``shards`` shard ids (``lakefleet up --join``)."""
@@ -262,13 +330,13 @@ class JoinReply:
             raise WireError("join_reply.config", f"not UTF-8 text ({err.reason})") from None
 
 
-_KINDS = (Transitions, SampleRequest, SampleReply, PriorityUpdate, Weights, WeightsVersion, Status, JoinRequest,
-          JoinReply)
-Message = (Transitions | SampleRequest | SampleReply | PriorityUpdate | Weights | WeightsVersion | Status | JoinRequest
-           | JoinReply)
+_KINDS = (Transitions, SampleRequest, SampleReply, PriorityUpdate, Weights, WeightsVersion, Status, FlowSignal,
+          EpisodeReport, Stop, JoinRequest, JoinReply)
+Message = (Transitions | SampleRequest | SampleReply | PriorityUpdate | Weights | WeightsVersion | Status | FlowSignal
+           | EpisodeReport | Stop | JoinRequest | JoinReply)
 MESSAGE_TYPES: dict[str, type] = {cls.KIND: cls for cls in _KINDS}
 M = TypeVar("M", Transitions, SampleRequest, SampleReply, PriorityUpdate, Weights, WeightsVersion, Status,
-            JoinRequest, JoinReply)
+            FlowSignal, EpisodeReport, Stop, JoinRequest, JoinReply)
 
 
 _FIELDS = {cls: tuple((f.name, f.metadata["wire"]) for f in dataclasses.fields(cls)) for cls in MESSAGE_TYPES.values()}
@@ -346,6 +414,9 @@ def unpack(payload: bytes | bytearray | memoryview) -> dict[str, Any]:
     if type(value) is not dict:
         raise WireError("message", f"expected a map, got {type(value).__name__}")
     version = value.get("v")
+    if type(version) is int and 1 <= version < FORMAT_VERSION:  # a host left behind: say so, not just "bad"
+        raise WireError("v", f"format version {version} is an older lakefleet's (this one speaks {FORMAT_VERSION}): "
+                             "upgrade every host of the run")
     if type(version) is not int or version != FORMAT_VERSION:
         raise WireError("v", f"expected format version {FORMAT_VERSION}, got {_short(version)}")
     if type(value.get("kind")) is not str or value["kind"] not in MESSAGE_TYPES:
