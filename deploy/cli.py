@@ -27,6 +27,7 @@ def _demo(args: argparse.Namespace) -> int:
     from evaluation import harness
     from evaluation.policies import check_spec, make_policy, one_thread, policy_label
     from evaluation.scenarios import missions_for
+    from evaluation.tables import summarise
 
     count_flag = "--missions" if hasattr(args, "missions") else "--episodes"
     count = args.missions if hasattr(args, "missions") else args.episodes
@@ -83,7 +84,7 @@ def _demo(args: argparse.Namespace) -> int:
                       f"{int(result['collisions'])}  {result['seconds']:.2f} s")
                 rows.append(f"| {label} | {k} | {result['uncertainty']:.4f} | {result['aer']:.2f} | "
                             f"{result['rmse']:.4f} | {int(result['collisions'])} |")
-    table = demo_table(harness.summarise(results, labels))
+    table = demo_table(summarise(results, labels))
     print(f"\nmean over {harness.plural(count, 'mission')} ({args.model} model, "
           f"{harness.plural(args.agents, 'boat')} on {args.map}):")
     print(table)
@@ -99,7 +100,7 @@ DEMO_COLUMNS = ("policy", "U(t=T)", "AER", "RMSE", "collisions", "seconds / miss
 
 
 def demo_table(summary: list[dict]) -> str:
-    """``demo``'s closing table: one row per policy (``harness.summarise``'s rows), the means over the
+    """``demo``'s closing table: one row per policy (``evaluation.tables.summarise``'s rows), the means over the
     missions played of the final uncertainty, the return, the final RMSE, the collisions and the policy's
     seconds (one thread), as markdown."""
     lines = ["| " + " | ".join(DEMO_COLUMNS) + " |", "|" + "---|" * len(DEMO_COLUMNS)]

@@ -12,7 +12,7 @@ import pytest
 
 from common.lake.env import LakeEnv
 from common.policy_file import load_policy
-from evaluation import harness
+from evaluation import harness, tables
 from evaluation.policies import make_policy
 from evaluation.scenarios import DEFAULT_SCENARIOS, default_scenarios, load_scenarios, parse_scenarios
 from planners.baselines import Greedy, OfflineGA, RandomSafeSearch, RandomWandering, RecedingHorizon
@@ -423,7 +423,7 @@ def test_harness_writes_steps_summary_and_figures_that_agree(small_file, tmp_pat
     out = tmp_path / "run"
     evaluate(small_file, out, model="legacy")
     steps = read_csv(out / "steps.csv")
-    assert list(steps[0]) == list(harness.STEP_COLUMNS) == ["policy", "mission", "step", "cumulative_reward",
+    assert list(steps[0]) == list(tables.STEP_COLUMNS) == ["policy", "mission", "step", "cumulative_reward",
                                                             "uncertainty", "distance", "collisions", "rmse"]
     paths = read_csv(out / "paths.csv")
     assert list(paths[0]) == ["policy", "mission", "step", "boat", "row", "col"]

@@ -3,7 +3,7 @@
 
 The oracles are the paper's own text (Yanes Luis et al., Table 2 and Table 3, copied here by hand) and the
 run's per-step log (``steps.csv``), from which each mission's metrics and their mean and sample std are
-recomputed here, independently of ``evaluation.harness.summarise`` and ``evaluation.paper``.
+recomputed here, independently of ``evaluation.tables.summarise`` and ``evaluation.paper``.
 """
 
 from __future__ import annotations
