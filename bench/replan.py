@@ -9,7 +9,7 @@ of every cell sampled so far (``LakeEnv`` reset option ``samples``: the 4 boats'
 each policy of ``POLICIES`` on the same state. Rows: lake, policy, mean U at the end of the mission, its gap to
 the best row of the lake (percent), and the re-plan's seconds (CPU of one thread, the policy's own work from the
 new state to the end: building its plan and every step's choice; loading the policy file is not counted).
-``--quick``: one lake, one mission, no ``rh10`` nor ``sa``.
+``--quick``: one lake, one mission, no ``rh10``, ``sa`` nor ``drl10``.
 """
 
 from __future__ import annotations
@@ -80,7 +80,7 @@ def run(quick: bool = False) -> dict[str, list[dict[str, Any]]]:
     from evaluation.scenarios import draw_missions
 
     lakes = LAKES[1:2] if quick else LAKES
-    policies = [p for p in POLICIES if not (quick and p in ("rh10", "sa"))]
+    policies = [p for p in POLICIES if not (quick and p in ("rh10", "sa") or quick and p.startswith("drl10"))]
     rows: list[dict[str, Any]] = []
     for lake in lakes:
         drawn = draw_missions(lake, 4, 1 if quick else MISSIONS, SEED)

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from common.policy_file import load_policy
-from common.pretrained import PRETRAINED, config_difference, stale_reason
+from common.pretrained import DELIBERATE, PRETRAINED, stale_reason
+from common.pretrained import config_difference as shipped_difference
 from evaluation.harness import run_mission
 from evaluation.policies import DEFAULT_OFFLINE_GA, DEFAULT_RECEDING_GA, resolve_policy_path
 from evaluation.scenarios import load_scenarios
@@ -50,24 +51,30 @@ def test_a_five_step_look_ahead_improves_the_shipped_policy(name: str) -> None:
 @pytest.mark.parametrize("name", sorted(PRETRAINED))
 def test_a_policy_trained_on_other_settings_is_refused_by_its_config(name: str) -> None:
     trained = load_policy(resolve_policy_path(name))["extra"]["config"]
-    assert config_difference(trained, PRETRAINED[name]) is None  # positive control: as shipped, it fits
+
+    def config_difference(config: dict) -> str | None:  # against its model's defaults and its deliberate settings
+        return shipped_difference(config, PRETRAINED[name], DELIBERATE.get(name))
+
+    assert config_difference(trained) is None  # positive control: as shipped, it fits
+    for key in DELIBERATE.get(name, {}):  # a deliberate setting is one: against the plain defaults it differs
+        assert key in shipped_difference(trained, PRETRAINED[name])
     changed = {**trained, "env": {**trained["env"], "lengthscale": trained["env"]["lengthscale"] * 2}}
-    assert "env.lengthscale" in config_difference(changed, PRETRAINED[name])
+    assert "env.lengthscale" in config_difference(changed)
     other_network = {**trained, "network": {**trained["network"], "kind": "compact"}}
-    assert "network.kind" in config_difference(other_network, PRETRAINED[name])
+    assert "network.kind" in config_difference(other_network)
     # a setting added since the policy was made: absent means the behaviour of then (quantiles 0, the
     # expected-value head); a policy that says otherwise, or lacks a setting it must have had, is refused
     without = {**trained, "network": {k: v for k, v in trained["network"].items() if k != "quantiles"}}
-    assert config_difference(without, PRETRAINED[name]) is None
+    assert config_difference(without) is None
     distributional = {**trained, "network": {**trained["network"], "quantiles": 32}}
-    assert "network.quantiles" in config_difference(distributional, PRETRAINED[name])
+    assert "network.quantiles" in config_difference(distributional)
     no_mask = {**trained, "network": {k: v for k, v in trained["network"].items() if k != "mask_unsafe"}}
-    assert "network.mask_unsafe was False" in config_difference(no_mask, PRETRAINED[name])
+    assert "network.mask_unsafe was False" in config_difference(no_mask)
     # a policy made before noise_in existed was noisy everywhere, not what today's default ("output") builds
     noisy_everywhere = {**trained, "network": {k: v for k, v in trained["network"].items() if k != "noise_in"}}
-    assert "network.noise_in was 'all'" in config_difference(noisy_everywhere, PRETRAINED[name])
+    assert "network.noise_in was 'all'" in config_difference(noisy_everywhere)
     unknown = {**trained, "network": {k: v for k, v in trained["network"].items() if k != "hidden"}}
-    assert "network.hidden did not exist" in config_difference(unknown, PRETRAINED[name])
+    assert "network.hidden did not exist" in config_difference(unknown)
 
 
 @pytest.mark.parametrize("kind", ["checkpoint", "kept policy"])
