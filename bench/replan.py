@@ -9,6 +9,8 @@ of every cell sampled so far (``LakeEnv`` reset option ``samples``: the 4 boats'
 each policy of ``POLICIES`` on the same state. Rows: lake, policy, mean U at the end of the mission, its gap to
 the best row of the lake (percent), and the re-plan's seconds (CPU of one thread, the policy's own work from the
 new state to the end: building its plan and every step's choice; loading the policy file is not counted).
+The offline optimiser's objective starts from an empty map (``planners.annealing``: the samples taken before
+are not in it), so it re-plans as if nothing had been sampled; the row shows what that costs.
 ``--quick``: one lake, one mission, no ``rh10``, ``sa`` nor ``drl10``.
 """
 
@@ -29,8 +31,8 @@ DROPPED = -1  # the boat that fails: the last one
 
 
 def first_half(settings: Any, mission: Any) -> tuple[np.ndarray, np.ndarray, float]:
-    """Play ``FIRST_HALF`` for half the budget: the boats' cells at that point ``(n, 2)``, every cell they
-    sampled ``(S, 2)`` (starts included) and the distance left (cells)."""
+    """Play ``FIRST_HALF`` for half the budget: the boats' cells (a position's floor) at that point ``(n, 2)``,
+    every cell they sampled ``(S, 2)`` (starts included) and the distance left (cells)."""
     import dataclasses
 
     from common.lake.env import LakeEnv
@@ -41,10 +43,10 @@ def first_half(settings: Any, mission: Any) -> tuple[np.ndarray, np.ndarray, flo
     obs, _ = env.reset(seed=0, options=mission.reset_options())
     policy = make_policy(FIRST_HALF, half)
     policy.reset(env, np.random.default_rng(0))
-    sampled = [np.rint(env.positions).astype(np.int64)]
+    sampled = [np.floor(env.positions).astype(np.int64)]
     while True:
         obs, _, terminated, truncated, _ = env.step(policy.act(env, obs))
-        sampled.append(np.rint(env.positions).astype(np.int64))
+        sampled.append(np.floor(env.positions).astype(np.int64))
         if terminated or truncated:
             break
     cells = np.concatenate(sampled)

@@ -251,6 +251,9 @@ def run(args: argparse.Namespace) -> int:
     prior, dropped = sample_cells(ref, nav, log.samples) if log else (np.zeros((0, 2), dtype=np.int64), 0)
     if dropped:
         warnings.append(f"{dropped} sample(s) of the log lie more than a cell from the water: ignored")
+    if len(prior) and args.policy.startswith("sa"):  # planners.annealing's objective starts from an empty map
+        warnings.append(f"{args.policy}: the offline optimiser plans as if nothing had been sampled yet (the log's "
+                        "samples are not in its objective); a network policy or rhH re-plans from them")
     # distance_budget = n - 0.5 makes the episode exactly n steps (it ends at the first step past the budget)
     settings = env_settings(map=str(args.map), n_agents=len(cells), model=args.model, distance_budget=n_steps - 0.5)
     played = play(settings, args.policy, np.asarray(cells, dtype=np.int64), args.seed, prior)
