@@ -44,6 +44,8 @@ def _demo(args: argparse.Namespace) -> int:
         raise ValueError(f"--agents: {harness.plural(args.agents, 'boat')} do not fit on the "
                          f"{int(nav.sum())} water cells of {args.map}")
     shipped = "drl:pretrained-legacy" if args.model == "legacy" else "drl:pretrained"
+    if args.model != "legacy" and (args.map, args.agents) != (EnvSettings.map, EnvSettings.n_agents):
+        shipped = "drl:pretrained-general"  # the specialist knows one lake and fleet; this one any
     specs = args.policy or [shipped, "greedy"]
     for spec in specs:
         check_spec(spec)
@@ -396,8 +398,11 @@ def build_parser() -> argparse.ArgumentParser:
                                  "a Rerun recording")
     demo.add_argument("--policy", action="append", metavar="SPEC",
                       help=f"a policy, repeat it for several side by side: {POLICY_SPECS} (default: the shipped "
-                           "policy of --model, drl:pretrained or drl:pretrained-legacy, and greedy)")
-    demo.add_argument("--map", default=EnvSettings.map, help=f"the lake: a built-in map ({MAPS}) or a map file")
+                           "policy of --model, drl:pretrained or drl:pretrained-legacy, drl:pretrained-general "
+                           "on another gp lake or fleet, and greedy)")
+    demo.add_argument("--map", default=EnvSettings.map,
+                      help=f"the lake: a built-in map ({MAPS}), generated:SEED, heldout-K, a map file or an "
+                           "imported map folder")
     demo.add_argument("--model", default="gp", choices=("gp", "legacy"), help="the uncertainty model")
     demo.add_argument("--agents", type=int, default=EnvSettings.n_agents, metavar="N", help="boats in the fleet")
     demo.add_argument("--episodes", type=int, default=1, metavar="N", help="missions to play, from --mission on")
