@@ -64,8 +64,11 @@ while time.monotonic() < deadline:
         continue
     pub.put(payloads[n % 8])
     n += 1
-# after the messages, on the same link; a blocking put (a dropping one is lost when the queue is full)
-transport.put(session, {key!r} + "/end", b"END")
+# after the messages, on the same link; a blocking put (a dropping one is lost when the queue is full), sent
+# three times a fifth of a second apart (the receiver takes the first) so that the close below cannot race it
+for _ in range(3):
+    transport.put(session, {key!r} + "/end", b"END")
+    time.sleep(0.2)
 print(n)
 transport.close_session(session)  # END leaves the queue before the link closes
 """
