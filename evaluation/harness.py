@@ -315,7 +315,7 @@ def run(args: argparse.Namespace) -> int:
     labels = policy_labels(specs)
     if args.workers < 1:
         raise ValueError(f"workers: must be >= 1 (got {args.workers})")
-    scenario_file = drawn_missions(args)
+    scenario_file, drawn_name = drawn_missions(args)
     if scenario_file is None:
         scenario_file = load_scenarios(args.scenarios)
     settings = scenario_file.settings(model=args.model, track_rmse=True)
@@ -327,7 +327,7 @@ def run(args: argparse.Namespace) -> int:
     if not 0 <= args.figure_scenario < len(scenarios):  # else no paths.png, and no word of why
         raise ValueError(f"--figure-scenario: must be a scenario index in [0, {len(scenarios)}) of the "
                          f"{plural(len(scenarios), 'scenario')} played, got {args.figure_scenario}")
-    missions = mission_set(scenario_file, args.model, name=getattr(args, "set_name", None) or set_name(args.scenarios))
+    missions = mission_set(scenario_file, args.model, name=drawn_name or set_name(args.scenarios))
     floor = load_floor(missions, floors=getattr(args, "floors", None))  # a damaged floor file: refused here
     offline = dataclasses.replace(DEFAULT_OFFLINE_GA, population=args.ga_population,
                                   generations=args.ga_generations)
@@ -367,14 +367,14 @@ def run(args: argparse.Namespace) -> int:
 DRAW_SEED = 2022
 
 
-def drawn_missions(args: argparse.Namespace) -> Any:
-    """The missions ``--map/--agents/--missions/--seed/--budget`` ask for (``evaluation.scenarios.draw_missions``),
-    or None when none of them is given (the scenario file is played)."""
+def drawn_missions(args: argparse.Namespace) -> tuple[Any, str | None]:
+    """The missions ``--map/--agents/--missions/--seed/--budget`` ask for (``evaluation.scenarios.draw_missions``)
+    and the mission set's name, or ``(None, None)`` when none of them is given (the scenario file is played)."""
     from evaluation.scenarios import draw_missions
 
     asked = [name for name in ("map", "agents", "missions", "seed", "budget") if getattr(args, name, None) is not None]
     if not asked:
-        return None
+        return None, None
     if args.scenarios is not None:
         raise ValueError(f"--{asked[0]}: draws missions; leave out --scenarios (a file of fixed missions)")
     map_name = args.map or EnvSettings.map
@@ -382,8 +382,7 @@ def drawn_missions(args: argparse.Namespace) -> Any:
     count = 10 if args.missions is None else args.missions
     seed = DRAW_SEED if args.seed is None else args.seed
     drawn = draw_missions(map_name, agents, count, seed, budget=args.budget, model=args.model or "gp")
-    args.set_name = f"drawn-{Path(map_name).stem}-{agents}-{count}-{seed}"
-    return drawn
+    return drawn, f"drawn-{Path(map_name).stem}-{agents}-{count}-{seed}"
 
 
 def mission_tasks(specs: list[str], labels: list[str], scenarios: list[Any], settings: EnvSettings,

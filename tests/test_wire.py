@@ -893,6 +893,20 @@ def test_the_layout_reader_decodes_what_the_general_decoder_decodes(n: int) -> N
     assert not wire.read_by_layout(wire.encode(make_episode()), wire.EpisodeReport)  # floats: not laid out
 
 
+def byte_mutations(payload: bytes, rng: np.random.Generator, n: int) -> list[bytes]:
+    """``n`` copies of ``payload``, each with one byte changed: a flipped bit or an overwritten byte."""
+    out = []
+    for _ in range(n):
+        bad = bytearray(payload)
+        where = int(rng.integers(0, len(bad)))
+        if rng.random() < 0.5:
+            bad[where] ^= 1 << int(rng.integers(0, 8))
+        else:
+            bad[where] = int(rng.integers(0, 256))
+        out.append(bytes(bad))
+    return out
+
+
 @pytest.mark.parametrize("seed", range(6))
 def test_the_layout_reader_agrees_with_the_general_decoder_on_broken_messages(seed: int) -> None:
     """Bit flips, overwritten bytes, cuts and the tampered cases above: ``decode`` gives the same message or
@@ -902,14 +916,7 @@ def test_the_layout_reader_agrees_with_the_general_decoder_on_broken_messages(se
     rng = np.random.default_rng(seed)
     payload = wire.encode(make_transitions(int(rng.integers(1, 40)), seed))
     broken = [tamper(wire.encode(make_transitions()), change) for change, _ in TRANSITION_CASES.values()]
-    for _ in range(150):
-        bad = bytearray(payload)
-        where = int(rng.integers(0, len(bad)))
-        if rng.random() < 0.5:
-            bad[where] ^= 1 << int(rng.integers(0, 8))
-        else:
-            bad[where] = int(rng.integers(0, 256))
-        broken.append(bytes(bad))
+    broken += byte_mutations(payload, rng, 150)
     broken += [payload[:int(cut)] for cut in rng.integers(0, len(payload), 20)]
     taken = refused_taken = 0
     for bad in broken:
@@ -927,14 +934,7 @@ def test_the_layout_reader_agrees_with_the_general_decoder_on_broken_flow_signal
     rng = np.random.default_rng(11)
     payload = wire.encode(wire.FlowSignal(shard=1, accepting=1, queue=5))
     broken = [tamper(payload, _set(("v",), 3)), tamper(payload, _set(("accepting",), 2))]
-    for _ in range(300):
-        bad = bytearray(payload)
-        where = int(rng.integers(0, len(bad)))
-        if rng.random() < 0.5:
-            bad[where] ^= 1 << int(rng.integers(0, 8))
-        else:
-            bad[where] = int(rng.integers(0, 256))
-        broken.append(bytes(bad))
+    broken += byte_mutations(payload, rng, 300)
     taken = refused_taken = 0
     for bad in broken:
         fast, slow = _outcome(bad, wire.FlowSignal, True), _outcome(bad, wire.FlowSignal, False)
